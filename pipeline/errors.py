@@ -1,0 +1,62 @@
+"""Typed errors. The CLI turns each into one line ``posepipe: error: ...``.
+
+Exit status: 2 for bad input or usage (:class:`InputError`, :class:`ManifestError`,
+:class:`LockError`), 1 for a computation that failed (:class:`ComputeError`).
+"""
+
+from __future__ import annotations
+
+
+class PosepipeError(Exception):
+    """Base class of every error posepipe reports to the user as one line."""
+
+    exit_code = 1
+
+    def __init__(self, message: str, *, path: object | None = None, hint: str | None = None):
+        self.message = message
+        self.path = path
+        self.hint = hint
+        super().__init__(self.line())
+
+    def line(self) -> str:
+        text = f"{self.path}: {self.message}" if self.path is not None else self.message
+        if self.hint:
+            text += f" ({self.hint})"
+        return text
+
+
+class InputError(PosepipeError):
+    """Bad user input: a file that cannot be read, a value out of range, a missing file."""
+
+    exit_code = 2
+
+
+class ManifestError(InputError):
+    """A manifest (TOML file or CLI flag) with an unknown key, a wrong type or a bad value."""
+
+
+class LockError(InputError):
+    """The work directory is locked by another posepipe command."""
+
+
+class ShapeError(InputError):
+    """An array argument with the wrong shape (programming or data error)."""
+
+
+class ComputeError(PosepipeError):
+    """A computation failed (not the user's input)."""
+
+    exit_code = 1
+
+
+def check_shape(name: str, array, trailing: tuple[int, ...]) -> None:
+    """Raise :class:`ShapeError` unless ``array.shape`` ends with ``trailing``.
+
+    ``-1`` in ``trailing`` matches any size.
+    """
+    shape = tuple(array.shape)
+    if len(shape) < len(trailing) or any(
+        want not in (-1, got) for want, got in zip(trailing, shape[len(shape) - len(trailing):])
+    ):
+        want = "(..., " + ", ".join("*" if t == -1 else str(t) for t in trailing) + ")"
+        raise ShapeError(f"{name} must have shape {want}, got {shape}")

@@ -1,0 +1,175 @@
+"""A CPU renderer of triangle meshes: ray casting with Embree (through trimesh and embreex).
+
+One ray per pixel (or ``supersample**2`` per pixel) from the camera centre; the first hit
+gives depth-correct visibility, the object id, the face and a Lambert-shaded colour.
+
+Convention: camera frame x right, y down, z forward (the Pascal3D+ camera of
+    :mod:`posepipe.camera`); meshes are placed by ``X_cam = R X + t``.
+Convention: pixel arrays are 0-based: the centre of pixel (row i, column j) is at
+    ``(u, v) = (j, i)``; pass ``principal = (px - 1, py - 1)`` for a Pascal3D+ viewpoint
+    (see :func:`posepipe.camera.intrinsics` with ``zero_based=True``).
+Convention: depth is the camera-frame z of the hit point (not the ray length); background
+    pixels have depth ``inf`` and object id -1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import trimesh
+
+from .errors import InputError, check_shape
+
+
+@dataclass
+class SceneObject:
+    """A mesh placed in the camera frame. ``color`` is RGB in [0, 1]."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    rotmat: np.ndarray
+    translation: np.ndarray
+    color: tuple[float, float, float] = (0.7, 0.7, 0.7)
+    object_id: int = 0
+
+    def camera_vertices(self) -> np.ndarray:
+        v = np.asarray(self.vertices, dtype=np.float64)
+        return v @ np.asarray(self.rotmat, dtype=np.float64).T + np.asarray(self.translation, dtype=np.float64)
+
+
+@dataclass
+class RenderResult:
+    """Per-pixel outputs, each (H, W[, 3])."""
+
+    color: np.ndarray  # float32 RGB in [0, 1], 0 where background
+    depth: np.ndarray  # float64 camera z, inf where background
+    object_id: np.ndarray  # int32, -1 where background
+    face: np.ndarray  # int64 face index within its object, -1 where background
+    coverage: np.ndarray = field(default=None)  # float32 fraction of sub-samples that hit (anti-aliased mask)
+
+    @property
+    def mask(self) -> np.ndarray:
+        return self.object_id >= 0
+
+
+def _check_mesh(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    check_shape("vertices", vertices, (3,))
+    check_shape("faces", faces, (3,))
+    if faces.size and (faces.min() < 0 or faces.max() >= len(vertices)):
+        raise InputError(f"mesh faces index vertices 0..{faces.max()} but the mesh has {len(vertices)} vertices "
+                         "(faces must be 0-based)")
+    return vertices, faces
+
+
+def _intersector(vertices: np.ndarray, faces: np.ndarray):
+    mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False, validate=False)
+    try:
+        from trimesh.ray.ray_pyembree import RayMeshIntersector
+        return mesh, RayMeshIntersector(mesh)
+    except Exception:  # pragma: no cover - embreex missing: slower pure-python ray tests
+        return mesh, mesh.ray
+
+
+def pixel_rays(width: int, height: int, focal_pixels: float, principal, supersample: int = 1) -> np.ndarray:
+    """Unit ray directions (H*s, W*s, 3) through the sub-pixel centres of a 0-based pixel grid."""
+    s = int(supersample)
+    offs = (np.arange(s) + 0.5) / s - 0.5
+    us = (np.arange(width)[:, None] + offs[None, :]).reshape(-1)
+    vs = (np.arange(height)[:, None] + offs[None, :]).reshape(-1)
+    uu, vv = np.meshgrid(us, vs)
+    d = np.stack([(uu - principal[0]) / focal_pixels, (vv - principal[1]) / focal_pixels, np.ones_like(uu)], -1)
+    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def render(objects: list[SceneObject], width: int, height: int, focal_pixels: float, principal,
+           light=(0.3, -0.5, -1.0), ambient: float = 0.35, supersample: int = 1) -> RenderResult:
+    """Render meshes with the pinhole camera ``u = f x / z + cx``, ``v = f y / z + cy``.
+
+    ``principal`` is ``(cx, cy)`` in 0-based pixels. ``light`` is a direction in the camera
+    frame pointing from the light toward the scene. Faces are two-sided (CAD models have
+    mixed winding). With ``supersample = s`` each pixel averages s*s rays for colour and
+    coverage; depth, object id and face come from the sub-sample nearest the pixel centre
+    (the centre ray for odd s).
+    """
+    if width <= 0 or height <= 0:
+        raise InputError(f"render size must be positive, got {width} x {height}")
+    if not objects:
+        raise InputError("nothing to render")
+    verts, faces, owner, offsets = [], [], [], []
+    base = 0
+    for k, obj in enumerate(objects):
+        v, f = _check_mesh(obj.vertices, obj.faces)
+        verts.append(SceneObject(v, f, obj.rotmat, obj.translation).camera_vertices())
+        faces.append(f + base)
+        owner.append(np.full(len(f), k, dtype=np.int64))
+        offsets.append(sum(len(x) for x in faces[:-1]))
+        base += len(v)
+    v_all = np.concatenate(verts)
+    f_all = np.concatenate(faces)
+    owner_all = np.concatenate(owner)
+    face_start = np.array(offsets, dtype=np.int64)
+    if np.any(v_all[:, 2] <= 1e-9):
+        raise InputError("a mesh reaches behind the camera (z <= 0); increase the distance")
+
+    s = max(1, int(supersample))
+    dirs = pixel_rays(width, height, focal_pixels, principal, s)
+    flat = dirs.reshape(-1, 3)
+    mesh, caster = _intersector(v_all, f_all)
+    tri = caster.intersects_first(np.zeros_like(flat), flat)
+    hit = tri >= 0
+
+    normals = np.asarray(mesh.face_normals, dtype=np.float64)
+    light = np.asarray(light, dtype=np.float64)
+    light = light / np.linalg.norm(light)
+    colors = np.array([o.color for o in objects], dtype=np.float64)
+
+    # depth by intersecting each hit ray with its triangle's plane (ray origin is 0)
+    t_hit = np.full(len(flat), np.inf)
+    n_hit = normals[tri[hit]]
+    p0 = v_all[f_all[tri[hit], 0]]
+    denom = np.einsum("ij,ij->i", n_hit, flat[hit])
+    safe = np.where(np.abs(denom) < 1e-12, 1e-12, denom)
+    t_hit[hit] = np.einsum("ij,ij->i", n_hit, p0) / safe
+    depth_sub = (t_hit * flat[:, 2]).reshape(height * s, width * s)
+
+    shade = np.zeros(len(flat))
+    shade[hit] = ambient + (1.0 - ambient) * np.abs(n_hit @ light)
+    color_sub = np.zeros((len(flat), 3))
+    color_sub[hit] = colors[owner_all[tri[hit]]] * shade[hit, None]
+    color_sub = color_sub.reshape(height, s, width, s, 3)
+    color = color_sub.mean(axis=(1, 3)).astype(np.float32)
+    coverage = hit.reshape(height, s, width, s).mean(axis=(1, 3)).astype(np.float32)
+
+    c = s // 2
+    tri_img = tri.reshape(height, s, width, s)[:, c, :, c]
+    depth = depth_sub.reshape(height, s, width, s)[:, c, :, c]
+    obj_img = np.where(tri_img >= 0, owner_all[np.maximum(tri_img, 0)], -1).astype(np.int32)
+    face_img = np.where(tri_img >= 0, tri_img - face_start[np.maximum(obj_img, 0)], -1)
+    depth = np.where(tri_img >= 0, depth, np.inf)
+    ids = np.array([o.object_id for o in objects], dtype=np.int32)
+    obj_img = np.where(obj_img >= 0, ids[np.maximum(obj_img, 0)], -1).astype(np.int32)
+    return RenderResult(color=color, depth=depth, object_id=obj_img, face=face_img, coverage=coverage)
+
+
+def visible_vertices(vertices, faces, rotmat, translation, tolerance: float = 1e-3) -> np.ndarray:
+    """Boolean (N,) mask of the vertices that pass a depth test from the camera centre.
+
+    A ray is cast from the camera centre toward each vertex; the vertex is visible when the
+    first surface hit is not nearer than the vertex by more than ``tolerance`` times its
+    distance. Convention: ``X_cam = R X + t``.
+    """
+    v, f = _check_mesh(vertices, faces)
+    cam = v @ np.asarray(rotmat, dtype=np.float64).T + np.asarray(translation, dtype=np.float64)
+    if np.any(cam[:, 2] <= 1e-9):
+        raise InputError("a mesh reaches behind the camera (z <= 0); increase the distance")
+    dist = np.linalg.norm(cam, axis=1)
+    dirs = cam / dist[:, None]
+    _, caster = _intersector(cam, f)
+    locations, ray_index, _ = caster.intersects_location(np.zeros_like(dirs), dirs, multiple_hits=False)
+    first = np.full(len(cam), np.inf)
+    if len(ray_index):
+        first[ray_index] = np.linalg.norm(locations, axis=1)
+    return first >= dist * (1.0 - tolerance)
