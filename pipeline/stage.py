@@ -95,7 +95,7 @@ class Stage:
     ``upstream``: stage names whose outputs are inputs (``posepipe run`` order and status).
     ``defaults``: optional ``(cli_values) -> dict`` returning the default manifest; the default
     is ``manifests/<module>.toml``. ``checks``: extra validation per dotted key.
-    ``run``: ``(manifest, StageInputs) -> dict``; the dict may hold ``"summary"`` (text printed
+    ``instances``: see the field's comment. ``run``: ``(manifest, StageInputs) -> dict``; the dict may hold ``"summary"`` (text printed
     before the last line) and ``"attrs"`` (extra HDF5 root attributes / stamp entries).
     """
 
@@ -112,6 +112,9 @@ class Stage:
     defaults: Callable[[dict], dict] | None = None
     examples: str = ""
     manifest_name: str | None = None
+    # For stages with arguments (train MODEL, evaluate RUN): the CLI values of each existing
+    # output in a work directory, so `posepipe status` can list them.
+    instances: Callable[[Path], list[dict]] | None = None
 
     def output_path(self, manifest: dict) -> str:
         return self.output(manifest) if callable(self.output) else self.output
