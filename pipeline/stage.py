@@ -21,6 +21,10 @@ class Option:
     ``key``: dotted manifest key it sets. ``parse``: turns the flag's string into the manifest
     value (e.g. a grid ``-4..4:2`` into a list); it may raise :class:`~posepipe.errors.InputError`.
     ``is_flag``: a boolean switch (``--strict``) that sets True when given.
+    ``action``: makes the flag a separate action instead of a manifest key (e.g. ``jitter
+    --preview OBJECT``): when given, the CLI calls ``action(value, manifest, workdir, log)``
+    (the stage's effective manifest, without this flag) instead of running the stage, and prints
+    the path it returns as the last line. ``key`` is then only a name.
     """
 
     flags: tuple[str, ...]
@@ -31,6 +35,7 @@ class Option:
     metavar: str | None = None
     choices: tuple[str, ...] | None = None
     multiple: bool = False
+    action: Callable[..., Any] | None = None
 
 
 @dataclass(frozen=True)

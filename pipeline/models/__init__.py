@@ -1,0 +1,1 @@
+"""Networks and losses of the paper (feature networks, pose heads, Bin & Delta)."""
