@@ -129,8 +129,11 @@ def test_real_release_cad_file_loads():
         assert np.abs(m.vertices).max() < 0.6
         assert "front_top_left" in m.keypoints
     # front toward -Y: the front keypoints have smaller y than the back ones
-    m = models[0]
+    m = models[1]
     assert m.keypoints["front_top_left"][1] < m.keypoints["back_top_left"][1]
+    # the release names keypoints so that "left" ones lie at -X
+    assert m.keypoints["front_top_left"][0] < 0 < m.keypoints["front_top_right"][0]
+    assert "back_top_left" not in models[0].keypoints  # empty field in the .mat
 
 
 @pytest.mark.skipif(not (PASCAL / "meshes" / "car04.json").exists(), reason="../shared/pascal3d absent")
