@@ -1,0 +1,331 @@
+"""The core: manifests, the stage cache, atomic outputs, the CLI's errors, status, lock and runner."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+import toy_stages
+from posepipe import registry
+from posepipe.cli import main
+from posepipe.errors import InputError, ManifestError
+from posepipe.execute import execute_stage, plan_stage
+from posepipe.manifest import effective_manifest
+from posepipe.runner import Runner
+
+HERE = Path(__file__).resolve().parent
+
+
+@pytest.fixture
+def toy(monkeypatch):
+    monkeypatch.setattr(registry, "ENTRIES", registry.ENTRIES + toy_stages.TOY_ENTRIES)
+    monkeypatch.setattr(registry, "BY_NAME", {**registry.BY_NAME, **{e.name: e for e in toy_stages.TOY_ENTRIES}})
+    original = registry.load
+    monkeypatch.setattr(registry, "load", lambda n: toy_stages.TOY_STAGES.get(n) or original(n))
+    return toy_stages
+
+
+@pytest.fixture
+def workdir(tmp_path):
+    wd = tmp_path / "work"
+    wd.mkdir()
+    (wd / "input.txt").write_text("hello")
+    return wd
+
+
+def digest(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+# --------------------------------------------------------------------------- manifests
+
+def test_manifest_defaults_file_and_flags(toy, tmp_path):
+    override = tmp_path / "m.toml"
+    override.write_text("count = 7\nmode = 'slow'\n")
+    m = effective_manifest(toy.TOY_SOURCE, {"seed": 3}, override)
+    assert m == {"count": 7, "seed": 3, "text": "", "mode": "slow"}
+
+
+@pytest.mark.parametrize("text, message", [
+    ("cuont = 3\n", "unknown key 'cuont' (did you mean 'count'?)"),
+    ("count = 'three'\n", "key 'count' must be a integer, got str 'three'"),
+    ("count = 0\n", "key 'count' must be >= 1, got 0"),
+    ("count = [\n", "not valid TOML"),
+])
+def test_manifest_errors_name_file_and_key(toy, tmp_path, text, message):
+    override = tmp_path / "bad.toml"
+    override.write_text(text)
+    with pytest.raises(ManifestError) as err:
+        effective_manifest(toy.TOY_SOURCE, {}, override)
+    assert message in err.value.line()
+    assert str(override) in err.value.line()
+
+
+def test_manifest_typo_on_cli_is_one_line_exit_2(toy, workdir, tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("cuont = 3\n")
+    result = CliRunner().invoke(main, ["toy", "source", "--workdir", str(workdir), "--manifest", str(bad)])
+    assert result.exit_code == 2
+    assert result.output.strip().splitlines()[-1].startswith("posepipe: error: ")
+    assert "did you mean 'count'" in result.output
+    assert "Traceback" not in result.output
+    assert not (workdir / "numbers.h5").exists()
+
+
+def test_flag_of_wrong_type(toy, workdir):
+    result = CliRunner().invoke(main, ["toy", "source", "--workdir", str(workdir), "--count", "many"])
+    assert result.exit_code == 2
+    assert "--count expects a int" in result.output
+
+
+# --------------------------------------------------------------------------- cache
+
+def test_rerun_does_nothing_and_reasons(toy, workdir):
+    first = execute_stage("toy-source", workdir)
+    assert not first.skipped and first.reasons == ["missing output"]
+    before = digest(first.output)
+    mtime = first.output.stat().st_mtime_ns
+    second = execute_stage("toy-source", workdir)
+    assert second.skipped
+    assert first.output.stat().st_mtime_ns == mtime and digest(first.output) == before
+
+    plan = plan_stage("toy-source", workdir, {"count": 6})
+    assert plan.reasons == ["changed manifest key count"]
+    (workdir / "input.txt").write_text("hello again")
+    plan = plan_stage("toy-source", workdir)
+    assert plan.reasons == ["changed input file text"]
+
+
+def test_effective_manifest_is_stored_in_hdf5(toy, workdir):
+    import json
+
+    out = execute_stage("toy-source", workdir, {"count": 3}).output
+    with h5py.File(out, "r") as fh:
+        assert json.loads(fh.attrs["posepipe.manifest"]) == {"count": 3, "seed": 0, "text": "", "mode": "fast"}
+        assert fh.attrs["posepipe.stage"] == "toy-source"
+
+
+def test_new_stage_version_is_a_reason(toy, workdir, monkeypatch):
+    import dataclasses
+
+    execute_stage("toy-source", workdir)
+    bumped = dataclasses.replace(toy.TOY_SOURCE, version=2)
+    assert plan_stage(bumped, workdir).reasons == ["new stage version (1 -> 2)"]
+
+
+def test_same_seed_same_bytes(toy, tmp_path):
+    outs = []
+    for name in ("a", "b"):
+        wd = tmp_path / name
+        wd.mkdir()
+        (wd / "input.txt").write_text("hello")
+        outs.append(digest(execute_stage("toy-source", wd).output))
+    assert outs[0] == outs[1]
+
+
+def test_upstream_change_reruns_downstream(toy, workdir):
+    execute_stage("toy-source", workdir)
+    execute_stage("toy-square", workdir)
+    assert execute_stage("toy-square", workdir).skipped
+    execute_stage("toy-source", workdir, {"seed": 1})
+    plan = plan_stage("toy-square", workdir)
+    assert plan.reasons == ["changed input file numbers"]
+
+
+def test_missing_upstream_names_the_command(toy, workdir):
+    with pytest.raises(InputError) as err:
+        execute_stage("toy-square", workdir)
+    assert "numbers.h5" in err.value.line() and "posepipe toy source" in err.value.line()
+
+
+def test_failed_run_writes_nothing_and_keeps_old_output(toy, workdir):
+    out = execute_stage("toy-source", workdir).output
+    before = digest(out)
+    (workdir / "input.txt").write_text("bad input")
+    with pytest.raises(InputError):
+        execute_stage("toy-source", workdir)
+    assert digest(out) == before
+    assert not [p for p in workdir.iterdir() if p.name.startswith(".posepipe-tmp")]
+
+
+@pytest.mark.parametrize("garbage", [b"", b"not an hdf5 file at all", None])
+def test_foreign_or_truncated_output_is_refused_then_forced(toy, workdir, garbage):
+    out = workdir / "numbers.h5"
+    if garbage is None:  # a real HDF5 file without a posepipe stamp
+        with h5py.File(out, "w") as fh:
+            fh["x"] = 1
+    else:
+        out.write_bytes(garbage)
+    result = CliRunner().invoke(main, ["toy", "source", "--workdir", str(workdir)])
+    assert result.exit_code == 2
+    assert "--force" in result.output and "numbers.h5" in result.output
+    assert out.exists()
+    result = CliRunner().invoke(main, ["toy", "source", "--workdir", str(workdir), "--force"])
+    assert result.exit_code == 0, result.output
+    assert result.output.strip().splitlines()[-1] == str(out)
+
+
+def test_truncated_stamped_output_is_not_trusted(toy, workdir):
+    out = execute_stage("toy-source", workdir).output
+    data = out.read_bytes()
+    out.write_bytes(data[: len(data) // 2])
+    plan = plan_stage("toy-source", workdir)
+    assert not plan.up_to_date and plan.stamp_error
+
+
+def test_cli_last_line_is_output_and_status_says_why(toy, workdir):
+    runner = CliRunner()
+    result = runner.invoke(main, ["toy", "source", "--workdir", str(workdir)])
+    assert result.exit_code == 0, result.output
+    assert result.output.strip().splitlines()[-1] == str(workdir / "numbers.h5")
+    result = runner.invoke(main, ["toy", "source", "--workdir", str(workdir)])
+    assert "up to date" in result.output
+    (workdir / "input.txt").write_text("changed")
+    status = runner.invoke(main, ["status", "--workdir", str(workdir)])
+    assert status.exit_code == 0
+    line = next(l for l in status.output.splitlines() if l.startswith("toy source"))
+    assert "stale" in line and "changed input file text" in line
+    line = next(l for l in status.output.splitlines() if l.startswith("toy-square"))
+    assert "missing output" in line or "missing input" in line
+
+
+def test_run_chain_in_order_skipping_up_to_date(toy, workdir, monkeypatch):
+    monkeypatch.setattr(registry, "ENTRIES", toy.TOY_ENTRIES)  # a chain of just the toys
+    result = CliRunner().invoke(main, ["run", "--workdir", str(workdir)])
+    assert result.exit_code == 0, result.output
+    assert "[1/2] toy-source: done" in result.output and "[2/2] toy-square: done" in result.output
+    assert result.output.strip().splitlines()[-1] == str(workdir / "squares.h5")
+    result = CliRunner().invoke(main, ["run", "--workdir", str(workdir), "--until", "toy-source"])
+    assert "[1/1] toy-source: up to date" in result.output and "toy-square" not in result.output
+
+
+def test_unexpected_exception_is_one_line_exit_1_and_traceback_with_v(toy, workdir, monkeypatch):
+    def boom(manifest, inputs):
+        raise ZeroDivisionError("division by zero")
+
+    import dataclasses
+
+    broken = dataclasses.replace(toy.TOY_SOURCE, run=boom)
+    monkeypatch.setitem(toy.TOY_STAGES, "toy-source", broken)
+    result = CliRunner().invoke(main, ["toy", "source", "--workdir", str(workdir)])
+    assert result.exit_code == 1
+    assert "posepipe: error: toy-source failed: ZeroDivisionError" in result.output
+    assert "Traceback" not in result.output
+    result = CliRunner().invoke(main, ["toy", "source", "--workdir", str(workdir), "-v"])
+    assert result.exit_code == 1 and "Traceback" in result.output
+
+
+# --------------------------------------------------------------------------- kill -9 and lock
+
+def toy_cli(workdir: Path, *args: str, env_extra: dict | None = None) -> subprocess.Popen:
+    env = {**os.environ, "POSEPIPE_PROGRESS": "0", **(env_extra or {})}
+    return subprocess.Popen([sys.executable, str(HERE / "toy_stages.py"), *args, "--workdir", str(workdir)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, cwd=HERE)
+
+
+def test_sigkill_mid_stage_leaves_nothing_valid_then_rerun_equals_clean_run(toy, workdir, tmp_path):
+    assert toy_cli(workdir, "toy", "source", "--count", "20").wait(60) == 0
+    kill_after = int(np.random.default_rng(0).integers(1, 19))  # a random point, seeded
+    mark = tmp_path / "mark"
+    proc = toy_cli(workdir, "toy-square", "--jobs", "1", env_extra={"TOY_DELAY": "0.05", "TOY_MARK": str(mark)})
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and (not mark.exists() or len(mark.read_text().split()) < kill_after):
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(30)
+    plan = plan_stage("toy-square", workdir)
+    assert not plan.up_to_date  # no partial output is taken as valid
+    assert toy_cli(workdir, "toy-square").wait(60) == 0
+    assert not [p for p in workdir.iterdir() if p.name.startswith(".posepipe-tmp")]
+    clean = tmp_path / "clean"
+    clean.mkdir()
+    (clean / "input.txt").write_text("hello")
+    execute_stage("toy-source", clean, {"count": 20})
+    execute_stage("toy-square", clean)
+    assert digest(clean / "squares.h5") == digest(workdir / "squares.h5")
+
+
+def test_second_command_refuses_the_lock_with_a_clear_message(toy, workdir):
+    assert toy_cli(workdir, "toy", "source").wait(60) == 0
+    slow = toy_cli(workdir, "toy-square", "--jobs", "1", env_extra={"TOY_DELAY": "0.4"})
+    time.sleep(1.0)
+    second = toy_cli(workdir, "toy", "source", "--force")
+    out = second.communicate(timeout=60)[0].decode()
+    assert second.returncode == 2
+    assert "work directory is in use by pid" in out
+    assert slow.wait(60) == 0
+    assert plan_stage("toy-square", workdir).up_to_date  # the first was not disturbed
+
+
+def test_second_command_can_wait_for_the_lock(toy, workdir):
+    assert toy_cli(workdir, "toy", "source").wait(60) == 0
+    slow = toy_cli(workdir, "toy-square", "--jobs", "1", env_extra={"TOY_DELAY": "0.2"})
+    time.sleep(0.8)
+    second = toy_cli(workdir, "toy-square", "--scale", "2", env_extra={"POSEPIPE_LOCK_TIMEOUT": "60"})
+    out = second.communicate(timeout=90)[0].decode()
+    assert slow.wait(60) == 0
+    assert second.returncode == 0 and "waiting for the lock" in out
+    with h5py.File(workdir / "squares.h5", "r") as fh:
+        assert fh.attrs["posepipe.manifest"] == '{"scale":2.0}'
+
+
+# --------------------------------------------------------------------------- runner
+
+def _triple(x):
+    return 3 * x
+
+
+def test_runner_backends_agree_and_keep_order():
+    items = list(range(40))
+    expected = [3 * x for x in items]
+    assert list(Runner(jobs=1).map(_triple, items)) == expected
+    assert list(Runner(jobs=2).map(_triple, items)) == expected
+    assert list(Runner(jobs=2, backend="threading").map(_triple, items)) == expected
+
+
+def test_runner_refuses_unpicklable_items_before_starting():
+    import threading
+
+    with pytest.raises(InputError) as err:
+        list(Runner(jobs=2).map(_triple, [1, threading.Lock()]))
+    assert "work item 1" in err.value.line()
+
+
+def test_runner_bad_backend_and_missing_scheduler():
+    with pytest.raises(InputError):
+        Runner(backend="spark")
+    with pytest.raises(InputError):
+        Runner(backend="dask")
+
+
+def test_runner_on_dask_local_cluster_same_bytes(toy, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    outs = {}
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, host="127.0.0.1", dashboard_address=None,
+                                  processes=True) as cluster:
+        for name, runner in (("one", Runner(jobs=1)), ("dask", Runner(backend="dask", scheduler=cluster.scheduler_address))):
+            wd = tmp_path / name
+            wd.mkdir()
+            (wd / "input.txt").write_text("hello")
+            execute_stage("toy-source", wd)
+            outs[name] = digest(execute_stage("toy-square", wd, runner=runner).output)
+    assert outs["one"] == outs["dask"]
+
+
+def test_help_lists_every_stage():
+    result = CliRunner().invoke(main, ["--help"])
+    assert result.exit_code == 0
+    for entry in registry.ENTRIES:
+        assert entry.command[0] in result.output
+    for extra in ("status", "run"):
+        assert extra in result.output

@@ -1,0 +1,105 @@
+"""Two tiny stages for testing the core (cache, manifests, CLI, runner) without real data.
+
+``toy-source`` writes ``numbers.h5`` from a seed and an input text file; ``toy-square``
+reads it and writes ``squares.h5`` using the runner. Registered into the registry by the
+``toy_registry`` fixture in the core tests.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from posepipe.errors import InputError
+from posepipe.registry import Entry
+from posepipe.stage import Check, Option, Stage
+
+
+def _source_inputs(manifest, workdir: Path):
+    return {"text": Path(manifest["text"]) if manifest["text"] else Path(workdir) / "input.txt"}
+
+
+def _source_run(manifest, inputs):
+    text = inputs.paths["text"].read_text()
+    if "bad" in text:
+        raise InputError("contains the word 'bad'", path=inputs.paths["text"])
+    rng = np.random.default_rng(manifest["seed"])
+    values = rng.normal(size=manifest["count"]) + len(text)
+    with h5py.File(inputs.output, "w") as fh:
+        fh["values"] = values
+    return {"summary": f"wrote {manifest['count']} numbers"}
+
+
+def _square_item(x: float) -> float:
+    delay = float(os.environ.get("TOY_DELAY", "0"))
+    if delay:
+        time.sleep(delay)
+    mark = os.environ.get("TOY_MARK")
+    if mark:  # lets a test kill the process at a known point
+        with open(mark, "a") as fh:
+            fh.write("item\n")
+    return x * x
+
+
+def _square_run(manifest, inputs):
+    with h5py.File(inputs.paths["numbers"], "r") as fh:
+        values = fh["values"][()]
+    with h5py.File(inputs.output, "w") as out:
+        ds = out.create_dataset("squares", shape=(len(values),), dtype="f8")
+        for i, sq in enumerate(inputs.runner.map(_square_item, list(values), desc="squaring")):
+            ds[i] = sq * manifest["scale"]
+    return {}
+
+
+def _square_inputs(manifest, workdir: Path):
+    return {"numbers": Path(workdir) / "numbers.h5"}
+
+
+TOY_SOURCE = Stage(
+    name="toy-source", version=1, summary="Toy source stage.", run=_source_run, output="numbers.h5",
+    inputs=_source_inputs,
+    options=(Option(("--count",), "count", "How many numbers."), Option(("--seed",), "seed", "Seed."),
+             Option(("--text",), "text", "Input text file.")),
+    checks={"count": Check(min=1, max=1000)},
+    defaults=lambda values: {"count": 5, "seed": 0, "text": "", "mode": "fast"},
+)
+
+TOY_SQUARE = Stage(
+    name="toy-square", version=1, summary="Toy squaring stage.", run=_square_run, output="squares.h5",
+    inputs=_square_inputs, upstream=("toy-source",),
+    options=(Option(("--scale",), "scale", "Multiplier."),),
+    defaults=lambda values: {"scale": 1.0},
+)
+
+TOY_ENTRIES = (
+    Entry("toy-source", "toy_source", ("toy", "source"), "Toy source stage."),
+    Entry("toy-square", "toy_square", ("toy-square",), "Toy squaring stage."),
+)
+TOY_STAGES = {"toy-source": TOY_SOURCE, "toy-square": TOY_SQUARE}
+
+
+def install() -> None:
+    """Add the toy stages to the registry (for this process)."""
+    from posepipe import registry
+
+    if "toy-source" in registry.BY_NAME:
+        return
+    registry.ENTRIES = registry.ENTRIES + TOY_ENTRIES
+    registry.BY_NAME.update({e.name: e for e in TOY_ENTRIES})
+    original = registry.load
+
+    def load(name):
+        return TOY_STAGES[name] if name in TOY_STAGES else original(name)
+
+    registry.load = load
+
+
+if __name__ == "__main__":  # used by subprocess tests: python tests/toy_stages.py <posepipe args>
+    install()
+    from posepipe.cli import main
+
+    main()
