@@ -3,9 +3,11 @@
 Convention: arrays are ``(H, W, 3)`` uint8 in RGB order (OpenCV decodes BGR; converted here).
 Convention: grayscale, palette, grayscale+alpha, RGBA and CMYK/YCCK JPEGs are converted to
     RGB (never dropped); alpha is discarded.
-Convention: orientation. A JPEG's EXIF orientation tag is applied (OpenCV's default), unless
-    ``expected_size`` (the annotation's ``imgsize``, ``(width, height)``) matches the stored
-    pixels and not the EXIF-rotated ones: the annotation was made on the stored pixels then.
+Convention: orientation. The stored pixels are returned as they are, EXIF orientation tag
+    ignored, because Pascal3D+ was annotated in MATLAB, whose ``imread`` ignores it (and so do
+    the toolkit's boxes). Only when ``expected_size`` (the annotation's ``imgsize``,
+    ``(width, height)``) disagrees with the stored size and equals the EXIF-oriented size is the
+    EXIF orientation applied: the annotation was then made on the turned image.
     ``quarter_turns`` rotates the result clockwise by 90-degree steps after that (the manifest's
     list of known rotated images).
 """
@@ -28,7 +30,7 @@ _HINT = "replace the file with the dataset's original, or remove its record"
 class ImageInfo:
     """Header facts of an image file (no pixel decoding).
 
-    ``width``/``height``: the stored pixel size; ``oriented_width``/``oriented_height``: after
+    ``width``/``height``: the stored pixel size; ``oriented_size``: ``(width, height)`` after
     the EXIF orientation; ``mode``: PIL's colour mode (``L``, ``RGB``, ``CMYK``, ...);
     ``orientation``: the EXIF tag value (1 = none).
     """
@@ -45,6 +47,15 @@ class ImageInfo:
     @property
     def oriented_size(self) -> tuple[int, int]:
         return (self.height, self.width) if self.transposed else (self.width, self.height)
+
+    def size_for(self, expected_size: tuple[int, int] | None = None, quarter_turns: int = 0) -> tuple[int, int]:
+        """``(width, height)`` of what :func:`read_image_rgb` returns with these arguments."""
+        size = (self.width, self.height)
+        if expected_size is not None:
+            want = (int(expected_size[0]), int(expected_size[1]))
+            if size != want and size[::-1] == want and self.oriented_size == want:
+                size = want
+        return size[::-1] if int(quarter_turns) % 2 else size
 
 
 def _check_file(path: Path) -> None:
@@ -112,15 +123,14 @@ def read_image_rgb(path: Path | str, expected_size: tuple[int, int] | None = Non
     path = Path(path)
     _check_file(path)
     # IMREAD_COLOR: grayscale, palette and CMYK are converted to 3 channels by the decoder.
-    image = _decode(path, cv2.IMREAD_COLOR)
+    image = _decode(path, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     if expected_size is not None:
         want = (int(expected_size[0]), int(expected_size[1]))
         got = (image.shape[1], image.shape[0])
         if got != want and (got[1], got[0]) == want:
-            # EXIF turned it; check whether the stored pixels are what was annotated
-            raw = _decode(path, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
-            if (raw.shape[1], raw.shape[0]) == want:
-                image = raw
+            oriented = _decode(path, cv2.IMREAD_COLOR)  # the EXIF orientation applied
+            if (oriented.shape[1], oriented.shape[0]) == want:
+                image = oriented
     turns = int(quarter_turns) % 4
     if turns:
         image = np.rot90(image, k=-turns)

@@ -100,12 +100,7 @@ def _oriented_size(image_path: Path, imgsize, turns: int) -> tuple[int, int]:
     """The (width, height) :func:`posepipe.images.read_image_rgb` will return, from the header only."""
     from posepipe.images import image_info
 
-    info = image_info(image_path)
-    size = info.oriented_size
-    if imgsize is not None and size != tuple(imgsize) and size[::-1] == tuple(imgsize) \
-            and (info.width, info.height) == tuple(imgsize):
-        size = (info.width, info.height)  # the record was annotated on the stored pixels
-    return size[::-1] if turns % 2 else size
+    return image_info(image_path).size_for(imgsize, turns)
 
 
 def read_one(item: tuple) -> dict:

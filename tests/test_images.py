@@ -57,20 +57,24 @@ def _exif_rotated(tmp_path, orientation=6):
     return a
 
 
-def test_exif_orientation_is_applied(tmp_path):
-    _exif_rotated(tmp_path, 6)  # 6: the viewer rotates 90 degrees clockwise
+def test_exif_orientation_is_ignored_like_matlab_imread(tmp_path):
+    _exif_rotated(tmp_path, 6)  # 6: a viewer turns it 90 degrees clockwise
     info = image_info(tmp_path / "r.jpg")
     assert info.orientation == 6 and info.oriented_size == (30, 40)
+    raw = np.asarray(Image.open(tmp_path / "r.jpg").convert("RGB"))  # PIL ignores EXIF too
     out = read_image_rgb(tmp_path / "r.jpg")
-    raw = np.asarray(Image.open(tmp_path / "r.jpg").convert("RGB"))
-    assert out.shape == (40, 30, 3)
-    assert np.array_equal(out, np.rot90(raw, k=-1))
+    assert np.array_equal(out, raw)
+    assert np.array_equal(read_image_rgb(tmp_path / "r.jpg", expected_size=(40, 30)), raw)
+    assert info.size_for(None) == info.size_for((40, 30)) == (40, 30)
 
 
-def test_expected_size_of_stored_pixels_keeps_them_unrotated(tmp_path):
+def test_exif_orientation_is_applied_when_only_it_matches_the_record(tmp_path):
     _exif_rotated(tmp_path, 6)
-    out = read_image_rgb(tmp_path / "r.jpg", expected_size=(40, 30))  # the record's imgsize (w, h)
-    assert out.shape == (30, 40, 3)
+    raw = np.asarray(Image.open(tmp_path / "r.jpg").convert("RGB"))
+    out = read_image_rgb(tmp_path / "r.jpg", expected_size=(30, 40))  # the record's imgsize (w, h)
+    assert np.array_equal(out, np.rot90(raw, k=-1))
+    assert image_info(tmp_path / "r.jpg").size_for((30, 40)) == (30, 40)
+    assert image_info(tmp_path / "r.jpg").size_for((30, 40), quarter_turns=1) == (40, 30)
 
 
 def test_quarter_turns_rotate_clockwise(tmp_path):
