@@ -1,0 +1,121 @@
+"""Feature networks shared by all categories: torchvision models without their last layer.
+
+``resnet50`` (the paper's, 2048-d), ``resnet18`` (512-d), ``vgg13_bn`` (the classifier
+without its last layer: 4096-d) and ``small`` (a 4-block CNN with GroupNorm, 128-d, for CPU
+work and tests). Weights: ``pretrained`` is the name of a torchvision weights enum member
+(``IMAGENET1K_V1``, ``IMAGENET1K_V2``, ``DEFAULT``; loading them needs torchvision's cache or
+the network), ``weights`` a state_dict file (of the feature network, or of the full torchvision
+model: its last layer's keys are dropped). Images: uint8 RGB, resized to ``image_size`` and
+normalised with the ImageNet mean and standard deviation (what torchvision's weights expect;
+the small CNN uses the same).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from ..errors import InputError
+
+BACKBONES = ("resnet50", "resnet18", "vgg13_bn", "small")
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+DEFAULT_IMAGE_SIZE = {"resnet50": 224, "resnet18": 224, "vgg13_bn": 224, "small": 64}
+FEATURE_DIM = {"resnet50": 2048, "resnet18": 512, "vgg13_bn": 4096, "small": 128}
+# keys of the removed last layer in a full torchvision state_dict
+_LAST_LAYER = {"resnet50": ("fc.",), "resnet18": ("fc.",), "vgg13_bn": ("classifier.6.",), "small": ()}
+
+
+@dataclass(frozen=True)
+class BackboneSpec:
+    name: str
+    feature_dim: int
+    image_size: int
+    mean: tuple[float, float, float] = IMAGENET_MEAN
+    std: tuple[float, float, float] = IMAGENET_STD
+
+
+def small_cnn(width: int = 32) -> nn.Sequential:
+    """Four conv 3x3 - GroupNorm - ReLU - maxpool blocks and a global average: 4*width features.
+
+    GroupNorm, not BatchNorm: its output does not depend on the other samples of the batch, so
+    sharding a batch across processes (torch.distributed) gives the single-process result.
+    """
+    layers: list[nn.Module] = []
+    channels = [3, width, 2 * width, 4 * width, 4 * width]
+    for a, b in zip(channels[:-1], channels[1:]):
+        layers += [nn.Conv2d(a, b, 3, padding=1, bias=False), nn.GroupNorm(8, b), nn.ReLU(inplace=True),
+                   nn.MaxPool2d(2)]
+    layers += [nn.AdaptiveAvgPool2d(1), nn.Flatten()]
+    return nn.Sequential(*layers)
+
+
+def _torchvision_model(name: str, pretrained: str):
+    import torchvision
+
+    weights = None
+    if pretrained:
+        try:
+            enum = torchvision.models.get_model_weights(name)
+            weights = enum.DEFAULT if pretrained == "DEFAULT" else enum[pretrained]
+        except KeyError:
+            names = ", ".join(["DEFAULT"] + [w.name for w in torchvision.models.get_model_weights(name)])
+            raise InputError(f"unknown torchvision weights {pretrained!r} for {name}", hint=f"one of {names}") from None
+    try:
+        return torchvision.models.get_model(name, weights=weights)
+    except (OSError, RuntimeError, ValueError) as exc:  # urllib errors are OSError subclasses
+        raise InputError(f"cannot load torchvision weights {name}.{pretrained}: {exc}",
+                         hint="without network access, pass a saved state_dict with --weights FILE") from None
+
+
+def build_backbone(name: str, pretrained: str = "", weights: str | Path = "", freeze: bool = False,
+                   image_size: int = 0) -> tuple[nn.Module, BackboneSpec]:
+    """The feature network and its spec (feature size, input size, normalisation)."""
+    if name not in BACKBONES:
+        raise InputError(f"unknown backbone {name!r}", hint=f"one of {', '.join(BACKBONES)}")
+    if name == "small":
+        if pretrained:
+            raise InputError("the small CNN has no torchvision weights", hint="use --weights FILE or no --pretrained")
+        net: nn.Module = small_cnn()
+    else:
+        net = _torchvision_model(name, pretrained)
+        if name.startswith("resnet"):
+            net.fc = nn.Identity()
+        else:
+            net.classifier[6] = nn.Identity()
+    if weights:
+        load_backbone_weights(net, name, Path(weights))
+    if freeze:
+        for p in net.parameters():
+            p.requires_grad_(False)
+    spec = BackboneSpec(name, FEATURE_DIM[name], image_size or DEFAULT_IMAGE_SIZE[name])
+    return net, spec
+
+
+def load_backbone_weights(net: nn.Module, name: str, path: Path) -> None:
+    """Load a state_dict file into the feature network; a full model's last layer is ignored."""
+    if not path.is_file():
+        raise InputError("weights file not found", path=path)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises several types for a foreign file
+        raise InputError(f"not a torch state_dict file: {exc.__class__.__name__}", path=path) from None
+    if isinstance(state, dict) and "state_dict" in state and isinstance(state["state_dict"], dict):
+        state = state["state_dict"]
+    if not isinstance(state, dict):
+        raise InputError("holds no state_dict (a dict of tensors)", path=path)
+    state = {k: v for k, v in state.items() if not k.startswith(_LAST_LAYER[name])}
+    try:
+        result = net.load_state_dict(state, strict=False)
+    except RuntimeError as exc:  # shape mismatches
+        first = str(exc).strip().splitlines()[1:2] or [str(exc)]
+        raise InputError(f"state_dict does not fit the {name} feature network: {first[0].strip()}", path=path,
+                         hint=f"save the state_dict of a torchvision {name}") from None
+    if result.missing_keys or result.unexpected_keys:
+        raise InputError(f"state_dict does not fit the {name} feature network: "
+                         f"{len(result.missing_keys)} missing keys (e.g. {result.missing_keys[:2]}), "
+                         f"{len(result.unexpected_keys)} unexpected (e.g. {result.unexpected_keys[:2]})", path=path,
+                         hint=f"save the state_dict of a torchvision {name}")

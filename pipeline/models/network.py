@@ -1,0 +1,85 @@
+"""A whole model of the paper: feature network, per-category pose networks, key poses.
+
+``PoseNetwork(config)`` is built from a JSON-able config (stored in ``model.pt`` so a run can
+be loaded without its manifest); ``forward(images, category)`` takes float images already
+normalised (N, 3, S, S) and category indices (N,), and returns the head's dict.
+``prepare_images`` turns uint8 RGB (N, S, S, 3) into that input (resize + normalisation).
+
+Convention: ``centers`` buffer (C, K, d): the key poses z_k of each category, axis-angle
+    (radians) or quaternion ``(w, x, y, z)``, in the run's target convention; zeros (C, 0, d)
+    for regression models.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from .backbones import build_backbone
+from .heads import PoseHead
+from .losses import POSE_DIM, model_kind
+
+
+def network_config(manifest: dict, classes: list[str], k: int) -> dict:
+    """The config of ``PoseNetwork`` from a train manifest (``weights`` / ``pretrained`` are
+    only used to initialise; a saved model does not need them)."""
+    net = manifest["network"]
+    kind = model_kind(manifest["model"])
+    return {
+        "model": manifest["model"], "repr": manifest["repr"], "convention": manifest["convention"],
+        "family": kind.family, "per_bin": kind.per_bin, "classes": list(classes), "k": int(k),
+        "backbone": net["backbone"], "image_size": int(net["image_size"]),
+        "head_widths": list(net["head_widths"]), "bin_delta_width": int(net["bin_delta_width"]),
+    }
+
+
+class PoseNetwork(nn.Module):
+    def __init__(self, config: dict, pretrained: str = "", weights: str = "", freeze: bool = False):
+        super().__init__()
+        self.config = dict(config)
+        self.backbone, self.spec = build_backbone(config["backbone"], pretrained=pretrained, weights=weights,
+                                                  freeze=freeze, image_size=config["image_size"])
+        self.frozen = freeze
+        self.config["image_size"] = self.spec.image_size
+        self.head = PoseHead(config["family"], config["repr"], len(config["classes"]), self.spec.feature_dim,
+                             k=config["k"], per_bin=config["per_bin"], widths=config["head_widths"] or None,
+                             bin_delta_width=config["bin_delta_width"] or None)
+        d = POSE_DIM[config["repr"]]
+        self.register_buffer("centers", torch.zeros(len(config["classes"]), config["k"], d, dtype=torch.float32))
+        self.register_buffer("mean", torch.tensor(self.spec.mean, dtype=torch.float32).view(1, 3, 1, 1))
+        self.register_buffer("std", torch.tensor(self.spec.std, dtype=torch.float32).view(1, 3, 1, 1))
+
+    @property
+    def image_size(self) -> int:
+        return self.spec.image_size
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if self.frozen:
+            self.backbone.eval()  # frozen features: BatchNorm statistics stay the pretrained ones
+        return self
+
+    def normalise(self, images_uint8_nhwc: torch.Tensor) -> torch.Tensor:
+        """uint8 (N, S, S, 3) at the network's size -> normalised float (N, 3, S, S)."""
+        x = images_uint8_nhwc.permute(0, 3, 1, 2).to(self.mean.dtype) / 255.0
+        return (x - self.mean) / self.std
+
+    def forward(self, images: torch.Tensor, category: torch.Tensor) -> dict:
+        return self.head(self.backbone(images), category)
+
+    def sample_centers(self, category: torch.Tensor) -> torch.Tensor:
+        """(N, K, d) key poses of each sample's category."""
+        return self.centers[category]
+
+
+def resize_images(images: np.ndarray, size: int) -> np.ndarray:
+    """uint8 (N, S, S, 3) -> (N, size, size, 3) with OpenCV (area when shrinking, linear else)."""
+    images = np.asarray(images)
+    if images.shape[1] == size and images.shape[2] == size:
+        return images
+    import cv2
+
+    shrink = images.shape[1] > size
+    interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
+    return np.stack([cv2.resize(im, (size, size), interpolation=interp) for im in images])

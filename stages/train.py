@@ -1,0 +1,254 @@
+"""Stage ``train``: train one of the paper's models on the prepared data.
+
+``posepipe train MODEL`` with MODEL one of ``re``, ``rg``, ``c``, ``ms``, ``ms+``, ``mg``,
+``mg+``, ``mr``, ``mr+``, ``mp``, ``mp+``, ``mx``, ``mx+``, ``mxp``, ``mxp+``, ``mle``,
+``mle+``. Default manifest: ``manifests/train.toml`` updated by
+``manifests/models/<MODEL>.toml`` (the paper's K, alpha, gamma, r and warm-up).
+
+Inputs (work-directory relative): ``rendered.h5`` and/or ``jitter.h5`` (``data.sources``),
+``annotations.h5`` when ``jitter.h5`` has no materialised ``patches``, ``dictionary.h5``
+for every model but ``re`` / ``rg``, and the ``--weights`` file.
+
+Output ``runs/<model>-<repr>[-<name>]/`` (a folder):
+- ``run.json``: ``model``, ``repr``, ``convention``, ``backbone``, ``trials``, ``image_size``,
+  ``classes`` (category order of the heads), ``k``, ``manifest`` (the effective manifest);
+- ``trial-<i>/model.pt``: ``{"format": "posepipe-train-model", "version": 1, "config",
+  "state_dict"}``, loaded by :func:`posepipe.predict.load_predictor`;
+- ``trial-<i>/checkpoint-epoch<j>.pt`` (model, Adam state, history after epoch j);
+- ``trial-<i>/history.json``: per epoch ``epoch``, ``model`` (the loss used: the warm-up
+  model for warm-up epochs), ``lr``, ``steps``, ``samples``, ``loss`` (mean), ``step_losses``;
+  plus ``trial`` and ``seed``;
+- ``trial-<i>/manifest.json``: the effective manifest plus ``trial`` and ``trial_seed``.
+Timings are not in these files (same seed, same bytes); they are printed.
+
+Resume: checkpoints are written into the executor's scratch folder of this cache key, which
+survives an interruption (kill -9 included); rerunning the same command resumes every trial
+from its last checkpoint and ends with the bytes an uninterrupted run writes. ``--resume``
+does the same but refuses when there is nothing to resume.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+from posepipe.errors import InputError
+from posepipe.manifest import manifest_dir, merge, read_toml
+from posepipe.stage import Argument, Check, Option, Stage
+
+MODELS = ("re", "rg", "c", "ms", "ms+", "mg", "mg+", "mr", "mr+", "mp", "mp+", "mx", "mx+", "mxp", "mxp+",
+          "mle", "mle+")
+REPRS = ("axis-angle", "quaternion")
+CONVENTIONS = ("camera", "paper")
+BACKBONES = ("resnet50", "resnet18", "vgg13_bn", "small")
+DEVICES = ("auto", "cpu", "cuda")
+AXIS_ANGLE_ONLY = ("mr", "mr+", "mle", "mle+")
+DICTIONARY_FREE = ("re", "rg")
+
+CHECKS = {
+    "model": Check(choices=MODELS),
+    "repr": Check(choices=REPRS),
+    "convention": Check(choices=CONVENTIONS),
+    "device": Check(choices=DEVICES),
+    "trials": Check(min=1),
+    "epochs": Check(min=1),
+    "data.sources": Check(choices=("both", "rendered", "real")),
+    "data.per_category": Check(min=1),
+    "data.steps_per_epoch": Check(min=0),
+    "data.workers": Check(min=0),
+    "data.classes": Check(types=(list,)),
+    "network.backbone": Check(choices=BACKBONES),
+    "network.image_size": Check(min=0),
+    "network.head_widths": Check(types=(list,)),
+    "network.bin_delta_width": Check(min=0),
+    "loss.k": Check(min=0),
+    "loss.alpha": Check(min=0),
+    "loss.gamma": Check(min=0),
+    "loss.warmup_model": Check(choices=("",) + MODELS),
+    "loss.warmup_epochs": Check(min=0),
+    "optim.lr": Check(min=0),
+    "optim.lr_decay": Check(min=0),
+}
+
+
+def defaults(values: dict) -> dict:
+    """``train.toml`` merged with ``models/<model>.toml`` of the model on the command line."""
+    base = read_toml(manifest_dir() / "train.toml")
+    model = values.get("model") or base["model"]
+    if model not in MODELS:
+        import difflib
+
+        close = difflib.get_close_matches(str(model), MODELS, n=1)
+        raise InputError(f"unknown model {model!r}", hint=f"did you mean {close[0]!r}?" if close
+                         else f"one of {', '.join(MODELS)}")
+    path = manifest_dir() / "models" / f"{model}.toml"
+    merged = merge(base, read_toml(path), CHECKS, path)
+    merged["model"] = model
+    return merged
+
+
+def run_name(manifest: dict) -> str:
+    name = f"{manifest['model']}-{manifest['repr']}"
+    return f"{name}-{manifest['name']}" if manifest["name"] else name
+
+
+def output(manifest: dict) -> str:
+    return f"runs/{run_name(manifest)}"
+
+
+def _path(workdir: Path, value: str) -> Path:
+    p = Path(value)
+    return p if p.is_absolute() else Path(workdir) / p
+
+
+def inputs(manifest: dict, workdir: Path) -> dict[str, Path]:
+    data = manifest["data"]
+    paths = {}
+    if data["sources"] in ("both", "rendered"):
+        paths["rendered"] = _path(workdir, data["rendered"])
+    if data["sources"] in ("both", "real"):
+        paths["jitter"] = _path(workdir, data["jitter"])
+        if _needs_annotations(paths["jitter"]):
+            paths["annotations"] = _path(workdir, data["annotations"])
+    if manifest["model"] not in DICTIONARY_FREE:
+        paths["dictionary"] = _path(workdir, data["dictionary"])
+    if manifest["network"]["weights"]:
+        paths["weights"] = Path(manifest["network"]["weights"]).absolute()
+    return paths
+
+
+def _needs_annotations(jitter: Path) -> bool:
+    """jitter.h5 without materialised patches: they are warped from the source images."""
+    if not jitter.is_file():
+        return False
+    import h5py
+
+    try:
+        with h5py.File(jitter, "r") as fh:
+            return "patches" not in fh
+    except OSError:
+        return False  # reported as unreadable by run
+
+
+def instances(workdir: Path) -> list[dict]:
+    """The CLI values of every run in ``runs/`` (for ``posepipe status``)."""
+    out = []
+    for run_json in sorted(Path(workdir, "runs").glob("*/run.json")):
+        try:
+            info = json.loads(run_json.read_text())
+            m = info["manifest"]
+            base = defaults({"model": m["model"]})
+        except (OSError, ValueError, KeyError, InputError):
+            continue
+        values = {"model": m["model"]}
+        values.update(_differences(base, m))
+        out.append(values)
+    return out
+
+
+def _differences(base: dict, manifest: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in manifest.items():
+        dotted = f"{prefix}{key}"
+        if key not in base:
+            continue
+        if isinstance(value, dict):
+            out.update(_differences(base[key], value, f"{dotted}."))
+        elif value != base[key] and dotted != "model":
+            out[dotted] = value
+    return out
+
+
+def check_manifest(manifest: dict) -> None:
+    model = manifest["model"]
+    if manifest["repr"] == "quaternion" and model in AXIS_ANGLE_ONLY:
+        raise InputError(f"model {model} is defined for axis-angle only (it uses the exponential map)",
+                         path="manifest", hint="use --repr axis-angle")
+    warm = manifest["loss"]["warmup_model"]
+    if warm and warm not in ("ms", "ms+", model):
+        raise InputError(f"loss.warmup_model {warm!r} must be ms or ms+ (the same network)", path="manifest")
+    if warm and (warm.endswith("+") != model.endswith("+")):
+        raise InputError(f"warm-up model {warm} and model {model} have different Delta networks", path="manifest")
+    if model not in DICTIONARY_FREE and manifest["loss"]["k"] < 2:
+        raise InputError(f"model {model} needs loss.k >= 2 key poses", path="manifest")
+
+
+def run(manifest: dict, inputs) -> dict:
+    check_manifest(manifest)
+    from posepipe.train_run import train_all
+
+    return train_all(manifest, inputs)
+
+
+def resume_action(value, manifest: dict, workdir: Path, log) -> Path:
+    """``--resume``: continue an interrupted run from its checkpoints (refuse if there are none)."""
+    from posepipe.execute import execute_stage, plan_stage
+
+    plan = plan_stage(STAGE, workdir, manifest=manifest)
+    if plan.missing:
+        raise InputError(f"input {plan.missing[0]!r} not found", path=plan.inputs[plan.missing[0]])
+    if plan.up_to_date:
+        log(f"train: {run_name(manifest)} is finished and up to date, nothing to resume")
+        return plan.output
+    scratch = Path(workdir).absolute() / ".posepipe" / "scratch" / f"{STAGE.name}-{plan.key[:16]}"
+    if not any(scratch.glob("trial-*/checkpoint-epoch*.pt")):
+        raise InputError("no checkpoint of an interrupted run with these settings", path=scratch,
+                         hint="run without --resume to start it (same flags, same manifest)")
+    result = execute_stage(STAGE, workdir, plan=plan, log=log)
+    if result.summary:
+        log(result.summary.rstrip())
+    return result.output
+
+
+STAGE = Stage(
+    name="train",
+    version=1,
+    summary="Train one of the paper's models (re, rg, c, mg+, ...) on rendered and jittered real images.",
+    run=run,
+    output=output,
+    output_kind="dir",
+    inputs=inputs,
+    upstream=("prepare-renderforcnn", "jitter", "dictionary"),
+    defaults=defaults,
+    checks=CHECKS,
+    instances=instances,
+    options=(
+        Argument("model", "model", "One of " + ", ".join(MODELS) + "."),
+        Option(("--repr",), "repr", "Pose representation.", choices=REPRS),
+        Option(("--convention",), "convention", "Target convention (shared with dictionary and evaluate).",
+               choices=CONVENTIONS),
+        Option(("--name",), "name", "Suffix of the run folder runs/<model>-<repr>-<name>.", metavar="NAME"),
+        Option(("--trials",), "trials", "Number of seeded runs (trial-0 ... trial-<N-1>).", metavar="N"),
+        Option(("--epochs",), "epochs", "Epochs of the model's loss (after warm-up epochs).", metavar="N"),
+        Option(("--device",), "device", "Where to train.", choices=DEVICES),
+        Option(("--seed",), "seed", "Base seed of the trials.", metavar="N"),
+        Option(("--backbone",), "network.backbone", "Feature network.", choices=BACKBONES),
+        Option(("--pretrained",), "network.pretrained", "torchvision weights (IMAGENET1K_V1, DEFAULT, ...).",
+               metavar="NAME"),
+        Option(("--weights",), "network.weights", "state_dict file of the feature network.", metavar="FILE"),
+        Option(("--freeze/--no-freeze",), "network.freeze", "Keep the feature network fixed."),
+        Option(("--image-size",), "network.image_size", "Input size (0: the backbone's).", metavar="PX"),
+        Option(("--sources",), "data.sources", "Training images: both, rendered only or real only.",
+               choices=("both", "rendered", "real")),
+        Option(("--per-category",), "data.per_category", "r: images of each source per category and batch.",
+               metavar="R"),
+        Option(("--steps-per-epoch",), "data.steps_per_epoch", "Steps per epoch (0: one pass over real data).",
+               metavar="N"),
+        Option(("--workers",), "data.workers", "DataLoader worker processes.", metavar="N"),
+        Option(("--k",), "loss.k", "Number of key poses (must match the dictionary).", metavar="K"),
+        Option(("--alpha",), "loss.alpha", "Weight of the regression term.", metavar="A"),
+        Option(("--lr",), "optim.lr", "Adam learning rate.", metavar="LR"),
+        Option(("--resume",), "resume", "Continue an interrupted run from its checkpoints.", is_flag=True,
+               action=resume_action),
+    ),
+    examples="""
+posepipe train mg+                          # the paper's best model, ResNet-50, 2 epochs
+posepipe train rg --repr quaternion --trials 3
+posepipe train mg --backbone small --image-size 64 --device cpu --epochs 1
+posepipe train mg+ --weights resnet50.pth   # feature network from a saved state_dict
+posepipe train mxp --sources rendered       # data ablation: rendered images only
+posepipe train mg+ --resume                 # after an interruption (kill -9 included)
+torchrun --nproc-per-node 2 -m posepipe.train_distributed mg+ --workdir W   # several processes
+""",
+)
