@@ -1,0 +1,269 @@
+"""``posepipe crop``: cut the ground-truth box of every selected object into ``crops.h5``.
+
+Reads ``annotations.h5`` (``posepipe prepare pascal3d``) and the images under its ``root``.
+The objects are selected by the manifest's ``[select]`` table (default, the paper's protocol:
+a fine viewpoint, neither truncated nor occluded, every split). Each box is cut and resized
+to ``size`` x ``size`` by one bilinear warp (:mod:`posepipe.crop_geometry`):
+
+- ``stretch`` (default, the paper): the box scaled per axis to the square;
+- ``pad``: aspect ratio kept, the longer side fills the square, the rest is ``fill``;
+- ``perspective``: a virtual camera (same centre, focal ``focal * viewport`` of the record,
+  principal point at the image centre) is turned toward the box centre by ``R_turn``; the image
+  is warped by the induced homography, and the label becomes ``R_turn @ R``, so the crop and its
+  label agree as if the object had been photographed on the optical axis. The angles, rotations,
+  axis-angle and quaternion targets below are then those of the turned label.
+
+With ``clip_boxes`` (default) the box is first clipped to the image (``bbox_clipped`` of
+``annotations.h5``), so a box reaching outside the image does not bring in ``fill`` pixels.
+
+Output ``crops.h5``, one row per crop, in ``annotations.h5`` row order:
+
+- ``images`` (N, S, S, 3) uint8 RGB, one image a chunk, gzip level 1 (compressed in the
+  workers and written with ``write_direct_chunk``: the same bytes as h5py's own filter);
+- ``object`` (int64, row of ``annotations.h5``), ``class``, ``split`` (strings);
+- ``azimuth``, ``elevation``, ``theta`` (float64 degrees), ``rotation`` (``camera`` convention,
+  ``Rz(-theta) Rx(90 + elevation) Rz(-azimuth)``), ``rotation_paper`` (``Rz(theta) Rx(elevation)
+  Rz(azimuth)``), ``rotvec``/``rotvec_paper`` (N, 3, radians), ``quat``/``quat_paper`` (N, 4,
+  ``(w, x, y, z)``, ``w >= 0``);
+- ``homography`` (N, 3, 3): 0-based source-image pixels to 0-based crop pixels (pixel centres at
+  integers; see :mod:`posepipe.crop_geometry`);
+- added here: ``bbox`` (N, 4 float64, the 1-based box that was cut), ``turn`` (N, 3, 3,
+  ``R_turn``; the identity for plain crops).
+
+Root attrs: ``size``, ``mode``, ``annotations`` (path of the annotations file), ``root``.
+
+Convention: angles in degrees, axis-angle in radians, quaternions scalar first; rotations act on
+    column vectors (object to camera).
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections import Counter
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from posepipe.errors import InputError
+from posepipe.geometry import (rotmat_to_quat, rotmat_to_rotvec, rotmat_to_viewpoint, viewpoint_to_rotmat)
+from posepipe.h5io import create_images, read_strings, write_strings
+from posepipe.pascal3d_format import CLASSES
+from posepipe.stage import Check, Option, Stage
+
+MODES = ("stretch", "pad", "perspective")
+SPLIT_CHOICES = ("train", "val", "test", "none")
+
+
+def _annotations_path(workdir: Path) -> Path:
+    return (Path(workdir) / "annotations.h5").absolute()
+
+
+def dataset_root(manifest: dict, workdir: Path) -> Path:
+    """``root`` of the manifest; when empty, the ``root`` attr of ``annotations.h5`` (else the
+    synth default ``WORKDIR/data/pascal3d``)."""
+    if manifest["root"]:
+        return Path(manifest["root"]).absolute()
+    annotations = _annotations_path(workdir)
+    if annotations.is_file():
+        try:
+            with h5py.File(annotations, "r") as fh:
+                if "root" in fh.attrs:
+                    return Path(str(fh.attrs["root"]))
+        except OSError:
+            pass  # a damaged file is reported by run()
+    return (Path(workdir) / "data" / "pascal3d").absolute()
+
+
+def _inputs(manifest: dict, workdir: Path) -> dict[str, Path]:
+    return {"annotations": _annotations_path(workdir), "images": dataset_root(manifest, workdir) / "Images"}
+
+
+# --------------------------------------------------------------------------- selection
+
+def select_rows(objects: h5py.Group, select: dict) -> np.ndarray:
+    """Rows of ``annotations.h5`` ``objects`` chosen by the ``[select]`` table, ascending."""
+    n = objects["class"].shape[0]
+    keep = np.ones(n, dtype=bool)
+    if select["require_viewpoint"]:
+        keep &= objects["has_viewpoint"][()]
+    elif select["require_angles"]:
+        keep &= np.isfinite(objects["azimuth"][()])
+    for flag in ("truncated", "occluded", "difficult"):
+        if not select[f"include_{flag}"]:
+            keep &= ~objects[flag][()]
+    splits = [("" if s == "none" else s) for s in select["splits"]]
+    split_of = np.array(read_strings(objects["split"]), dtype=object)
+    keep &= np.isin(split_of, splits)
+    if select["classes"]:
+        keep &= np.isin(np.array(read_strings(objects["class"]), dtype=object), select["classes"])
+    return np.flatnonzero(keep)
+
+
+# --------------------------------------------------------------------------- per image (worker)
+
+def crop_image_objects(item: tuple) -> list[tuple]:
+    """Decode one image and cut its objects. Module-level: runs in worker processes.
+
+    ``item = (image_path, expected_size, quarter_turns, (width, height), settings, jobs)`` with
+    ``jobs = [(row, bbox_1based, focal_pixels), ...]``. Returns ``[(row, gzip chunk bytes,
+    homography, turn), ...]``.
+    """
+    import cv2
+
+    from posepipe.crop_geometry import crop_homography, image_centre, pad_mask_bounds, warp_to_crop
+    from posepipe.images import read_image_rgb
+
+    cv2.setNumThreads(1)  # one image per worker process; threads inside would oversubscribe
+    path, expected, turns, (width, height), (size, mode, border, fill), jobs = item
+    image = read_image_rgb(path, expected_size=expected, quarter_turns=turns)
+    if image.shape[:2] != (height, width):
+        raise InputError(f"image is {image.shape[1]} x {image.shape[0]} pixels, annotations.h5 says "
+                         f"{width} x {height}", path=path, hint="rerun `posepipe prepare pascal3d`")
+    principal = image_centre(width, height)
+    out = []
+    for row, box, focal in jobs:
+        homography, turn = crop_homography(box, size, mode, focal, principal)
+        crop = warp_to_crop(image, homography, size, border, fill)
+        if mode == "pad":
+            c0, r0, c1, r1 = pad_mask_bounds(box, size)
+            crop[:r0] = fill
+            crop[r1:] = fill
+            crop[:, :c0] = fill
+            crop[:, c1:] = fill
+        out.append((row, zlib.compress(np.ascontiguousarray(crop).tobytes(), 1), homography, turn))
+    return out
+
+
+# --------------------------------------------------------------------------- stage
+
+def _targets(group: h5py.Group, rotation: np.ndarray, angles: tuple[np.ndarray, np.ndarray, np.ndarray],
+             exact_paper: bool) -> None:
+    az, el, th = angles
+    if not exact_paper:  # the turned label: its angles from the rotation (camera convention)
+        az, el, th = rotmat_to_viewpoint(rotation, "camera")
+    paper = viewpoint_to_rotmat(az, el, th, "paper")
+    group.create_dataset("azimuth", data=np.asarray(az, dtype=np.float64))
+    group.create_dataset("elevation", data=np.asarray(el, dtype=np.float64))
+    group.create_dataset("theta", data=np.asarray(th, dtype=np.float64))
+    group.create_dataset("rotation", data=rotation)
+    group.create_dataset("rotation_paper", data=paper)
+    group.create_dataset("rotvec", data=rotmat_to_rotvec(rotation))
+    group.create_dataset("rotvec_paper", data=rotmat_to_rotvec(paper))
+    group.create_dataset("quat", data=rotmat_to_quat(rotation))
+    group.create_dataset("quat_paper", data=rotmat_to_quat(paper))
+
+
+def run(manifest: dict, inputs) -> dict:
+    annotations = inputs.paths["annotations"]
+    root = dataset_root(manifest, inputs.workdir)
+    size, mode = int(manifest["size"]), manifest["mode"]
+    settings = (size, mode, manifest["border"], int(manifest["fill"]))
+    try:
+        fh = h5py.File(annotations, "r")
+    except OSError as exc:
+        raise InputError(f"cannot open annotations file: {exc}", path=annotations,
+                         hint="rerun `posepipe prepare pascal3d`") from None
+    with fh:
+        if "objects" not in fh:
+            raise InputError("no 'objects' group (not written by `posepipe prepare pascal3d`)", path=annotations)
+        o = fh["objects"]
+        rows = select_rows(o, manifest["select"])
+        if len(rows) == 0:
+            raise InputError("no object matches the crop selection", path=annotations,
+                             hint="check the manifest's [select] table (splits, classes, include_*)")
+        image_of = np.array(read_strings(o["image"]), dtype=object)[rows]
+        classes = np.array(read_strings(o["class"]), dtype=object)[rows]
+        splits = np.array(read_strings(o["split"]), dtype=object)[rows]
+        boxes = o["bbox_clipped" if manifest["clip_boxes"] else "bbox"][()][rows]
+        focal = (o["focal"][()] * o["viewport"][()])[rows]
+        widths, heights = o["width"][()][rows], o["height"][()][rows]
+        expected = np.stack([o["record_width"][()], o["record_height"][()]], -1)[rows]
+        turns = o["quarter_turns"][()][rows]
+        angles = tuple(o[k][()][rows] for k in ("azimuth", "elevation", "theta"))
+        rotation = o["rotation"][()][rows]
+    if mode == "perspective":
+        bad = ~(np.isfinite(focal) & (focal > 0))
+        focal = np.where(bad, float(manifest["focal_pixels"]), focal)
+
+    # one work item per image, objects in row order (objects of one image are consecutive rows)
+    items, position = [], {}
+    for k in range(len(rows)):
+        path = image_of[k]
+        if path not in position:
+            exp = tuple(int(v) for v in expected[k]) if expected[k].min() > 0 else None
+            position[path] = len(items)
+            items.append([str(root / path), exp, int(turns[k]), (int(widths[k]), int(heights[k])), settings, []])
+        items[position[path]][5].append((k, boxes[k].astype(np.float64), float(focal[k])))
+    items = [tuple(item) for item in items]
+
+    n = len(rows)
+    homography = np.zeros((n, 3, 3))
+    turn = np.zeros((n, 3, 3))
+    with h5py.File(inputs.output, "w", track_order=True) as out:
+        images = create_images(out, "images", n, size)
+        for results in inputs.runner.map(crop_image_objects, items, desc="cropping", unit="image"):
+            for k, chunk, h, r in results:
+                images.id.write_direct_chunk((k, 0, 0, 0), chunk)
+                homography[k], turn[k] = h, r
+        out.create_dataset("object", data=rows.astype(np.int64))
+        write_strings(out, "class", list(classes))
+        write_strings(out, "split", list(splits))
+        label = turn @ rotation if mode == "perspective" else rotation
+        _targets(out, label, angles, exact_paper=mode != "perspective")
+        out.create_dataset("homography", data=homography)
+        out.create_dataset("bbox", data=boxes.astype(np.float64))
+        out.create_dataset("turn", data=turn)
+        out.attrs["size"] = size
+        out.attrs["mode"] = mode
+        out.attrs["annotations"] = str(annotations)
+        out.attrs["root"] = str(root)
+
+    counts = Counter(zip(classes, splits))
+    class_list = [c for c in CLASSES if any(c == k[0] for k in counts)]
+    split_list = [s for s in ("train", "val", "test", "") if any(s == k[1] for k in counts)]
+    width = max(len(c) for c in class_list + ["class"])
+    lines = [f"{n} crops of {len(items)} images, {size} x {size}, mode {mode}", "",
+             "  ".join([f"{'class':<{width}}"] + [f"{(s or 'none'):>7}" for s in split_list])]
+    lines += ["  ".join([f"{c:<{width}}"] + [f"{counts[(c, s)]:>7}" for s in split_list]) for c in class_list]
+    return {"summary": "\n".join(lines), "attrs": {"crops": n, "size": size, "mode": mode}}
+
+
+def _comma_list(text: str) -> list[str]:
+    return [t.strip() for t in text.split(",") if t.strip()]
+
+
+STAGE = Stage(
+    name="crop",
+    version=1,
+    summary="Cut the ground-truth boxes of the selected objects into crops.h5.",
+    run=run,
+    output="crops.h5",
+    inputs=_inputs,
+    upstream=("prepare-pascal3d",),
+    options=(
+        Option(("--size",), "size", "Crop side in pixels (default 224).", metavar="PIXELS"),
+        Option(("--mode",), "mode", "stretch (the paper: box scaled per axis), pad (aspect ratio kept) or "
+               "perspective (camera turned toward the box, label turned with it).", choices=MODES),
+        Option(("--root",), "root", "Dataset folder (default: the root recorded in annotations.h5).",
+               metavar="DIR"),
+        Option(("--splits",), "select.splits", "Comma-separated splits to crop (train,val,test,none).",
+               parse=_comma_list, metavar="LIST"),
+        Option(("--classes",), "select.classes", "Comma-separated classes to crop (default: all).",
+               parse=_comma_list, metavar="LIST"),
+    ),
+    checks={
+        "size": Check(min=8, max=4096),
+        "mode": Check(choices=MODES),
+        "border": Check(choices=("constant", "replicate")),
+        "fill": Check(min=0, max=255),
+        "focal_pixels": Check(min=1e-6),
+        "select.splits": Check(types=(list,), choices=SPLIT_CHOICES),
+        "select.classes": Check(types=(list,), choices=CLASSES),
+    },
+    examples="""
+posepipe crop                                  # 224 x 224 stretched boxes, the paper's selection
+posepipe crop --size 112 --mode pad
+posepipe crop --mode perspective --splits test
+""",
+)

@@ -1,0 +1,136 @@
+"""crop on a small release written by the tests: values, modes, selection, bad input, determinism, rerun."""
+
+import h5py
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from posepipe.crop_geometry import crop_image, perspective_crop_homography
+from posepipe.errors import InputError
+from posepipe.execute import execute_stage
+from posepipe.h5io import read_strings
+from posepipe.images import read_image_rgb
+from posepipe.runner import Runner
+
+from test_prepare_helpers import small_release
+
+
+@pytest.fixture
+def work(tmp_path):
+    root = tmp_path / "release"
+    small_release(root)
+    work = tmp_path / "work"
+    execute_stage("prepare-pascal3d", work, values={"root": str(root)})
+    return work
+
+
+def _read(path):
+    with h5py.File(path, "r") as fh:
+        return {k: (read_strings(fh[k]) if h5py.check_string_dtype(fh[k].dtype) else fh[k][()])
+                for k in fh if k != "_posepipe"}
+
+
+def test_default_selection_and_pixels(work):
+    result = execute_stage("crop", work, values={"size": 32})
+    c = _read(result.output)
+    with h5py.File(work / "annotations.h5", "r") as fh:
+        o = fh["objects"]
+        fine = o["has_viewpoint"][()] & ~o["truncated"][()] & ~o["occluded"][()]
+        rows = np.flatnonzero(fine)
+        images = read_strings(o["image"])
+        root = fh.attrs["root"]
+        boxes = o["bbox_clipped"][()]
+    assert c["object"].tolist() == rows.tolist()
+    assert c["images"].shape == (len(rows), 32, 32, 3) and c["images"].dtype == np.uint8
+    for k, row in enumerate(rows):
+        ref = crop_image(read_image_rgb(f"{root}/{images[row]}"), boxes[row], 32, "stretch")
+        assert np.array_equal(c["images"][k], ref)
+    # targets: both conventions, axis-angle and quaternions agree with scipy
+    for k in range(len(rows)):
+        az, el, th = c["azimuth"][k], c["elevation"][k], c["theta"][k]
+        cam = Rotation.from_euler("ZXZ", [-th, 90 + el, -az], degrees=True)
+        paper = Rotation.from_euler("ZXZ", [th, el, az], degrees=True)
+        np.testing.assert_allclose(c["rotation"][k], cam.as_matrix(), atol=1e-12)
+        np.testing.assert_allclose(c["rotation_paper"][k], paper.as_matrix(), atol=1e-12)
+        np.testing.assert_allclose(Rotation.from_rotvec(c["rotvec"][k]).as_matrix(), cam.as_matrix(), atol=1e-9)
+        q = c["quat_paper"][k]
+        assert q[0] >= 0
+        np.testing.assert_allclose(Rotation.from_quat(q[[1, 2, 3, 0]]).as_matrix(), paper.as_matrix(), atol=1e-9)
+
+
+def test_pad_and_selection_keys(work):
+    c = _read(execute_stage("crop", work, values={"size": 24, "mode": "pad", "select.include_truncated": True,
+                                                  "select.include_occluded": True, "select.splits": ["test"]}).output)
+    assert set(c["split"]) == {"test"} and len(c["object"]) == 2
+    assert np.all(c["homography"][:, 0, 0] == c["homography"][:, 1, 1])  # one scale factor
+
+
+def test_perspective_labels_are_turned(work):
+    c = _read(execute_stage("crop", work, values={"size": 32, "mode": "perspective"}).output)
+    with h5py.File(work / "annotations.h5", "r") as fh:
+        o = fh["objects"]
+        rows = c["object"]
+        rotation = o["rotation"][()][rows]
+        boxes = o["bbox_clipped"][()][rows]
+        focal = (o["focal"][()] * o["viewport"][()])[rows]
+        size = np.stack([o["width"][()], o["height"][()]], -1)[rows]
+    for k in range(len(rows)):
+        principal = (size[k] - 1) / 2.0
+        h, turn = perspective_crop_homography(boxes[k], 32, focal[k], principal)
+        np.testing.assert_allclose(c["homography"][k], h, atol=1e-12)
+        np.testing.assert_allclose(c["rotation"][k], turn @ rotation[k], atol=1e-12)
+        az, el, th = c["azimuth"][k], c["elevation"][k], c["theta"][k]
+        np.testing.assert_allclose(Rotation.from_euler("ZXZ", [-th, 90 + el, -az], degrees=True).as_matrix(),
+                                   c["rotation"][k], atol=1e-9)
+        assert not np.allclose(turn, np.eye(3))  # every test box is off-centre
+
+
+def test_same_bytes_for_one_and_two_jobs_and_rerun_does_nothing(work, tmp_path):
+    a = execute_stage("crop", work, values={"size": 32})
+    assert execute_stage("crop", work, values={"size": 32}).skipped
+    first = _read(a.output)
+    b = execute_stage("crop", work, values={"size": 32}, force=True, runner=Runner(jobs=2, show_progress=False))
+    second = _read(b.output)
+    for key in first:
+        np.testing.assert_array_equal(np.asarray(first[key]), np.asarray(second[key]), err_msg=key)
+    with h5py.File(a.output, "r") as fh:
+        chunk = fh["images"].id.read_direct_chunk((0, 0, 0, 0))[1]
+    assert len(chunk) < 32 * 32 * 3 + 100  # compressed (gzip 1)
+
+
+def test_changed_image_reruns(work):
+    execute_stage("crop", work, values={"size": 32})
+    root = h5py.File(work / "annotations.h5", "r").attrs["root"]
+    path = f"{root}/Images/car_imagenet/n1_1.JPEG"
+    import cv2
+
+    cv2.imwrite(path, np.zeros((80, 100, 3), np.uint8))
+    again = execute_stage("crop", work, values={"size": 32})
+    assert not again.skipped and any("images" in r for r in again.reasons)
+    assert _read(again.output)["images"][0].max() == 0
+
+
+def test_missing_image_is_an_input_error_and_nothing_is_written(work):
+    root = h5py.File(work / "annotations.h5", "r").attrs["root"]
+    import os
+
+    os.remove(f"{root}/Images/car_pascal/2008_000002.jpg")
+    with pytest.raises(InputError, match="2008_000002.jpg"):
+        execute_stage("crop", work, values={"size": 32})
+    assert not (work / "crops.h5").exists()
+
+
+def test_resized_image_since_prepare_is_an_input_error(work):
+    root = h5py.File(work / "annotations.h5", "r").attrs["root"]
+    import cv2
+
+    cv2.imwrite(f"{root}/Images/car_imagenet/n1_1.JPEG", np.zeros((10, 10, 3), np.uint8))
+    with pytest.raises(InputError, match="prepare pascal3d"):
+        execute_stage("crop", work, values={"size": 32})
+
+
+def test_empty_selection_and_missing_annotations(work, tmp_path):
+    with pytest.raises(InputError, match="no object"):
+        execute_stage("crop", work, values={"select.classes": ["boat"]})
+    with pytest.raises(InputError, match="annotations"):
+        execute_stage("crop", tmp_path / "elsewhere")

@@ -1,0 +1,105 @@
+"""prepare-renderforcnn on a small tree written by the tests."""
+
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from posepipe.crop_geometry import crop_image
+from posepipe.errors import InputError
+from posepipe.execute import execute_stage
+from posepipe.h5io import read_strings
+from posepipe.images import read_image_rgb
+from posepipe.runner import Runner
+from posepipe.stages.prepare_renderforcnn import parse_name
+
+CAR, CHAIR = "02958343", "03001627"
+
+
+def _write(tree: Path, synset: str, model: str, a, e, t, d=2, ext="png", seed=0, name=None, w=40, h=30):
+    folder = tree / synset / model
+    folder.mkdir(parents=True, exist_ok=True)
+    name = name or f"{synset}_{model}_a{a:03d}_e{e:03d}_t{t:03d}_d{d:03d}.{ext}"
+    image = (np.random.default_rng(seed).random((h, w, 3)) * 255).astype(np.uint8)
+    cv2.imwrite(str(folder / name), image)
+    return folder / name
+
+
+@pytest.fixture
+def tree(tmp_path):
+    tree = tmp_path / "r4cnn" / "syn_images_cropped_bkg_overlaid"
+    _write(tree, CAR, "abc123", 10, 5, 350, seed=1)       # tilt 350 -> theta 10
+    _write(tree, CAR, "abc123", 200, -3, -1, seed=2)      # negative values: t-01 -> theta 1
+    _write(tree, CAR, "def456", 359, 20, 0, ext="jpg", seed=3)
+    _write(tree, CHAIR, "0f0f", 90, 10, 5, seed=4)        # theta -5
+    _write(tree, CHAIR, "0f0f", 0, 0, 0, name="not_a_render.png")
+    _write(tree, CHAIR, "0f0f", 0, 0, 0, name=f"{CAR}_0f0f_a001_e002_t003_d004.png")  # synset disagrees
+    return tree
+
+
+def test_names_parse_with_negative_values_and_tilt_to_theta():
+    f = parse_name(f"{CAR}_abc_a-05_e-10_t-01_d003.png")
+    assert (f["azimuth"], f["elevation"], f["tilt"], f["theta"], f["distance"]) == (-5, -10, -1, 1, 3)
+    assert parse_name(f"{CAR}_abc_a005_e010_t350_d003.jpg")["theta"] == 10
+    assert parse_name("02958343_abc_a005_e010.png") is None
+
+
+def test_index_values_and_pixels(tmp_path, tree):
+    lines = []
+    result = execute_stage("prepare-renderforcnn", tmp_path / "work", values={"root": str(tree.parent), "size": 16},
+                           log=lines.append)
+    with h5py.File(result.output, "r") as fh:
+        classes, paths, models = (read_strings(fh[k]) for k in ("class", "path", "model"))
+        assert classes == ["car", "car", "car", "chair"]
+        assert models == ["abc123", "abc123", "def456", "0f0f"]
+        assert fh["theta"][()].tolist() == [10.0, 1.0, 0.0, -5.0]  # path order: a010 before a200
+        az, el, th = fh["azimuth"][()], fh["elevation"][()], fh["theta"][()]
+        for k in range(4):
+            cam = Rotation.from_euler("ZXZ", [-th[k], 90 + el[k], -az[k]], degrees=True).as_matrix()
+            np.testing.assert_allclose(fh["rotation"][k], cam, atol=1e-12)
+            paper = Rotation.from_euler("ZXZ", [th[k], el[k], az[k]], degrees=True).as_matrix()
+            np.testing.assert_allclose(fh["rotation_paper"][k], paper, atol=1e-12)
+            ref = crop_image(read_image_rgb(tree / paths[k]), [1, 1, 40, 30], 16, "stretch")
+            assert np.array_equal(fh["images"][k], ref)
+    assert sum("warning" in line for line in lines) == 2
+    assert "badly named" in result.summary
+
+
+def test_per_class_sample_is_seeded(tmp_path, tree):
+    def paths(work, seed):
+        out = execute_stage("prepare-renderforcnn", work, values={"root": str(tree), "per_class": 1, "seed": seed})
+        with h5py.File(out.output, "r") as fh:
+            return read_strings(fh["path"])
+
+    a = paths(tmp_path / "a", 0)
+    assert len(a) == 2 and a == paths(tmp_path / "b", 0)
+    assert {tuple(paths(tmp_path / f"s{s}", s)) for s in range(6)} != {tuple(a)}
+
+
+def test_determinism_jobs_and_rerun(tmp_path, tree):
+    values = {"root": str(tree.parent), "size": 16}
+    a = execute_stage("prepare-renderforcnn", tmp_path / "a", values=values)
+    assert execute_stage("prepare-renderforcnn", tmp_path / "a", values=values).skipped
+    b = execute_stage("prepare-renderforcnn", tmp_path / "b", values=values, runner=Runner(jobs=2, show_progress=False))
+    with h5py.File(a.output, "r") as fa, h5py.File(b.output, "r") as fb:
+        for key in fa:
+            if key != "_posepipe":
+                np.testing.assert_array_equal(fa[key][()], fb[key][()], err_msg=key)
+
+
+def test_bad_input(tmp_path, tree):
+    with pytest.raises(InputError, match="not found"):
+        execute_stage("prepare-renderforcnn", tmp_path / "w", values={"root": str(tmp_path / "none")})
+    (tmp_path / "empty" / "syn_images_cropped_bkg_overlaid").mkdir(parents=True)
+    with pytest.raises(InputError, match="no Render-for-CNN images"):
+        execute_stage("prepare-renderforcnn", tmp_path / "w", values={"root": str(tmp_path / "empty")})
+    broken = tree / CAR / "abc123" / f"{CAR}_abc123_a001_e001_t001_d001.png"
+    broken.write_bytes(b"")
+    lines = []
+    out = execute_stage("prepare-renderforcnn", tmp_path / "w2", values={"root": str(tree)}, log=lines.append)
+    assert any("empty" in line for line in lines) and "unreadable" in out.summary
+    with pytest.raises(InputError, match="empty"):
+        execute_stage("prepare-renderforcnn", tmp_path / "w3", values={"root": str(tree), "strict": True})
