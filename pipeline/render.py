@@ -10,6 +10,10 @@ Convention: pixel arrays are 0-based: the centre of pixel (row i, column j) is a
     (see :func:`posepipe.camera.intrinsics` with ``zero_based=True``).
 Convention: depth is the camera-frame z of the hit point (not the ray length); background
     pixels have depth ``inf`` and object id -1.
+
+Speed: rays are cast only inside ``region`` (default: the box of the projected vertices,
+clipped to the image, which holds every pixel an object can cover), so a small object in
+a large image costs only its own pixels; see ``bench/render.py``.
 """
 
 from __future__ import annotations
@@ -24,7 +28,8 @@ from .errors import InputError, check_shape
 
 @dataclass
 class SceneObject:
-    """A mesh placed in the camera frame. ``color`` is RGB in [0, 1]."""
+    """A mesh placed in the camera frame. ``color`` is RGB in [0, 1]; ``face_colors``
+    (F, 3), when given, colours each face instead."""
 
     vertices: np.ndarray
     faces: np.ndarray
@@ -32,6 +37,7 @@ class SceneObject:
     translation: np.ndarray
     color: tuple[float, float, float] = (0.7, 0.7, 0.7)
     object_id: int = 0
+    face_colors: np.ndarray | None = None
 
     def camera_vertices(self) -> np.ndarray:
         v = np.asarray(self.vertices, dtype=np.float64)
@@ -84,20 +90,49 @@ def pixel_rays(width: int, height: int, focal_pixels: float, principal, supersam
     return d / np.linalg.norm(d, axis=-1, keepdims=True)
 
 
+def projected_region(camera_vertices: np.ndarray, width: int, height: int, focal_pixels: float, principal,
+                     margin: int = 1) -> tuple[int, int, int, int]:
+    """The 0-based half-open pixel box ``(x0, y0, x1, y1)`` that holds every pixel whose centre
+    a mesh with these camera-frame vertices (z > 0) can cover, grown by ``margin`` and clipped to
+    the image; empty (x0 >= x1 or y0 >= y1) when the mesh is outside the image.
+
+    The projection of a triangle lies inside the box of its projected vertices, so nothing
+    outside this box can be hit.
+    """
+    z = camera_vertices[:, 2]
+    u = focal_pixels * camera_vertices[:, 0] / z + principal[0]
+    v = focal_pixels * camera_vertices[:, 1] / z + principal[1]
+    x0 = int(np.clip(np.floor(u.min()) - margin, 0, width))
+    x1 = int(np.clip(np.ceil(u.max()) + 1 + margin, 0, width))
+    y0 = int(np.clip(np.floor(v.min()) - margin, 0, height))
+    y1 = int(np.clip(np.ceil(v.max()) + 1 + margin, 0, height))
+    return x0, y0, x1, y1
+
+
+def _empty_result(width: int, height: int) -> RenderResult:
+    return RenderResult(color=np.zeros((height, width, 3), np.float32), depth=np.full((height, width), np.inf),
+                        object_id=np.full((height, width), -1, np.int32), face=np.full((height, width), -1, np.int64),
+                        coverage=np.zeros((height, width), np.float32))
+
+
 def render(objects: list[SceneObject], width: int, height: int, focal_pixels: float, principal,
-           light=(0.3, -0.5, -1.0), ambient: float = 0.35, supersample: int = 1) -> RenderResult:
+           light=(0.3, -0.5, -1.0), ambient: float = 0.35, supersample: int = 1,
+           region: tuple[int, int, int, int] | None = None) -> RenderResult:
     """Render meshes with the pinhole camera ``u = f x / z + cx``, ``v = f y / z + cy``.
 
     ``principal`` is ``(cx, cy)`` in 0-based pixels. ``light`` is a direction in the camera
     frame pointing from the light toward the scene. Faces are two-sided (CAD models have
     mixed winding). With ``supersample = s`` each pixel averages s*s rays for colour and
     coverage; depth, object id and face come from the sub-sample nearest the pixel centre
-    (the centre ray for odd s).
+    (the centre ray for odd s). ``region`` ``(x0, y0, x1, y1)`` (0-based, half-open) limits
+    ray casting to that box (default: :func:`projected_region` of all meshes); the result is
+    always the full ``height x width`` image, background outside the region.
     """
     if width <= 0 or height <= 0:
         raise InputError(f"render size must be positive, got {width} x {height}")
     if not objects:
         raise InputError("nothing to render")
+    full_width, full_height = int(width), int(height)
     verts, faces, owner, offsets = [], [], [], []
     base = 0
     for k, obj in enumerate(objects):
@@ -113,6 +148,16 @@ def render(objects: list[SceneObject], width: int, height: int, focal_pixels: fl
     face_start = np.array(offsets, dtype=np.int64)
     if np.any(v_all[:, 2] <= 1e-9):
         raise InputError("a mesh reaches behind the camera (z <= 0); increase the distance")
+    if region is None:
+        region = projected_region(v_all, full_width, full_height, focal_pixels, principal)
+    x0, y0, x1, y1 = (int(r) for r in region)
+    x0, x1 = max(0, x0), min(full_width, x1)
+    y0, y1 = max(0, y0), min(full_height, y1)
+    if x0 >= x1 or y0 >= y1:
+        return _empty_result(full_width, full_height)
+    # the window is an image of its own whose principal point is shifted by its corner
+    width, height = x1 - x0, y1 - y0
+    principal = (float(principal[0]) - x0, float(principal[1]) - y0)
 
     s = max(1, int(supersample))
     dirs = pixel_rays(width, height, focal_pixels, principal, s)
@@ -124,7 +169,10 @@ def render(objects: list[SceneObject], width: int, height: int, focal_pixels: fl
     normals = np.asarray(mesh.face_normals, dtype=np.float64)
     light = np.asarray(light, dtype=np.float64)
     light = light / np.linalg.norm(light)
-    colors = np.array([o.color for o in objects], dtype=np.float64)
+    colors = np.concatenate([
+        np.asarray(o.face_colors, dtype=np.float64).reshape(len(f), 3) if o.face_colors is not None
+        else np.tile(np.asarray(o.color, dtype=np.float64), (len(f), 1))
+        for o, f in zip(objects, faces)])
 
     # depth by intersecting each hit ray with its triangle's plane (ray origin is 0)
     t_hit = np.full(len(flat), np.inf)
@@ -138,7 +186,7 @@ def render(objects: list[SceneObject], width: int, height: int, focal_pixels: fl
     shade = np.zeros(len(flat))
     shade[hit] = ambient + (1.0 - ambient) * np.abs(n_hit @ light)
     color_sub = np.zeros((len(flat), 3))
-    color_sub[hit] = colors[owner_all[tri[hit]]] * shade[hit, None]
+    color_sub[hit] = colors[tri[hit]] * shade[hit, None]
     color_sub = color_sub.reshape(height, s, width, s, 3)
     color = color_sub.mean(axis=(1, 3)).astype(np.float32)
     coverage = hit.reshape(height, s, width, s).mean(axis=(1, 3)).astype(np.float32)
@@ -151,7 +199,43 @@ def render(objects: list[SceneObject], width: int, height: int, focal_pixels: fl
     depth = np.where(tri_img >= 0, depth, np.inf)
     ids = np.array([o.object_id for o in objects], dtype=np.int32)
     obj_img = np.where(obj_img >= 0, ids[np.maximum(obj_img, 0)], -1).astype(np.int32)
-    return RenderResult(color=color, depth=depth, object_id=obj_img, face=face_img, coverage=coverage)
+    if (width, height) == (full_width, full_height):
+        return RenderResult(color=color, depth=depth, object_id=obj_img, face=face_img, coverage=coverage)
+    out = _empty_result(full_width, full_height)
+    window = (slice(y0, y1), slice(x0, x1))
+    out.color[window] = color
+    out.depth[window] = depth
+    out.object_id[window] = obj_img
+    out.face[window] = face_img
+    out.coverage[window] = coverage
+    return out
+
+
+def visible_points(points, vertices, faces, rotmat, translation, tolerance: float = 1e-3) -> np.ndarray:
+    """Boolean (N,) mask of the points (object frame) that pass a depth test against the mesh.
+
+    A ray is cast from the camera centre toward each point; the point is visible when the
+    first surface hit is not nearer than the point by more than ``tolerance`` times its
+    distance (points on the surface are visible, points inside or behind it are not).
+    Convention: ``X_cam = R X + t``.
+    """
+    v, f = _check_mesh(vertices, faces)
+    r = np.asarray(rotmat, dtype=np.float64)
+    t = np.asarray(translation, dtype=np.float64)
+    cam_mesh = v @ r.T + t
+    cam = np.asarray(points, dtype=np.float64).reshape(-1, 3) @ r.T + t
+    if np.any(cam_mesh[:, 2] <= 1e-9) or np.any(cam[:, 2] <= 1e-9):
+        raise InputError("a mesh reaches behind the camera (z <= 0); increase the distance")
+    if len(cam) == 0:
+        return np.zeros(0, dtype=bool)
+    dist = np.linalg.norm(cam, axis=1)
+    dirs = cam / dist[:, None]
+    _, caster = _intersector(cam_mesh, f)
+    locations, ray_index, _ = caster.intersects_location(np.zeros_like(dirs), dirs, multiple_hits=False)
+    first = np.full(len(cam), np.inf)
+    if len(ray_index):
+        first[ray_index] = np.linalg.norm(locations, axis=1)
+    return first >= dist * (1.0 - tolerance)
 
 
 def visible_vertices(vertices, faces, rotmat, translation, tolerance: float = 1e-3) -> np.ndarray:
@@ -161,15 +245,4 @@ def visible_vertices(vertices, faces, rotmat, translation, tolerance: float = 1e
     first surface hit is not nearer than the vertex by more than ``tolerance`` times its
     distance. Convention: ``X_cam = R X + t``.
     """
-    v, f = _check_mesh(vertices, faces)
-    cam = v @ np.asarray(rotmat, dtype=np.float64).T + np.asarray(translation, dtype=np.float64)
-    if np.any(cam[:, 2] <= 1e-9):
-        raise InputError("a mesh reaches behind the camera (z <= 0); increase the distance")
-    dist = np.linalg.norm(cam, axis=1)
-    dirs = cam / dist[:, None]
-    _, caster = _intersector(cam, f)
-    locations, ray_index, _ = caster.intersects_location(np.zeros_like(dirs), dirs, multiple_hits=False)
-    first = np.full(len(cam), np.inf)
-    if len(ray_index):
-        first[ray_index] = np.linalg.norm(locations, axis=1)
-    return first >= dist * (1.0 - tolerance)
+    return visible_points(vertices, vertices, faces, rotmat, translation, tolerance)
