@@ -1,0 +1,231 @@
+"""Jittered patches for training: one warp of the source photo per sample, made on the fly.
+
+``warp_patch`` is the single place where a patch is made from a source image and a
+``jitter.h5`` homography; the ``jitter --materialize`` stage, :class:`JitterSource` and the
+preview all call it, so lazy and materialised patches are the same bytes.
+
+Convention: homographies map 0-based source-image pixel centres to 0-based patch pixel
+    centres (flip included), as ``cv2.warpPerspective`` expects; images are uint8 RGB.
+
+:class:`JitterSource` is safe in ``torch.utils.data.DataLoader`` workers: HDF5 files are
+opened lazily in each process (never shared across a fork) and each process keeps its own
+small cache of decoded source images (most recently used first), so the 90 samples of one
+object cost one JPEG decode when drawn together.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import OrderedDict
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+
+from .errors import InputError
+from .h5io import read_strings
+
+
+def warp_patch(image, homography, size: int) -> np.ndarray:
+    """The (size, size, 3) uint8 patch ``patch(x) = image(H^-1 x)``: one bilinear
+    ``cv2.warpPerspective`` with replicated borders.
+
+    Convention: ``homography`` maps 0-based source pixels to 0-based patch pixels.
+    """
+    image = np.asarray(image)
+    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+        raise InputError(f"warp_patch needs an (H, W, 3) uint8 RGB image, got {image.dtype} {image.shape}")
+    matrix = np.asarray(homography, dtype=np.float64)
+    if matrix.shape != (3, 3) or not np.all(np.isfinite(matrix)):
+        raise InputError(f"warp_patch needs a finite 3 x 3 homography, got shape {matrix.shape}")
+    size = int(size)
+    if size <= 0:
+        raise InputError(f"patch size must be positive, got {size}")
+    return cv2.warpPerspective(image, matrix, (size, size), flags=cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_REPLICATE)
+
+
+def read_image(path) -> np.ndarray:
+    """A source photo as uint8 RGB (H, W, 3), as stored (EXIF orientation ignored, like the
+    MATLAB toolkit the annotations were made with; grey images become 3 channels)."""
+    path = Path(path)
+    data = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    if data is None:
+        why = "not found" if not path.exists() else "not a readable image"
+        raise InputError(f"source image {why}", path=path,
+                         hint="jitter patches are cut from the dataset images named in annotations.h5")
+    return cv2.cvtColor(data, cv2.COLOR_BGR2RGB)
+
+
+class ImageCache:
+    """Decoded images by path, least recently used dropped first once over ``max_bytes``."""
+
+    def __init__(self, max_bytes: int = 256 << 20):
+        self.max_bytes = int(max_bytes)
+        self._images: OrderedDict[str, np.ndarray] = OrderedDict()
+        self._bytes = 0
+
+    def get(self, path) -> np.ndarray:
+        key = str(path)
+        image = self._images.get(key)
+        if image is not None:
+            self._images.move_to_end(key)
+            return image
+        image = read_image(path)
+        image.setflags(write=False)  # shared by every patch of the image
+        self._images[key] = image
+        self._bytes += image.nbytes
+        while self._bytes > self.max_bytes and len(self._images) > 1:
+            _, old = self._images.popitem(last=False)
+            self._bytes -= old.nbytes
+        return image
+
+    def __len__(self) -> int:
+        return len(self._images)
+
+
+# Per-sample columns of jitter.h5 returned in each row dict (all that exist in the file).
+ROW_COLUMNS = ("object", "crop", "class", "split", "offset", "flip", "azimuth", "elevation", "theta", "rotation",
+               "rotation_paper", "rotvec", "rotvec_paper", "quat", "quat_paper", "homography")
+
+
+class JitterSource:
+    """Random access to the samples of ``jitter.h5``: ``source[i] -> (patch, row)``.
+
+    ``patch``: (size, size, 3) uint8 RGB, read from ``patches`` when the file was
+    materialised (``use_stored=True``), else warped from the source image named by
+    ``annotations.h5`` (attr ``root`` + ``objects/image``). Both give the same pixels.
+    ``row``: the sample's columns (see :data:`ROW_COLUMNS`; ``class`` and ``split`` as str,
+    ``flip`` as bool, numbers as numpy values), plus ``index`` (the row in jitter.h5).
+    ``columns`` limits the row to some columns (faster). ``cache_bytes``: decoded-image
+    cache of each process.
+    """
+
+    def __init__(self, jitter_h5, annotations_h5=None, *, columns=None, use_stored: bool = True,
+                 cache_bytes: int = 256 << 20):
+        self.jitter_h5 = Path(jitter_h5)
+        self.annotations_h5 = None if annotations_h5 is None else Path(annotations_h5)
+        self.cache_bytes = cache_bytes
+        self._pid = None
+        self._jitter = None
+        self._images_of_objects = None
+        self._cache = None
+        with _open(self.jitter_h5, "jitter.h5") as fh:
+            for name in ("homography", "object"):
+                if name not in fh:
+                    raise InputError(f"not a jitter.h5: no {name!r} dataset", path=self.jitter_h5,
+                                     hint="run `posepipe jitter`")
+            self._length = int(fh["homography"].shape[0])
+            self.size = int(fh.attrs["size"]) if "size" in fh.attrs else None
+            self.stored = use_stored and "patches" in fh
+            available = [c for c in ROW_COLUMNS if c in fh]
+        if self.size is None:
+            raise InputError("jitter.h5 has no 'size' attribute", path=self.jitter_h5)
+        if columns is None:
+            self.columns = tuple(available)
+        else:
+            unknown = [c for c in columns if c not in available]
+            if unknown:
+                raise InputError(f"jitter.h5 has no column {unknown[0]!r}", path=self.jitter_h5,
+                                 hint=f"columns: {', '.join(available)}")
+            self.columns = tuple(columns)
+        if not self.stored:
+            if self.annotations_h5 is None:
+                raise InputError("jitter.h5 has no stored patches, so annotations.h5 is needed to find the "
+                                 "source images", path=self.jitter_h5, hint="pass annotations_h5")
+            self._root, self._image_count = _annotations_facts(self.annotations_h5)
+
+    def __len__(self) -> int:
+        return self._length
+
+    def __getstate__(self):
+        # open HDF5 handles never cross a process boundary (spawned DataLoader workers)
+        state = dict(self.__dict__)
+        state.update(_pid=None, _jitter=None, _images_of_objects=None, _cache=None)
+        return state
+
+    def _ensure_open(self) -> None:
+        pid = os.getpid()
+        if self._pid == pid:
+            return
+        # a forked worker inherits the parent's handles; HDF5 handles are not fork-safe, so
+        # open fresh ones (and forget the parent's without closing them from here)
+        self._jitter = h5py.File(self.jitter_h5, "r")
+        self._cache = ImageCache(self.cache_bytes)
+        self._images_of_objects = None
+        if not self.stored:
+            with h5py.File(self.annotations_h5, "r") as fh:
+                self._images_of_objects = read_strings(fh["objects/image"])
+        self._pid = pid
+
+    def close(self) -> None:
+        if self._jitter is not None and self._pid == os.getpid():
+            self._jitter.close()
+        self._jitter = None
+        self._pid = None
+
+    def source_image_path(self, obj: int) -> Path:
+        self._ensure_open()
+        if self._images_of_objects is None:
+            with h5py.File(self.annotations_h5, "r") as fh:
+                self._images_of_objects = read_strings(fh["objects/image"])
+        if not 0 <= obj < len(self._images_of_objects):
+            raise InputError(f"jitter.h5 names object {obj}, but annotations.h5 has {len(self._images_of_objects)}",
+                             path=self.annotations_h5, hint="rerun `posepipe jitter` after `prepare pascal3d`")
+        return self._root / self._images_of_objects[obj]
+
+    def row(self, index: int) -> dict:
+        self._ensure_open()
+        fh = self._jitter
+        out = {"index": index}
+        for name in self.columns:
+            value = fh[name][index]
+            if isinstance(value, bytes):
+                value = value.decode()
+            elif name == "flip":
+                value = bool(value)
+            out[name] = value
+        return out
+
+    def patch(self, index: int, homography=None, obj=None) -> np.ndarray:
+        self._ensure_open()
+        if self.stored:
+            return self._jitter["patches"][index]
+        fh = self._jitter
+        homography = fh["homography"][index] if homography is None else homography
+        obj = int(fh["object"][index]) if obj is None else obj
+        image = self._cache.get(self.source_image_path(obj))
+        return warp_patch(image, homography, self.size)
+
+    def __getitem__(self, index):
+        index = int(index)
+        if index < 0:
+            index += self._length
+        if not 0 <= index < self._length:
+            raise IndexError(f"sample {index} out of range 0..{self._length - 1}")
+        row = self.row(index)
+        patch = self.patch(index, homography=row.get("homography"),
+                           obj=int(row["object"]) if "object" in row else None)
+        return patch, row
+
+
+def _open(path: Path, what: str):
+    try:
+        return h5py.File(path, "r")
+    except FileNotFoundError:
+        raise InputError(f"{what} not found", path=path) from None
+    except OSError as exc:
+        raise InputError(f"not a readable HDF5 file ({exc})", path=path) from None
+
+
+def _annotations_facts(path: Path) -> tuple[Path, int]:
+    with _open(path, "annotations.h5") as fh:
+        if "root" not in fh.attrs:
+            raise InputError("annotations.h5 has no 'root' attribute (the dataset folder)", path=path,
+                             hint="rerun `posepipe prepare pascal3d`")
+        if "objects/image" not in fh:
+            raise InputError("annotations.h5 has no objects/image", path=path)
+        root = fh.attrs["root"]
+        root = root.decode() if isinstance(root, bytes) else str(root)
+        return Path(root), int(fh["objects/image"].shape[0])

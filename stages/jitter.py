@@ -1,0 +1,252 @@
+"""``posepipe jitter``: 3D pose jittering through CAD-point homographies -> ``jitter.h5``.
+
+For each crop of ``crops.h5`` (split ``train`` by default) the object's CAD model gives its
+visible points at the annotated pose; their projections at the annotated pose and at each
+grid pose give a homography (normalised DLT; tilts are exact in-plane rotations), which is
+composed with the crop and resize of the warped crop region (and the flip) into one matrix
+from source-image pixels to patch pixels. See :mod:`posepipe.jitter_geometry` for the
+geometry and docs/jitter.md for the figures.
+
+Convention: angles in degrees (Pascal3D+ azimuth, elevation, theta); ``rotation`` is the
+    ``camera`` rotation ``Rz(-theta) Rx(90 + elevation) Rz(-azimuth)``, ``rotation_paper``
+    ``Rz(theta) Rx(elevation) Rz(azimuth)``; ``rotvec*`` radians; ``quat*`` canonical
+    ``(w, x, y, z)``; homographies map 0-based source pixels to 0-based patch pixels.
+
+``jitter.h5`` (rows are samples, object by object in crops.h5 order, each object's samples
+in grid order: azimuth, elevation, tilt, with the flip right after its unflipped sample):
+
+- ``homography`` (N, 3, 3), ``object`` (row in annotations.h5), ``crop`` (row in crops.h5),
+  ``offset`` (N, 3: d_az, d_el, d_ct of the grid, before any flip), ``flip`` (bool),
+  ``class``, ``azimuth``, ``elevation``, ``theta`` (targets, after the flip), ``rotation``,
+  ``rotation_paper``, ``rotvec``, ``rotvec_paper``, ``quat``, ``quat_paper``;
+- added here beyond the contract: ``split`` (the crop's split);
+- with ``--materialize``: ``patches`` (N, size, size, 3) uint8, one gzip-1 chunk a patch;
+- attributes: ``size``, ``grid_azimuth``, ``grid_elevation``, ``grid_theta`` (degrees),
+  ``flip``, ``visible``, ``materialized``, ``compression``, ``samples``, ``objects``,
+  ``skipped`` (JSON {reason: samples}), ``skipped_without_viewpoint`` (crops);
+  with ``--validate``: ``validation`` (JSON: overall, by_class, by_offset figures) and
+  ``validation_keypoint_median_px``, ``validation_keypoint_p95_px``,
+  ``validation_iou_median``, ``validation_iou_p5``, ``validation_samples``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+
+from posepipe.errors import InputError
+from posepipe.jitter_geometry import SKIP_REASONS, VISIBLE_MODES, Guard
+from posepipe.jitter_grid import check_axis, grid_offsets, parse_grid
+from posepipe.jitter_inputs import select_crops
+from posepipe.jitter_preview import preview_grid
+from posepipe.jitter_store import JitterWriter
+from posepipe.jitter_validate import format_table, summarise, validate_item
+from posepipe.jitter_work import COMPRESSIONS, JitterParams, jitter_item
+from posepipe.stage import Check, Option, Stage
+
+OUTPUT = "jitter.h5"
+
+
+def inputs(manifest: dict, workdir: Path) -> dict[str, Path]:
+    return {"annotations": Path(workdir) / "annotations.h5", "crops": Path(workdir) / "crops.h5"}
+
+
+def parse_azimuth(text: str) -> list[float]:
+    return check_axis("azimuth", parse_grid(text))
+
+
+def parse_elevation(text: str) -> list[float]:
+    return check_axis("elevation", parse_grid(text))
+
+
+def parse_theta(text: str) -> list[float]:
+    return check_axis("theta", parse_grid(text))
+
+
+def parse_splits(text: str) -> list[str]:
+    return [s.strip() for s in str(text).split(",") if s.strip()]
+
+
+def params_of(manifest: dict, annotations: Path, materialize: bool | None = None, jobs: int = 1) -> JitterParams:
+    """The work items' shared settings from the manifest (grids checked here, before any work)."""
+    grid = manifest["grid"]
+    offsets = grid_offsets(grid["azimuth"], grid["elevation"], grid["theta"])
+    guard = Guard(**{k: float(v) for k, v in manifest["guard"].items()})
+    return JitterParams(annotations=str(Path(annotations).absolute()), offsets=offsets, flip=bool(manifest["flip"]),
+                        size=int(manifest["size"]), visible=manifest["visible"],
+                        nearest_fraction=float(manifest["nearest_fraction"]), guard=guard,
+                        materialize=bool(manifest["materialize"] if materialize is None else materialize),
+                        compression=manifest["compression"], single_thread=jobs > 1)
+
+
+def _skipped_text(skipped: dict[str, int], without_viewpoint: int) -> str:
+    parts = [f"{n} samples: {SKIP_REASONS[r]}" for r, n in sorted(skipped.items()) if n]
+    if without_viewpoint:
+        parts.append(f"{without_viewpoint} crops without a 3D viewpoint")
+    return "; ".join(parts) if parts else "none"
+
+
+def run(manifest: dict, inputs) -> dict:
+    jobs = getattr(inputs.runner, "jobs", 1)
+    params = params_of(manifest, inputs.paths["annotations"], jobs=jobs)
+    selection = select_crops(inputs.paths["crops"], inputs.paths["annotations"], splits=manifest["splits"],
+                             need_images=params.materialize)
+    items = selection.items
+    if not items:
+        raise InputError(f"none of the {selection.without_viewpoint} selected crops has a 3D viewpoint",
+                         path=inputs.paths["crops"], hint="jitter needs objects with a fine viewpoint and CAD model")
+    per_object = len(params.offsets) * (2 if params.flip else 1)
+    inputs.log(f"jitter: {len(items)} crops x {per_object} samples"
+               + (" (materialised)" if params.materialize else " (lazy: homographies only)"))
+    skipped: dict[str, int] = {}
+    jittered = []  # items with at least one sample, for the validation
+    with h5py.File(inputs.output, "w") as fh:
+        writer = JitterWriter(fh, params.size, params.materialize, params.compression)
+        for result in inputs.runner.map(jitter_item, [(params, item) for item in items], desc="jitter",
+                                        unit="object"):
+            writer.add(result)
+            for reason, n in result.samples.skipped.items():
+                skipped[reason] = skipped.get(reason, 0) + n
+            if len(result):
+                jittered.append(result.item)
+        if writer.count == 0:
+            raise InputError(f"no sample could be made ({_skipped_text(skipped, selection.without_viewpoint)})",
+                             path=inputs.paths["crops"], hint="see docs/jitter.md: guards and visible points")
+        attrs = {"size": params.size, "grid_azimuth": np.array(manifest["grid"]["azimuth"], dtype=np.float64),
+                 "grid_elevation": np.array(manifest["grid"]["elevation"], dtype=np.float64),
+                 "grid_theta": np.array(manifest["grid"]["theta"], dtype=np.float64), "flip": params.flip,
+                 "visible": params.visible, "materialized": params.materialize, "compression": params.compression,
+                 "samples": writer.count, "objects": len(jittered),
+                 "skipped": json.dumps({r: skipped.get(r, 0) for r in SKIP_REASONS}, sort_keys=True),
+                 "skipped_without_viewpoint": selection.without_viewpoint}
+        fh.attrs.update(attrs)
+        lines = [f"{writer.count} samples of {len(jittered)} objects ({per_object} an object, "
+                 f"{'materialised' if params.materialize else 'lazy'}, {params.size} px); skipped: "
+                 f"{_skipped_text(skipped, selection.without_viewpoint)}"]
+        if manifest["validate"]:
+            summary = validate(manifest, params, jittered, inputs.runner)
+            fh.attrs.update(validation_attrs(summary))
+            lines.append(format_table(summary, params.size))
+    return {"summary": "\n".join(lines)}
+
+
+def validate(manifest: dict, params: JitterParams, items: list, runner) -> dict:
+    """Validation figures of a seeded choice of jittered objects (all their unflipped samples)."""
+    settings = manifest["validation"]
+    rng = np.random.default_rng(int(settings["seed"]))
+    count = min(int(settings["objects"]), len(items))
+    chosen = sorted(rng.choice(len(items), size=count, replace=False).tolist())
+    jobs = [(params, items[i], float(settings["keypoint_tolerance"])) for i in chosen]
+    checks = []
+    for result in runner.map(validate_item, jobs, desc="validate", unit="object"):
+        checks += result
+    return summarise(checks)
+
+
+def validation_attrs(summary: dict) -> dict:
+    overall = summary["overall"]
+
+    def number(value):
+        return float("nan") if value is None else float(value)
+
+    return {"validation": json.dumps(summary, sort_keys=True),
+            "validation_keypoint_median_px": number(overall["keypoint_median_px"]),
+            "validation_keypoint_p95_px": number(overall["keypoint_p95_px"]),
+            "validation_iou_median": number(overall["iou_median"]),
+            "validation_iou_p5": number(overall["iou_p5"]), "validation_samples": overall["samples"]}
+
+
+def preview(value, manifest: dict, workdir, log=print) -> Path:
+    """Write ``previews/jitter-object<OBJECT>.png``: the jittered samples of one object."""
+    workdir = Path(workdir)
+    try:
+        obj = int(str(value).strip())
+    except ValueError:
+        raise InputError(f"--preview needs an object number (a row of annotations.h5), got {value!r}") from None
+    paths = inputs(manifest, workdir)
+    if not paths["crops"].exists():
+        raise InputError("crops.h5 not found", path=paths["crops"], hint="run `posepipe crop` first")
+    with h5py.File(paths["crops"], "r") as fh:
+        if "object" not in fh:
+            raise InputError("crops.h5 has no 'object' column", path=paths["crops"], hint="rerun `posepipe crop`")
+        objects = np.asarray(fh["object"][()])
+        rows = np.flatnonzero(objects == obj)
+        if len(rows) == 0:
+            raise InputError(f"no crop of object {obj} in crops.h5", path=paths["crops"],
+                             hint=f"objects with crops: {_some(np.unique(objects))}")
+        crop_image = fh["images"][int(rows[0])] if "images" in fh else None
+    selection = select_crops(paths["crops"], paths["annotations"], crop_rows=rows[:1], need_images=True)
+    if not selection.items:
+        raise InputError(f"object {obj} has no 3D viewpoint, so it cannot be jittered", path=paths["annotations"])
+    params = params_of(manifest, paths["annotations"], materialize=True)
+    params = JitterParams(**{**params.__dict__, "compression": "none"})
+    result = jitter_item((params, selection.items[0]))
+    grid = preview_grid(result, crop_image, params.offsets, params.flip, tile=min(params.size, 128))
+    out = workdir / "previews" / f"jitter-object{obj}.png"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(out), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR)):
+        raise InputError("cannot write the preview", path=out)
+    log(f"preview of object {obj}: {len(result)} samples")
+    return out
+
+
+def _some(values, limit: int = 8) -> str:
+    values = [int(v) for v in values]
+    text = ", ".join(map(str, values[:limit]))
+    return text + (", ..." if len(values) > limit else "") if values else "none"
+
+
+STAGE = Stage(
+    name="jitter",
+    version=1,
+    summary="3D pose jittering through CAD-point homographies into jitter.h5.",
+    run=run,
+    output=OUTPUT,
+    inputs=inputs,
+    upstream=("prepare-pascal3d", "crop"),
+    options=(
+        Option(("--az",), "grid.azimuth", "Azimuth offsets in degrees: a list -1,0,1 or a range A..B[:STEP].",
+               parse=parse_azimuth, metavar="LIST"),
+        Option(("--el",), "grid.elevation", "Elevation offsets in degrees (same syntax).", parse=parse_elevation,
+               metavar="LIST"),
+        Option(("--ct",), "grid.theta", "Camera-tilt offsets in degrees (same syntax), e.g. -4..4:2.",
+               parse=parse_theta, metavar="LIST"),
+        Option(("--flip/--no-flip",), "flip", "Also emit the mirrored version of every sample."),
+        Option(("--materialize",), "materialize", "Also store the patches (not only their homographies).",
+               is_flag=True),
+        Option(("--validate",), "validate", "Measure keypoint error and silhouette IoU against true re-renders.",
+               is_flag=True),
+        Option(("--visible",), "visible", "Visible CAD points: rendered (depth test) or nearest (the paper's 25 %).",
+               choices=VISIBLE_MODES),
+        Option(("--size",), "size", "Patch side in pixels.", parse=int, metavar="PIXELS"),
+        Option(("--splits",), "splits", "Comma list of crops.h5 splits to jitter (default train).",
+               parse=parse_splits, metavar="LIST"),
+        Option(("--preview",), "preview", "Write a PNG grid of one object's samples (a row of annotations.h5) "
+               "instead of running the stage.", action=preview, metavar="OBJECT"),
+    ),
+    checks={
+        "grid.azimuth": Check(min=-45.0, max=45.0),
+        "grid.elevation": Check(min=-45.0, max=45.0),
+        "grid.theta": Check(min=-180.0, max=180.0),
+        "size": Check(min=8, max=4096),
+        "visible": Check(choices=VISIBLE_MODES),
+        "nearest_fraction": Check(min=0.001, max=1.0),
+        "compression": Check(choices=COMPRESSIONS),
+        "guard.paper_factor": Check(min=1.0),
+        "guard.min_conditioning": Check(min=0.0, max=1.0),
+        "guard.max_area_change": Check(min=1.0),
+        "validation.objects": Check(min=1),
+        "validation.keypoint_tolerance": Check(min=0.0, max=0.5),
+    },
+    examples="""\
+posepipe jitter                         # the paper's grid, 90 lazy samples an object
+posepipe jitter --materialize           # also store the patches
+posepipe jitter --az -2..2 --el -1,0,1 --ct -4..4:2 --no-flip
+posepipe jitter --validate              # keypoint error and silhouette IoU against re-renders
+posepipe jitter --preview 12            # PNG grid of object 12's samples
+""",
+)
