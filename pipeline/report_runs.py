@@ -57,7 +57,8 @@ def run_info(run_dir: Path) -> dict | None:
     flat = _flatten(data.get("manifest") or {})
     factors = {}
     for factor, names in _FACTOR_KEYS.items():
-        value = data.get(factor)
+        value = next((data[n] for n in (factor,) + names if n in data and not isinstance(data[n], (list, dict))),
+                     None)
         if value is None:
             for dotted, v in sorted(flat.items()):
                 if dotted.split(".")[-1] in names and not isinstance(v, (list, dict)):

@@ -99,7 +99,12 @@ def evaluation_name(manifest) -> str:
 
 
 def _output(manifest) -> str:
-    name = evaluation_name(manifest)
+    try:
+        name = evaluation_name(manifest)
+    except InputError:
+        # the default manifest names nothing; _inputs says so (the executor also asks upstream
+        # stages for their default output paths, which must not fail)
+        return f"evaluations/-/{manifest['split']}"
     if "/" in name or name in ("", ".", ".."):
         raise InputError(f"bad evaluation name {name!r}", hint="a run name under runs/, without slashes")
     return f"evaluations/{name}/{manifest['split']}"

@@ -1,0 +1,345 @@
+"""``posepipe report [RUN[,RUN...]]``: tables and figures of evaluated runs beside the paper's numbers.
+
+Output folder ``report/``: ``report.md`` (figures linked from ``figures/``), ``index.html``
+(one self-contained file: the same tables, figures embedded as base64 PNG, no network
+needed), ``figures/*.png`` and ``numbers.json`` (added: every number the tables show, per
+evaluation, copied from its ``metrics.json``, so a reader or a test can check them).
+
+Inputs: ``evaluations/<run>/<split>/`` of the chosen runs (every one of the split when none
+is named), and when present ``runs/<run>/trial-<i>/history.json`` (loss curves),
+``dictionary.h5`` (its ``quantization_floor_deg`` attribute: the quantization floor table)
+and ``jitter.h5`` (attributes holding the jitter validation summary; the preview grid, with
+``annotations.h5`` for the source images when the patches are not stored).
+
+Tables, for each convention evaluated (camera, then paper): MedErr and Acc_pi/6 per category
+for every run, mean ± std over trials, sorted by the mean, best of each column in bold; the
+runs that are paper models beside the paper's published row; ablation tables for runs of one
+model differing only in representation, K, alpha, gamma, backbone or training data; detection
+tables; the quantization floor; the jitter validation. Then the paper's own tables (real
+Pascal3D+, labelled so). Figures: per-category bars with error bars over trials, the
+cumulative distribution of errors per model, training loss curves, the jitter preview, and
+predicted against true azimuth on polar axes.
+
+Convention: MedErr in degrees, Acc_pi/6 and detection metrics as fractions; the paper's
+    numbers are in its rotation form ``Rz(theta) Rx(elevation) Rz(azimuth)``; ours in the
+    convention each table names.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from posepipe import report_figures as F
+from posepipe.errors import InputError, PosepipeError
+from posepipe.metrics import ACC, MEDERR, METRICS
+from posepipe.report_html import Figure, Heading, Text, to_html, to_markdown
+from posepipe.report_runs import trial_dirs
+from posepipe.report_tables import (PAPER_SOURCE, Evaluation, ablation_groups, ablation_table, category_table,
+                                    detection_table, load_evaluation, nested_table, paper_results, paper_table,
+                                    quantization_table, side_by_side)
+from posepipe.stage import Argument, Check, Option, Stage
+
+CONVENTIONS = ("camera", "paper", "both")
+
+
+def _parse_runs(text: str) -> list[str]:
+    return [t.strip() for t in text.split(",") if t.strip()]
+
+
+def _evaluation_folders(manifest, workdir: Path) -> list[Path]:
+    split = manifest["split"]
+    if manifest["runs"]:
+        return [Path(workdir) / "evaluations" / name / split for name in manifest["runs"]]
+    return sorted(p.parent for p in Path(workdir).glob(f"evaluations/*/{split}/metrics.json"))
+
+
+def _inputs(manifest, workdir: Path) -> dict[str, Path]:
+    workdir = Path(workdir)
+    folders = _evaluation_folders(manifest, workdir)
+    if not folders:
+        raise InputError(f"no evaluations of split {manifest['split']!r} to report",
+                         path=workdir / "evaluations", hint="run `posepipe evaluate RUN` first")
+    paths = {f"evaluation-{f.parent.name}": f for f in folders}
+    for f in folders:
+        for trial in trial_dirs(workdir / "runs" / f.parent.name):
+            if (trial / "history.json").exists():
+                paths[f"history-{f.parent.name}-{trial.name}"] = trial / "history.json"
+    for name in ("dictionary.h5", "jitter.h5"):
+        if (workdir / name).exists():
+            paths[name.split(".")[0]] = workdir / name
+    if "jitter" in paths and manifest["jitter_preview"] > 0 and (workdir / "annotations.h5").exists():
+        paths["annotations"] = workdir / "annotations.h5"
+    return paths
+
+
+# --------------------------------------------------------------------------- reading
+
+def _load(inputs) -> list[Evaluation]:
+    evaluations = []
+    for name, path in inputs.paths.items():
+        if not name.startswith("evaluation-"):
+            continue
+        try:
+            evaluations.append(load_evaluation(path))
+        except (OSError, ValueError) as exc:
+            raise InputError(f"cannot read metrics.json: {exc}", path=path / "metrics.json",
+                             hint="rerun `posepipe evaluate`") from None
+    return evaluations
+
+
+def _errors(evaluation: Evaluation, convention: str) -> np.ndarray | None:
+    path = evaluation.folder / "predictions.h5"
+    key = "error" if convention == "camera" else "error_paper"
+    try:
+        with h5py.File(path, "r") as fh:
+            parts = [fh[k][key][()] for k in sorted(fh) if k.startswith("trial-") and key in fh[k]]
+    except OSError:
+        return None
+    return np.concatenate(parts) if parts else None
+
+
+def _azimuths(evaluation: Evaluation):
+    try:
+        with h5py.File(evaluation.folder / "predictions.h5", "r") as fh:
+            if "true_azimuth" not in fh or "trial-0" not in fh or "azimuth" not in fh["trial-0"]:
+                return None
+            return fh["true_azimuth"][()], fh["trial-0/azimuth"][()]
+    except OSError:
+        return None
+
+
+def _history_points(path: Path) -> list[tuple[float, float]]:
+    """(epoch, loss) points of a train history: per-step losses spread over their epoch when
+    present, else one point per epoch."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return []
+    epochs = data
+    if isinstance(data, dict):
+        epochs = next((v for k, v in data.items() if isinstance(v, list) and v and isinstance(v[0], dict)), [])
+    points = []
+    for i, e in enumerate(epochs if isinstance(epochs, list) else []):
+        if not isinstance(e, dict):
+            continue
+        epoch = float(e.get("epoch", i + 1))
+        steps = e.get("step_losses")
+        if isinstance(steps, list) and steps:
+            n = len(steps)
+            points += [(epoch - 1 + (j + 1) / n, float(s)) for j, s in enumerate(steps) if s is not None]
+        elif e.get("loss") is not None:
+            points.append((epoch, float(e["loss"])))
+    return [p for p in points if np.isfinite(p[1])]
+
+
+def _json_attr(value):
+    if isinstance(value, bytes):
+        value = value.decode()
+    if isinstance(value, str):
+        try:
+            return json.loads(value)
+        except ValueError:
+            return None
+    return None
+
+
+def _quantization_floors(path: Path) -> dict | None:
+    with h5py.File(path, "r") as fh:
+        floors = _json_attr(fh.attrs.get("quantization_floor_deg"))
+        if isinstance(floors, dict):
+            return floors
+        out = {}
+        for name, group in fh.items():
+            if isinstance(group, h5py.Group) and "floor_deg" in group.attrs:
+                out[name] = {"k": int(group.attrs.get("k", 0)), "samples": int(group.attrs.get("samples", 0)),
+                             "floor": float(group.attrs["floor_deg"])}
+        return out or None
+
+
+def _jitter_validation(path: Path) -> list[tuple[str, dict]]:
+    found = []
+    with h5py.File(path, "r") as fh:
+        for name in sorted(fh.attrs):
+            if "validat" in name.lower():
+                value = _json_attr(fh.attrs[name])
+                if isinstance(value, dict):
+                    found.append((name, value))
+    return found
+
+
+def _jitter_preview(inputs, count: int, dpi: int) -> bytes | None:
+    from posepipe.jitter_data import JitterSource
+
+    source = JitterSource(inputs.paths["jitter"], inputs.paths.get("annotations"))
+    try:
+        if not len(source):
+            return None
+        with h5py.File(inputs.paths["jitter"], "r") as fh:
+            objects = fh["object"][()]
+        first = np.flatnonzero(objects == objects[0])[:count]
+        images, titles = [], []
+        for i in first:
+            patch, row = source[int(i)]
+            offset = np.asarray(row.get("offset", [0, 0, 0]), float).ravel()
+            flip = " flip" if bool(row.get("flip", False)) else ""
+            titles.append("az{:+g} el{:+g} ct{:+g}".format(*offset[:3]) + flip)
+            images.append(np.asarray(patch))
+    finally:
+        close = getattr(source, "close", None)
+        if close:
+            close()
+    return F.image_grid(images, titles, f"Jitter preview: object {int(objects[0])}", dpi)
+
+
+# --------------------------------------------------------------------------- building
+
+def _numbers(evaluations: list[Evaluation]) -> dict:
+    """What the tables show, per evaluation (from metrics.json), for readers and tests."""
+    out = {}
+    for e in evaluations:
+        entry = {}
+        for convention, block in (e.metrics.get("metrics") or {}).items():
+            entry[convention] = {"per_class": block.get("per_class"), "mean": block.get("mean")}
+        det = e.metrics.get("detection")
+        if det:
+            entry["detection"] = {c: {"per_class": b.get("per_class"), "mean": b.get("mean")}
+                                  for c, b in (det.get("per_convention") or {}).items()}
+        out[e.name] = entry
+    return out
+
+
+def run(manifest: dict, inputs) -> dict:
+    evaluations = _load(inputs)
+    conventions = ["camera", "paper"] if manifest["convention"] == "both" else [manifest["convention"]]
+    present = [c for c in conventions if any(e.block(c) for e in evaluations)]
+    dpi = int(manifest["dpi"])
+    blocks: list = []
+    figures: list[Figure] = []
+
+    def figure(name: str, caption: str, png: bytes | None):
+        if png is not None:
+            fig = Figure(name, caption, png)
+            figures.append(fig)
+            blocks.append(fig)
+
+    blocks.append(Text(f"{len(evaluations)} evaluation(s) of split {manifest['split']!r}: "
+                       + ", ".join(e.label for e in evaluations)
+                       + ". Our numbers are measured on this work directory's data; the paper's numbers "
+                         "(where shown) were measured on the real Pascal3D+ test set."))
+    for convention in present:
+        blocks.append(Heading(f"Ground-truth boxes, {convention} convention"))
+        for metric in METRICS:
+            table = category_table(evaluations, convention, metric)
+            if table:
+                blocks.append(table)
+        if manifest["paper"]:
+            for metric in METRICS:
+                table = side_by_side(evaluations, convention, metric)
+                if table:
+                    blocks.append(table)
+        series = [(e.label, e.block(convention)) for e in evaluations if e.block(convention)]
+        figure(f"bars-mederr-{convention}.png", f"MedErr per category ({convention} convention), std over trials",
+               F.category_bars(series, MEDERR, convention, dpi))
+        figure(f"bars-acc-{convention}.png", f"Acc_pi/6 per category ({convention} convention)",
+               F.category_bars(series, ACC, convention, dpi))
+        figure(f"cdf-{convention}.png", f"Cumulative distribution of errors ({convention} convention)",
+               F.error_cdf([(e.label, _errors(e, convention)) for e in evaluations if e.block(convention)],
+                           convention, dpi))
+        groups = ablation_groups([e for e in evaluations if e.block(convention)])
+        if groups:
+            blocks.append(Heading(f"Ablations, {convention} convention", 3))
+            for factor, members in groups:
+                for metric in METRICS:
+                    table = ablation_table(factor, members, convention, metric)
+                    if table:
+                        blocks.append(table)
+    with_detections = [e for e in evaluations if e.metrics.get("detection")]
+    if with_detections:
+        blocks.append(Heading("Detected boxes"))
+        for e in with_detections:
+            for convention in conventions:
+                table = detection_table(e, convention)
+                if table:
+                    blocks.append(table)
+    polar = [(e.label, *az) for e in evaluations if (az := _azimuths(e)) is not None]
+    if polar:
+        blocks.append(Heading("Azimuth"))
+        figure("azimuth-polar.png", "Predicted against true azimuth (trial 0)", F.azimuth_polar(polar, dpi))
+    histories = []
+    for name, path in inputs.paths.items():
+        if name.startswith("history-"):
+            histories.append((name[len("history-"):], _history_points(path)))
+    if any(points for _, points in histories):
+        blocks.append(Heading("Training"))
+        figure("loss.png", "Training loss per run and trial", F.loss_curves(histories, dpi))
+    if "dictionary" in inputs.paths:
+        table = quantization_table(_quantization_floors(inputs.paths["dictionary"]) or {})
+        if table:
+            blocks += [Heading("Pose dictionaries"), table]
+    if "jitter" in inputs.paths:
+        validations = _jitter_validation(inputs.paths["jitter"])
+        preview = None
+        if manifest["jitter_preview"] > 0:
+            try:
+                preview = _jitter_preview(inputs, int(manifest["jitter_preview"]), dpi)
+            except (PosepipeError, OSError, KeyError, ImportError) as exc:
+                inputs.log(f"jitter preview left out: {exc}")
+        if validations or preview is not None:
+            blocks.append(Heading("3D pose jittering"))
+        for name, data in validations:
+            table = nested_table(f"Jitter validation ({name}): keypoint error in patch pixels and silhouette IoU "
+                                 "of warped samples against true re-renders", data)
+            if table:
+                blocks.append(table)
+        figure("jitter-preview.png", "Jittered samples of one object (offsets in degrees)", preview)
+    if manifest["paper"]:
+        blocks.append(Heading("The paper's published numbers (real Pascal3D+)"))
+        blocks.append(Text(f"From {PAPER_SOURCE}, measured on the real Pascal3D+ test set (Pascal VOC 2012 val, "
+                           "ground-truth boxes, objects neither truncated nor occluded), mean of three trials, in the "
+                           "paper's rotation form Rz(theta) Rx(elevation) Rz(azimuth), which is not the camera "
+                           "rotation of the Pascal3D+ camera model: compare with our paper-convention tables."))
+        for table_name in dict.fromkeys(r["table"] for r in paper_results()):
+            for metric in METRICS:
+                blocks.append(paper_table(table_name, metric))
+
+    out = Path(inputs.output)
+    (out / "figures").mkdir(parents=True, exist_ok=True)
+    for fig in figures:
+        (out / "figures" / fig.name).write_bytes(fig.png)
+    title = manifest["title"]
+    (out / "report.md").write_text(to_markdown(title, blocks))
+    (out / "index.html").write_text(to_html(title, blocks))
+    (out / "numbers.json").write_text(json.dumps(_numbers(evaluations), indent=1, sort_keys=True) + "\n")
+    tables = sum(1 for b in blocks if hasattr(b, "rows"))
+    return {"summary": f"report of {len(evaluations)} evaluation(s): {tables} tables, {len(figures)} figures"}
+
+
+STAGE = Stage(
+    name="report",
+    version=1,
+    summary="Tables and figures of every evaluated run, beside the paper's numbers (report.md, index.html).",
+    run=run,
+    output="report",
+    inputs=_inputs,
+    output_kind="dir",
+    upstream=("evaluate",),
+    options=(
+        Argument("runs", "runs", "Evaluations to report, comma separated (default: all).", required=False,
+                 parse=_parse_runs),
+        Option(("--split",), "split", "Split of the evaluations (default test).", metavar="SPLIT"),
+        Option(("--convention",), "convention", "Conventions whose tables are shown.", choices=CONVENTIONS),
+        Option(("--paper/--no-paper",), "paper", "Show the paper's published numbers."),
+        Option(("--title",), "title", "Title of the report.", metavar="TEXT"),
+    ),
+    checks={"convention": Check(choices=CONVENTIONS), "dpi": Check(min=20, max=600),
+            "jitter_preview": Check(min=0, max=90), "runs": Check(types=(list,))},
+    examples="""
+posepipe report
+posepipe report mg+-axis-angle,rg-axis-angle
+posepipe report --convention paper --no-paper
+""",
+)

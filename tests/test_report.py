@@ -1,0 +1,194 @@
+"""The report stage: its numbers equal metrics.json, ablations, attributes, self-contained HTML."""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from posepipe.errors import InputError
+from posepipe.execute import execute_stage
+from posepipe.pascal3d_format import CLASSES, SHORT_NAMES
+from posepipe.report_tables import fmt_stat, paper_results
+from test_evaluate import FakePredictor, make_workdir, metrics_of  # noqa: F401  (fixture helpers)
+
+from posepipe.stages import evaluate as evaluate_stage
+
+
+@pytest.fixture(scope="module")
+def evaluated(tmp_path_factory):
+    """A work directory with two runs of mg+ differing only in repr, evaluated in both conventions,
+    a loss history, a dictionary.h5 with the quantization floor and a jitter.h5 with validation,
+    and its report (built once: the tests below only read it, except the rerun test)."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(evaluate_stage, "PREDICTOR_LOADER", FakePredictor)
+        workdir = _evaluated(tmp_path_factory.mktemp("report"))
+    first = execute_stage("report", workdir)
+    assert not first.skipped
+    return workdir
+
+
+def _evaluated(tmp_path):
+    workdir = make_workdir(tmp_path, trials=2)
+    quat = workdir / "runs" / "fake-quat"
+    shutil.copytree(workdir / "runs" / "fake", quat)
+    info = json.loads((quat / "run.json").read_text())
+    info["repr"] = "quaternion"
+    (quat / "run.json").write_text(json.dumps(info))
+    # the quaternion run is worse by 3 degrees on every object
+    for trial in ("trial-0", "trial-1"):
+        data = dict(np.load(quat / trial / "fake.npz"))
+        from scipy.spatial.transform import Rotation
+        data["rotations"] = data["rotations"] @ Rotation.from_rotvec([0, 0, np.deg2rad(3.0)]).as_matrix()
+        np.savez(quat / trial / "fake.npz", **data)
+    (workdir / "runs/fake/trial-0/history.json").write_text(json.dumps(
+        {"trial": 0, "seed": 1, "epochs": [{"epoch": 1, "loss": 2.0, "step_losses": [3.0, 2.0, 1.5]},
+                                           {"epoch": 2, "loss": 1.0, "step_losses": [1.2, 1.0, 0.8]}]}))
+    for run in ("fake", "fake-quat"):
+        execute_stage("evaluate", workdir, {"run": run, "convention": "both"})
+    with h5py.File(workdir / "dictionary.h5", "w") as fh:
+        fh.attrs["quantization_floor_deg"] = json.dumps({"car": {"k": 16, "samples": 100, "euclidean": 7.25}})
+    with h5py.File(workdir / "jitter.h5", "w") as fh:
+        fh.attrs["size"] = 8
+        fh.attrs["validation"] = json.dumps({"overall": {"samples": 10, "keypoint_median_px": 0.25, "iou_median": 0.97}})
+        fh["homography"] = np.tile(np.eye(3), (4, 1, 1))
+        fh["object"] = np.zeros(4, np.int64)
+        fh["patches"] = np.random.default_rng(0).integers(0, 255, (4, 8, 8, 3), dtype=np.uint8)
+        fh["offset"] = np.array([[0, 0, 0], [1, 0, 0], [0, 0, 2], [0, 0, 0]], float)
+        fh["flip"] = np.array([False, False, False, True])
+    return workdir
+
+
+def table_rows(markdown: str, title_start: str) -> dict[str, list[str]]:
+    """The rows (first cell -> cells) of the Markdown table whose bold title starts with ``title_start``."""
+    lines = markdown.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith(f"**{title_start}"))
+    rows = {}
+    for line in lines[start + 4:]:
+        if not line.startswith("|"):
+            break
+        cells = [c.strip().strip("*") for c in line.strip("|").split("|")]
+        rows[cells[0]] = cells
+    return rows
+
+
+def test_report_numbers_equal_metrics_json(evaluated):
+    out = evaluated / "report"
+    md = (out / "report.md").read_text()
+    for convention in ("camera", "paper"):
+        for metric, digits, mean_digits in (("MedErr", 1, 2), ("Acc_pi/6", 2, 3)):
+            rows = table_rows(md, f"{metric} per category ({convention} convention")
+            for run in ("fake", "fake-quat"):
+                m = metrics_of(evaluated, run)["metrics"][convention]
+                row = rows[f"{run} (M_G+)"]
+                for i, cls in enumerate(CLASSES):
+                    expected = fmt_stat(m["per_class"].get(cls, {}).get(metric), digits)
+                    assert row[2 + i] == expected, (convention, metric, run, cls)
+                assert row[-1] == fmt_stat(m["mean"][metric], mean_digits)
+    numbers = json.loads((out / "numbers.json").read_text())
+    assert numbers["fake"]["camera"]["per_class"] == metrics_of(evaluated)["metrics"]["camera"]["per_class"]
+
+
+def test_report_sorting_bold_ablation_and_paper(evaluated):
+    md = (evaluated / "report/report.md").read_text()
+    lines = [l for l in md.splitlines() if l.startswith("| fake")]
+    # the better run (fake) comes first in the MedErr table and its mean is bold
+    assert lines[0].startswith("| fake (M_G+)") and "**" in lines[0].split("|")[-2]
+    ablation = table_rows(md, "Ablation of repr for M_G+: MedErr (camera")
+    assert set(ablation) == {"axis-angle", "quaternion"}
+    side = table_rows(md, "MedErr: measured here (camera")
+    paper = next(r for r in paper_results() if r["model"] == "M_G+" and r["metric"] == "MedErr")
+    assert side["M_G+"][2:] == [f"{paper[SHORT_NAMES[c]]:.1f}" for c in CLASSES] + [f"{paper['mean']:.2f}"]
+    assert "real Pascal3D+" in md
+    quant = table_rows(md, "Quantization floor")
+    assert quant["car"] == ["car", "16", "100", "7.25"]
+    jitter = table_rows(md, "Jitter validation")
+    assert jitter["overall"][1:] == ["10", "0.250", "0.970"]
+    figures = sorted(p.name for p in (evaluated / "report/figures").iterdir())
+    for name in ("bars-mederr-camera.png", "cdf-paper.png", "loss.png", "azimuth-polar.png", "jitter-preview.png"):
+        assert name in figures
+
+
+def test_html_is_self_contained(evaluated):
+    page = (evaluated / "report/index.html").read_text()
+    assert page.count('src="data:image/png;base64,') == len(list((evaluated / "report/figures").iterdir()))
+    assert not re.search(r'(src|href)="(?!data:)', page)
+    assert "http://" not in page and "https://" not in page
+    assert "<table>" in page and "<b>" in page
+
+
+def test_rerun_does_nothing_and_naming_runs(evaluated, tmp_path):
+    assert execute_stage("report", evaluated).skipped
+    # naming the runs reports only those (into a copy: the other tests read the full report)
+    copy = tmp_path / "copy"
+    shutil.copytree(evaluated, copy)
+    only = execute_stage("report", copy, {"runs": ["fake"]})
+    assert not only.skipped
+    assert "fake-quat" not in (copy / "report/report.md").read_text()
+
+
+def test_same_inputs_same_bytes(tmp_path, monkeypatch):
+    monkeypatch.setattr(evaluate_stage, "PREDICTOR_LOADER", FakePredictor)
+    digests = []
+    for sub in ("a", "b"):
+        workdir = make_workdir(tmp_path / sub, trials=2)
+        execute_stage("evaluate", workdir, {"run": "fake"})
+        execute_stage("report", workdir)
+        digests.append(sorted((p.name, hashlib.sha256(p.read_bytes()).hexdigest())
+                              for p in (workdir / "report").rglob("*") if p.is_file()
+                              and p.name != "posepipe-stage.json"))
+    assert digests[0] == digests[1]
+
+
+def test_bad_input(tmp_path):
+    workdir = tmp_path / "empty"
+    workdir.mkdir()
+    with pytest.raises(InputError, match="no evaluations"):
+        execute_stage("report", workdir)
+    with pytest.raises(InputError, match="not found"):
+        execute_stage("report", workdir, {"runs": ["missing"]})
+
+
+def test_paper_results_equal_the_shared_copy(shared_dir):
+    path = shared_dir / "paper" / "pascal3d_results.csv"
+    if not path.exists():
+        pytest.skip("../shared/paper is absent")
+    with open(path, newline="") as fh:
+        shared = list(csv.DictReader(fh))
+    ours = paper_results()
+    assert len(ours) == len(shared)
+    for a, b in zip(ours, shared):
+        assert (a["table"], a["metric"], a["model"]) == (b["table"], b["metric"], b["model"])
+        for key in [SHORT_NAMES[c] for c in CLASSES] + ["mean"]:
+            assert a[key] == float(b[key])
+
+
+def _browser() -> str | None:
+    for name in ("chromium", "chromium-browser", "google-chrome"):
+        found = shutil.which(name)
+        if found:
+            return found
+    return None
+
+
+@pytest.mark.skipif(_browser() is None, reason="no headless Chromium installed")
+def test_html_renders_in_headless_chromium(evaluated, tmp_path):
+    shot = tmp_path / "shot.png"
+    cmd = [_browser(), "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+           f"--screenshot={shot}", "--window-size=1200,1600",
+           (evaluated / "report/index.html").absolute().as_uri()]
+    subprocess.run(cmd, check=True, capture_output=True, timeout=120)
+    import cv2
+
+    image = cv2.imread(str(shot))
+    assert image is not None and image.shape[0] > 100
+    # not blank: text and figures make many distinct grey levels
+    assert image.std() > 5 and len(np.unique(image.reshape(-1, 3), axis=0)) > 50
