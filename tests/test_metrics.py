@@ -1,0 +1,83 @@
+"""posepipe.metrics on constructed errors, against scipy and hand-computed answers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from scipy.spatial.transform import Rotation
+
+from posepipe import metrics as M
+from posepipe.errors import InputError
+
+
+def test_rotation_errors_equal_scipy_magnitude():
+    rng = np.random.default_rng(0)
+    a = Rotation.random(500, random_state=1).as_matrix()
+    b = Rotation.random(500, random_state=2).as_matrix()
+    expected = np.rad2deg((Rotation.from_matrix(a).inv() * Rotation.from_matrix(b)).magnitude())
+    np.testing.assert_allclose(M.rotation_errors_deg(a, b), expected, atol=1e-7)
+    assert rng is not None
+
+
+def test_summaries_by_hand():
+    s = M.summarize_errors([5.0, 10.0, 40.0])
+    assert s == {"MedErr": 10.0, "Acc_pi/6": pytest.approx(2 / 3), "n": 3}
+    # exactly 30 degrees is not under pi/6
+    assert M.summarize_errors([30.0, 29.999])["Acc_pi/6"] == 0.5
+    # a missing prediction (NaN) is a failure, never an improvement
+    assert M.summarize_errors([1.0, np.nan, np.nan]) == {"MedErr": None, "Acc_pi/6": pytest.approx(1 / 3), "n": 3}
+    assert M.summarize_errors([]) == {"MedErr": None, "Acc_pi/6": None, "n": 0}
+
+
+def test_class_mean_is_mean_of_class_values():
+    errors = [1.0, 2.0, 3.0, 100.0]
+    classes = ["car", "car", "car", "bus"]
+    out = M.class_metrics(errors, classes)
+    assert out["classes"] == ["bus", "car"]  # Pascal3D+ class order
+    assert out["per_class"]["car"]["MedErr"] == 2.0 and out["per_class"]["bus"]["MedErr"] == 100.0
+    assert out["mean"]["MedErr"] == 51.0  # not the median over objects (3.0 would be that)
+    assert out["mean"]["Acc_pi/6"] == 0.5
+    with pytest.raises(InputError, match="unknown class"):
+        M.class_metrics([1.0], ["person"])
+
+
+def test_trials_mean_and_sample_std():
+    t1 = M.class_metrics([10.0, 20.0], ["car", "car"])
+    t2 = M.class_metrics([20.0, 30.0], ["car", "car"])
+    agg = M.aggregate_trials([t1, t2])
+    assert agg["per_class"]["car"]["MedErr"] == {"mean": 20.0, "std": pytest.approx(np.sqrt(50.0)), "trials": 2}
+    assert M.aggregate_trials([t1])["mean"]["MedErr"]["std"] is None
+
+
+def test_azimuth_bins_centred_on_zero():
+    # 8 bins of 45 degrees: bin 0 is [-22.5, 22.5)
+    az = np.array([0.0, 22.4, 22.5, 337.5, 337.4, 359.9, -10.0, 90.0, 360.0, np.nan])
+    np.testing.assert_array_equal(M.azimuth_bins(az, 8), [0, 0, 1, 0, 7, 0, 0, 2, 0, -1])
+    np.testing.assert_array_equal(M.azimuth_bins([44.9, 45.0, 135.0, 315.0], 4), [0, 1, 2, 0])
+    with pytest.raises(InputError):
+        M.azimuth_bins([0.0], 0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(-179, 179), st.floats(-85, 85), st.floats(-170, 170), st.floats(0, 90))
+def test_conversions_round_trip_and_error_in_both_conventions(az, el, th, shift):
+    """A rotation given in either convention yields the same angles and both rotations; an azimuth
+    shift is a pure rotation about the object's z axis, so its camera error equals the shift."""
+    truth = M.angles_to_both(az, el, th)
+    for convention, key in (("camera", "rotation"), ("paper", "rotation_paper")):
+        back = M.rotations_in_both(truth[key][None], convention)
+        # the paper form loses the sign of the elevation, and az vs theta at elevation 0 (gimbal lock)
+        if convention == "camera" or el >= 0.5:
+            np.testing.assert_allclose(back["rotation"][0], truth["rotation"], atol=1e-8)
+            np.testing.assert_allclose(back["rotation_paper"][0], truth["rotation_paper"], atol=1e-8)
+    moved = M.angles_to_both(az + shift, el, th)
+    assert M.rotation_errors_deg(moved["rotation"], truth["rotation"]) == pytest.approx(shift, abs=1e-6)
+    assert M.rotation_errors_deg(moved["rotation_paper"], truth["rotation_paper"]) == pytest.approx(shift, abs=1e-6)
+
+
+def test_paper_and_camera_errors_differ_as_the_readme_says():
+    # ../shared/paper/README.md: (30, 5, 0) against (0, 5, 30): 2.6 degrees in the paper's form, 44 in the camera's
+    a, b = M.angles_to_both(30, 5, 0), M.angles_to_both(0, 5, 30)
+    assert M.rotation_errors_deg(a["rotation_paper"], b["rotation_paper"]) == pytest.approx(2.6, abs=0.05)
+    assert M.rotation_errors_deg(a["rotation"], b["rotation"]) == pytest.approx(44.0, abs=0.5)
