@@ -210,7 +210,8 @@ def train_trial(manifest: dict, config: dict, data: TrainingData, trial: int, fo
     import torch.distributed as dist
 
     info = info or DistInfo()
-    folder.mkdir(parents=True, exist_ok=True)
+    if info.main:
+        folder.mkdir(parents=True, exist_ok=True)
     plan = phases(manifest)
     total = plan[-1].start + plan[-1].epochs
     finished = info.main and (folder / "model.pt").exists()
@@ -245,7 +246,7 @@ def train_trial(manifest: dict, config: dict, data: TrainingData, trial: int, fo
         from torch.nn.parallel import DistributedDataParallel
 
         train_model = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
-                                              broadcast_buffers=False)
+                                              forward_sync_buffers=False)
     optimizer = None
     dataset = TrainDataset(data)
     workers = manifest["data"]["workers"]

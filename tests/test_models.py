@@ -1,0 +1,143 @@
+"""Networks: batched per-category heads against a per-category oracle; backbones and --weights."""
+
+import pytest
+import torch
+from torch import nn
+
+from posepipe.errors import InputError
+from posepipe.models.backbones import build_backbone
+from posepipe.models.heads import GroupedMLP, GroupLayout, PerBinDelta, PoseHead, scaled_widths
+
+
+def oracle_mlp(mlp: GroupedMLP, group: int) -> nn.Sequential:
+    """Plain Linear / BatchNorm1d / ReLU layers holding group ``group``'s weights."""
+    layers = []
+    for i, lin in enumerate(mlp.linears):
+        a, b = lin.weight.shape[1:]
+        linear = nn.Linear(a, b).double()
+        linear.weight.data = lin.weight.data[group].T.clone()
+        linear.bias.data = lin.bias.data[group].clone()
+        layers.append(linear)
+        if i < len(mlp.norms):
+            n = mlp.norms[i]
+            bn = nn.BatchNorm1d(b).double()
+            bn.weight.data = n.weight.data[group].clone()
+            bn.bias.data = n.bias.data[group].clone()
+            bn.running_mean.data = n.running_mean.data[group].clone()
+            bn.running_var.data = n.running_var.data[group].clone()
+            layers += [bn, nn.ReLU()]
+    return nn.Sequential(*layers)
+
+
+def perturb(module):
+    with torch.no_grad():
+        for name, b in module.named_buffers():
+            if "running" in name:
+                b.uniform_(0.5, 1.5)
+        for p in module.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+
+
+@pytest.mark.parametrize("training", [True, False])
+@pytest.mark.parametrize("groups_present", ["all", "some"])
+def test_grouped_mlp_equals_per_category_networks(training, groups_present):
+    torch.manual_seed(0)
+    mlp = GroupedMLP(4, [6, 5, 4, 3]).double()
+    perturb(mlp)
+    category = torch.tensor([2, 0, 2, 3, 1, 0, 2, 3, 1] if groups_present == "all" else [2, 0, 2, 0, 2])
+    x = torch.randn(len(category), 6, dtype=torch.float64)
+    oracles = {g: oracle_mlp(mlp, g).train(training) for g in range(4)}
+    mlp.train(training)
+    layout = GroupLayout(category, 4)
+    got = layout.unpad(mlp(layout.pad(x), layout))
+    for g in category.unique().tolist():
+        rows = category == g
+        torch.testing.assert_close(got[rows], oracles[g](x[rows]))
+        if training:  # running statistics updated like BatchNorm1d's
+            torch.testing.assert_close(mlp.norms[0].running_mean[g], oracles[g][1].running_mean)
+            torch.testing.assert_close(mlp.norms[0].running_var[g], oracles[g][1].running_var)
+    if groups_present == "some" and training:
+        assert torch.equal(mlp.norms[0].running_mean[1], oracle_mlp(mlp, 1)[1].running_mean)
+
+
+def test_per_bin_delta_equals_one_network_per_bin():
+    torch.manual_seed(1)
+    net = PerBinDelta(groups=3, bins=4, feature_dim=6, hidden=5, out_dim=3).double().eval()
+    perturb(net)
+    category = torch.tensor([1, 0, 1, 2, 2])
+    x = torch.randn(5, 6, dtype=torch.float64)
+    layout = GroupLayout(category, 3)
+    got = layout.unpad(net(layout.pad(x), layout))  # (N, K, d)
+    for i, c in enumerate(category.tolist()):
+        for k in range(4):
+            sl = slice(k * 5, (k + 1) * 5)
+            h = x[i] @ net.first.weight[c][:, sl] + net.first.bias[c][sl]
+            h = (h - net.norm.running_mean[c][sl]) / torch.sqrt(net.norm.running_var[c][sl] + 1e-5)
+            h = torch.relu(h * net.norm.weight[c][sl] + net.norm.bias[c][sl])
+            torch.testing.assert_close(got[i, k], h @ net.weight[c, k] + net.bias[c, k])
+
+
+def test_pose_head_outputs():
+    torch.manual_seed(2)
+    category = torch.tensor([0, 1, 1, 0])
+    x = torch.randn(4, 16)
+    head = PoseHead("regression", "axis-angle", 2, 16, widths=[8, 8])
+    pose = head(x, category)["pose"]
+    assert pose.shape == (4, 3) and (pose.abs() <= torch.pi).all()
+    q = PoseHead("regression", "quaternion", 2, 16, widths=[8, 8])(x, category)["pose"]
+    torch.testing.assert_close(q.norm(dim=-1), torch.ones(4))
+    out = PoseHead("bin-delta", "axis-angle", 2, 16, k=5, per_bin=True, widths=[8, 8], bin_delta_width=4)(x, category)
+    assert out["logits"].shape == (4, 5) and out["delta"].shape == (4, 5, 3)
+    out = PoseHead("bin-delta", "quaternion", 2, 16, k=5, widths=[8, 8])(x, category)
+    assert out["delta"].shape == (4, 4)
+
+
+def test_widths_scale_with_feature_size():
+    assert scaled_widths(2048) == [1000, 500]
+    assert scaled_widths(512) == [250, 125]
+    assert scaled_widths(2048, (100,)) == [100]
+    head = PoseHead("bin-delta", "axis-angle", 2, 2048, k=16, per_bin=True)
+    assert head.bin_net.linears[0].weight.shape == (2, 2048, 1000)
+    assert head.bin_net.linears[2].weight.shape == (2, 500, 16)
+    assert head.delta_net.first.weight.shape == (2, 2048, 16 * 100)
+
+
+def test_small_backbone_and_resnet50_feature_sizes():
+    net, spec = build_backbone("small")
+    assert spec.feature_dim == 128 and spec.image_size == 64
+    assert net(torch.zeros(2, 3, 32, 32)).shape == (2, 128)
+    net, spec = build_backbone("resnet50")  # no forward pass: slow on 2 cores
+    assert spec.feature_dim == 2048 and spec.image_size == 224
+    assert isinstance(net.fc, nn.Identity) and net.layer4[-1].conv3.out_channels == 2048
+
+
+def test_weights_file_loads_a_saved_state_dict(tmp_path):
+    import torchvision
+
+    torch.manual_seed(3)
+    full = torchvision.models.resnet18()  # a full model: its fc.* keys are dropped on loading
+    path = tmp_path / "resnet18.pth"
+    torch.save(full.state_dict(), path)
+    net, spec = build_backbone("resnet18", weights=path)
+    assert spec.feature_dim == 512
+    for name, value in net.state_dict().items():
+        assert torch.equal(value, full.state_dict()[name]), name
+    frozen, _ = build_backbone("resnet18", weights=path, freeze=True)
+    assert not any(p.requires_grad for p in frozen.parameters())
+
+
+def test_bad_weights_and_unknown_pretrained_name_are_input_errors(tmp_path):
+    small, _ = build_backbone("small")
+    path = tmp_path / "small.pt"
+    torch.save(small.state_dict(), path)
+    with pytest.raises(InputError, match="does not fit the resnet18"):
+        build_backbone("resnet18", weights=path)
+    (tmp_path / "junk.pt").write_bytes(b"not a state dict")
+    with pytest.raises(InputError, match="junk.pt"):
+        build_backbone("small", weights=tmp_path / "junk.pt")
+    with pytest.raises(InputError, match="not found"):
+        build_backbone("small", weights=tmp_path / "missing.pt")
+    with pytest.raises(InputError, match="unknown torchvision weights"):
+        build_backbone("resnet50", pretrained="NO_SUCH_WEIGHTS")
+    with pytest.raises(InputError, match="unknown backbone"):
+        build_backbone("resnet7")
