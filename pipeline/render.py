@@ -79,6 +79,39 @@ def _intersector(vertices: np.ndarray, faces: np.ndarray):
         return mesh, mesh.ray
 
 
+def _first_hits(vertices: np.ndarray, faces: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """Index of the first triangle hit by each ray from the origin (-1: none).
+
+    Embree directly (float32, no unit-length directions needed); trimesh's wrapper would copy,
+    rescale and re-normalise every ray in float64, which costs as much as the ray casting.
+    """
+    try:
+        from embreex import rtcore_scene
+        from embreex.mesh_construction import TriangleMesh
+    except ImportError:  # pragma: no cover - embreex missing: trimesh's slower ray tests
+        _, caster = _intersector(vertices, faces)
+        unit = directions / np.linalg.norm(directions, axis=1, keepdims=True)
+        return caster.intersects_first(np.zeros_like(unit), unit)
+    scene = rtcore_scene.EmbreeScene()
+    TriangleMesh(scene=scene, vertices=vertices.astype(np.float32), indices=faces.astype(np.int32))
+    dirs = np.ascontiguousarray(directions, dtype=np.float32)
+    return np.asarray(scene.run(np.zeros_like(dirs), dirs), dtype=np.int64)
+
+
+def _pixel_directions(width: int, height: int, focal_pixels: float, principal, supersample: int) -> np.ndarray:
+    """Ray directions ``((u - cx) / f, (v - cy) / f, 1)`` (z = 1, so a hit at ray parameter t
+    has depth t) through the sub-pixel centres, shape (H*s*W*s, 3)."""
+    s = int(supersample)
+    offs = (np.arange(s) + 0.5) / s - 0.5
+    us = ((np.arange(width)[:, None] + offs[None, :]).reshape(-1) - principal[0]) / focal_pixels
+    vs = ((np.arange(height)[:, None] + offs[None, :]).reshape(-1) - principal[1]) / focal_pixels
+    out = np.empty((len(vs), len(us), 3))
+    out[:, :, 0] = us[None, :]
+    out[:, :, 1] = vs[:, None]
+    out[:, :, 2] = 1.0
+    return out.reshape(-1, 3)
+
+
 def pixel_rays(width: int, height: int, focal_pixels: float, principal, supersample: int = 1) -> np.ndarray:
     """Unit ray directions (H*s, W*s, 3) through the sub-pixel centres of a 0-based pixel grid."""
     s = int(supersample)
@@ -160,13 +193,15 @@ def render(objects: list[SceneObject], width: int, height: int, focal_pixels: fl
     principal = (float(principal[0]) - x0, float(principal[1]) - y0)
 
     s = max(1, int(supersample))
-    dirs = pixel_rays(width, height, focal_pixels, principal, s)
-    flat = dirs.reshape(-1, 3)
-    mesh, caster = _intersector(v_all, f_all)
-    tri = caster.intersects_first(np.zeros_like(flat), flat)
+    flat = _pixel_directions(width, height, focal_pixels, principal, s)
+    tri = _first_hits(v_all, f_all, flat)
     hit = tri >= 0
 
-    normals = np.asarray(mesh.face_normals, dtype=np.float64)
+    edges_a = v_all[f_all[:, 1]] - v_all[f_all[:, 0]]
+    edges_b = v_all[f_all[:, 2]] - v_all[f_all[:, 0]]
+    normals = np.cross(edges_a, edges_b)
+    lengths = np.linalg.norm(normals, axis=1, keepdims=True)
+    normals = normals / np.where(lengths > 0, lengths, 1.0)
     light = np.asarray(light, dtype=np.float64)
     light = light / np.linalg.norm(light)
     colors = np.concatenate([
@@ -174,14 +209,15 @@ def render(objects: list[SceneObject], width: int, height: int, focal_pixels: fl
         else np.tile(np.asarray(o.color, dtype=np.float64), (len(f), 1))
         for o, f in zip(objects, faces)])
 
-    # depth by intersecting each hit ray with its triangle's plane (ray origin is 0)
+    # depth by intersecting each hit ray with its triangle's plane (ray origin 0, direction z = 1,
+    # so the ray parameter is the depth), in float64
     t_hit = np.full(len(flat), np.inf)
     n_hit = normals[tri[hit]]
     p0 = v_all[f_all[tri[hit], 0]]
     denom = np.einsum("ij,ij->i", n_hit, flat[hit])
     safe = np.where(np.abs(denom) < 1e-12, 1e-12, denom)
     t_hit[hit] = np.einsum("ij,ij->i", n_hit, p0) / safe
-    depth_sub = (t_hit * flat[:, 2]).reshape(height * s, width * s)
+    depth_sub = t_hit.reshape(height * s, width * s)
 
     shade = np.zeros(len(flat))
     shade[hit] = ambient + (1.0 - ambient) * np.abs(n_hit @ light)

@@ -131,8 +131,10 @@ def background(rng: np.random.Generator, width: int, height: int) -> np.ndarray:
     top, bottom = rng.uniform(0.1, 0.95, size=3), rng.uniform(0.05, 0.8, size=3)
     t = np.linspace(0.0, 1.0, height, dtype=np.float32)[:, None, None]
     img = (top * (1 - t) + bottom * t).astype(np.float32) * np.ones((1, width, 1), np.float32)
-    coarse = rng.uniform(-0.15, 0.15, size=(max(2, height // 24), max(2, width // 24), 3)).astype(np.float32)
-    img += cv2.resize(coarse, (width, height), interpolation=cv2.INTER_CUBIC)
+    # low-frequency texture, mostly brightness with a little colour
+    shape = (max(2, height // 24), max(2, width // 24))
+    coarse = (rng.uniform(-0.12, 0.12, size=shape + (1,)) + rng.uniform(-0.04, 0.04, size=shape + (3,)))
+    img += cv2.resize(coarse.astype(np.float32), (width, height), interpolation=cv2.INTER_CUBIC)
     canvas = np.ascontiguousarray(np.clip(img, 0, 1) * 255).astype(np.uint8)
     scale = max(width, height)
     for _ in range(int(rng.integers(6, 18))):

@@ -82,11 +82,17 @@ def selected_classes(manifest: dict) -> list[str]:
     return classes
 
 
+def cad_root_path(manifest: dict) -> str:
+    """``cad_root`` as an absolute path ("" for the procedural models); a relative path is
+    taken from the current directory, where the user typed it."""
+    return str(Path(manifest["cad_root"]).expanduser().absolute()) if manifest["cad_root"] else ""
+
+
 def stage_inputs(manifest: dict, workdir: Path) -> dict[str, Path]:
     """The real CAD files when ``cad_root`` is set (their digests enter the cache key)."""
     if not manifest["cad_root"]:
         return {}
-    root = (Path(workdir) / manifest["cad_root"]).absolute()
+    root = Path(cad_root_path(manifest))
     out = {}
     for cls in selected_classes(manifest):
         sources = cad_sources(root, cls) or [root / "CAD" / f"{cls}.mat"]
@@ -316,10 +322,10 @@ def _write_off(path: Path, model) -> None:
     _write(path, ("\n".join(lines) + "\n").encode())
 
 
-def _write_cad(out: Path, manifest: dict, classes: list[str], workdir: Path) -> dict[str, int]:
+def _write_cad(out: Path, manifest: dict, classes: list[str]) -> dict[str, int]:
     """``CAD/{cls}.mat`` and ``CAD/{cls}/NN.off``; a real ``.mat`` source is copied as is."""
     counts = {}
-    root = str((workdir / manifest["cad_root"]).absolute()) if manifest["cad_root"] else ""
+    root = cad_root_path(manifest)
     (out / "CAD").mkdir(parents=True, exist_ok=True)
     for cls in classes:
         models = [m for m, _ in class_models(root, cls, manifest["models_per_class"])]
@@ -351,14 +357,14 @@ def _write_lists(out: Path, classes: list[str], done: list[dict]) -> None:
 def run(manifest: dict, inputs) -> dict:
     classes = selected_classes(manifest)
     out = Path(inputs.output)
-    root = str((inputs.workdir / manifest["cad_root"]).absolute()) if manifest["cad_root"] else ""
+    root = cad_root_path(manifest)
     if root and not Path(root).is_dir():
         raise InputError("--cad-root is not a folder", path=root)
     if manifest["image_min"] > manifest["image_max"]:
         raise InputError(f"image_min {manifest['image_min']} is larger than image_max {manifest['image_max']}")
     if len(manifest["object_size"]) != 2 or manifest["object_size"][0] > manifest["object_size"][1]:
         raise InputError(f"object_size must be [low, high], got {manifest['object_size']}")
-    n_models = _write_cad(out, manifest, classes, inputs.workdir)
+    n_models = _write_cad(out, manifest, classes)
     items = plan_items(manifest, classes, n_models, root)
     done = []
     for result in inputs.runner.map(make_image, items, desc="synth pascal3d", unit="image"):
@@ -430,8 +436,7 @@ STAGE = Stage(
         "no_viewpoint_fraction": Check(min=0.0, max=1.0),
         "jpeg_quality": Check(min=10, max=100),
     },
-    examples="""Examples:
-  posepipe synth pascal3d                          # 12 classes x 100 images into data/pascal3d
+    examples="""  posepipe synth pascal3d                          # 12 classes x 100 images into data/pascal3d
   posepipe synth pascal3d --per-class 20 --classes car,chair --seed 1
   posepipe synth pascal3d --cad-root ../shared/pascal3d --out /tmp/p3d   # real CAD models
 """,

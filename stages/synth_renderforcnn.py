@@ -36,7 +36,7 @@ from posepipe.camera import Viewpoint
 from posepipe.errors import InputError
 from posepipe.pascal3d_format import CLASSES, RENDERFORCNN_DIR, SYNSETS
 from posepipe.stage import Check, Option, Stage
-from posepipe.stages.synth_pascal3d import parse_classes, parse_int_list, selected_classes, stage_inputs
+from posepipe.stages.synth_pascal3d import cad_root_path, parse_classes, parse_int_list, selected_classes, stage_inputs
 from posepipe.synth_scene import background, class_models, encode_jpeg, face_colors, finish_image, model_radius, \
     part_palette, random_light, render_object, sample_pose, training_indices
 
@@ -137,7 +137,7 @@ def run(manifest: dict, inputs) -> dict:
         raise InputError(f"object_pixels must be [low, high], got {manifest['object_pixels']}")
     if len(manifest["distance"]) != 2 or manifest["distance"][0] > manifest["distance"][1]:
         raise InputError(f"distance must be [low, high], got {manifest['distance']}")
-    root = str((inputs.workdir / manifest["cad_root"]).absolute()) if manifest["cad_root"] else ""
+    root = cad_root_path(manifest)
     out = Path(inputs.output)
     items = plan_items(manifest, classes, root)
     counts = {c: 0 for c in classes}
@@ -185,8 +185,7 @@ STAGE = Stage(
         "grayscale_fraction": Check(min=0.0, max=1.0),
         "jpeg_quality": Check(min=10, max=100),
     },
-    examples="""Examples:
-  posepipe synth renderforcnn                      # 12 classes x 500 crops into data/renderforcnn
+    examples="""  posepipe synth renderforcnn                      # 12 classes x 500 crops into data/renderforcnn
   posepipe synth renderforcnn --per-class 50 --classes car --seed 3
   posepipe synth renderforcnn --cad-root ../shared/pascal3d       # render the real CAD models
 """,
