@@ -33,7 +33,8 @@ class HomographyFit:
     """A fitted homography and how well it is determined.
 
     ``conditioning``: second smallest over largest singular value of the normalised DLT
-    system (0 for a degenerate configuration, about 0.1 to 0.5 for well-spread points).
+    system (about 0.1 to 0.5 for well-spread points; under 1e-6, the numerical floor of the
+    Gram-matrix solve, for collinear ones).
     ``rms_error``: root mean square transfer error ``|H src - dst|`` in the caller's pixels.
     """
 

@@ -25,6 +25,7 @@ import numpy as np
 
 from .errors import InputError
 from .h5io import read_strings
+from .images import read_image_rgb
 
 
 def warp_patch(image, homography, size: int) -> np.ndarray:
@@ -46,16 +47,11 @@ def warp_patch(image, homography, size: int) -> np.ndarray:
                                borderMode=cv2.BORDER_REPLICATE)
 
 
-def read_image(path) -> np.ndarray:
-    """A source photo as uint8 RGB (H, W, 3), as stored (EXIF orientation ignored, like the
-    MATLAB toolkit the annotations were made with; grey images become 3 channels)."""
-    path = Path(path)
-    data = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
-    if data is None:
-        why = "not found" if not path.exists() else "not a readable image"
-        raise InputError(f"source image {why}", path=path,
-                         hint="jitter patches are cut from the dataset images named in annotations.h5")
-    return cv2.cvtColor(data, cv2.COLOR_BGR2RGB)
+def read_source_image(path, expected_size=None, quarter_turns: int = 0) -> np.ndarray:
+    """A source photo as uint8 RGB (H, W, 3), decoded exactly as the crop stage decodes it
+    (:func:`posepipe.images.read_image_rgb`: stored pixels, EXIF orientation only where the
+    annotation's ``imgsize`` needs it, then ``quarter_turns``)."""
+    return read_image_rgb(path, expected_size=expected_size, quarter_turns=quarter_turns)
 
 
 class ImageCache:
@@ -63,16 +59,16 @@ class ImageCache:
 
     def __init__(self, max_bytes: int = 256 << 20):
         self.max_bytes = int(max_bytes)
-        self._images: OrderedDict[str, np.ndarray] = OrderedDict()
+        self._images: OrderedDict[tuple, np.ndarray] = OrderedDict()
         self._bytes = 0
 
-    def get(self, path) -> np.ndarray:
-        key = str(path)
+    def get(self, path, expected_size=None, quarter_turns: int = 0) -> np.ndarray:
+        key = (str(path), None if expected_size is None else tuple(expected_size), int(quarter_turns))
         image = self._images.get(key)
         if image is not None:
             self._images.move_to_end(key)
             return image
-        image = read_image(path)
+        image = read_source_image(path, expected_size, quarter_turns)
         image.setflags(write=False)  # shared by every patch of the image
         self._images[key] = image
         self._bytes += image.nbytes
@@ -94,7 +90,7 @@ class JitterSource:
     """Random access to the samples of ``jitter.h5``: ``source[i] -> (patch, row)``.
 
     ``patch``: (size, size, 3) uint8 RGB, read from ``patches`` when the file was
-    materialised (``use_stored=True``), else warped from the source image named by
+    materialised (and ``use_stored``), else warped from the source image named by
     ``annotations.h5`` (attr ``root`` + ``objects/image``). Both give the same pixels.
     ``row``: the sample's columns (see :data:`ROW_COLUMNS`; ``class`` and ``split`` as str,
     ``flip`` as bool, numbers as numpy values), plus ``index`` (the row in jitter.h5).
@@ -106,22 +102,21 @@ class JitterSource:
                  cache_bytes: int = 256 << 20):
         self.jitter_h5 = Path(jitter_h5)
         self.annotations_h5 = None if annotations_h5 is None else Path(annotations_h5)
-        self.cache_bytes = cache_bytes
+        self.cache_bytes = int(cache_bytes)
         self._pid = None
         self._jitter = None
-        self._images_of_objects = None
         self._cache = None
         with _open(self.jitter_h5, "jitter.h5") as fh:
             for name in ("homography", "object"):
                 if name not in fh:
                     raise InputError(f"not a jitter.h5: no {name!r} dataset", path=self.jitter_h5,
                                      hint="run `posepipe jitter`")
+            if "size" not in fh.attrs:
+                raise InputError("jitter.h5 has no 'size' attribute", path=self.jitter_h5)
             self._length = int(fh["homography"].shape[0])
-            self.size = int(fh.attrs["size"]) if "size" in fh.attrs else None
-            self.stored = use_stored and "patches" in fh
+            self.size = int(fh.attrs["size"])
+            self.stored = bool(use_stored and "patches" in fh)
             available = [c for c in ROW_COLUMNS if c in fh]
-        if self.size is None:
-            raise InputError("jitter.h5 has no 'size' attribute", path=self.jitter_h5)
         if columns is None:
             self.columns = tuple(available)
         else:
@@ -130,11 +125,12 @@ class JitterSource:
                 raise InputError(f"jitter.h5 has no column {unknown[0]!r}", path=self.jitter_h5,
                                  hint=f"columns: {', '.join(available)}")
             self.columns = tuple(columns)
+        self._sources = None
         if not self.stored:
             if self.annotations_h5 is None:
                 raise InputError("jitter.h5 has no stored patches, so annotations.h5 is needed to find the "
                                  "source images", path=self.jitter_h5, hint="pass annotations_h5")
-            self._root, self._image_count = _annotations_facts(self.annotations_h5)
+            self._sources = _SourceImages.read(self.annotations_h5)
 
     def __len__(self) -> int:
         return self._length
@@ -142,21 +138,17 @@ class JitterSource:
     def __getstate__(self):
         # open HDF5 handles never cross a process boundary (spawned DataLoader workers)
         state = dict(self.__dict__)
-        state.update(_pid=None, _jitter=None, _images_of_objects=None, _cache=None)
+        state.update(_pid=None, _jitter=None, _cache=None)
         return state
 
     def _ensure_open(self) -> None:
         pid = os.getpid()
         if self._pid == pid:
             return
-        # a forked worker inherits the parent's handles; HDF5 handles are not fork-safe, so
-        # open fresh ones (and forget the parent's without closing them from here)
+        # a forked worker inherits the parent's handle; HDF5 handles are not fork-safe, so open
+        # a fresh one (and leave the parent's alone)
         self._jitter = h5py.File(self.jitter_h5, "r")
         self._cache = ImageCache(self.cache_bytes)
-        self._images_of_objects = None
-        if not self.stored:
-            with h5py.File(self.annotations_h5, "r") as fh:
-                self._images_of_objects = read_strings(fh["objects/image"])
         self._pid = pid
 
     def close(self) -> None:
@@ -165,22 +157,18 @@ class JitterSource:
         self._jitter = None
         self._pid = None
 
-    def source_image_path(self, obj: int) -> Path:
-        self._ensure_open()
-        if self._images_of_objects is None:
-            with h5py.File(self.annotations_h5, "r") as fh:
-                self._images_of_objects = read_strings(fh["objects/image"])
-        if not 0 <= obj < len(self._images_of_objects):
-            raise InputError(f"jitter.h5 names object {obj}, but annotations.h5 has {len(self._images_of_objects)}",
-                             path=self.annotations_h5, hint="rerun `posepipe jitter` after `prepare pascal3d`")
-        return self._root / self._images_of_objects[obj]
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
 
     def row(self, index: int) -> dict:
+        """The columns of sample ``index`` (no pixels)."""
         self._ensure_open()
-        fh = self._jitter
-        out = {"index": index}
+        out = {"index": int(index)}
         for name in self.columns:
-            value = fh[name][index]
+            value = self._jitter[name][index]
             if isinstance(value, bytes):
                 value = value.decode()
             elif name == "flip":
@@ -189,13 +177,13 @@ class JitterSource:
         return out
 
     def patch(self, index: int, homography=None, obj=None) -> np.ndarray:
+        """The pixels of sample ``index`` ((size, size, 3) uint8 RGB)."""
         self._ensure_open()
         if self.stored:
             return self._jitter["patches"][index]
-        fh = self._jitter
-        homography = fh["homography"][index] if homography is None else homography
-        obj = int(fh["object"][index]) if obj is None else obj
-        image = self._cache.get(self.source_image_path(obj))
+        homography = self._jitter["homography"][index] if homography is None else homography
+        obj = int(self._jitter["object"][index]) if obj is None else int(obj)
+        image = self._cache.get(*self._sources.of(obj))
         return warp_patch(image, homography, self.size)
 
     def __getitem__(self, index):
@@ -205,9 +193,43 @@ class JitterSource:
         if not 0 <= index < self._length:
             raise IndexError(f"sample {index} out of range 0..{self._length - 1}")
         row = self.row(index)
-        patch = self.patch(index, homography=row.get("homography"),
-                           obj=int(row["object"]) if "object" in row else None)
+        patch = self.patch(index, homography=row.get("homography"), obj=row.get("object"))
         return patch, row
+
+
+class _SourceImages:
+    """Where each object's photo is and how to decode it, from annotations.h5 (read once)."""
+
+    def __init__(self, path: Path, root: Path, images: list[str], expected: np.ndarray | None,
+                 turns: np.ndarray | None):
+        self.path, self.root, self.images, self.expected, self.turns = path, root, images, expected, turns
+
+    @classmethod
+    def read(cls, path: Path) -> "_SourceImages":
+        with _open(path, "annotations.h5") as fh:
+            if "root" not in fh.attrs:
+                raise InputError("annotations.h5 has no 'root' attribute (the dataset folder)", path=path,
+                                 hint="rerun `posepipe prepare pascal3d`")
+            if "objects/image" not in fh:
+                raise InputError("annotations.h5 has no objects/image", path=path)
+            root = fh.attrs["root"]
+            root = Path(root.decode() if isinstance(root, bytes) else str(root))
+            g = fh["objects"]
+            expected = (np.stack([g["record_width"][()], g["record_height"][()]], -1)
+                        if "record_width" in g and "record_height" in g else None)
+            turns = np.asarray(g["quarter_turns"][()]) if "quarter_turns" in g else None
+            return cls(path, root, read_strings(g["image"]), expected, turns)
+
+    def of(self, obj: int) -> tuple[Path, tuple[int, int] | None, int]:
+        """(path, expected_size, quarter_turns) of object ``obj``'s photo."""
+        if not 0 <= obj < len(self.images):
+            raise InputError(f"jitter.h5 names object {obj}, but annotations.h5 has {len(self.images)}",
+                             path=self.path, hint="rerun `posepipe jitter` after `prepare pascal3d`")
+        expected = None
+        if self.expected is not None and self.expected[obj].min() > 0:
+            expected = (int(self.expected[obj][0]), int(self.expected[obj][1]))
+        turns = int(self.turns[obj]) if self.turns is not None else 0
+        return self.root / self.images[obj], expected, turns
 
 
 def _open(path: Path, what: str):
@@ -217,15 +239,3 @@ def _open(path: Path, what: str):
         raise InputError(f"{what} not found", path=path) from None
     except OSError as exc:
         raise InputError(f"not a readable HDF5 file ({exc})", path=path) from None
-
-
-def _annotations_facts(path: Path) -> tuple[Path, int]:
-    with _open(path, "annotations.h5") as fh:
-        if "root" not in fh.attrs:
-            raise InputError("annotations.h5 has no 'root' attribute (the dataset folder)", path=path,
-                             hint="rerun `posepipe prepare pascal3d`")
-        if "objects/image" not in fh:
-            raise InputError("annotations.h5 has no objects/image", path=path)
-        root = fh.attrs["root"]
-        root = root.decode() if isinstance(root, bytes) else str(root)
-        return Path(root), int(fh["objects/image"].shape[0])

@@ -4,11 +4,16 @@ A small change of azimuth and elevation rotates the object out of the image plan
 approximated by the homography between the projections of the object's visible CAD points
 at the annotated pose and at the changed pose (normalised DLT). A change of camera tilt
 rotates the camera about its optical axis, which is exactly the homography
-``K Rz(-d_ct) K^-1``, so it is composed analytically rather than fitted. The patch is the
-axis-aligned extent of the crop's region after the warp, scaled to ``size x size`` (as the
-paper crops the extent of the warped box mask), then optionally mirrored. Everything is
-one 3 x 3 matrix from source-image pixels to patch pixels, so a patch is one interpolation
-of the original photo.
+``K Rz(-d_ct) K^-1``, so it is composed analytically rather than fitted. The patch frames
+the warped object box as the crop framed the original one (as the paper crops the extent of
+the warped box mask): with ``C`` the crop's homography (crops.h5, source pixels to crop
+pixels) and ``Q`` the object's box, the axis-aligned extent of ``C W Q`` is mapped by a
+scale and shift ``F`` onto the extent of ``C Q``, then resized from the crop size to the
+patch size (``G``) and optionally mirrored (``M``): ``H = M G F C W``. For the unjittered
+sample ``F`` is the identity, so the patch is the crop itself; for ``stretch`` crops this
+is exactly the paper's "extent of the warped box, resized"; ``pad`` and ``perspective``
+crops keep their aspect ratio and virtual camera. Everything is one 3 x 3 matrix from
+source-image pixels to patch pixels, so a patch is one interpolation of the original photo.
 
 Convention: angles in degrees, Pascal3D+ viewpoint (azimuth, elevation, theta) and the
     official camera of :mod:`posepipe.camera`: ``X_cam = Rz(-theta) Rx(90 + elevation)
@@ -25,6 +30,10 @@ Convention: a flip mirrors the patch, ``x -> S - 1 - x``; its targets are ``S R 
     (:func:`posepipe.geometry.flip_viewpoint`), in both rotation conventions.
 Convention: stored angles are azimuth in [0, 360), elevation as annotated plus the offset
     (not wrapped), theta in (-180, 180].
+Convention: a crop with a turn ``R_turn`` (``perspective`` crops: a virtual camera turned
+    toward the box) labels its image with ``R_turn @ R``; jittered samples of it are labelled
+    ``R_turn @ R_jittered`` (the same virtual camera sees the jittered object), with angles
+    from :func:`posepipe.geometry.rotmat_to_viewpoint`, as crops.h5 does.
 """
 
 from __future__ import annotations
@@ -36,10 +45,14 @@ import numpy as np
 
 from . import geometry
 from .camera import Viewpoint, intrinsics, object_to_camera, project_points
+from .crop_geometry import box_edges
 from .homography import DegeneratePoints, HomographyFit, apply_homography, fit_homography, projective_depth
 from .render import visible_vertices
 
 VISIBLE_MODES = ("rendered", "nearest")
+# Below this DLT conditioning the points are degenerate (collinear) rather than merely badly
+# spread: the Gram-matrix solve has a noise floor near sqrt(machine epsilon), about 1e-8.
+DEGENERATE_CONDITIONING = 1e-6
 
 # Reasons a sample is skipped; counted per reason in jitter.h5 and the summary.
 SKIP_REASONS = {
@@ -74,7 +87,8 @@ class SampleSet:
 
     ``homography``: (M, 3, 3) source-image pixels to patch pixels (flip included).
     ``jitter_homography``: (M, 3, 3) source image to jittered image (both 0-based pixels).
-    ``frame``: (M, 3, 3) jittered image to the unflipped patch (scale and shift of the extent).
+    ``frame``: (M, 3, 3) jittered image to the unflipped patch (``G F C``), so that
+    ``homography = M frame jitter_homography``.
     ``offset``: (M, 3) (d_az, d_el, d_ct) degrees; ``flip``: (M,) bool; ``targets``: see
     :func:`jitter_targets`; ``skipped``: {reason: count of samples} (see :data:`SKIP_REASONS`).
     ``conditioning``: {(d_az, d_el): DLT conditioning} of the fitted out-of-plane homographies.
@@ -110,7 +124,7 @@ def project_zero_based(points, viewpoint: Viewpoint, rotmat=None) -> np.ndarray:
     return project_points(points, viewpoint, rotmat) - 1.0
 
 
-def visible_points(vertices, faces, viewpoint: Viewpoint, mode: str = "rendered",
+def visible_cad_points(vertices, faces, viewpoint: Viewpoint, mode: str = "rendered",
                    fraction: float = 0.25) -> np.ndarray:
     """The CAD vertices (K, 3) taken as visible at the annotated pose.
 
@@ -150,25 +164,47 @@ def out_of_plane_fit(points, viewpoint: Viewpoint, d_az: float, d_el: float) -> 
     return fit_homography(source, target)
 
 
-def crop_region(crop_homography, crop_size: int) -> np.ndarray:
-    """The crop's region in the source image: its four edge corners (4, 2), 0-based pixels.
+@dataclass(frozen=True)
+class CropFrame:
+    """How crops.h5 framed an object: ``homography`` C (3, 3: 0-based source pixels to crop
+    pixels), ``size`` (crop side), ``box`` (4, 2) the corners of the object's box in the source
+    image (0-based continuous coordinates), ``turn`` (3, 3) the crop's label rotation."""
 
-    ``crop_homography`` maps source pixels to crop pixels (crops.h5 ``homography``); the
-    crop's edges are at -0.5 and ``crop_size - 0.5``.
-    """
-    lo, hi = -0.5, crop_size - 0.5
-    corners = np.array([[lo, lo], [hi, lo], [hi, hi], [lo, hi]])
-    return apply_homography(np.linalg.inv(np.asarray(crop_homography, dtype=np.float64)), corners)
+    homography: np.ndarray
+    size: int
+    box: np.ndarray
+    turn: np.ndarray
+
+    @classmethod
+    def of_crop(cls, homography, size: int, bbox_1based=None, turn=None) -> "CropFrame":
+        """From a crops.h5 row; without ``bbox`` the box is the crop's whole region ``C^-1``
+        of the crop's edges, which is the box itself for ``stretch`` crops."""
+        homography = np.asarray(homography, dtype=np.float64)
+        if bbox_1based is None:
+            lo, hi = -0.5, size - 0.5
+            edges = np.array([[lo, lo], [hi, lo], [hi, hi], [lo, hi]])
+            box = apply_homography(np.linalg.inv(homography), edges)
+        else:
+            left, top, right, bottom = box_edges(bbox_1based)
+            box = np.array([[left, top], [right, top], [right, bottom], [left, bottom]])
+        turn = np.eye(3) if turn is None else np.asarray(turn, dtype=np.float64)
+        return cls(homography=homography, size=int(size), box=box, turn=turn)
 
 
-def extent_frame(points, size: int) -> np.ndarray:
-    """Scale and shift mapping the axis-aligned extent of (N, 2) points onto [-0.5, size - 0.5]^2."""
-    lo = points.min(axis=0)
-    hi = points.max(axis=0)
-    scale = size / (hi - lo)
-    return np.array([[scale[0], 0.0, -0.5 - scale[0] * lo[0]],
-                     [0.0, scale[1], -0.5 - scale[1] * lo[1]],
-                     [0.0, 0.0, 1.0]])
+def extent_map(points, target_lo, target_hi) -> np.ndarray:
+    """Scale and shift (3, 3) mapping the axis-aligned extent of (N, 2) points onto the
+    rectangle ``[target_lo, target_hi]`` (each (2,))."""
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    scale = (np.asarray(target_hi) - np.asarray(target_lo)) / (hi - lo)
+    shift = np.asarray(target_lo) - scale * lo
+    return np.array([[scale[0], 0.0, shift[0]], [0.0, scale[1], shift[1]], [0.0, 0.0, 1.0]])
+
+
+def resize_matrix(from_size: int, to_size: int) -> np.ndarray:
+    """Crop pixels to patch pixels when resizing an S-pixel square to T pixels (edges onto edges:
+    ``u' = (u + 0.5) T / S - 0.5``)."""
+    k = to_size / from_size
+    return np.array([[k, 0.0, 0.5 * k - 0.5], [0.0, k, 0.5 * k - 0.5], [0.0, 0.0, 1.0]])
 
 
 def flip_matrix(size: int) -> np.ndarray:
@@ -176,45 +212,55 @@ def flip_matrix(size: int) -> np.ndarray:
     return np.array([[-1.0, 0.0, size - 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
 
 
-def jitter_targets(azimuth: float, elevation: float, theta: float, offsets, flips) -> dict[str, np.ndarray]:
+def jitter_targets(azimuth: float, elevation: float, theta: float, offsets, flips, turn=None) -> dict[str, np.ndarray]:
     """Targets of jittered samples: angles, rotations, axis-angles and quaternions.
 
     Convention: degrees in; ``rotation`` (camera) and ``rotation_paper`` as in
     :func:`posepipe.geometry.viewpoint_to_rotmat`; a flipped sample has angles
     (-az, el, -ct) of the jittered pose, which is ``S R S`` in both conventions;
-    ``rotvec*`` radians, ``quat*`` canonical ``(w, x, y, z)``.
+    ``rotvec*`` radians, ``quat*`` canonical ``(w, x, y, z)``. With a crop ``turn`` (not the
+    identity) the camera label is ``turn @ R`` (then flipped), its angles come from
+    :func:`posepipe.geometry.rotmat_to_viewpoint` and ``rotation_paper`` from those angles.
     """
     offsets = np.asarray(offsets, dtype=np.float64).reshape(-1, 3)
     flips = np.asarray(flips, dtype=bool).reshape(-1)
     az = azimuth + offsets[:, 0]
     el = elevation + offsets[:, 1]
     th = theta + offsets[:, 2]
-    flip_az, flip_el, flip_th = geometry.flip_viewpoint(az, el, th)
-    az = np.where(flips, flip_az, np.mod(az, 360.0))
-    el = np.where(flips, flip_el, el)
-    th = np.where(flips, flip_th, geometry.wrap_degrees(th))
+    if turn is not None and not np.array_equal(np.asarray(turn, dtype=np.float64), np.eye(3)):
+        label = np.asarray(turn, dtype=np.float64) @ geometry.viewpoint_to_rotmat(az, el, th, "camera")
+        label = np.where(flips[:, None, None], geometry.flip_rotmat(label), label)
+        az, el, th = geometry.rotmat_to_viewpoint(label, "camera") if len(label) else (az, el, th)
+        rotations = {"": label, "_paper": geometry.viewpoint_to_rotmat(az, el, th, "paper")}
+    else:
+        flip_az, flip_el, flip_th = geometry.flip_viewpoint(az, el, th)
+        az = np.where(flips, flip_az, np.mod(az, 360.0))
+        el = np.where(flips, flip_el, el)
+        th = np.where(flips, flip_th, geometry.wrap_degrees(th))
+        rotations = {suffix: geometry.viewpoint_to_rotmat(az, el, th, convention)
+                     for suffix, convention in (("", "camera"), ("_paper", "paper"))}
     out = {"azimuth": az, "elevation": el, "theta": th}
-    for suffix, convention in (("", "camera"), ("_paper", "paper")):
-        rotation = geometry.viewpoint_to_rotmat(az, el, th, convention)
+    for suffix, rotation in rotations.items():
+        rotation = rotation.reshape(-1, 3, 3)
         out["rotation" + suffix] = rotation
         out["rotvec" + suffix] = geometry.rotmat_to_rotvec(rotation)
         out["quat" + suffix] = geometry.rotmat_to_quat(rotation)
     return out
 
 
-def _empty(size_offsets: int = 0) -> dict:
+def _empty() -> dict:
     return dict(homography=np.zeros((0, 3, 3)), jitter_homography=np.zeros((0, 3, 3)), frame=np.zeros((0, 3, 3)),
                 offset=np.zeros((0, 3)), flip=np.zeros(0, dtype=bool))
 
 
-def jitter_object(points, viewpoint: Viewpoint, image_size: tuple[int, int], region, offsets,
+def jitter_object(points, viewpoint: Viewpoint, image_size: tuple[int, int], crop: CropFrame, offsets,
                   flip: bool, size: int, guard: Guard = Guard()) -> SampleSet:
     """Every jittered sample of one object.
 
-    ``points``: visible CAD points (K, 3) (:func:`visible_points`). ``image_size``: (width,
-    height) of the source image. ``region``: the crop's region in the source image (4, 2)
-    (:func:`crop_region`). ``offsets``: (M, 3) grid offsets in degrees. ``flip``: also emit
-    the mirrored sample after each one. Samples failing a guard are skipped and counted.
+    ``points``: visible CAD points (K, 3) (:func:`visible_cad_points`). ``image_size``: (width,
+    height) of the source image. ``crop``: how crops.h5 framed it (:class:`CropFrame`).
+    ``offsets``: (M, 3) grid offsets in degrees. ``flip``: also emit the mirrored sample after
+    each one. Samples failing a guard are skipped and counted.
     """
     offsets = np.asarray(offsets, dtype=np.float64).reshape(-1, 3)
     per_offset = 2 if flip else 1
@@ -224,10 +270,13 @@ def jitter_object(points, viewpoint: Viewpoint, image_size: tuple[int, int], reg
     def skip(reason: str, count: int = per_offset) -> None:
         skipped[reason] = skipped.get(reason, 0) + count
 
+    def targets_of(arrays):
+        return jitter_targets(viewpoint.azimuth, viewpoint.elevation, viewpoint.theta, arrays["offset"],
+                              arrays["flip"], crop.turn)
+
     if len(points) < 4:
         skip("few_visible_points", per_offset * len(offsets))
-        return SampleSet(**_empty(), targets=jitter_targets(0, 0, 0, np.zeros((0, 3)), np.zeros(0, bool)),
-                         skipped=skipped, visible_count=len(points))
+        return SampleSet(**_empty(), targets=targets_of(_empty()), skipped=skipped, visible_count=len(points))
 
     fits: dict[tuple[float, float], HomographyFit | str] = {}
     for d_az, d_el in dict.fromkeys(map(tuple, offsets[:, :2].tolist())):
@@ -237,13 +286,14 @@ def jitter_object(points, viewpoint: Viewpoint, image_size: tuple[int, int], reg
             fits[(d_az, d_el)] = "degenerate_points"
             continue
         fits[(d_az, d_el)] = fit if fit.conditioning >= guard.min_conditioning else (
-            "degenerate_points" if fit.conditioning < 1e-12 else "ill_conditioned")
+            "degenerate_points" if fit.conditioning < DEGENERATE_CONDITIONING else "ill_conditioned")
 
     width, height = image_size
     image_corners = np.array([[0.0, 0.0], [width - 1.0, height - 1.0]])
-    region = np.asarray(region, dtype=np.float64)
-    region_extent = np.ptp(region, axis=0)
-    region_area = float(region_extent[0] * region_extent[1])
+    box_in_crop = apply_homography(crop.homography, crop.box)
+    target_lo, target_hi = box_in_crop.min(axis=0), box_in_crop.max(axis=0)
+    target_area = float(np.prod(target_hi - target_lo))
+    resize = resize_matrix(crop.size, size)
     mirror = flip_matrix(size)
     kept: dict[str, list] = {"homography": [], "jitter_homography": [], "frame": [], "offset": [], "flip": []}
     for offset in offsets:
@@ -258,16 +308,16 @@ def jitter_object(points, viewpoint: Viewpoint, image_size: tuple[int, int], reg
                                                 and spread[1] > guard.paper_factor * height):
             skip("paper_guard")
             continue
-        if np.any(projective_depth(warp, region) <= 1e-9):
+        to_crop = crop.homography @ warp
+        if np.any(projective_depth(warp, crop.box) <= 1e-9) or np.any(projective_depth(to_crop, crop.box) <= 1e-9):
             skip("crosses_horizon")
             continue
-        warped = apply_homography(warp, region)
-        extent = np.ptp(warped, axis=0)
-        change = float(extent[0] * extent[1]) / region_area
+        warped_box = apply_homography(to_crop, crop.box)
+        change = float(np.prod(np.ptp(warped_box, axis=0))) / target_area
         if not (np.isfinite(change) and 1.0 / guard.max_area_change <= change <= guard.max_area_change):
             skip("area_change")
             continue
-        frame = extent_frame(warped, size)
+        frame = resize @ extent_map(warped_box, target_lo, target_hi) @ crop.homography
         patch = frame @ warp
         for flipped in ((False, True) if flip else (False,)):
             kept["homography"].append(mirror @ patch if flipped else patch)
@@ -281,7 +331,6 @@ def jitter_object(points, viewpoint: Viewpoint, image_size: tuple[int, int], reg
                   for name, values in kept.items()}
     else:
         arrays = _empty()
-    targets = jitter_targets(viewpoint.azimuth, viewpoint.elevation, viewpoint.theta, arrays["offset"], arrays["flip"])
     conditioning = {key: (fit.conditioning if not isinstance(fit, str) else 0.0) for key, fit in fits.items()}
-    return SampleSet(**arrays, targets=targets, skipped=skipped, conditioning=conditioning,
+    return SampleSet(**arrays, targets=targets_of(arrays), skipped=skipped, conditioning=conditioning,
                      visible_count=len(points))

@@ -5,7 +5,10 @@ work starts: a missing file or column, an object row out of range, a crop whose 
 is missing, a split with no crops.
 
 Convention: angles in degrees, bbox 1-based, homographies between 0-based pixels (see
-    docs/contracts.md).
+    docs/contracts.md). Optional columns used when present: crops.h5 ``bbox`` (the box that was
+    cut; else the crop's whole region) and ``turn`` (label rotation of perspective crops, else
+    the identity); annotations.h5 ``record_width``/``record_height`` and ``quarter_turns`` (how
+    the photo is decoded, as the crop stage does).
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import numpy as np
 from .camera import Viewpoint
 from .errors import InputError
 from .h5io import read_strings
+from .jitter_geometry import CropFrame
 from .jitter_work import WorkItem, find_cad_group
 
 CROP_COLUMNS = ("object", "homography", "split")
@@ -75,6 +79,8 @@ def select_crops(crops_path: Path, annotations_path: Path, splits=None, crop_row
         split_of_crop = np.array(read_strings(fh["split"]), dtype=object)
         object_of_crop = np.asarray(fh["object"][()], dtype=np.int64)
         homographies = np.asarray(fh["homography"][()], dtype=np.float64)
+        boxes = np.asarray(fh["bbox"][()], dtype=np.float64) if "bbox" in fh else None
+        turns = np.asarray(fh["turn"][()], dtype=np.float64) if "turn" in fh else None
     if homographies.shape != (len(object_of_crop), 3, 3):
         raise InputError(f"crops.h5 'homography' has shape {homographies.shape}, expected ({len(object_of_crop)}, 3, 3)",
                          path=crops_path)
@@ -104,6 +110,9 @@ def select_crops(crops_path: Path, annotations_path: Path, splits=None, crop_row
         images = read_strings(g["image"])
         has_viewpoint = np.asarray(g["has_viewpoint"][()], dtype=bool) if "has_viewpoint" in g \
             else np.ones(count, dtype=bool)
+        expected = (np.stack([g["record_width"][()], g["record_height"][()]], -1)
+                    if "record_width" in g and "record_height" in g else None)
+        quarter_turns = np.asarray(g["quarter_turns"][()]) if "quarter_turns" in g else None
         root = fh.attrs.get("root")
         root = None if root is None else Path(root.decode() if isinstance(root, bytes) else str(root))
         if need_images and root is None:
@@ -126,10 +135,16 @@ def select_crops(crops_path: Path, annotations_path: Path, splits=None, crop_row
             viewpoint = Viewpoint(*(float(columns[n][obj]) for n in ("azimuth", "elevation", "theta", "distance",
                                                                        "focal", "viewport", "px", "py")))
             image_path = str(root / images[obj]) if root is not None else None
+            frame = CropFrame.of_crop(homographies[crop], crop_size, None if boxes is None else boxes[crop],
+                                      None if turns is None else turns[crop])
+            exp = None
+            if expected is not None and expected[obj].min() > 0:
+                exp = (int(expected[obj][0]), int(expected[obj][1]))
             items.append(WorkItem(crop=crop, object=obj, cls=cls, split=str(split_of_crop[crop]), cad_index=cad_index,
                                   viewpoint=viewpoint,
                                   image_size=(int(columns["width"][obj]), int(columns["height"][obj])),
-                                  crop_homography=homographies[crop], crop_size=crop_size, image_path=image_path))
+                                  crop_frame=frame, image_path=image_path, expected_size=exp,
+                                  quarter_turns=0 if quarter_turns is None else int(quarter_turns[obj])))
     if need_images:
         for path in dict.fromkeys(item.image_path for item in items):
             if not Path(path).is_file():

@@ -21,8 +21,8 @@ import numpy as np
 
 from .camera import Viewpoint
 from .errors import InputError
-from .jitter_data import read_image, warp_patch
-from .jitter_geometry import Guard, SampleSet, crop_region, jitter_object, visible_points
+from .jitter_data import read_source_image, warp_patch
+from .jitter_geometry import CropFrame, Guard, SampleSet, jitter_object, visible_cad_points
 
 COMPRESSIONS = ("gzip", "none")
 GZIP_LEVEL = 1  # the contract's image compression (gzip level 1)
@@ -56,7 +56,9 @@ class JitterParams:
 
 @dataclass(frozen=True)
 class WorkItem:
-    """One crop to jitter: its rows, its object's viewpoint and where its pixels are."""
+    """One crop to jitter: its rows, its object's viewpoint, its crop framing and where its
+    pixels are (``expected_size`` and ``quarter_turns`` as :func:`posepipe.images.read_image_rgb`
+    takes them, so the photo decodes exactly as the crop stage decoded it)."""
 
     crop: int
     object: int
@@ -65,9 +67,10 @@ class WorkItem:
     cad_index: int
     viewpoint: Viewpoint
     image_size: tuple[int, int]
-    crop_homography: np.ndarray
-    crop_size: int
+    crop_frame: CropFrame
     image_path: str | None = None
+    expected_size: tuple[int, int] | None = None
+    quarter_turns: int = 0
 
 
 @dataclass
@@ -140,9 +143,8 @@ def _single_thread() -> None:
 def samples_of(params: JitterParams, item: WorkItem) -> SampleSet:
     """The jittered samples (homographies and targets) of one crop."""
     cad = load_cad(params.annotations, item.cls, item.cad_index)
-    points = visible_points(cad.vertices, cad.faces, item.viewpoint, params.visible, params.nearest_fraction)
-    region = crop_region(item.crop_homography, item.crop_size)
-    return jitter_object(points, item.viewpoint, item.image_size, region, params.offsets, params.flip,
+    points = visible_cad_points(cad.vertices, cad.faces, item.viewpoint, params.visible, params.nearest_fraction)
+    return jitter_object(points, item.viewpoint, item.image_size, item.crop_frame, params.offsets, params.flip,
                          params.size, params.guard)
 
 
@@ -165,7 +167,7 @@ def jitter_item(job: tuple[JitterParams, WorkItem]) -> ItemResult:
     samples = samples_of(params, item)
     patches = []
     if params.materialize and len(samples):
-        image = read_image(item.image_path)
+        image = read_source_image(item.image_path, item.expected_size, item.quarter_turns)
         check_image_size(image, item)
         patches = [encode_patch(warp_patch(image, h, params.size), params.compression) for h in samples.homography]
     return ItemResult(item=item, samples=samples, patches=patches)
