@@ -18,8 +18,9 @@ With ``clip_boxes`` (default) the box is first clipped to the image (``bbox_clip
 
 Output ``crops.h5``, one row per crop, in ``annotations.h5`` row order:
 
-- ``images`` (N, S, S, 3) uint8 RGB, one image a chunk, gzip level 1 (compressed in the
-  workers and written with ``write_direct_chunk``: the same bytes as h5py's own filter);
+- ``images`` (N, S, S, 3) uint8 RGB, one image a chunk, gzip level ``compression`` (default 1;
+  compressed in the workers and written with ``write_direct_chunk``: the same bytes as h5py's
+  own filter; 0 stores them uncompressed, see :mod:`posepipe.prepare_chunks`);
 - ``object`` (int64, row of ``annotations.h5``), ``class``, ``split`` (strings);
 - ``azimuth``, ``elevation``, ``theta`` (float64 degrees), ``rotation`` (``camera`` convention,
   ``Rz(-theta) Rx(90 + elevation) Rz(-azimuth)``), ``rotation_paper`` (``Rz(theta) Rx(elevation)
@@ -38,7 +39,6 @@ Convention: angles in degrees, axis-angle in radians, quaternions scalar first; 
 
 from __future__ import annotations
 
-import zlib
 from collections import Counter
 from pathlib import Path
 
@@ -47,7 +47,8 @@ import numpy as np
 
 from posepipe.errors import InputError
 from posepipe.geometry import (rotmat_to_quat, rotmat_to_rotvec, rotmat_to_viewpoint, viewpoint_to_rotmat)
-from posepipe.h5io import create_images, read_strings, write_strings
+from posepipe.h5io import read_strings, write_strings
+from posepipe.prepare_chunks import create_image_stack, encode_chunk
 from posepipe.pascal3d_format import CLASSES
 from posepipe.stage import Check, Option, Stage
 
@@ -115,7 +116,7 @@ def crop_image_objects(item: tuple) -> list[tuple]:
     from posepipe.images import read_image_rgb
 
     cv2.setNumThreads(1)  # one image per worker process; threads inside would oversubscribe
-    path, expected, turns, (width, height), (size, mode, border, fill), jobs = item
+    path, expected, turns, (width, height), (size, mode, border, fill, level), jobs = item
     image = read_image_rgb(path, expected_size=expected, quarter_turns=turns)
     if image.shape[:2] != (height, width):
         raise InputError(f"image is {image.shape[1]} x {image.shape[0]} pixels, annotations.h5 says "
@@ -131,7 +132,7 @@ def crop_image_objects(item: tuple) -> list[tuple]:
             crop[r1:] = fill
             crop[:, :c0] = fill
             crop[:, c1:] = fill
-        out.append((row, zlib.compress(np.ascontiguousarray(crop).tobytes(), 1), homography, turn))
+        out.append((row, encode_chunk(crop, level), homography, turn))
     return out
 
 
@@ -158,7 +159,8 @@ def run(manifest: dict, inputs) -> dict:
     annotations = inputs.paths["annotations"]
     root = dataset_root(manifest, inputs.workdir)
     size, mode = int(manifest["size"]), manifest["mode"]
-    settings = (size, mode, manifest["border"], int(manifest["fill"]))
+    level = int(manifest["compression"])
+    settings = (size, mode, manifest["border"], int(manifest["fill"]), level)
     try:
         fh = h5py.File(annotations, "r")
     except OSError as exc:
@@ -201,7 +203,7 @@ def run(manifest: dict, inputs) -> dict:
     homography = np.zeros((n, 3, 3))
     turn = np.zeros((n, 3, 3))
     with h5py.File(inputs.output, "w", track_order=True) as out:
-        images = create_images(out, "images", n, size)
+        images = create_image_stack(out, "images", n, size, level)
         for results in inputs.runner.map(crop_image_objects, items, desc="cropping", unit="image"):
             for k, chunk, h, r in results:
                 images.id.write_direct_chunk((k, 0, 0, 0), chunk)
@@ -257,6 +259,7 @@ STAGE = Stage(
         "mode": Check(choices=MODES),
         "border": Check(choices=("constant", "replicate")),
         "fill": Check(min=0, max=255),
+        "compression": Check(min=0, max=9),
         "focal_pixels": Check(min=1e-6),
         "select.splits": Check(types=(list,), choices=SPLIT_CHOICES),
         "select.classes": Check(types=(list,), choices=CLASSES),

@@ -12,7 +12,8 @@ by ``(seed, class index)``; the sample is kept in path order). Each image is res
 ``size`` x ``size`` by the ``stretch`` rule of :func:`posepipe.crop_geometry.crop_image` (the
 whole image is the box), as the crops are.
 
-Output ``rendered.h5``: ``images`` (N, S, S, 3) uint8 RGB (one image a chunk, gzip 1),
+Output ``rendered.h5``: ``images`` (N, S, S, 3) uint8 RGB (one image a chunk, gzip level
+``compression``, default 1; see :mod:`posepipe.prepare_chunks`),
 ``class``, ``model`` (md5), ``path`` (relative to the ``syn_images_cropped_bkg_overlaid``
 folder) strings; ``azimuth``, ``elevation``, ``theta`` (float64 degrees), ``rotation``
 (``camera`` convention ``Rz(-theta) Rx(90 + elevation) Rz(-azimuth)``), ``rotation_paper``,
@@ -26,7 +27,6 @@ Convention: degrees for angles; rotations act on column vectors (object to camer
 from __future__ import annotations
 
 import re
-import zlib
 from collections import Counter
 from pathlib import Path
 
@@ -35,7 +35,8 @@ import numpy as np
 
 from posepipe.errors import InputError
 from posepipe.geometry import rotmat_to_quat, rotmat_to_rotvec, viewpoint_to_rotmat, wrap_degrees
-from posepipe.h5io import create_images, write_strings
+from posepipe.h5io import write_strings
+from posepipe.prepare_chunks import create_image_stack, encode_chunk
 from posepipe.pascal3d_format import CLASS_OF_SYNSET, CLASSES, RENDERFORCNN_DIR, SYNSETS
 from posepipe.stage import Check, Option, Stage
 
@@ -117,14 +118,14 @@ def resize_one(item: tuple) -> tuple:
     from posepipe.images import read_image_rgb
 
     cv2.setNumThreads(1)
-    path, size = item
+    path, size, level = item
     try:
         image = read_image_rgb(path)
     except InputError as exc:
         return None, exc.line()
     h, w = image.shape[:2]
     crop = crop_image(image, [1, 1, w, h], size, "stretch")
-    return zlib.compress(np.ascontiguousarray(crop).tobytes(), 1), None
+    return encode_chunk(crop, level), None
 
 
 def run(manifest: dict, inputs) -> dict:
@@ -140,11 +141,12 @@ def run(manifest: dict, inputs) -> dict:
     if not entries:
         raise InputError("no Render-for-CNN images ({synset}/{md5}/{synset}_{md5}_a.._e.._t.._d...png)", path=tree,
                          hint="check --root; `posepipe synth renderforcnn` writes a synthetic tree")
-    items = [(str(tree / rel), size) for _, rel, _ in entries]
+    level = int(manifest["compression"])
+    items = [(str(tree / rel), size, level) for _, rel, _ in entries]
     keep: list[int] = []
     unreadable = 0
     with h5py.File(inputs.output, "w", track_order=True) as out:
-        images = create_images(out, "images", len(entries), size)
+        images = create_image_stack(out, "images", len(entries), size, level)
         for k, (chunk, error) in enumerate(inputs.runner.map(resize_one, items, desc="resizing", unit="image")):
             if chunk is None:
                 if manifest["strict"]:
@@ -209,6 +211,7 @@ STAGE = Stage(
     checks={
         "per_class": Check(min=0),
         "size": Check(min=8, max=4096),
+        "compression": Check(min=0, max=9),
         "classes": Check(types=(list,), choices=CLASSES),
     },
     examples="""

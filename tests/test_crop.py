@@ -134,3 +134,38 @@ def test_empty_selection_and_missing_annotations(work, tmp_path):
         execute_stage("crop", work, values={"select.classes": ["boat"]})
     with pytest.raises(InputError, match="annotations"):
         execute_stage("crop", tmp_path / "elsewhere")
+
+
+def test_uncompressed_chunks_hold_the_same_pixels(work):
+    a = _read(execute_stage("crop", work, values={"size": 32}).output)
+    out = execute_stage("crop", work, values={"size": 32, "compression": 0}).output
+    b = _read(out)
+    assert np.array_equal(a["images"], b["images"])
+    with h5py.File(out, "r") as fh:
+        assert fh["images"].compression is None and fh["images"].chunks == (1, 32, 32, 3)
+
+
+def test_exif_rotated_image_follows_the_record(tmp_path):
+    """A JPEG whose EXIF says 'turn 90' and whose record imgsize is the turned size is cut turned."""
+    from PIL import Image
+
+    from test_prepare_helpers import obj, viewpoint, write_lists, write_record
+
+    root = tmp_path / "release"
+    pixels = (np.random.default_rng(0).random((30, 40, 3)) * 255).astype(np.uint8)  # stored 40 wide, 30 high
+    im = Image.fromarray(pixels)
+    exif = im.getexif()
+    exif[0x0112] = 6
+    (root / "Images" / "car_imagenet").mkdir(parents=True)
+    im.save(root / "Images" / "car_imagenet" / "n1.JPEG", quality=100, exif=exif)
+    write_record(root / "Annotations" / "car_imagenet" / "n1.mat", "n1.JPEG", [30, 40, 3],
+                 [obj("car", [1, 1, 30, 40], viewpoint(10, 10, 0))])
+    write_lists(root, "car", imagenet_train=["n1"])
+    work = tmp_path / "work"
+    execute_stage("prepare-pascal3d", work, values={"root": str(root)})
+    with h5py.File(work / "annotations.h5", "r") as fh:
+        assert (fh["objects/width"][0], fh["objects/height"][0]) == (30, 40)
+    c = _read(execute_stage("crop", work, values={"size": 8, "select.splits": ["train"]}).output)
+    turned = read_image_rgb(root / "Images" / "car_imagenet" / "n1.JPEG", expected_size=(30, 40))
+    assert turned.shape == (40, 30, 3)
+    assert np.array_equal(c["images"][0], crop_image(turned, [1, 1, 30, 40], 8))
