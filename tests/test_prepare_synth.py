@@ -58,7 +58,8 @@ def test_every_written_object_is_parsed_exactly(synth_work):
             assert o["class"][k] == obj.__dict__["class"]
             assert o["bbox"][k].tolist() == np.asarray(obj.bbox, dtype=float).tolist()
             assert o["truncated"][k] == bool(obj.truncated) and o["occluded"][k] == bool(obj.occluded)
-            assert o["cad_index"][k] == int(obj.cad_index)
+            cad = np.asarray(obj.cad_index).reshape(-1)
+            assert o["cad_index"][k] == (int(cad[0]) if cad.size else 0)  # empty: no CAD model
             vp = obj.viewpoint
             if isinstance(vp, np.ndarray) and vp.size == 0:
                 assert not o["has_viewpoint"][k] and np.isnan(o["azimuth"][k])
@@ -111,3 +112,25 @@ def test_crop_after_synth_and_rerun_does_nothing(synth_work):
         assert fh["images"].shape == (len(rows), 64, 64, 3)
         # a crop is not blank: synthetic objects are rendered inside their boxes
         assert all(fh["images"][k].std() > 1 for k in range(len(rows)))
+
+
+@pytest.mark.skipif(not _have("synth-renderforcnn"), reason="synth-renderforcnn stage not available yet")
+def test_prepare_renderforcnn_after_synth(tmp_path):
+    from posepipe.geometry import wrap_degrees
+    from posepipe.pascal3d_format import RENDERFORCNN_DIR
+    from posepipe.stages.prepare_renderforcnn import NAME
+
+    work = tmp_path / "work"
+    execute_stage("synth-renderforcnn", work, values={"per_class": 4, "classes": ["car", "chair"]})
+    result = execute_stage("prepare-renderforcnn", work, values={"size": 32, "per_class": 3})
+    assert execute_stage("prepare-renderforcnn", work, values={"size": 32, "per_class": 3}).skipped
+    tree = work / "data" / "renderforcnn" / RENDERFORCNN_DIR
+    with h5py.File(result.output, "r") as fh:
+        paths, classes = read_strings(fh["path"]), read_strings(fh["class"])
+        assert classes.count("car") == 3 and classes.count("chair") == 3
+        for k, rel in enumerate(paths):
+            assert (tree / rel).is_file()
+            m = NAME.match(Path(rel).name)
+            assert fh["azimuth"][k] == float(m.group("a")) and fh["elevation"][k] == float(m.group("e"))
+            assert fh["theta"][k] == wrap_degrees(-float(m.group("t")))
+            assert read_strings(fh["model"])[k] == Path(rel).parts[1]
