@@ -285,20 +285,27 @@ def read_image_list(path: Path | str) -> list[str]:
 
 # --------------------------------------------------------------------------- scoring
 
-def box_overlap(boxes, box) -> np.ndarray:
-    """IoU of each of ``boxes`` (n, 4) with ``box`` (4,), as the toolkit's ``box_overlap.m``.
+def box_overlap_matrix(boxes_a, boxes_b) -> np.ndarray:
+    """IoU of every box of ``boxes_a`` (n, 4) with every box of ``boxes_b`` (m, 4): (n, m).
 
-    Convention: 1-based inclusive pixels: width ``x2 - x1 + 1``; no overlap gives 0.
+    Convention: 1-based inclusive pixels: width ``x2 - x1 + 1``; no overlap gives 0 (the
+    toolkit's ``box_overlap.m``, for all pairs at once).
     """
-    a = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
-    b = np.asarray(box, dtype=np.float64).reshape(4)
-    w = np.minimum(a[:, 2], b[2]) - np.maximum(a[:, 0], b[0]) + 1.0
-    h = np.minimum(a[:, 3], b[3]) - np.maximum(a[:, 1], b[1]) + 1.0
+    a = np.asarray(boxes_a, dtype=np.float64).reshape(-1, 1, 4)
+    b = np.asarray(boxes_b, dtype=np.float64).reshape(1, -1, 4)
+    w = np.minimum(a[..., 2], b[..., 2]) - np.maximum(a[..., 0], b[..., 0]) + 1.0
+    h = np.minimum(a[..., 3], b[..., 3]) - np.maximum(a[..., 1], b[..., 1]) + 1.0
     inter = w * h
-    area_a = (a[:, 2] - a[:, 0] + 1.0) * (a[:, 3] - a[:, 1] + 1.0)
-    area_b = (b[2] - b[0] + 1.0) * (b[3] - b[1] + 1.0)
-    iou = inter / (area_a + area_b - inter)
+    area_a = (a[..., 2] - a[..., 0] + 1.0) * (a[..., 3] - a[..., 1] + 1.0)
+    area_b = (b[..., 2] - b[..., 0] + 1.0) * (b[..., 3] - b[..., 1] + 1.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        iou = inter / (area_a + area_b - inter)
     return np.where((w <= 0) | (h <= 0), 0.0, iou)
+
+
+def box_overlap(boxes, box) -> np.ndarray:
+    """IoU of each of ``boxes`` (n, 4) with ``box`` (4,), as the toolkit's ``box_overlap.m``."""
+    return box_overlap_matrix(boxes, np.asarray(box, dtype=np.float64).reshape(1, 4))[:, 0]
 
 
 @dataclass
@@ -351,30 +358,50 @@ class Match:
 
 
 def match_detections(det: Detections, gt: GroundTruth, iou_threshold: float = 0.5) -> Match:
-    """Greedy per-image matching of the toolkit (see the module docstring)."""
+    """Greedy per-image matching of the toolkit (see the module docstring).
+
+    The IoU of every (detection, ground-truth box of its image and class) pair is computed in
+    one vectorised pass; only the greedy assignment runs as a loop, in descending score order
+    within each image and class (stable: file order on equal scores).
+    """
     m = len(det)
     matched = np.full(m, -1, dtype=np.int64)
     best_iou = np.zeros(m, dtype=np.float64)
-    gt_index: dict[tuple, np.ndarray] = {}
-    for key in set(zip(gt.image.tolist(), gt.cls.tolist())):
-        gt_index[key] = np.flatnonzero((gt.image == key[0]) & (gt.cls == key[1]))
-    groups: dict[tuple, list[int]] = {}
-    for i, key in enumerate(zip(det.image.tolist(), det.cls.tolist())):
-        groups.setdefault(key, []).append(i)
-    for key, members in groups.items():
-        candidates = gt_index.get(key)
-        if candidates is None or candidates.size == 0:
-            continue
-        members = np.asarray(members)
-        order = members[np.argsort(-det.score[members], kind="stable")]
-        taken = np.zeros(candidates.size, dtype=bool)
-        for i in order:
-            o = box_overlap(gt.bbox[candidates], det.bbox[i])
-            j = int(np.argmax(o))  # first of equal overlaps, as MATLAB's max
-            best_iou[i] = o[j]
-            if o[j] >= iou_threshold and not taken[j]:
-                taken[j] = True
-                matched[i] = candidates[j]
+    group_of: dict[tuple, int] = {}
+    gt_group = np.asarray([group_of.setdefault(k, len(group_of)) for k in zip(gt.image.tolist(), gt.cls.tolist())],
+                          dtype=np.int64)
+    det_group = np.asarray([group_of.get(k, -1) for k in zip(det.image.tolist(), det.cls.tolist())], dtype=np.int64)
+    if m == 0 or len(gt_group) == 0:
+        return Match(gt=matched, iou=best_iou)
+    gt_sorted = np.argsort(gt_group, kind="stable")
+    counts = np.bincount(gt_group, minlength=len(group_of))
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    # detections with ground truth, by group then descending score (lexsort is stable)
+    order = np.lexsort((-det.score, det_group))
+    order = order[det_group[order] >= 0]
+    if order.size == 0:
+        return Match(gt=matched, iou=best_iou)
+    n_pairs = counts[det_group[order]]
+    pair_det = np.repeat(np.arange(order.size), n_pairs)
+    seg_start = np.concatenate([[0], np.cumsum(n_pairs)[:-1]])
+    local = np.arange(pair_det.size) - seg_start[pair_det]
+    pair_gt = gt_sorted[starts[det_group[order]][pair_det] + local]
+    a, b = det.bbox[order][pair_det], gt.bbox[pair_gt]
+    w = np.minimum(a[:, 2], b[:, 2]) - np.maximum(a[:, 0], b[:, 0]) + 1.0
+    h = np.minimum(a[:, 3], b[:, 3]) - np.maximum(a[:, 1], b[:, 1]) + 1.0
+    inter = w * h
+    union = (a[:, 2] - a[:, 0] + 1.0) * (a[:, 3] - a[:, 1] + 1.0) + (b[:, 2] - b[:, 0] + 1.0) * (b[:, 3] - b[:, 1] + 1.0) - inter
+    iou = np.where((w <= 0) | (h <= 0), 0.0, inter / union)
+    seg_max = np.maximum.reduceat(iou, seg_start)
+    # the first ground-truth box (in ground-truth order) of the highest IoU, as MATLAB's max
+    first_local = np.minimum.reduceat(np.where(iou == seg_max[pair_det], local, np.iinfo(np.int64).max), seg_start)
+    choice = pair_gt[seg_start + first_local]
+    best_iou[order] = seg_max
+    taken = np.zeros(len(gt_group), dtype=bool)
+    for i, j, o in zip(order.tolist(), choice.tolist(), seg_max.tolist()):
+        if o >= iou_threshold and not taken[j]:
+            taken[j] = True
+            matched[i] = j
     return Match(gt=matched, iou=best_iou)
 
 

@@ -180,3 +180,38 @@ def test_real_r4cnn_files_parse(shared_dir):
     assert d.bbox[:, :2].min() >= 1.0 and np.all(d.bbox[:, 2] >= d.bbox[:, 0])
     car = np.flatnonzero((d.cls == "car") & (d.image == "image2"))
     assert len(car) == 7 and np.all(np.diff(d.score[car]) <= 0)
+
+
+def _loop_oracle(d, truth, threshold=0.5):
+    """The toolkit's loops written plainly: per image and class, detections by descending score."""
+    matched = [-1] * len(d)
+    for key in dict.fromkeys(zip(d.image.tolist(), d.cls.tolist())):
+        cand = [j for j in range(len(truth.object)) if (truth.image[j], truth.cls[j]) == key]
+        mine = [i for i in range(len(d)) if (d.image[i], d.cls[i]) == key]
+        mine.sort(key=lambda i: -d.score[i])  # Python's sort is stable
+        taken = set()
+        for i in mine:
+            if not cand:
+                continue
+            o = [D.box_overlap([truth.bbox[j]], d.bbox[i])[0] for j in cand]
+            k = int(np.argmax(o))
+            if o[k] >= threshold and cand[k] not in taken:
+                taken.add(cand[k])
+                matched[i] = cand[k]
+    return matched
+
+
+def test_vectorised_matching_equals_plain_loops():
+    rng = np.random.default_rng(5)
+    for trial in range(20):
+        n_gt, n_det = rng.integers(0, 12), rng.integers(0, 30)
+        def boxes(n):
+            xy = rng.integers(1, 40, (n, 2)).astype(float)
+            return np.hstack([xy, xy + rng.integers(0, 25, (n, 2))])
+        images = np.array(["a", "b", "c"])
+        classes = np.array(["car", "bus"])
+        truth = D.ground_truth(images[rng.integers(0, 3, n_gt)], classes[rng.integers(0, 2, n_gt)], boxes(n_gt),
+                               rng.random(n_gt) < 0.2, np.arange(n_gt))
+        d = D._table(images[rng.integers(0, 3, n_det)], classes[rng.integers(0, 2, n_det)], boxes(n_det),
+                     rng.integers(0, 4, n_det) / 4.0, ["car", "bus"])  # coarse scores: many ties
+        assert D.match_detections(d, truth).gt.tolist() == _loop_oracle(d, truth), trial

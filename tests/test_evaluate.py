@@ -379,3 +379,23 @@ def test_detections_with_a_run_crop_and_predict(tmp_path, fake_predictor):
     with h5py.File(workdir / "evaluations/fake/test/predictions.h5", "r") as fh:
         assert fh["detections/object"][()].tolist() == [0, 1, 2, 3, -1]
         assert np.isnan(fh["trial-0/detections/azimuth"][4])
+
+
+@pytest.mark.slow
+def test_a_real_trained_run_through_posepipe_predict(tmp_path):
+    """The real train stage's predictor (small CNN, a few steps) through evaluate: the interface fits."""
+    pytest.importorskip("posepipe.predict")
+    from posepipe.train_fixtures import write_fixture
+
+    workdir = make_workdir(tmp_path, trials=1)
+    write_fixture(workdir, classes=("aeroplane", "car"), size=32)
+    trained = execute_stage("train", workdir, {"model": "rg", "network.backbone": "small", "epochs": 1,
+                                               "data.workers": 0, "network.image_size": 32,
+                                               "data.steps_per_epoch": 2, "data.per_category": 2})
+    execute_stage("evaluate", workdir, {"run": trained.output.name, "convention": "both"})
+    m = metrics_of(workdir, trained.output.name)
+    assert m["skipped_classes"] == ["bus"] and m["objects"] == 3
+    with h5py.File(workdir / "evaluations" / trained.output.name / "test/predictions.h5", "r") as fh:
+        rot = fh["trial-0/rotation"][()]
+        assert np.isfinite(fh["trial-0/error"][()]).all()
+    np.testing.assert_allclose(np.swapaxes(rot, 1, 2) @ rot, np.tile(np.eye(3), (3, 1, 1)), atol=1e-6)
