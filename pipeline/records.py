@@ -20,6 +20,7 @@ Convention: viewpoint. An empty or missing ``viewpoint`` means no 3D annotation 
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -139,7 +140,9 @@ def load_mat(path: Path | str) -> dict:
     if size == 0:
         raise InputError("annotation file is empty (0 bytes)", path=path, hint=_HINT)
     try:
-        raw = scipy.io.loadmat(path, squeeze_me=True, struct_as_record=False, mat_dtype=True)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # damaged files are reported as one InputError line below
+            raw = scipy.io.loadmat(path, squeeze_me=True, struct_as_record=False, mat_dtype=True)
         return {k: _plain_v5(v) for k, v in raw.items() if not k.startswith("__")} | {"__format__": "v5"}
     except NotImplementedError:  # "Please use HDF reader for matlab v7.3 files"
         pass
