@@ -51,7 +51,7 @@ REPRS = ("axis-angle", "quaternion")
 METRICS = ("euclidean", "geodesic")
 # Rows per block in the N x K computations: bounded memory for millions of samples.
 CHUNK = 16384
-PAIRS = 262144  # rotation pairs per block of geodesic distances (a few 10 MB of temporaries)
+NEAR_COS = 0.99  # |cos(theta)| above this (theta < 8 or > 172 degrees): exact geodesic formula
 
 
 def check_repr(repr: str) -> str:
@@ -131,11 +131,18 @@ def distances(targets, centers, repr: str, metric: str = "euclidean") -> np.ndar
     centers = _as_targets(centers, repr, "centers")
     if check_metric(metric) == "euclidean":
         return cdist(targets, centers)
-    ra = to_rotations(targets, repr)
-    rb = to_rotations(centers, repr)
+    ra = _flat(to_rotations(targets, repr))
+    rb = _flat(to_rotations(centers, repr))
     out = np.empty((len(ra), len(rb)))
-    for rows in _chunks(len(ra), max(1, PAIRS // max(1, len(rb)))):
-        out[rows] = geometry.geodesic_distance(ra[rows, None], rb[None])
+    for rows in _chunks(len(ra)):
+        # tr(A^T B) = 1 + 2 cos(theta) as one matrix product; arccos loses accuracy near 0 and pi
+        # (about 1e-8 rad), so those pairs are recomputed with the atan2 form of the geometry module
+        cos = np.clip((ra[rows] @ rb.T - 1.0) / 2.0, -1.0, 1.0)
+        block = np.arccos(cos)
+        i, j = np.nonzero(np.abs(cos) > NEAR_COS)
+        if len(i):
+            block[i, j] = geometry.geodesic_distance(ra[rows][i].reshape(-1, 3, 3), rb[j].reshape(-1, 3, 3))
+        out[rows] = block
     return out
 
 
@@ -256,9 +263,24 @@ class KMeansSettings:
     batch_size: int = 4096
 
 
-def distinct_count(targets) -> int:
-    """Number of distinct target rows (K-Means cannot place more distinct centres than this)."""
-    return int(len(np.unique(np.asarray(targets, dtype=np.float64), axis=0)))
+DISTINCT_DECIMALS = 8  # targets equal to this many decimals are one pose (float noise of conversions)
+
+
+def distinct_count(targets, repr: str = "axis-angle", metric: str = "euclidean") -> int:
+    """Number of distinct poses among the targets: the most centres K-Means can place.
+
+    Euclidean: distinct target vectors; geodesic: distinct rotations (axis-angle ``r`` and
+    ``-r`` at angle pi, or ``q`` and ``-q``, are one rotation). Values equal to
+    :data:`DISTINCT_DECIMALS` decimals count once: the same pose reached through different
+    Euler angles (gimbal lock) differs only by rounding.
+    """
+    targets = _as_targets(targets, repr)
+    if check_metric(metric) == "geodesic":
+        values = _flat(to_rotations(targets, repr))
+    else:
+        values = targets
+    # + 0.0 turns -0.0 into 0.0 so that rounding does not split them
+    return int(len(np.unique(np.round(values, DISTINCT_DECIMALS) + 0.0, axis=0)))
 
 
 def _one_thread():
@@ -368,7 +390,7 @@ def quantization_floor(targets, k: int, repr: str, metric: str, seed: int,
     is then 0), else :class:`~posepipe.errors.InputError`.
     """
     targets = canonical_targets(targets, repr)
-    distinct = distinct_count(targets)
+    distinct = distinct_count(targets, repr, metric)
     if distinct < k:
         if not reduce_k:
             raise InputError(f"{distinct} distinct poses, fewer than K = {k}")

@@ -290,7 +290,7 @@ def fit_group(item: FitItem) -> list[list[pdict.FloorResult]]:
 
 def _plan_ks(manifest: dict, group: str, targets: np.ndarray, files: list[str], log) -> list[int]:
     """K per requested K for this group: refused or reduced when there are too few distinct poses."""
-    distinct = pdict.distinct_count(targets)
+    distinct = min(pdict.distinct_count(targets, manifest["repr"], m) for m in _metrics(manifest))
     what = "all classes" if group == SHARED else f"class {group!r}"
     where = " + ".join(FILES[f] for f in files)
     out = []

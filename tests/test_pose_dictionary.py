@@ -195,6 +195,20 @@ def test_quantization_floor_and_too_few_distinct_poses():
     assert 0 < floors[1] < floors[0] < 180
 
 
+def test_distinct_count_merges_the_same_pose_reached_two_ways():
+    # paper convention at elevation 0 (gimbal lock): (az, theta) = (30, 10) and (10, 30) are one rotation
+    rotations = geometry.viewpoint_to_rotmat([30.0, 10.0, 40.0, 5.0], [0.0, 0.0, 0.0, 20.0],
+                                             [10.0, 30.0, 0.0, 5.0], "paper")
+    for repr in pdict.REPRS:
+        targets = pdict.targets_from_rotations(rotations, repr)
+        assert pdict.distinct_count(targets, repr, "euclidean") == 2
+        assert pdict.distinct_count(targets, repr, "geodesic") == 2
+    # at angle pi, r and -r are two vectors but one rotation
+    half_turns = np.array([[np.pi, 0.0, 0.0], [-np.pi, 0.0, 0.0], [0.0, 0.1, 0.0]])
+    assert pdict.distinct_count(half_turns, "axis-angle", "euclidean") == 3
+    assert pdict.distinct_count(half_turns, "axis-angle", "geodesic") == 2
+
+
 # --------------------------------------------------------------------------- real labels
 
 def test_read_pose_labels_csv_and_its_errors(tmp_path):
@@ -228,3 +242,10 @@ def test_quantization_floor_on_the_real_pascal3d_labels(shared_dir):
                                    for k in (16, 100)]
     for values in floors.values():
         assert 0 < values[1] < values[0] < 30  # finer dictionaries quantise less; 16 poses stay under 30 deg
+    # K = 400 exceeds every class's distinct poses: K is reduced to them and the floor vanishes,
+    # also in the paper convention, whose gimbal lock makes different angles the same rotation
+    paper = geometry.viewpoint_to_rotmat(labels["azimuth"], labels["elevation"], labels["theta"], "paper")
+    for cls in np.unique(labels["class"]):
+        targets = pdict.targets_from_rotations(paper[labels["class"] == cls], "axis-angle")
+        result = pdict.quantization_floor(targets, 400, "axis-angle", "euclidean", 0, FAST)
+        assert result.k == pdict.distinct_count(targets) < 400 and result.floor_deg < 1e-6
