@@ -1,8 +1,10 @@
 """Jittered patches for training: one warp of the source photo per sample, made on the fly.
 
-``warp_patch`` is the single place where a patch is made from a source image and a
-``jitter.h5`` homography; the ``jitter --materialize`` stage, :class:`JitterSource` and the
-preview all call it, so lazy and materialised patches are the same bytes.
+``warp_patch`` makes a patch from a source image and a homography (one warp);
+``sample_patch`` is the one place where a ``jitter.h5`` sample's patch is made (a flipped
+sample is the mirror of its unflipped warp); the ``jitter --materialize`` stage,
+:class:`JitterSource` and the preview all call it, so lazy and materialised patches are the
+same bytes.
 
 Convention: homographies map 0-based source-image pixel centres to 0-based patch pixel
     centres (flip included), as ``cv2.warpPerspective`` expects; images are uint8 RGB.
@@ -26,6 +28,7 @@ import numpy as np
 from .errors import InputError
 from .h5io import read_strings
 from .images import read_image_rgb
+from .jitter_geometry import flip_matrix
 
 
 def warp_patch(image, homography, size: int) -> np.ndarray:
@@ -45,6 +48,20 @@ def warp_patch(image, homography, size: int) -> np.ndarray:
         raise InputError(f"patch size must be positive, got {size}")
     return cv2.warpPerspective(image, matrix, (size, size), flags=cv2.INTER_LINEAR,
                                borderMode=cv2.BORDER_REPLICATE)
+
+
+def sample_patch(image, homography, flip: bool, size: int) -> np.ndarray:
+    """The pixels of a jitter.h5 sample: ``warp_patch`` for an unflipped sample; for a flipped
+    one the mirror of ``warp_patch(image, M @ H)`` with ``M`` the patch mirror
+    (:func:`posepipe.jitter_geometry.flip_matrix`), which is the unflipped sample's homography
+    bit for bit. The stage and :class:`JitterSource` both make patches here, so lazy and
+    materialised patches are the same bytes, and the stage warps once per flip pair. It equals
+    ``warp_patch(image, H, size)`` up to OpenCV's fixed-point rounding of source coordinates
+    (identical in the tests)."""
+    if not flip:
+        return warp_patch(image, homography, size)
+    unflipped = flip_matrix(size) @ np.asarray(homography, dtype=np.float64)
+    return np.ascontiguousarray(warp_patch(image, unflipped, size)[:, ::-1])
 
 
 def read_source_image(path, expected_size=None, quarter_turns: int = 0) -> np.ndarray:
@@ -176,15 +193,16 @@ class JitterSource:
             out[name] = value
         return out
 
-    def patch(self, index: int, homography=None, obj=None) -> np.ndarray:
+    def patch(self, index: int, homography=None, obj=None, flip=None) -> np.ndarray:
         """The pixels of sample ``index`` ((size, size, 3) uint8 RGB)."""
         self._ensure_open()
         if self.stored:
             return self._jitter["patches"][index]
         homography = self._jitter["homography"][index] if homography is None else homography
         obj = int(self._jitter["object"][index]) if obj is None else int(obj)
+        flip = bool(self._jitter["flip"][index]) if flip is None else bool(flip)
         image = self._cache.get(*self._sources.of(obj))
-        return warp_patch(image, homography, self.size)
+        return sample_patch(image, homography, flip, self.size)
 
     def __getitem__(self, index):
         index = int(index)
@@ -193,7 +211,7 @@ class JitterSource:
         if not 0 <= index < self._length:
             raise IndexError(f"sample {index} out of range 0..{self._length - 1}")
         row = self.row(index)
-        patch = self.patch(index, homography=row.get("homography"), obj=row.get("object"))
+        patch = self.patch(index, homography=row.get("homography"), obj=row.get("object"), flip=row.get("flip"))
         return patch, row
 
 

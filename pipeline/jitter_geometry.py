@@ -296,12 +296,15 @@ def jitter_object(points, viewpoint: Viewpoint, image_size: tuple[int, int], cro
     resize = resize_matrix(crop.size, size)
     mirror = flip_matrix(size)
     kept: dict[str, list] = {"homography": [], "jitter_homography": [], "frame": [], "offset": [], "flip": []}
+    tilts: dict[float, np.ndarray] = {}
     for offset in offsets:
         fit = fits[(offset[0], offset[1])]
         if isinstance(fit, str):
             skip(fit)
             continue
-        warp = tilt_homography(viewpoint, offset[2]) @ fit.matrix
+        if offset[2] not in tilts:
+            tilts[offset[2]] = tilt_homography(viewpoint, offset[2])
+        warp = tilts[offset[2]] @ fit.matrix
         corners = apply_homography(warp, image_corners)
         spread = np.abs(corners[1] - corners[0])
         if not np.all(np.isfinite(spread)) or (spread[0] > guard.paper_factor * width
@@ -319,8 +322,15 @@ def jitter_object(points, viewpoint: Viewpoint, image_size: tuple[int, int], cro
             continue
         frame = resize @ extent_map(warped_box, target_lo, target_hi) @ crop.homography
         patch = frame @ warp
-        for flipped in ((False, True) if flip else (False,)):
-            kept["homography"].append(mirror @ patch if flipped else patch)
+        if flip:
+            # the stored pair satisfies M @ H_flipped == H_unflipped bit for bit, so a flipped
+            # patch can be made as the mirror of its unflipped warp (jitter_data.sample_patch)
+            flipped_patch = mirror @ patch
+            pair = ((mirror @ flipped_patch, False), (flipped_patch, True))
+        else:
+            pair = ((patch, False),)
+        for homography, flipped in pair:
+            kept["homography"].append(homography)
             kept["jitter_homography"].append(warp)
             kept["frame"].append(frame)
             kept["offset"].append(offset)

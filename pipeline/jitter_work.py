@@ -21,8 +21,8 @@ import numpy as np
 
 from .camera import Viewpoint
 from .errors import InputError
-from .jitter_data import read_source_image, warp_patch
-from .jitter_geometry import CropFrame, Guard, SampleSet, jitter_object, visible_cad_points
+from .jitter_data import read_source_image, sample_patch
+from .jitter_geometry import CropFrame, Guard, SampleSet, flip_matrix, jitter_object, visible_cad_points
 
 COMPRESSIONS = ("gzip", "none")
 GZIP_LEVEL = 1  # the contract's image compression (gzip level 1)
@@ -169,8 +169,23 @@ def jitter_item(job: tuple[JitterParams, WorkItem]) -> ItemResult:
     if params.materialize and len(samples):
         image = read_source_image(item.image_path, item.expected_size, item.quarter_turns)
         check_image_size(image, item)
-        patches = [encode_patch(warp_patch(image, h, params.size), params.compression) for h in samples.homography]
+        patches = [encode_patch(p, params.compression) for p in make_patches(image, samples, params.size)]
     return ItemResult(item=item, samples=samples, patches=patches)
+
+
+def make_patches(image: np.ndarray, samples: SampleSet, size: int) -> list[np.ndarray]:
+    """Every sample's patch, as :func:`posepipe.jitter_data.sample_patch` makes it, with one
+    warp per flip pair: a flipped sample right after its unflipped one whose homography is
+    ``M @ H`` bit for bit is the mirror of that patch."""
+    mirror = flip_matrix(size)
+    patches: list[np.ndarray] = []
+    for k, (homography, flipped) in enumerate(zip(samples.homography, samples.flip)):
+        if flipped and k > 0 and not samples.flip[k - 1] and np.array_equal(mirror @ homography,
+                                                                             samples.homography[k - 1]):
+            patches.append(np.ascontiguousarray(patches[-1][:, ::-1]))
+        else:
+            patches.append(sample_patch(image, homography, bool(flipped), size))
+    return patches
 
 
 def check_image_size(image: np.ndarray, item: WorkItem) -> None:

@@ -98,6 +98,13 @@ def test_lazy_equals_materialised_pixels(work, materialised, tmp_path):
         patch, row = source[i]
         assert np.array_equal(patch, stored[i])
         assert row["index"] == i and row["class"] == "car" and isinstance(row["flip"], bool)
+    # a flipped patch (the mirror of its unflipped warp) is the single warp by its stored homography
+    image = cv2.cvtColor(cv2.imread(str(work / "dataset" / "Images" / "car_pascal" / "002000.png")), cv2.COLOR_BGR2RGB)
+    with h5py.File(lazy.output, "r") as fh:
+        homographies, flips = fh["homography"][()], fh["flip"][()]
+    for i in np.flatnonzero(flips[:90])[:10]:
+        assert np.array_equal(warp_patch(image, homographies[i], 64), stored[i])
+        assert np.array_equal(stored[i], stored[i - 1][:, ::-1])
     source.close()
     # put the materialised file back for the tests that follow
     execute_stage("jitter", work, {**SMALL, "materialize": True}, runner=ONE)
