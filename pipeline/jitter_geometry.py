@@ -154,12 +154,13 @@ def tilt_homography(viewpoint: Viewpoint, d_ct: float) -> np.ndarray:
     return k @ geometry.rot_z(-float(d_ct)) @ np.linalg.inv(k)
 
 
-def out_of_plane_fit(points, viewpoint: Viewpoint, d_az: float, d_el: float) -> HomographyFit:
-    """Homography from the projections of ``points`` at the annotated pose to those at
-    (azimuth + d_az, elevation + d_el); exactly the identity for a zero offset."""
+def out_of_plane_fit(points, viewpoint: Viewpoint, d_az: float, d_el: float, source=None) -> HomographyFit:
+    """Homography from the projections of ``points`` at the annotated pose (``source``, when
+    already computed) to those at (azimuth + d_az, elevation + d_el); exactly the identity for
+    a zero offset."""
     if d_az == 0 and d_el == 0:
         return HomographyFit(matrix=np.eye(3), conditioning=1.0, rms_error=0.0)
-    source = project_zero_based(points, viewpoint)
+    source = project_zero_based(points, viewpoint) if source is None else source
     target = project_zero_based(points, viewpoint, jittered_rotmat(viewpoint, d_az, d_el, 0.0))
     return fit_homography(source, target)
 
@@ -279,9 +280,10 @@ def jitter_object(points, viewpoint: Viewpoint, image_size: tuple[int, int], cro
         return SampleSet(**_empty(), targets=targets_of(_empty()), skipped=skipped, visible_count=len(points))
 
     fits: dict[tuple[float, float], HomographyFit | str] = {}
+    source = project_zero_based(points, viewpoint)
     for d_az, d_el in dict.fromkeys(map(tuple, offsets[:, :2].tolist())):
         try:
-            fit = out_of_plane_fit(points, viewpoint, d_az, d_el)
+            fit = out_of_plane_fit(points, viewpoint, d_az, d_el, source)
         except DegeneratePoints:
             fits[(d_az, d_el)] = "degenerate_points"
             continue
