@@ -16,7 +16,7 @@ Sources (``source``): the files the K-Means is fit on. ``rendered``: every row o
 ``rendered.h5``; ``crops``: rows of ``crops.h5`` whose ``split`` is in ``train_splits``;
 ``real``: those crops and the rows of ``jitter.h5`` whose ``crop`` is such a crop; ``all``: the
 three. ``label`` names further files whose training samples get labels against the same
-dictionaries (for example ``label = ["jitter"]`` with the default rendered source). Reading
+dictionaries (default ``["jitter"]``: the train stage's rendered + jittered mix). Reading
 ``jitter.h5`` always reads ``crops.h5`` too, for the split of each jittered crop.
 
 Output ``dictionary.h5`` (docs/contracts.md), one group per dictionary, ``/{class}`` or ``/shared``:
@@ -497,11 +497,12 @@ STAGE = Stage(
         Option(("--metric",), "metric", "K-Means in the representation's coordinates (euclidean, the paper) or "
                "on SO(3) (geodesic assignment, chordal-mean centres).", choices=pdict.METRICS),
         Option(("--label",), "label", "Further files to label with the dictionaries: comma list of rendered, "
-               "crops, jitter.", parse=_comma_list, metavar="FILES"),
+               "crops, jitter (default jitter; \"\" for none).", parse=_comma_list, metavar="FILES"),
         Option(("--classes",), "classes", "Only these classes (comma list; default all present).",
                parse=_comma_list, metavar="CLASSES"),
-        Option(("--seed",), "seed", "Seed of the K-Means initialisations."),
-        Option(("--gamma",), "gamma", "Soft-label gamma; 0 = 0.5 / min distance^2 between key poses."),
+        Option(("--seed",), "seed", "Seed of the K-Means initialisations.", metavar="INT"),
+        Option(("--gamma",), "gamma", "Soft-label gamma; 0 = 0.5 / min distance^2 between key poses.",
+               metavar="FLOAT"),
         Option(("--reduce-k/--no-reduce-k",), "reduce_k", "Lower K for a class with fewer distinct poses "
                "instead of stopping."),
         Option(("--compare/--no-compare",), "compare", "Also fit with the other metric to compare floors."),
@@ -523,8 +524,9 @@ STAGE = Stage(
         "gamma": Check(min=0.0),
     },
     examples="""\
-posepipe dictionary                          # K = 200 per class on rendered.h5, axis-angle, camera
-posepipe dictionary --repr quaternion --metric geodesic --label jitter
+posepipe dictionary                          # K = 200 per class on rendered.h5; labels rendered + jitter
+posepipe dictionary --label ""               # rendered.h5 only
+posepipe dictionary --repr quaternion --metric geodesic --label crops,jitter
 posepipe dictionary --source real --shared --k 100
 posepipe dictionary --k 16,50,100,200,400    # quantization-floor sweep -> dictionary-sweep.h5
 """,

@@ -91,7 +91,7 @@ def test_default_dictionary_schema_labels_and_soft_labels(workdir):
             g = fh[cls]
             centers = g["centers"][()]
             assert centers.shape == (6, 3) and g.attrs["k"] == 6
-            assert list(g) == ["centers", "key_rotations", "rendered"]  # only the fit source by default
+            assert list(g) == ["centers", "jitter", "key_rotations", "rendered"]  # fit source + jitter by default
             assert np.allclose(g["key_rotations"][()], geometry.rotvec_to_rotmat(centers))
             pairwise = [np.sum((a - b) ** 2) for i, a in enumerate(centers) for b in centers[i + 1:]]
             assert g.attrs["gamma"] == pytest.approx(0.5 / min(pairwise))
@@ -216,6 +216,11 @@ def test_cli_sweep_and_bad_flag(workdir):
 def test_missing_source_names_the_producer(tmp_path):
     with pytest.raises(InputError, match="input 'rendered' not found"):
         execute_stage("dictionary", tmp_path, FAST)
+    write_pose_file(tmp_path / "rendered.h5", 60, seed=1)
+    with pytest.raises(InputError, match="input 'crops' not found"):  # jitter.h5 is labelled by default
+        execute_stage("dictionary", tmp_path, FAST)
+    result = execute_stage("dictionary", tmp_path, {**FAST, "label": []})  # rendered.h5 alone
+    assert read_column(result.output, "car/rendered/labels").shape == (20,)
 
 
 def test_missing_column_and_inconsistent_targets(workdir):
@@ -241,10 +246,11 @@ def test_too_few_poses_for_k_names_the_class_or_reduces_k(workdir):
             boat = np.arange(3, 240, 4)
             values[boat] = values[np.array([3, 7, 11])[np.arange(len(boat)) % 3]]
             fh[name][...] = values
+    values = {**FAST, "label": []}
     with pytest.raises(InputError, match="class 'boat' has 3 distinct training poses in rendered.h5, fewer than K = 6"):
-        execute_stage("dictionary", workdir, FAST)
+        execute_stage("dictionary", workdir, values)
     lines = []
-    result = execute_stage("dictionary", workdir, {**FAST, "reduce_k": True}, log=lines.append)
+    result = execute_stage("dictionary", workdir, {**values, "reduce_k": True}, log=lines.append)
     assert any("'boat': K reduced from 6 to 3" in line for line in lines)
     with h5py.File(result.output, "r") as fh:
         assert fh["boat"].attrs["k"] == 3 and fh["boat"].attrs["k_requested"] == 6 and fh["car"].attrs["k"] == 6
@@ -263,7 +269,7 @@ def test_failed_run_keeps_the_previous_output(workdir):
 def test_no_training_crops_and_unlabelled_classes(workdir):
     write_pose_file(workdir / "crops.h5", 12, seed=2, extra={"split": ["val"] * 12})
     with pytest.raises(InputError, match="no training samples in crops.h5") as info:
-        execute_stage("dictionary", workdir, {**FAST, "source": "crops"})
+        execute_stage("dictionary", workdir, {**FAST, "source": "crops", "label": []})
     assert "train_splits" in str(info.value)
     write_pose_file(workdir / "rendered.h5", 60, seed=1, classes=("car",))
     write_pose_file(workdir / "crops.h5", 96, seed=2, extra={"split": crops_split(96)})
