@@ -122,15 +122,15 @@ def stage_values(stage: Stage, kwargs: dict) -> dict:
         if isinstance(param, Option) and param.action is not None:
             continue
         value = kwargs.get(_dest(param.key))
-        if value is None or (isinstance(param, Option) and param.multiple and not value):
+        if value is None or (param.multiple and not value):
             continue
         if isinstance(param, Option) and param.is_flag and value is False:
             continue
         label = param.flags[0].split("/")[0] if isinstance(param, Option) else param.name.upper()
-        if param.parse is not None and isinstance(value, str):
+        if param.multiple:
+            value = [param.parse(v) if param.parse is not None else v for v in value]
+        elif param.parse is not None and isinstance(value, str):
             value = param.parse(value)
-        elif isinstance(param, Option) and param.multiple:
-            value = list(value)
         raw[param.key] = (value, label)
     values = {k: v for k, (v, _) in raw.items()}
     # convert plain strings to the default's type (defaults may depend on arguments, e.g. train MODEL)
@@ -144,7 +144,11 @@ def click_params(stage: Stage) -> list[click.Parameter]:
     params: list[click.Parameter] = []
     for p in stage.options:
         if isinstance(p, Argument):
-            params.append(click.Argument([_dest(p.key)], required=p.required, metavar=p.name.upper()))
+            if p.multiple:
+                params.append(click.Argument([_dest(p.key)], nargs=-1, required=p.required,
+                                             metavar=p.name.upper() + " ..."))
+            else:
+                params.append(click.Argument([_dest(p.key)], required=p.required, metavar=p.name.upper()))
             continue
         kwargs = dict(default=None, help=p.help)
         if p.is_flag:
@@ -162,8 +166,10 @@ def click_params(stage: Stage) -> list[click.Parameter]:
 def stage_help(stage: Stage) -> str:
     text = stage.summary
     if stage.examples:
-        text += "\n\n\b\nExamples:\n" + "\n".join("  " + line for line in stage.examples.strip().splitlines())
-    out = stage.output_path
+        lines = stage.examples.strip().splitlines()
+        if lines and lines[0].lower().startswith("example"):
+            lines = lines[1:]
+        text += "\n\n\b\nExamples:\n" + "\n".join("  " + line.strip() for line in lines)
     text += "\n\nOutput: the path in the work directory printed as the last line."
     return text
 
@@ -263,8 +269,9 @@ class StageGroup(click.Group):
         try:
             return make_stage_command(entry)
         except ImportError as exc:
-            return click.Command(name, help=f"(not available: {exc})", short_help=f"(not available: {exc})",
-                                 callback=lambda: _unavailable(entry, exc))
+            reason = str(exc)
+            return click.Command(name, help=f"(not available: {reason})", short_help=f"(not available: {reason})",
+                                 callback=lambda: _unavailable(entry, reason))
 
     def format_commands(self, ctx, formatter):
         # short help from the registry table, without importing the stage modules
@@ -309,12 +316,11 @@ def main():
 # --------------------------------------------------------------------------- status / run
 
 def stage_instances(stage: Stage, workdir: Path) -> list[dict]:
+    """CLI values of each output of a stage to show in status: the stage's own list when it has one."""
+    if stage.instances is not None:
+        return stage.instances(workdir)
     required = [p for p in stage.options if isinstance(p, Argument) and p.required]
-    if not required:
-        return [{}]
-    if stage.instances is None:
-        return []
-    return stage.instances(workdir)
+    return [] if required else [{}]
 
 
 @main.command("status")

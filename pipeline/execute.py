@@ -63,10 +63,10 @@ def _producer_hint(stage: Stage, path: Path, workdir: Path) -> str | None:
     for name in stage.upstream:
         try:
             up = registry.load(name)
-            up_manifest = effective_manifest(up)
-        except Exception:
+            up_output = output_path(up, effective_manifest(up), workdir)
+        except Exception:  # only a hint: an upstream that cannot say its default output gives none
             continue
-        if output_path(up, up_manifest, workdir) == Path(path).absolute():
+        if up_output == Path(path).absolute():
             return f"run `posepipe {' '.join(registry.entry(name).command)}` first"
     return None
 

@@ -24,19 +24,21 @@ def read_strings(dataset: h5py.Dataset) -> list[str]:
 
 
 def create_images(group: h5py.Group, name: str, count: int, height: int, width: int | None = None,
-                  channels: int = 3) -> h5py.Dataset:
-    """An uint8 (count, H, W, C) dataset, one image a chunk, gzip-1 compressed."""
+                  channels: int = 3, compression: int = 1) -> h5py.Dataset:
+    """An uint8 (count, H, W, C) dataset, one image a chunk, gzip-compressed at ``compression``
+    (1 by default; 0 stores the chunks uncompressed)."""
     width = height if width is None else width
+    extra = dict(compression="gzip", compression_opts=int(compression)) if compression else {}
     return group.create_dataset(name, shape=(count, height, width, channels), dtype=np.uint8,
-                                chunks=(1, height, width, channels), compression="gzip", compression_opts=1,
-                                shuffle=False)
+                                chunks=(1, height, width, channels), shuffle=False, **extra)
 
 
 class RowWriter:
     """Append rows to resizable 1-D/N-D datasets of one group, in order, with bounded memory.
 
     ``columns`` maps a dataset name to ``(dtype, row_shape)``; string columns use
-    :data:`STR`. Image-like columns (3-D rows) are chunked one row a chunk and compressed.
+    :data:`STR`. Image-like columns (rows of 3 or more dimensions) are chunked one row a chunk
+    and compressed; smaller rows (vectors, 3 x 3 matrices) are chunked many rows a chunk.
     Call :meth:`append` with a dict of row values (or :meth:`extend` with arrays of rows).
     """
 
@@ -46,7 +48,7 @@ class RowWriter:
         self.datasets = {}
         for name, (dtype, row_shape) in columns.items():
             row_shape = tuple(row_shape)
-            if len(row_shape) >= 2:
+            if len(row_shape) >= 3:
                 chunks = (1,) + row_shape
                 kwargs = dict(compression="gzip", compression_opts=1)
             else:

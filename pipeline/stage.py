@@ -47,6 +47,7 @@ class Argument:
     help: str
     required: bool = True
     parse: Callable[[str], Any] | None = None
+    multiple: bool = False  # takes any number of values (``report RUN ...``): the key gets a list
 
 
 @dataclass(frozen=True)
