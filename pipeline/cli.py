@@ -127,8 +127,9 @@ def stage_values(stage: Stage, kwargs: dict) -> dict:
         if isinstance(param, Option) and param.is_flag and value is False:
             continue
         label = param.flags[0].split("/")[0] if isinstance(param, Option) else param.name.upper()
-        if param.multiple:
-            value = [param.parse(v) if param.parse is not None else v for v in value]
+        if param.multiple:  # each value may itself parse to a list (``a,b c``): flatten
+            parsed = [param.parse(v) if param.parse is not None else v for v in value]
+            value = [x for p in parsed for x in (p if isinstance(p, list) else [p])]
         elif param.parse is not None and isinstance(value, str):
             value = param.parse(value)
         raw[param.key] = (value, label)
@@ -410,3 +411,35 @@ for _param in common_options():
 
 if __name__ == "__main__":  # pragma: no cover
     main()
+
+
+@main.command("demo")
+@click.option("--quick", is_flag=True, help="A smaller chain (3 classes, 2 models, 1 epoch): under 2 minutes.")
+@click.pass_context
+def demo_command(ctx, quick, **common):
+    """The whole chain on the built-in synthetic Pascal3D+: synth, prepare, crop, jitter,
+    dictionary, train (re, rg, c, mg, mg+ on the small CNN), evaluate and report.
+
+    Rerunning does nothing (every stage is cached). --manifest FILE overrides keys of the
+    [full] / [quick] tables of manifests/demo.toml.
+
+    \b
+    Examples:
+      posepipe demo
+      posepipe demo --quick --workdir /tmp/demo
+    """
+    from .demo import run_demo
+    from .lock import workdir_lock
+    from .runner import Runner
+
+    with reported_errors(common["verbose"], what="demo"):
+        workdir = Path(common["workdir"])
+        runner = Runner(jobs=common["jobs"], backend=common["backend"], scheduler=common["scheduler"])
+        with workdir_lock(workdir, command="posepipe demo", log=echo):
+            report = run_demo(workdir, quick, runner, echo, force=common["force"], verbose=common["verbose"],
+                              manifest_file=common["manifest_file"])
+        echo(str(report / "index.html"))
+
+
+for _param in common_options():
+    demo_command.params.append(_param)

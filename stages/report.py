@@ -328,8 +328,8 @@ STAGE = Stage(
     output_kind="dir",
     upstream=("evaluate",),
     options=(
-        Argument("runs", "runs", "Evaluations to report, comma separated (default: all).", required=False,
-                 parse=_parse_runs),
+        Argument("runs", "runs", "Evaluations to report, space or comma separated (default: all).",
+                 required=False, parse=_parse_runs, multiple=True),
         Option(("--split",), "split", "Split of the evaluations (default test).", metavar="SPLIT"),
         Option(("--convention",), "convention", "Conventions whose tables are shown.", choices=CONVENTIONS),
         Option(("--paper/--no-paper",), "paper", "Show the paper's published numbers."),
@@ -339,7 +339,7 @@ STAGE = Stage(
             "jitter_preview": Check(min=0, max=90), "runs": Check(types=(list,))},
     examples="""
 posepipe report
-posepipe report mg+-axis-angle,rg-axis-angle
+posepipe report mg+-axis-angle rg-axis-angle
 posepipe report --convention paper --no-paper
 """,
 )
