@@ -36,7 +36,13 @@ def parse_sets(items: list[str]) -> dict:
         values[key.strip()] = value
     stage = load("train")
     base = stage.defaults({"model": values.get("model")} if "model" in values else {})
-    return {k: convert_flag(v, _lookup(base, k), f"--set {k}") for k, v in values.items()}
+    out = {}
+    for key, text in values.items():
+        value = convert_flag(text, _lookup(base, key), f"--set {key}")
+        if isinstance(value, list) and all(isinstance(v, str) and v.isdigit() for v in value):
+            value = [int(v) for v in value]  # a list whose default is empty, e.g. network.head_widths
+        out[key] = value
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:

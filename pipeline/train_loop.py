@@ -305,9 +305,11 @@ def train_trial(manifest: dict, config: dict, data: TrainingData, trial: int, fo
         if info.main:
             log(f"trial {trial} epoch {epoch + 1}/{total} ({phase.model}): loss {history[-1]['loss']:.4f}, "
                 f"{samples / max(seconds, 1e-9):.1f} samples/s")
+            # the history through JSON: fresh objects, so pickle's memo (shared floats) is the same
+            # whether the history was built in this process or loaded from a checkpoint
             atomic_write_bytes(checkpoint_path(folder, epoch + 1), torch_bytes(
                 {"epoch": epoch + 1, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                 "history": history}))
+                 "history": json.loads(json.dumps(history))}))
     if info.main:
         atomic_write_bytes(folder / "history.json", json_bytes({"trial": trial, "seed": trial_seed,
                                                                 "epochs": history}))

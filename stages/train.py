@@ -170,6 +170,15 @@ def check_manifest(manifest: dict) -> None:
         raise InputError(f"loss.warmup_model {warm!r} must be ms or ms+ (the same network)", path="manifest")
     if warm and (warm.endswith("+") != model.endswith("+")):
         raise InputError(f"warm-up model {warm} and model {model} have different Delta networks", path="manifest")
+    widths = manifest["network"]["head_widths"]
+    if not all(isinstance(w, int) and not isinstance(w, bool) and w > 0 for w in widths):
+        raise InputError(f"network.head_widths must be positive integers, got {widths!r}", path="manifest")
+    from posepipe.pascal3d_format import CLASSES
+
+    for cls in manifest["data"]["classes"]:
+        if cls not in CLASSES:
+            raise InputError(f"data.classes: unknown class {cls!r}", path="manifest",
+                             hint=f"classes: {', '.join(CLASSES)}")
     if model not in DICTIONARY_FREE and manifest["loss"]["k"] < 2:
         raise InputError(f"model {model} needs loss.k >= 2 key poses", path="manifest")
 

@@ -1,0 +1,64 @@
+"""torch.distributed: torchrun with 2 CPU processes (gloo) matches one process.
+
+Tolerance: the ranks train disjoint categories of each batch and DDP sums their gradients in
+another order than one process does, so gradients agree to float32 rounding (~1e-7 relative).
+Adam turns the sign of a near-zero gradient into a full step of size lr, so a parameter may
+differ by up to 2 * lr per step: we allow 2 * lr * steps on parameters and 1e-4 relative on
+the losses (measured: ~1e-6). ``ms`` has a continuous loss (no argmax), so rounding cannot
+flip a bin choice. At lr 1e-3 this tiny model is chaotic enough that even one process with 1
+or 2 threads drifts by 0.1% in loss after 6 steps, so the test uses lr 1e-4.
+"""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from posepipe.execute import execute_stage
+from posepipe.train_fixtures import write_fixture
+
+SETS = {"network.backbone": "small", "network.image_size": 16, "network.head_widths": [32, 16], "epochs": 2,
+        "data.steps_per_epoch": 3, "data.workers": 0, "device": "cpu", "loss.k": 4, "optim.lr": 1e-4}
+LR, STEPS = 1e-4, 6
+
+
+@pytest.mark.skipif(shutil.which("torchrun", path=str(Path(sys.executable).parent)) is None and
+                    shutil.which("torchrun") is None, reason="torchrun not installed")
+def test_two_gloo_processes_match_one_process(tmp_path):
+    one, two = tmp_path / "one", tmp_path / "two"
+    write_fixture(one, classes=("aeroplane", "car", "chair"))  # 3 categories: ranks get 2 and 1
+    write_fixture(two, classes=("aeroplane", "car", "chair"))
+    torch_threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        single = Path(execute_stage("train", one, values={"model": "ms", **SETS}).output)
+    finally:
+        torch.set_num_threads(torch_threads)
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+           "-m", "posepipe.train_distributed", "ms", "--workdir", str(two)]
+    for key, value in SETS.items():
+        cmd += ["--set", f"{key}={','.join(map(str, value)) if isinstance(value, list) else value}"]
+    env = {**os.environ, "POSEPIPE_PROGRESS": "0", "OMP_NUM_THREADS": "1"}
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=150)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "2 processes" in done.stdout
+    multi = two / "runs" / "ms-axis-angle"
+    h1 = json.loads((single / "trial-0/history.json").read_text())["epochs"]
+    h2 = json.loads((multi / "trial-0/history.json").read_text())["epochs"]
+    l1 = [v for e in h1 for v in e["step_losses"]]
+    l2 = [v for e in h2 for v in e["step_losses"]]
+    assert len(l1) == len(l2) == STEPS
+    assert l2 == pytest.approx(l1, rel=1e-4)
+    s1 = torch.load(single / "trial-0/model.pt", weights_only=False)["state_dict"]
+    s2 = torch.load(multi / "trial-0/model.pt", weights_only=False)["state_dict"]
+    assert s1.keys() == s2.keys()
+    for key in s1:
+        torch.testing.assert_close(s2[key], s1[key], atol=2 * LR * STEPS, rtol=0, msg=key)
+    # per-category BatchNorm statistics: each from the rank that trained the category
+    bn = "head.bin_net.norms.0.running_mean"
+    torch.testing.assert_close(s2[bn], s1[bn], atol=1e-3, rtol=1e-3)

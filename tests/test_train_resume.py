@@ -1,0 +1,101 @@
+"""Resume: a run killed with SIGKILL, rerun, ends with the bytes of an uninterrupted run."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from posepipe.errors import InputError
+from posepipe.execute import execute_stage
+from posepipe.train_fixtures import write_fixture
+
+VALUES = {"model": "mg", "network.backbone": "small", "network.image_size": 16, "network.head_widths": [32, 16],
+          "epochs": 5, "data.steps_per_epoch": 6, "data.workers": 0, "device": "cpu", "loss.k": 4, "seed": 11,
+          "trials": 1}
+FILES = ("run.json", "trial-0/model.pt", "trial-0/history.json", "trial-0/checkpoint-epoch6.pt",
+         "trial-0/checkpoint-epoch1.pt")
+
+CHILD = """
+import json, sys, torch
+torch.set_num_threads(1)
+from posepipe.execute import execute_stage
+execute_stage("train", sys.argv[1], values=json.loads(sys.argv[2]))
+"""
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def scratch_checkpoints(workdir: Path) -> list[Path]:
+    return sorted((workdir / ".posepipe" / "scratch").glob("train-*/trial-0/checkpoint-epoch*.pt"))
+
+
+def test_sigkill_then_rerun_equals_uninterrupted_run(tmp_path):
+    reference, killed = tmp_path / "reference", tmp_path / "killed"
+    write_fixture(reference)
+    write_fixture(killed)
+    expected = Path(execute_stage("train", reference, values=VALUES).output)
+
+    env = {**os.environ, "POSEPIPE_PROGRESS": "0"}
+    child = subprocess.Popen([sys.executable, "-c", CHILD, str(killed), json.dumps(VALUES)], env=env)
+    deadline = time.monotonic() + 120
+    while not scratch_checkpoints(killed) and child.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    os.kill(child.pid, signal.SIGKILL)
+    child.wait()
+    assert child.returncode == -signal.SIGKILL, "the training finished before it could be killed"
+    left = scratch_checkpoints(killed)
+    assert left and len(left) < 6  # killed part-way: whole checkpoints only, not all epochs
+    assert not (killed / "runs" / "mg-axis-angle").exists()
+
+    lines = []
+    got = Path(execute_stage("train", killed, values=VALUES, log=lines.append).output)
+    assert any("resuming after epoch" in line for line in lines), lines
+    for rel in FILES:
+        assert (got / rel).read_bytes() == (expected / rel).read_bytes(), rel
+    assert not scratch_checkpoints(killed)  # the executor removed the scratch folder after success
+
+
+def test_interrupted_in_process_resumes_through_resume_action(tmp_path):
+    """An interruption (KeyboardInterrupt mid-epoch) and `--resume` (the CLI action)."""
+    from posepipe.registry import load
+    from posepipe.stages.train import resume_action
+    from posepipe.manifest import effective_manifest
+
+    write_fixture(tmp_path / "a")
+    write_fixture(tmp_path / "b")
+    values = {**VALUES, "epochs": 2, "model": "rg"}
+    expected = Path(execute_stage("train", tmp_path / "a", values=values).output)
+    stage = load("train")
+    manifest = effective_manifest(stage, values)
+    with pytest.raises(InputError, match="no checkpoint"):
+        resume_action(True, manifest, tmp_path / "b", print)
+
+    # interrupt the stage's run after 8 of its 12 steps (epoch 1 checkpointed); the stage's run
+    # looks train_all up at call time, so patching the module attribute reaches it
+    import posepipe.train_run as train_run
+
+    real = train_run.train_all
+    train_run.train_all = lambda m, inputs: real(m, inputs, stop_after_steps=8)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            execute_stage(stage, tmp_path / "b", values=values)
+    finally:
+        train_run.train_all = real
+    assert scratch_checkpoints(tmp_path / "b")
+    lines = []
+    got = Path(resume_action(True, manifest, tmp_path / "b", lines.append))
+    assert any("resuming after epoch 1" in line for line in lines), lines
+    for rel in ("trial-0/model.pt", "trial-0/history.json", "trial-0/checkpoint-epoch2.pt"):
+        assert (got / rel).read_bytes() == (expected / rel).read_bytes(), rel
