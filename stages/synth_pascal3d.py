@@ -301,11 +301,14 @@ def plan_items(manifest: dict, classes: list[str], n_models: dict[str, int], cad
                           "name": f"n{SYNSETS[cls]}_{i + 1:05d}", "allowed_models": train_models,
                           "split": "val" if i >= n_imagenet - n_in_val else "train"})
         n_voc_val = _split_counts(n_pascal, manifest["pascal_val_fraction"])
+        # the accuracy benchmark tests on CAD models no training image uses
+        held = [i for i in range(n_models[cls]) if i not in train_models]
+        pascal_models = held if manifest["pascal_heldout_only"] and held else list(range(n_models[cls]))
         for i in range(n_pascal):
             voc_counter += 1
             year = 2008 + voc_counter % 5
             items.append({"cls": cls, "source": "pascal", "index": i, "cfg": cfg,
-                          "name": f"{year}_{voc_counter:06d}", "allowed_models": list(range(n_models[cls])),
+                          "name": f"{year}_{voc_counter:06d}", "allowed_models": pascal_models,
                           "split": "val" if i >= n_pascal - n_voc_val else "train"})
     return items
 

@@ -212,3 +212,15 @@ def test_bad_input(tmp_path):
     assert (target / "keep.txt").read_text() == "precious"
     forced = execute_stage("synth-pascal3d", tmp_path, values=values, force=True)
     assert (forced.output / "Images" / "car_imagenet").is_dir() and not (target / "keep.txt").exists()
+
+
+def test_pascal_part_can_show_only_the_heldout_cad_models(tmp_path):
+    values = {**SMALL, "pascal_heldout_only": True}
+    out = execute_stage("synth-pascal3d", tmp_path, values=values, runner=Runner(jobs=1, show_progress=False)).output
+    used = {"imagenet": set(), "pascal": set()}
+    for path in (out / "Annotations").rglob("*.mat"):
+        for obj in objects_of(load(path)["record"]):
+            if not isinstance(obj.cad_index, np.ndarray):
+                used[path.parent.name.split("_")[1]].add(int(obj.cad_index))
+    assert used["pascal"] == {6}
+    assert 6 not in used["imagenet"]
