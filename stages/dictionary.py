@@ -123,6 +123,10 @@ def _inputs(manifest: dict, workdir: Path) -> dict[str, Path]:
 
 
 def _output(manifest: dict) -> str:
+    """``output`` if set (several dictionaries side by side, e.g. one per K for the models that
+    need different K), else ``dictionary.h5`` (``dictionary-sweep.h5`` for a sweep)."""
+    if manifest["output"]:
+        return manifest["output"]
     return "dictionary-sweep.h5" if is_sweep(manifest) else "dictionary.h5"
 
 
@@ -490,6 +494,8 @@ STAGE = Stage(
         Option(("--k",), "k", "Key poses per dictionary; a comma list (16,50,100,200,400) runs a sweep of the "
                "quantization floor into dictionary-sweep.h5.", parse=parse_k, metavar="K|K1,K2,..."),
         Option(("--repr",), "repr", "Target representation (shared with train and evaluate).", choices=pdict.REPRS),
+        Option(("--output",), "output", "Output file in the work directory (default dictionary.h5), e.g. "
+               "dictionary-k16.h5 beside the K = 200 one.", metavar="FILE"),
         Option(("--source",), "source", "Targets to cluster: rendered.h5 (the paper), crops.h5 training split, "
                "real (crops + jitter.h5) or all.", choices=tuple(SOURCES)),
         Option(("--per-class/--shared",), "per_class", "One dictionary per class (default) or one shared."),

@@ -297,3 +297,12 @@ def test_jitter_rows_must_point_at_crops(workdir):
 def test_bad_manifest_values(workdir, values, message):
     with pytest.raises(ManifestError, match=message):
         execute_stage("dictionary", workdir, values)
+
+
+def test_output_key_keeps_dictionaries_of_several_k_side_by_side(workdir):
+    default = execute_stage("dictionary", workdir, FAST)
+    other = execute_stage("dictionary", workdir, {**FAST, "k": 4, "output": "dictionary-k4.h5"})
+    assert default.output.name == "dictionary.h5" and other.output.name == "dictionary-k4.h5"
+    assert execute_stage("dictionary", workdir, FAST).skipped  # the K = 4 file did not replace it
+    with h5py.File(other.output, "r") as fh:
+        assert all(fh[g]["centers"].shape[0] == 4 for g in json.loads(fh.attrs["groups"]))
