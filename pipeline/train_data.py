@@ -1,8 +1,8 @@
 """Training data of the train stage: per-category pools, balanced batches, a torch Dataset.
 
 Sources: ``rendered`` rows of ``rendered.h5`` (its ``images``) and ``real`` rows of
-``jitter.h5`` (its materialised ``patches``, or patches warped on the fly by
-``posepipe.jitter_data.JitterSource`` inside the DataLoader workers). Every row of
+``jitter.h5`` through ``posepipe.jitter_data.JitterSource`` (its materialised ``patches``, or
+patches warped on the fly from the source photos inside the DataLoader workers). Every row of
 ``jitter.h5`` is a training sample (the jitter stage jitters the training split only).
 
 Convention: targets y* are the files' ``rotvec`` / ``quat`` columns (``camera`` convention)
@@ -273,16 +273,18 @@ class TrainDataset:
         if RENDERED in d.sources:
             self._files[RENDERED] = h5py.File(d.paths["rendered"], "r")
         if REAL in d.sources:
-            if d.materialized:
+            try:
+                from .jitter_data import JitterSource
+            except ImportError:
+                JitterSource = None
+            if JitterSource is not None:
+                # the jitter stage's reader: stored patches, or one warp of the cached source photo
+                self._jitter = JitterSource(d.paths["jitter"], d.paths["annotations"] or None, columns=())
+            elif d.materialized:
                 self._files[REAL] = h5py.File(d.paths["jitter"], "r")
             else:
-                try:
-                    from .jitter_data import JitterSource
-                except ImportError as exc:
-                    raise InputError("jitter.h5 has no materialised patches and posepipe.jitter_data is not "
-                                     "available", path=d.paths["jitter"],
-                                     hint="run `posepipe jitter --materialize`") from exc
-                self._jitter = JitterSource(d.paths["jitter"], d.paths["annotations"])
+                raise InputError("jitter.h5 has no materialised patches and posepipe.jitter_data is not "
+                                 "available", path=d.paths["jitter"], hint="run `posepipe jitter --materialize`")
         if d.soft_labels and d.dictionary is not None:
             self._files["dictionary"] = h5py.File(d.paths["dictionary"], "r")
 
@@ -295,7 +297,7 @@ class TrainDataset:
         elif self._jitter is None:
             image = self._files[REAL]["patches"][row]
         else:
-            image = self._jitter[row][0]
+            image = self._jitter.patch(row)
         from .models.network import resize_images
 
         return resize_images(np.asarray(image, dtype=np.uint8)[None], self.data.image_size)[0]
