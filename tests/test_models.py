@@ -9,6 +9,14 @@ from posepipe.models.backbones import build_backbone
 from posepipe.models.heads import GroupedMLP, GroupLayout, PerBinDelta, PoseHead, scaled_widths
 
 
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def oracle_mlp(mlp: GroupedMLP, group: int) -> nn.Sequential:
     """Plain Linear / BatchNorm1d / ReLU layers holding group ``group``'s weights."""
     layers = []
