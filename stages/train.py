@@ -245,6 +245,8 @@ STAGE = Stage(
         Option(("--steps-per-epoch",), "data.steps_per_epoch", "Steps per epoch (0: one pass over real data).",
                metavar="N"),
         Option(("--workers",), "data.workers", "DataLoader worker processes.", metavar="N"),
+        Option(("--dictionary",), "data.dictionary", "Pose dictionary file with the model's K (e.g. "
+               "dictionary-k16.h5 for the + models).", metavar="FILE"),
         Option(("--k",), "loss.k", "Number of key poses (must match the dictionary).", metavar="K"),
         Option(("--alpha",), "loss.alpha", "Weight of the regression term.", metavar="A"),
         Option(("--lr",), "optim.lr", "Adam learning rate.", metavar="LR"),
@@ -255,6 +257,7 @@ STAGE = Stage(
 posepipe train mg+                          # the paper's best model, ResNet-50, 2 epochs
 posepipe train rg --repr quaternion --trials 3
 posepipe train mg --backbone small --image-size 64 --device cpu --epochs 1
+posepipe train mg+ --dictionary dictionary-k16.h5   # the + models use K = 16
 posepipe train mg+ --weights resnet50.pth   # feature network from a saved state_dict
 posepipe train mxp --sources rendered       # data ablation: rendered images only
 posepipe train mg+ --resume                 # after an interruption (kill -9 included)
