@@ -107,11 +107,21 @@ def convert_flag(text, default, flag: str):
             return float(text)
         if isinstance(default, list):
             items = [t.strip() for t in text.split(",") if t.strip()]
-            elem = default[0] if default else ""
-            return [convert_flag(t, elem, flag) for t in items]
+            if default:
+                return [convert_flag(t, default[0], flag) for t in items]
+            return [_guess_scalar(t) for t in items]  # no example element: int, float, else string
     except ValueError:
         kind = type(default).__name__
         raise ManifestError(f"{flag} expects a {kind}, got {text!r}", path="command line") from None
+    return text
+
+
+def _guess_scalar(text: str):
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
     return text
 
 

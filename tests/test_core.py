@@ -329,3 +329,14 @@ def test_help_lists_every_stage():
         assert entry.command[0] in result.output
     for extra in ("status", "run"):
         assert extra in result.output
+
+
+def test_list_flags_take_the_element_type():
+    from posepipe.cli import convert_flag
+
+    assert convert_flag("1,2", [0.5], "--x") == [1.0, 2.0]
+    assert convert_flag("32,16", [], "--w") == [32, 16]
+    assert convert_flag("car,chair", [], "--c") == ["car", "chair"]
+    assert convert_flag("0.5", 1.0, "--f") == 0.5
+    with pytest.raises(ManifestError):
+        convert_flag("x", 1, "--n")
