@@ -334,6 +334,25 @@ def stage_instances(stage: Stage, workdir: Path) -> list[dict]:
     return [] if required else [{}]
 
 
+def status_of(stage: Stage, plan, workdir: Path, digests) -> tuple[str, str]:
+    """State and reasons of one output. An output made with other manifest keys than the defaults
+    (by flags, --manifest or the demo) is up to date if its own recorded manifest still gives the
+    same key; the keys that differ from the defaults are named."""
+    from .execute import plan_stage
+
+    if plan.up_to_date or plan.stamp is None:
+        return ("up to date" if plan.up_to_date else "stale"), "; ".join(plan.reasons)
+    try:
+        own = plan_stage(stage, workdir, manifest=plan.stamp.get("manifest", {}), digests=digests)
+    except Exception:  # a stamp from an older stage version whose manifest lacks today's keys
+        return "stale", "; ".join(plan.reasons)
+    keyed = [r[len("changed manifest key "):] for r in plan.reasons if r.startswith("changed manifest key ")]
+    if own.up_to_date:
+        return "up to date", (f"made with non-default {', '.join(keyed)} (`posepipe run` would redo it)"
+                              if keyed else "")
+    return "stale", "; ".join(own.reasons)
+
+
 @main.command("status")
 @click.option("--workdir", type=click.Path(file_okay=False), envvar="POSEPIPE_WORKDIR", default=DEFAULT_WORKDIR,
               show_default=True, help="Work directory.")
@@ -364,15 +383,15 @@ def status_command(workdir, verbose):
             if not instances:
                 rows.append((label, "-", "no runs yet", ""))
             for values in instances:
-                name = label + ("".join(f" {v}" for v in values.values()) if values else "")
                 try:
                     plan = plan_stage(stage, workdir, values, digests=digests)
+                    state, why = status_of(stage, plan, workdir, digests)
                 except PosepipeError as exc:
-                    rows.append((name, "-", "cannot plan", exc.line()))
+                    rows.append((label, "-", "cannot plan", exc.line()))
                     continue
                 rel = os.path.relpath(plan.output, workdir.absolute())
-                state = "up to date" if plan.up_to_date else "stale"
-                rows.append((name, rel, state, "; ".join(plan.reasons)))
+                name = f"{label} {rel.split(os.sep, 1)[-1]}" if values else label
+                rows.append((name, rel, state, why))
         digests.save()
     widths = [max(len(r[i]) for r in rows + [("stage", "output", "state", "")]) for i in range(3)]
     click.echo(f"{'stage':<{widths[0]}}  {'output':<{widths[1]}}  {'state':<{widths[2]}}  why")

@@ -340,3 +340,14 @@ def test_list_flags_take_the_element_type():
     assert convert_flag("0.5", 1.0, "--f") == 0.5
     with pytest.raises(ManifestError):
         convert_flag("x", 1, "--n")
+
+
+def test_status_of_an_output_made_with_flags(toy, workdir):
+    execute_stage("toy-source", workdir, {"count": 9})
+    status = CliRunner().invoke(main, ["status", "--workdir", str(workdir)])
+    line = next(l for l in status.output.splitlines() if l.startswith("toy source"))
+    assert "up to date" in line and "made with non-default count" in line
+    (workdir / "input.txt").write_text("changed")
+    status = CliRunner().invoke(main, ["status", "--workdir", str(workdir)])
+    line = next(l for l in status.output.splitlines() if l.startswith("toy source"))
+    assert "stale" in line and "changed input file text" in line
