@@ -424,10 +424,13 @@ def run_command(ctx, until, **common):
         runner = Runner(jobs=common["jobs"], backend=common["backend"], scheduler=common["scheduler"])
         with workdir_lock(workdir, command="posepipe run", log=echo):
             last = None
+            chained: dict[str, dict] = {}
             for i, name in enumerate(names, 1):
                 start = time.monotonic()
-                result = execute_stage(name, workdir, force=common["force"], runner=runner, log=echo,
-                                       verbose=common["verbose"])
+                result = execute_stage(name, workdir, values=chained.get(name), force=common["force"],
+                                       runner=runner, log=echo, verbose=common["verbose"])
+                if name == "train":  # evaluate scores the run the chain just trained
+                    chained["evaluate"] = {"run": result.output.name}
                 state = "up to date" if result.skipped else f"done in {time.monotonic() - start:.1f} s"
                 echo(f"[{i}/{len(names)}] {name}: {state}")
                 last = result.output
