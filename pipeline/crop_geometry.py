@@ -137,11 +137,17 @@ def crop_image(image_rgb_uint8: np.ndarray, bbox_1based, size: int, mode: str = 
     h = box_crop_homography(bbox_1based, size, mode)
     crop = warp_to_crop(image_rgb_uint8, h, size, border, fill)
     if mode == "pad":
-        c0, r0, c1, r1 = pad_mask_bounds(bbox_1based, size)
-        crop[:r0] = fill
-        crop[r1:] = fill
-        crop[:, :c0] = fill
-        crop[:, c1:] = fill
+        letterbox(crop, bbox_1based, size, fill)
+    return crop
+
+
+def letterbox(crop: np.ndarray, bbox_1based, size: int, fill: int = 0) -> np.ndarray:
+    """Set the pixels of a ``pad`` crop outside the box to ``fill``, in place (see :func:`pad_mask_bounds`)."""
+    c0, r0, c1, r1 = pad_mask_bounds(bbox_1based, size)
+    crop[:r0] = fill
+    crop[r1:] = fill
+    crop[:, :c0] = fill
+    crop[:, c1:] = fill
     return crop
 
 

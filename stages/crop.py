@@ -112,7 +112,7 @@ def crop_image_objects(item: tuple) -> list[tuple]:
     """
     import cv2
 
-    from posepipe.crop_geometry import crop_homography, image_centre, pad_mask_bounds, warp_to_crop
+    from posepipe.crop_geometry import crop_homography, image_centre, letterbox, warp_to_crop
     from posepipe.images import read_image_rgb
 
     cv2.setNumThreads(1)  # one image per worker process; threads inside would oversubscribe
@@ -127,11 +127,7 @@ def crop_image_objects(item: tuple) -> list[tuple]:
         homography, turn = crop_homography(box, size, mode, focal, principal)
         crop = warp_to_crop(image, homography, size, border, fill)
         if mode == "pad":
-            c0, r0, c1, r1 = pad_mask_bounds(box, size)
-            crop[:r0] = fill
-            crop[r1:] = fill
-            crop[:, :c0] = fill
-            crop[:, c1:] = fill
+            letterbox(crop, box, size, fill)
         out.append((row, encode_chunk(crop, level), homography, turn))
     return out
 

@@ -9,12 +9,7 @@ from posepipe.models.backbones import build_backbone
 from posepipe.models.heads import GroupedMLP, GroupLayout, PerBinDelta, PoseHead, scaled_widths
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # see conftest.py
 
 
 def oracle_mlp(mlp: GroupedMLP, group: int) -> nn.Sequential:

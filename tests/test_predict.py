@@ -18,12 +18,7 @@ SMALL = {"network.backbone": "small", "network.image_size": 16, "network.head_wi
          "device": "cpu", "loss.k": 4}
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # see conftest.py
 
 
 def images_and_rotations(workdir: Path, name: str, column: str, rotation="rotation"):

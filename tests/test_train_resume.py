@@ -29,12 +29,7 @@ execute_stage("train", sys.argv[1], values=json.loads(sys.argv[2]))
 """
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # see conftest.py
 
 
 def scratch_checkpoints(workdir: Path) -> list[Path]:
