@@ -231,3 +231,51 @@ def remove(path: Path) -> None:
         shutil.rmtree(path)
     elif path.exists():
         path.unlink()
+
+
+# --------------------------------------------------------------------------- corrupt-input fixtures
+
+import pytest  # noqa: E402  (only the fixtures below need it)
+
+
+@pytest.fixture(scope="session")
+def synthetic_data(tmp_path_factory) -> Path:
+    """``data/`` of the chain's two synth stages, built once per session; copy it before changing it."""
+    workdir = tmp_path_factory.mktemp("synthetic") / "work"
+    build_chain(workdir, "synth-renderforcnn")
+    return workdir / "data"
+
+
+def fresh_workdir(synthetic_data: Path, tmp: Path) -> Path:
+    """A new work directory holding a copy of the synthetic data (its own absolute paths)."""
+    workdir = Path(tmp) / "work"
+    shutil.copytree(synthetic_data, workdir / "data")
+    return workdir
+
+
+def cli(workdir: Path, *args: str, env: dict | None = None):
+    """``posepipe ARGS --workdir W --jobs 1`` in-process (click's CliRunner); stdout and stderr together."""
+    from click.testing import CliRunner
+
+    from posepipe.cli import main
+
+    jobs = [] if "--jobs" in args or (args and args[0] == "status") else ["--jobs", "1"]
+    return CliRunner().invoke(main, [*args, "--workdir", str(workdir), *jobs], env=environment(env))
+
+
+def error_lines(output: str) -> list[str]:
+    return [line for line in output.splitlines() if line.startswith("posepipe: error:")]
+
+
+def assert_one_error_line(result, path, *phrases: str, exit_code: int = 2) -> str:
+    """Exit status 2, exactly one ``posepipe: error:`` line naming ``path`` (and ``phrases``), no traceback."""
+    output = result.output
+    assert result.exit_code == exit_code, output
+    assert "Traceback" not in output, output
+    assert result.exception is None or isinstance(result.exception, SystemExit), repr(result.exception)
+    lines = error_lines(output)
+    assert len(lines) == 1, output
+    assert str(path) in lines[0], lines[0]
+    for phrase in phrases:
+        assert phrase in lines[0], lines[0]
+    return lines[0]
