@@ -319,7 +319,7 @@ def main():
       posepipe synth pascal3d && posepipe synth renderforcnn
       posepipe prepare pascal3d && posepipe prepare renderforcnn
       posepipe crop && posepipe jitter && posepipe dictionary
-      posepipe train mg+ && posepipe evaluate mg+ && posepipe report
+      posepipe train mg+ && posepipe evaluate mg+-axis-angle && posepipe report
     or all at once on the built-in synthetic data: posepipe demo
     """
 

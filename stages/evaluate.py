@@ -135,6 +135,12 @@ def _inputs(manifest, workdir: Path) -> dict[str, Path]:
         raise InputError("give either a RUN or --predictions, not both")
     if manifest["run"]:
         run_dir = workdir / "runs" / manifest["run"]
+        if not run_dir.is_dir():
+            runs = sorted(p.name for p in (workdir / "runs").glob("*") if (p / "run.json").exists())
+            close = [r for r in runs if r.startswith(manifest["run"] + "-")]
+            raise InputError(f"no run {manifest['run']!r} under runs/", path=workdir / "runs",
+                             hint=f"did you mean {close[0]!r}?" if len(close) == 1 else
+                             (f"runs here: {', '.join(runs)}" if runs else "train one with `posepipe train MODEL`"))
         paths["crops"] = workdir / "crops.h5"
         paths["run"] = run_dir / "run.json"
         for trial in trial_dirs(run_dir):
@@ -723,10 +729,10 @@ STAGE = Stage(
         "batch_size": Check(min=1),
     },
     examples="""
-posepipe evaluate mg+
-posepipe evaluate mg+ --convention both
+posepipe evaluate mg+-axis-angle            # the run folder runs/mg+-axis-angle of `posepipe train mg+`
+posepipe evaluate mg+-axis-angle --convention both
 posepipe evaluate --predictions other_method.h5 --name other
-posepipe evaluate mg+ --detections ../shared/pascal3d/detections --detections-format r4cnn
+posepipe evaluate mg+-axis-angle --detections ../shared/pascal3d/detections --detections-format r4cnn
 posepipe evaluate --detections dets_with_poses.csv --detections-format csv
 """,
     instances=_instances,

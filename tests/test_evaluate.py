@@ -306,8 +306,9 @@ def test_bad_inputs_name_the_file(tmp_path, fake_predictor):
     workdir = make_workdir(tmp_path, trials=1)
     with pytest.raises(InputError, match="nothing to evaluate"):
         execute_stage("evaluate", workdir, {})
-    with pytest.raises(InputError, match="run.json"):
+    with pytest.raises(InputError, match="no run 'no-such-run' under runs/") as err:
         execute_stage("evaluate", workdir, {"run": "no-such-run"})
+    assert "runs here: fake" in err.value.line()
     (tmp_path / "garbage.h5").write_bytes(b"not hdf5")
     with pytest.raises(InputError, match="cannot read predictions"):
         execute_stage("evaluate", workdir, {"predictions": str(tmp_path / "garbage.h5")})
