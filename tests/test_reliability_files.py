@@ -123,3 +123,21 @@ def test_missing_manifest_and_bad_flag_value_are_one_line(chain_copy, tmp_path):
     missing = tmp_path / "nowhere.toml"
     rh.assert_one_error_line(rh.cli(workdir, "crop", "--manifest", str(missing)), missing, "not found")
     rh.assert_one_error_line(rh.cli(workdir, "crop", "--size", "big"), "command line", "--size")
+
+
+def test_real_process_prints_exactly_one_line_on_stderr(chain_copy, tmp_path):
+    """Through the console script: no warning, HDF5 diagnostics or traceback besides the line."""
+    import subprocess
+
+    workdir, _ = chain_copy
+    crops = workdir / "crops.h5"
+    original = damage(crops, "garbage")
+    try:
+        done = subprocess.run(rh.posepipe_command() + rh.cli_args("jitter", rh.VALUES["jitter"]) +
+                              ["--force", "--workdir", str(workdir)], capture_output=True, text=True,
+                              env=rh.environment(), timeout=120)
+    finally:
+        crops.write_bytes(original)
+    assert done.returncode == 2
+    lines = done.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("posepipe: error: ") and str(crops) in lines[0], done.stderr
