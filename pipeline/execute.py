@@ -107,7 +107,14 @@ def _remove(path: Path) -> None:
 
 
 def _clean_temporaries(output: Path) -> None:
-    """Leftovers of interrupted runs of this output (we hold the workdir lock, so none is live)."""
+    """Leftovers of interrupted runs of this output (we hold the workdir lock, so none is live).
+
+    A folder output is replaced by two renames (old aside, new in); a run killed between them
+    leaves the old, complete folder aside: it is put back rather than deleted.
+    """
+    aside = sorted(glob.glob(str(output.parent / f"{TMP_PREFIX}{output.name}-old-*")))
+    if aside and not output.exists():
+        os.replace(aside[0], output)
     for leftover in glob.glob(str(output.parent / f"{TMP_PREFIX}{output.name}-*")):
         _remove(Path(leftover))
 
@@ -126,7 +133,10 @@ def execute_stage(stage: Stage | str, workdir: Path | str, values: dict | None =
     log = log or (lambda line: None)
     runner = runner or Runner(jobs=1)
     digests = DigestCache(workdir)
-    plan = plan or plan_stage(stage, workdir, values, manifest_file, digests)
+    if plan is None:
+        manifest = effective_manifest(stage, values, manifest_file)
+        _clean_temporaries(output_path(stage, manifest, workdir))  # also when the output is up to date
+        plan = plan_stage(stage, workdir, manifest=manifest, digests=digests)
     if plan.missing:
         name = plan.missing[0]
         path = plan.inputs[name]

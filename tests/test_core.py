@@ -351,3 +351,28 @@ def test_status_of_an_output_made_with_flags(toy, workdir):
     status = CliRunner().invoke(main, ["status", "--workdir", str(workdir)])
     line = next(l for l in status.output.splitlines() if l.startswith("toy source"))
     assert "stale" in line and "changed input file text" in line
+
+
+def test_leftovers_are_cleaned_even_when_up_to_date(toy, workdir):
+    out = execute_stage("toy-source", workdir).output
+    leftover = workdir / ".posepipe-tmp-numbers.h5-99999"
+    leftover.write_bytes(b"partial")
+    assert execute_stage("toy-source", workdir).skipped
+    assert not leftover.exists() and out.exists()
+
+
+def test_folder_output_set_aside_by_a_killed_install_is_restored(tmp_path):
+    import dataclasses
+
+    def write_folder(manifest, inputs):
+        (inputs.output / "data.txt").write_text(str(manifest["n"]))
+        return {}
+
+    stage = dataclasses.replace(toy_stages.TOY_SOURCE, name="toy-folder", run=write_folder, output="folder",
+                                output_kind="dir", inputs=lambda m, w: {}, defaults=lambda v: {"n": 1},
+                                checks={}, options=())
+    first = execute_stage(stage, tmp_path)
+    aside = tmp_path / ".posepipe-tmp-folder-old-12345"
+    os.replace(first.output, aside)  # as if killed between the two renames of a --force rerun
+    again = execute_stage(stage, tmp_path)
+    assert again.skipped and (tmp_path / "folder" / "data.txt").read_text() == "1" and not aside.exists()
