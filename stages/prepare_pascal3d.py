@@ -112,7 +112,7 @@ def read_one(item: tuple) -> dict:
 
     root, rel, cls, source, turns = item
     root = Path(root)
-    out = {"rel": rel, "rows": [], "left_out": Counter(), "notes": Counter(), "error": None}
+    out = {"rel": rel, "rows": [], "left_out": Counter(), "notes": Counter(), "error": None, "bad_boxes": []}
     try:
         record = read_record(root / rel)
     except InputError as exc:
@@ -144,6 +144,8 @@ def read_one(item: tuple) -> dict:
         clipped = np.array([max(x1, 1.0), max(y1, 1.0), min(x2, float(width)), min(y2, float(height))])
         if clipped[2] < clipped[0] or clipped[3] < clipped[1]:
             out["left_out"]["box empty or wholly outside the image"] += 1
+            out["bad_boxes"].append(f"object {obj.index}: box x1 y1 x2 y2 = {x1:g} {y1:g} {x2:g} {y2:g} is empty "
+                                    f"or wholly outside the {width} x {height} image")
             continue
         outside = bool(x1 < 1 or y1 < 1 or x2 > width or y2 > height)
         if outside:
@@ -283,6 +285,11 @@ def run(manifest: dict, inputs) -> dict:
             if strict:
                 raise InputError(result["error_image"])
             inputs.log(f"warning: objects of {result['rel']} left out: {result['error_image']}")
+        for problem in result.get("bad_boxes", []):
+            if strict:
+                raise InputError(problem, path=root / result["rel"],
+                                 hint="run without --strict to leave such objects out")
+            inputs.log(f"warning: {root / result['rel']}: {problem}; object left out")
         left_out.update(result["left_out"])
         notes.update(result["notes"])
         for row in result["rows"]:

@@ -122,9 +122,16 @@ def test_box_with_x2_left_of_x1_and_box_outside_the_image_are_left_out_and_count
     edit_record(reversed_box, 0, bbox=[200.0, 20.0, 100.0, 80.0])  # x2 < x1
     edit_record(outside, 0, bbox=[5000.0, 10.0, 5100.0, 60.0])  # wholly right of the image
     edit_record(partly, 0, bbox=[-30.0, -20.0, 60.0, 50.0])  # reaches over the top-left corner
-    result = rh.cli(workdir, "prepare", "pascal3d", "--strict")  # readable records: strict accepts them
+    strict = rh.cli(workdir, "prepare", "pascal3d", "--strict")  # strict refuses the first bad box
+    assert strict.exit_code == 2
+    line = strict.output.strip().splitlines()[-1]
+    assert line.startswith("posepipe: error: ") and "is empty or wholly outside" in line
+    assert str(reversed_box) in line or str(outside) in line
+    result = rh.cli(workdir, "prepare", "pascal3d")
     assert result.exit_code == 0, result.output
     assert summary_count(result.output, "box empty or wholly outside the image") == 2
+    warnings = [l for l in result.output.splitlines() if l.startswith("warning:") and "wholly outside" in l]
+    assert any(str(reversed_box) in l for l in warnings) and any(str(outside) in l for l in warnings)
     table = objects_table(workdir)
     assert len(table["record"]) == len(clean["record"]) - 2
     keys = set(zip(table["record"], table["index"]))
