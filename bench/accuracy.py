@@ -41,6 +41,14 @@ CONFIG = {
     "train": {"backbone": "small", "epochs": 3, "steps_per_epoch": 40, "lr": 1e-3, "lr_decay": 0.3,
               "trials": 3, "workers": 2},
 }
+# A longer schedule for the headline models only (1 trial): how far training alone takes them.
+LONG = {
+    "data": CONFIG["data"],
+    "train": {"backbone": "small", "epochs": 6, "steps_per_epoch": 250, "lr": 1e-3, "lr_decay": 0.6,
+              "trials": 1, "workers": 2},
+    "models": ["re", "rg", "c", "mg", "mg+"],
+    "name": "long",
+}
 SMOKE = {
     "data": {"per_class": 12, "rendered_per_class": 40, "size": 32, "heldout_cad": [6], "seed": 0},
     "train": {"backbone": "small", "epochs": 1, "steps_per_epoch": 3, "lr": 1e-3, "lr_decay": 0.3,
@@ -61,7 +69,9 @@ def dictionary_file(repr_: str, k: int, gamma: float) -> str:
     return f"dictionary-{tag}-k{k}" + (f"-g{gamma:g}" if gamma else "") + ".h5"
 
 
-def runs(smoke: bool) -> list[dict]:
+def runs(smoke: bool, cfg: dict | None = None) -> list[dict]:
+    if cfg and cfg.get("models"):
+        return [{"model": m, "repr": "axis-angle", "sources": "both", "name": cfg["name"]} for m in cfg["models"]]
     out = [{"model": m, "repr": "axis-angle", "sources": "both", "name": ""} for m in MODELS]
     out += [{"model": m, "repr": "quaternion", "sources": "both", "name": ""} for m in QUATERNION]
     out += [{"model": "mg+", "repr": "axis-angle", "sources": s, "name": s} for s in ("rendered", "real")]
@@ -86,10 +96,14 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--workdir", type=Path, default=Path("bench-accuracy-work"))
     parser.add_argument("--smoke", action="store_true", help="tiny data and three models: checks the script")
+    parser.add_argument("--long", action="store_true",
+                        help="re, rg, c, mg, mg+ with a 12x longer schedule, 1 trial (runs named *-long)")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--results", type=Path, default=Path(__file__).resolve().parent / "results" / "accuracy.md")
     args = parser.parse_args()
-    cfg = SMOKE if args.smoke else CONFIG
+    cfg = SMOKE if args.smoke else LONG if args.long else CONFIG
+    if args.long and args.results.name == "accuracy.md":
+        args.results = args.results.with_name("accuracy-long.md")
     workdir = args.workdir.absolute()
     runner = Runner(jobs=args.jobs, show_progress=False)
     start = time.monotonic()
@@ -107,7 +121,7 @@ def main() -> int:
     step(log, "crop", workdir, {"size": d["size"]}, runner)
     step(log, "jitter", workdir, {"size": d["size"]}, runner)
 
-    plan = runs(args.smoke)
+    plan = runs(args.smoke, cfg)
     dictionaries = {}
     for r in plan:
         loss = model_loss(r["model"], cfg)
@@ -171,10 +185,15 @@ def summarise(workdir: Path, plan: list[dict], cfg: dict, seconds: float) -> str
         values[name] = (med, acc)
         rows.append(f"| {name} | {med:.1f} ± {med_sd:.1f} | {acc:.3f} ± {acc_sd:.3f} |")
 
+    suffix = f"-{cfg['name']}" if cfg.get("name") else ""
+
     def get(name, i=0):
-        return values.get(name, (float("nan"), float("nan")))[i]
+        if name in values:
+            return values[name][i]
+        return values.get(name + suffix, (float("nan"), float("nan")))[i]
 
     bd = [f"{m}-axis-angle" for m in MODELS if m not in ("re", "rg", "c")]
+    bd = [n for n in bd if get(n) == get(n)]  # measured ones (nan != nan)
     best_bd = min(bd, key=lambda n: get(n)) if bd else ""
     best = min(values, key=lambda n: values[n][0]) if values else ""
     one = [get(f"{b}-axis-angle") for b in ONE_DELTA]
