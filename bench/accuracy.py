@@ -44,7 +44,7 @@ CONFIG = {
 # A longer schedule for the headline models only (1 trial): how far training alone takes them.
 LONG = {
     "data": CONFIG["data"],
-    "train": {"backbone": "small", "epochs": 6, "steps_per_epoch": 250, "lr": 1e-3, "lr_decay": 0.6,
+    "train": {"backbone": "small", "epochs": 4, "steps_per_epoch": 250, "lr": 1e-3, "lr_decay": 0.5,
               "trials": 1, "workers": 2},
     "models": ["re", "rg", "c", "mg", "mg+"],
     "name": "long",
@@ -97,7 +97,7 @@ def main() -> int:
     parser.add_argument("--workdir", type=Path, default=Path("bench-accuracy-work"))
     parser.add_argument("--smoke", action="store_true", help="tiny data and three models: checks the script")
     parser.add_argument("--long", action="store_true",
-                        help="re, rg, c, mg, mg+ with a 12x longer schedule, 1 trial (runs named *-long)")
+                        help="re, rg, c, mg, mg+ with an 8x longer schedule, 1 trial (runs named *-long)")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--results", type=Path, default=Path(__file__).resolve().parent / "results" / "accuracy.md")
     args = parser.parse_args()
