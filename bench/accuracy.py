@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/accuracy.py --workdir bench-accuracy-work        # about 50-60 min on 2 cores
     .venv/bin/python bench/accuracy.py --workdir /tmp/acc --smoke           # a 3-minute dry run
+    .venv/bin/python bench/accuracy.py --workdir bench-accuracy-work --long # re, rg, c, mg, mg+ trained 8x longer
 
 The data: ``synth pascal3d`` with CAD model 6 of every class held out of the training part
 and the test part showing only that model (``pascal_heldout_only``), so every test image shows
