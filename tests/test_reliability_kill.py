@@ -51,6 +51,14 @@ def test_sigkill_mid_stage_leaves_nothing_valid_and_rerun_equals_uninterrupted(n
     values = rh.VALUES[name]
     output = rh.stage_output(name, workdir)
     args = rh.cli_args(name, values) + ["--jobs", "1"]
+    # The reference is an uninterrupted run of the same command: a fresh process, like the rerun
+    # (torch's floats in a long-lived test process that has run other stages may differ in the
+    # last bit; every subprocess run gives the same bytes).
+    reference = rh.posepipe(args + ["--force"], workdir, tmp_path)
+    assert reference.returncode == 0, reference.output
+    expected = rh.output_digests(output)
+    if name not in ("evaluate", "report"):  # the CPU-only stages also equal the in-process chain
+        assert expected == digests[name]
     rh.move_aside(output, tmp_path / "reference")
 
     kill = rh.kill_mid_work(args, workdir, output, tmp_path, seeded(name), max_delay=max(0.5 * seconds[name], 0.02),
@@ -66,7 +74,7 @@ def test_sigkill_mid_stage_leaves_nothing_valid_and_rerun_equals_uninterrupted(n
     assert done.returncode == 0, done.output
     assert done.output.strip().splitlines()[-1] == str(output)
     assert not rh.temporaries(output)  # the killed run's leftovers are cleaned by the rerun
-    assert rh.output_digests(output) == digests[name]
+    assert rh.output_digests(output) == expected
     assert plan_stage(name, workdir, values).up_to_date
 
 
@@ -77,14 +85,15 @@ def test_sigkill_of_a_forced_rerun_keeps_the_old_output(name, chain, tmp_path):
     values = rh.VALUES[name]
     output = rh.stage_output(name, workdir)
     args = rh.cli_args(name, values) + ["--jobs", "1", "--force"]
+    before = rh.output_digests(output)
     kill = rh.kill_mid_work(args, workdir, output, tmp_path, seeded(name, 1), max_delay=max(0.5 * seconds[name], 0.02))
     assert kill.leftovers
-    assert rh.output_digests(output) == digests[name]
+    assert rh.output_digests(output) == before
     assert plan_stage(name, workdir, values).up_to_date
     # a plain rerun trusts the old output, never the leftover
     done = rh.posepipe(rh.cli_args(name, values), workdir, tmp_path)
     assert done.returncode == 0 and "up to date" in done.output, done.output
-    assert rh.output_digests(output) == digests[name]
+    assert rh.output_digests(output) == before
 
 
 def test_sigkill_of_parallel_crop_with_its_workers(chain, tmp_path):
