@@ -232,7 +232,8 @@ def summarise(workdir: Path, plan: list[dict], cfg: dict, seconds: float) -> str
         f"(target: under 10 deg and over 0.9).",
         "",
     ]
-    return "\n".join(lines)
+    # a question the plan did not measure (e.g. --long has no quaternion runs) is left out
+    return "\n".join(line for line in lines if "nan" not in line)
 
 
 if __name__ == "__main__":
