@@ -36,13 +36,13 @@ class Table:
         self.bold.append(bold or [False] * len(cells))
 
 
-def fmt_stat(stat: dict | None, digits: int) -> str:
-    """``mean +- std`` of a ``{"mean", "std"}`` entry of metrics.json (``-`` when absent)."""
+def fmt_stat(stat: dict | None, digits: int, separator: str = " ± ") -> str:
+    """``mean ± std`` of a ``{"mean", "std"}`` entry of metrics.json (``-`` when absent)."""
     if not stat or stat.get("mean") is None:
         return "-"
     text = f"{stat['mean']:.{digits}f}"
     if stat.get("std") is not None:
-        text += f" ± {stat['std']:.{digits}f}"
+        text += f"{separator}{stat['std']:.{digits}f}"
     return text
 
 

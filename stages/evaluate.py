@@ -58,6 +58,7 @@ from posepipe.h5io import read_strings, write_strings
 from posepipe.pascal3d_format import CLASSES, VOC_MAIN
 from posepipe.progress import progress
 from posepipe.report_runs import run_info, trial_dirs
+from posepipe.report_tables import fmt_stat
 from posepipe.stage import Argument, Check, Option, Stage
 
 CONVENTION_CHOICES = ("camera", "paper", "both")
@@ -552,12 +553,7 @@ def _write_predictions(path: Path, name: str, split: str, rows, classes, truth, 
 
 
 def _fmt(stat: dict | None, digits: int) -> str:
-    if not stat or stat.get("mean") is None:
-        return "-"
-    text = f"{stat['mean']:.{digits}f}"
-    if stat.get("std") is not None:
-        text += f"+-{stat['std']:.{digits}f}"
-    return text
+    return fmt_stat(stat, digits, separator="+-")  # plain ASCII in the terminal summary
 
 
 def _summary(result: dict) -> str:
