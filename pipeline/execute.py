@@ -20,6 +20,23 @@ from .runner import Runner
 from .stage import Stage, StageInputs
 
 TMP_PREFIX = ".posepipe-tmp-"
+HOLD_ENV = "POSEPIPE_TEST_HOLD"  # the one test hook of the product: see _test_hold
+
+
+def _test_hold(stage: Stage) -> None:
+    """Test hook: with ``POSEPIPE_TEST_HOLD=FILE`` set, pause a stage between its work and its install.
+
+    The stage has written its temporary output and the command still holds the work-directory
+    lock; this writes ``FILE.started`` (the pid and the stage name) and waits until ``FILE``
+    exists, so tests drive concurrent commands by marker files instead of sleeps.
+    """
+    hold = os.environ.get(HOLD_ENV)
+    if not hold:
+        return
+    Path(hold + ".part").write_text(f"{os.getpid()} {stage.name}\n")
+    os.replace(hold + ".part", hold + ".started")  # appears complete
+    while not Path(hold).exists():
+        time.sleep(0.01)
 
 
 @dataclass
@@ -162,6 +179,7 @@ def execute_stage(stage: Stage | str, workdir: Path | str, values: dict | None =
         result = stage.run(plan.manifest, inputs) or {}
         if stage.output_kind == "h5" and not tmp.exists():
             raise RuntimeError(f"stage {stage.name} wrote no output")
+        _test_hold(stage)
         stamp = make_stamp(stage.name, stage.version, plan.manifest, plan.key, plan.input_files,
                            extra=result.get("attrs"))
         write_stamp(tmp, stage.output_kind, stamp)

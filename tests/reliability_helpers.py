@@ -8,6 +8,9 @@
   reaches every worker it started).
 - :func:`kill_mid_work`: start a command, wait until its temporary output
   ``.posepipe-tmp-*`` appears (the stage is working), wait a seeded random extra delay, SIGKILL.
+  The command runs with ``POSEPIPE_TEST_HOLD`` (see :func:`posepipe.execute._test_hold`) on a
+  file never created, so it cannot finish before the kill however slow the machine is.
+- :func:`hold` / :func:`wait_for`: drive concurrent commands by marker files, never by sleeps.
 - :func:`output_digests`: SHA-256 of an output file, or of every file of a folder output.
 """
 
@@ -25,7 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from posepipe import registry
-from posepipe.execute import TMP_PREFIX, execute_stage, output_path
+from posepipe.execute import HOLD_ENV, TMP_PREFIX, execute_stage, output_path
 from posepipe.manifest import effective_manifest
 from posepipe.runner import Runner
 from posepipe.stage import Argument
@@ -151,6 +154,29 @@ def posepipe(args: list[str], workdir: Path, tmp: Path, env: dict | None = None,
     return Completed(proc.returncode, log.read_text(errors="replace"))
 
 
+# --------------------------------------------------------------------------- events, not sleeps
+
+def hold(marker: Path) -> dict:
+    """Environment that pauses a command's stage before its install until ``marker`` exists;
+    the command writes ``marker.started`` once it is paused (holding its lock and temporary output)."""
+    return {HOLD_ENV: str(marker)}
+
+
+def wait_for(condition, proc: subprocess.Popen | None = None, log: Path | None = None, what: str = "") -> None:
+    """Poll ``condition()`` until true; fail at once if ``proc`` exits first (with its log).
+
+    The 600-second guard only stops a hung test: nothing here depends on how fast the machine is.
+    """
+    deadline = time.monotonic() + 600
+    while not condition():
+        if proc is not None and proc.poll() is not None and not condition():
+            output = Path(log).read_text(errors="replace") if log else ""
+            raise AssertionError(f"the command exited ({proc.returncode}) before {what}:\n{output}")
+        if time.monotonic() > deadline:
+            raise AssertionError(f"still waiting for {what} after 600 s")
+        time.sleep(0.005)
+
+
 # --------------------------------------------------------------------------- kill -9
 
 def temporaries(output: Path) -> list[str]:
@@ -170,13 +196,15 @@ def kill_mid_work(args: list[str], workdir: Path, output: Path, tmp: Path, rng, 
                   reset=None, attempts: int = 8, env: dict | None = None) -> Kill:
     """Start ``posepipe ARGS``; SIGKILL it a seeded random delay after its temporary output appears.
 
-    A run that finishes before the kill (a fast stage) is undone with ``reset()`` and tried
-    again with a shorter delay; returns once a run died holding its temporary output.
+    The run is held before its install (:func:`hold` on a file never created), so the kill lands
+    mid-work or at the latest just before the install, never after it; a run that still exits
+    on its own (a stage writing no temporary) is undone with ``reset()`` and tried again with a
+    shorter delay. Returns once a run died holding its temporary output.
     """
     delay_limit = max_delay
     for attempt in range(1, attempts + 1):
         log = Path(tmp) / f"killed-{attempt}.log"
-        proc = start(args, workdir, log, env)
+        proc = start(args, workdir, log, {**(env or {}), **hold(Path(tmp) / f"never-{attempt}")})
         deadline = time.monotonic() + 300
         while proc.poll() is None and not temporaries(output) and time.monotonic() < deadline:
             time.sleep(0.002)

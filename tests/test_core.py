@@ -7,7 +7,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import h5py
@@ -16,10 +15,11 @@ import pytest
 from click.testing import CliRunner
 
 import toy_stages
+from reliability_helpers import wait_for
 from posepipe import registry
 from posepipe.cli import main
 from posepipe.errors import InputError, ManifestError
-from posepipe.execute import execute_stage, plan_stage
+from posepipe.execute import HOLD_ENV, execute_stage, plan_stage
 from posepipe.manifest import effective_manifest
 from posepipe.runner import Runner
 
@@ -227,20 +227,20 @@ def test_unexpected_exception_is_one_line_exit_1_and_traceback_with_v(toy, workd
 
 # --------------------------------------------------------------------------- kill -9 and lock
 
-def toy_cli(workdir: Path, *args: str, env_extra: dict | None = None) -> subprocess.Popen:
+def toy_cli(workdir: Path, *args: str, env_extra: dict | None = None, stdout=subprocess.PIPE) -> subprocess.Popen:
     env = {**os.environ, "POSEPIPE_PROGRESS": "0", **(env_extra or {})}
     return subprocess.Popen([sys.executable, str(HERE / "toy_stages.py"), *args, "--workdir", str(workdir)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, cwd=HERE)
+                            stdout=stdout, stderr=subprocess.STDOUT, env=env, cwd=HERE)
 
 
 def test_sigkill_mid_stage_leaves_nothing_valid_then_rerun_equals_clean_run(toy, workdir, tmp_path):
     assert toy_cli(workdir, "toy", "source", "--count", "20").wait(60) == 0
     kill_after = int(np.random.default_rng(0).integers(1, 19))  # a random point, seeded
     mark = tmp_path / "mark"
-    proc = toy_cli(workdir, "toy-square", "--jobs", "1", env_extra={"TOY_DELAY": "0.05", "TOY_MARK": str(mark)})
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and (not mark.exists() or len(mark.read_text().split()) < kill_after):
-        time.sleep(0.01)
+    proc = toy_cli(workdir, "toy-square", "--jobs", "1",
+                   env_extra={"TOY_MARK": str(mark), "TOY_STOP_AFTER": str(kill_after)})
+    wait_for(lambda: mark.exists() and len(mark.read_text().split()) >= kill_after, proc)
+    assert proc.poll() is None  # it stopped after item kill_after: the kill lands mid-stage
     proc.send_signal(signal.SIGKILL)
     proc.wait(30)
     plan = plan_stage("toy-square", workdir)
@@ -255,26 +255,35 @@ def test_sigkill_mid_stage_leaves_nothing_valid_then_rerun_equals_clean_run(toy,
     assert digest(clean / "squares.h5") == digest(workdir / "squares.h5")
 
 
-def test_second_command_refuses_the_lock_with_a_clear_message(toy, workdir):
+def test_second_command_refuses_the_lock_with_a_clear_message(toy, workdir, tmp_path):
     assert toy_cli(workdir, "toy", "source").wait(60) == 0
-    slow = toy_cli(workdir, "toy-square", "--jobs", "1", env_extra={"TOY_DELAY": "0.4"})
-    time.sleep(1.0)
+    release = tmp_path / "release"
+    slow = toy_cli(workdir, "toy-square", "--jobs", "1", env_extra={HOLD_ENV: str(release)})
+    wait_for(lambda: Path(f"{release}.started").exists(), slow)  # it holds the lock until released
     second = toy_cli(workdir, "toy", "source", "--force")
-    out = second.communicate(timeout=60)[0].decode()
+    out = second.communicate()[0].decode()
+    assert slow.poll() is None  # refused while the first held the lock
+    release.touch()
     assert second.returncode == 2
     assert "work directory is in use by pid" in out
-    assert slow.wait(60) == 0
+    assert slow.wait() == 0
     assert plan_stage("toy-square", workdir).up_to_date  # the first was not disturbed
 
 
-def test_second_command_can_wait_for_the_lock(toy, workdir):
+def test_second_command_can_wait_for_the_lock(toy, workdir, tmp_path):
     assert toy_cli(workdir, "toy", "source").wait(60) == 0
-    slow = toy_cli(workdir, "toy-square", "--jobs", "1", env_extra={"TOY_DELAY": "0.2"})
-    time.sleep(0.8)
-    second = toy_cli(workdir, "toy-square", "--scale", "2", env_extra={"POSEPIPE_LOCK_TIMEOUT": "60"})
-    out = second.communicate(timeout=90)[0].decode()
-    assert slow.wait(60) == 0
-    assert second.returncode == 0 and "waiting for the lock" in out
+    release = tmp_path / "release"
+    slow = toy_cli(workdir, "toy-square", "--jobs", "1", env_extra={HOLD_ENV: str(release)})
+    wait_for(lambda: Path(f"{release}.started").exists(), slow)
+    log = tmp_path / "second.log"
+    with open(log, "wb") as handle:
+        second = toy_cli(workdir, "toy-square", "--scale", "2", env_extra={"POSEPIPE_LOCK_TIMEOUT": "3600"},
+                         stdout=handle)
+    wait_for(lambda: "waiting for the lock" in log.read_text(), second)
+    assert slow.poll() is None  # the second waits while the first holds the lock
+    release.touch()
+    assert slow.wait() == 0
+    assert second.wait() == 0
     with h5py.File(workdir / "squares.h5", "r") as fh:
         assert fh.attrs["posepipe.manifest"] == '{"scale":2.0}'
 

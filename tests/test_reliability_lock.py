@@ -1,14 +1,14 @@
 """Reliability: two real ``posepipe`` commands in one work directory at once (issue 9).
 
-The first command is a slow ``synth pascal3d --out data/slow`` (it holds the work-directory
-lock while it renders); the second, started once the first is working, either refuses the
-lock with one clear line (the default) or waits for it (``POSEPIPE_LOCK_TIMEOUT``). Neither
-may corrupt the other: both outputs are valid and equal to uninterrupted runs.
+The first command is ``synth pascal3d --out data/slow``, held by ``POSEPIPE_TEST_HOLD`` after
+its work and before its install (it holds the work-directory lock and its temporary output)
+until the test releases it by creating a marker file; the second, started once the first has
+signalled it is held, either refuses the lock with one clear line (the default) or waits for
+it (``POSEPIPE_LOCK_TIMEOUT``). Neither may corrupt the other: both outputs are valid and
+equal to uninterrupted runs. The order of events is set by marker files, never by sleeps.
 """
 
 from __future__ import annotations
-
-import time
 
 import pytest
 
@@ -32,19 +32,25 @@ def reference(tmp_path_factory):
 
 
 def start_slow(workdir, tmp_path):
-    """Start the slow command and return once it is working (its temporary output exists)."""
-    proc = rh.start(rh.cli_args("synth-pascal3d", SLOW) + ["--jobs", "1", "--force"], workdir,
-                    tmp_path / "slow.log")
-    output = rh.stage_output("synth-pascal3d", workdir, SLOW)
-    deadline = time.monotonic() + 120
-    while proc.poll() is None and not rh.temporaries(output) and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert proc.poll() is None, (tmp_path / "slow.log").read_text()
+    """Start the slow command and return once it is held (lock taken, temporary output written).
+
+    It stays held until :func:`release`."""
+    marker = tmp_path / "release"
+    log = tmp_path / "slow.log"
+    proc = rh.start(rh.cli_args("synth-pascal3d", SLOW) + ["--jobs", "1", "--force"], workdir, log,
+                    env=rh.hold(marker))
+    rh.wait_for(lambda: (tmp_path / "release.started").exists(), proc, log, "the slow command was held")
+    assert rh.temporaries(rh.stage_output("synth-pascal3d", workdir, SLOW))
     return proc
 
 
+def release(tmp_path):
+    (tmp_path / "release").touch()
+
+
 def check_slow_output(workdir, digests, slow_output, proc, tmp_path):
-    assert proc.wait(300) == 0, (tmp_path / "slow.log").read_text()
+    release(tmp_path)
+    assert proc.wait(600) == 0, (tmp_path / "slow.log").read_text()
     assert rh.output_digests(slow_output) == digests["slow"]
     assert plan_stage("synth-pascal3d", workdir, SLOW).up_to_date
     assert not rh.temporaries(slow_output)
@@ -73,15 +79,22 @@ def test_second_command_refuses_the_lock_with_one_clear_line(reference, tmp_path
 def test_second_command_waits_for_the_lock_then_runs(reference, tmp_path):
     workdir, digests, slow_output = reference
     slow = start_slow(workdir, tmp_path)
+    log = tmp_path / "second.log"
+    crops = workdir / "crops.h5"
+    before = crops.stat().st_mtime_ns
     try:
-        second = rh.posepipe(rh.cli_args("crop", rh.VALUES["crop"]) + ["--force", "--jobs", "1"], workdir, tmp_path,
-                             env={"POSEPIPE_LOCK_TIMEOUT": "300"})
-        first_done = slow.poll() is not None
+        proc = rh.start(rh.cli_args("crop", rh.VALUES["crop"]) + ["--force", "--jobs", "1"], workdir, log,
+                        env={"POSEPIPE_LOCK_TIMEOUT": "3600"})
+        rh.wait_for(lambda: "waiting for the lock" in log.read_text(errors="replace"), proc, log,
+                    "the second command waited for the lock")
+        waited_while_held = slow.poll() is None and proc.poll() is None
+        untouched_while_waiting = crops.stat().st_mtime_ns == before and not rh.temporaries(crops)
     finally:
         check_slow_output(workdir, digests, slow_output, slow, tmp_path)
-    assert second.returncode == 0, second.output
-    assert f"waiting for the lock on {workdir}, held by pid {slow.pid}" in second.output
-    assert first_done  # it ran only after the first had finished
+    assert proc.wait(600) == 0, log.read_text()
+    output = log.read_text()
+    assert f"waiting for the lock on {workdir}, held by pid {slow.pid}" in output
+    assert waited_while_held and untouched_while_waiting  # it ran only after the first had finished
     assert rh.output_digests(workdir / "crops.h5") == digests["crop"]
     assert plan_stage("crop", workdir, rh.VALUES["crop"]).up_to_date
 

@@ -44,7 +44,7 @@ def test_two_gloo_processes_match_one_process(tmp_path):
     for key, value in SETS.items():
         cmd += ["--set", f"{key}={','.join(map(str, value)) if isinstance(value, list) else value}"]
     env = {**os.environ, "POSEPIPE_PROGRESS": "0", "OMP_NUM_THREADS": "1"}
-    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=150)
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)  # a hang guard only
     assert done.returncode == 0, done.stderr[-3000:]
     assert "2 processes" in done.stdout
     multi = two / "runs" / "ms-axis-angle"

@@ -5,7 +5,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -14,6 +13,7 @@ import torch
 from posepipe.errors import InputError
 from posepipe.execute import execute_stage
 from posepipe.train_fixtures import write_fixture
+from reliability_helpers import wait_for
 
 VALUES = {"model": "mg", "network.backbone": "small", "network.image_size": 16, "network.head_widths": [32, 16],
           "epochs": 5, "data.steps_per_epoch": 6, "data.workers": 0, "device": "cpu", "loss.k": 4, "seed": 11,
@@ -21,10 +21,23 @@ VALUES = {"model": "mg", "network.backbone": "small", "network.image_size": 16, 
 FILES = ("run.json", "trial-0/model.pt", "trial-0/history.json", "trial-0/checkpoint-epoch6.pt",
          "trial-0/checkpoint-epoch1.pt")
 
+# The child trains; after its second checkpoint it writes the marker file sys.argv[3] and waits
+# (to be killed), so the kill lands part-way however slow the machine is.
 CHILD = """
-import json, sys, torch
+import json, sys, time, torch
 torch.set_num_threads(1)
+from posepipe import train_loop
 from posepipe.execute import execute_stage
+write, written = train_loop.atomic_write_bytes, []
+def write_then_stop(path, data):
+    write(path, data)
+    if path.name.startswith("checkpoint-epoch"):
+        written.append(path)
+        if len(written) == 2:
+            open(sys.argv[3], "w").close()
+            while True:
+                time.sleep(1)
+train_loop.atomic_write_bytes = write_then_stop
 execute_stage("train", sys.argv[1], values=json.loads(sys.argv[2]))
 """
 
@@ -43,15 +56,14 @@ def test_sigkill_then_rerun_equals_uninterrupted_run(tmp_path):
     expected = Path(execute_stage("train", reference, values=VALUES).output)
 
     env = {**os.environ, "POSEPIPE_PROGRESS": "0"}
-    child = subprocess.Popen([sys.executable, "-c", CHILD, str(killed), json.dumps(VALUES)], env=env)
-    deadline = time.monotonic() + 120
-    while not scratch_checkpoints(killed) and child.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.02)
+    stopped = tmp_path / "stopped"
+    child = subprocess.Popen([sys.executable, "-c", CHILD, str(killed), json.dumps(VALUES), str(stopped)], env=env)
+    wait_for(stopped.exists, child)
     os.kill(child.pid, signal.SIGKILL)
     child.wait()
     assert child.returncode == -signal.SIGKILL, "the training finished before it could be killed"
     left = scratch_checkpoints(killed)
-    assert left and len(left) < 6  # killed part-way: whole checkpoints only, not all epochs
+    assert len(left) == 2  # killed part-way: whole checkpoints only, not all epochs
     assert not (killed / "runs" / "mg-axis-angle").exists()
 
     lines = []

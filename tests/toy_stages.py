@@ -35,13 +35,14 @@ def _source_run(manifest, inputs):
 
 
 def _square_item(x: float) -> float:
-    delay = float(os.environ.get("TOY_DELAY", "0"))
-    if delay:
-        time.sleep(delay)
     mark = os.environ.get("TOY_MARK")
     if mark:  # lets a test kill the process at a known point
         with open(mark, "a") as fh:
             fh.write("item\n")
+        stop = int(os.environ.get("TOY_STOP_AFTER", "0"))  # then wait (to be killed) after that many items
+        if stop and len(Path(mark).read_text().split()) >= stop:
+            while True:
+                time.sleep(1)
     return x * x
 
 
