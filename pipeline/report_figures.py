@@ -128,8 +128,9 @@ def azimuth_polar(series: list[tuple[str, np.ndarray, np.ndarray]], dpi: int = 1
     plt = _pyplot()
     cols = min(3, len(series))
     rows = int(np.ceil(len(series) / cols))
+    # constrained layout keeps each plot's theta labels (90 and 270 degrees) off its neighbours'
     fig, axes = plt.subplots(rows, cols, figsize=(3.4 * cols, 3.6 * rows), subplot_kw={"projection": "polar"},
-                             squeeze=False)
+                             squeeze=False, layout="constrained")
     for ax in axes.ravel()[len(series):]:
         ax.axis("off")
     circle = np.linspace(0, 2 * np.pi, 361)
@@ -142,5 +143,5 @@ def azimuth_polar(series: list[tuple[str, np.ndarray, np.ndarray]], dpi: int = 1
         ax.set_yticks([90, 180, 270], ["-90", "0", "+90"], fontsize=6)
         ax.set_theta_zero_location("N")
         ax.set_title(label, fontsize=8)
-    fig.suptitle("Predicted vs true azimuth: angle = true azimuth, radius = 180 + error", fontsize=9, y=1.03)
+    fig.suptitle("Predicted vs true azimuth: angle = true azimuth, radius = 180 + error", fontsize=9)
     return _png(fig, dpi)

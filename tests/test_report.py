@@ -192,3 +192,72 @@ def test_html_renders_in_headless_chromium(evaluated, tmp_path):
     assert image is not None and image.shape[0] > 100
     # not blank: text and figures make many distinct grey levels
     assert image.std() > 5 and len(np.unique(image.reshape(-1, 3), axis=0)) > 50
+
+
+def _text_overlaps(fig) -> list[tuple[str, str]]:
+    """Pairs of texts drawn by different axes (or by an axes and the figure itself) whose drawn
+    boxes (window extents, pixels) intersect. Only texts really drawn count (a tick label
+    outside the axis limits is an artist that is never drawn); a text belongs to the axes
+    being drawn when it is drawn."""
+    from matplotlib.axes import Axes
+    from matplotlib.text import Text
+
+    drawn, owner = [], [None]
+    draw_text, draw_axes = Text.draw, Axes.draw
+
+    def record(text, renderer):
+        draw_text(text, renderer)
+        if text.get_visible() and text.get_text().strip():
+            drawn.append((owner[-1], text.get_text(), text.get_window_extent(renderer)))
+
+    def within(ax, renderer):
+        owner.append(ax)
+        try:
+            return draw_axes(ax, renderer)
+        finally:
+            owner.pop()
+
+    Text.draw, Axes.draw = record, within
+    try:
+        fig.canvas.draw()
+    finally:
+        Text.draw, Axes.draw = draw_text, draw_axes
+    return [(a[1], b[1]) for i, a in enumerate(drawn) for b in drawn[i + 1:]
+            if a[0] is not b[0] and a[2].overlaps(b[2])]
+
+
+def test_figure_labels_do_not_overlap(evaluated, tmp_path, monkeypatch):
+    """Every figure the report makes, drawn in-process: no text of one axes lies on another's."""
+    from posepipe import report_figures
+
+    checked, overlaps = [], {}
+    png = report_figures._png
+
+    def check_then_png(fig, dpi):
+        name = fig.texts[0].get_text() if fig.texts else fig.axes[0].get_title()
+        checked.append(name)
+        found = _text_overlaps(fig)
+        if found:
+            overlaps[name] = found
+        return png(fig, dpi)
+
+    monkeypatch.setattr(report_figures, "_png", check_then_png)
+    copy = tmp_path / "copy"
+    shutil.copytree(evaluated, copy)
+    execute_stage("report", copy, force=True)
+    assert len(checked) == len(list((copy / "report/figures").iterdir())) >= 5
+    assert not overlaps, overlaps
+
+
+@pytest.mark.parametrize("models", [2, 3, 5])
+def test_azimuth_polar_labels_do_not_overlap_for_any_number_of_models(models, monkeypatch):
+    from posepipe import report_figures
+
+    rng = np.random.default_rng(models)
+    series = [(f"model-{i} (M_G+) axis-angle", rng.uniform(0, 360, 30), rng.uniform(0, 360, 30))
+              for i in range(models)]
+    overlaps = []
+    png = report_figures._png
+    monkeypatch.setattr(report_figures, "_png", lambda fig, dpi: (overlaps.extend(_text_overlaps(fig)), png(fig, dpi))[1])
+    assert report_figures.azimuth_polar(series)
+    assert not overlaps, overlaps
