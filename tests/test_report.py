@@ -179,19 +179,65 @@ def _browser() -> str | None:
     return None
 
 
+# Measures the page after it loaded: every figure's and table's box (CSS pixels, page
+# coordinates) and whether each image decoded; written into the title (changes no layout).
+PROBE = """<script>
+window.addEventListener("load", () => {
+  const box = e => { const r = e.getBoundingClientRect();
+                     return [r.left + scrollX, r.top + scrollY, r.width, r.height]; };
+  document.title = "PROBE" + JSON.stringify({
+    height: document.documentElement.scrollHeight,
+    images: [...document.images].map(i => ({box: box(i), decoded: i.complete && i.naturalWidth > 0})),
+    tables: [...document.querySelectorAll("table")].map(t => ({box: box(t), rows: t.rows.length}))});
+});
+</script>"""
+
+
+def _chromium(page: Path, *args: str, height: int = 1600) -> subprocess.CompletedProcess:
+    cmd = [_browser(), "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+           "--force-device-scale-factor=1", "--virtual-time-budget=10000", f"--window-size=1200,{height}",
+           *args, page.absolute().as_uri()]
+    return subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=600)  # a hang guard only
+
+
 @pytest.mark.skipif(_browser() is None, reason="no headless Chromium installed")
 def test_html_renders_in_headless_chromium(evaluated, tmp_path):
-    shot = tmp_path / "shot.png"
-    cmd = [_browser(), "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
-           f"--screenshot={shot}", "--window-size=1200,1600",
-           (evaluated / "report/index.html").absolute().as_uri()]
-    subprocess.run(cmd, check=True, capture_output=True, timeout=120)
+    """What a reader sees: every figure decoded and drawn (a varied region where its <img> is),
+    every table laid out with its rows and text."""
     import cv2
 
-    image = cv2.imread(str(shot))
-    assert image is not None and image.shape[0] > 100
-    # not blank: text and figures make many distinct grey levels
-    assert image.std() > 5 and len(np.unique(image.reshape(-1, 3), axis=0)) > 50
+    page = tmp_path / "index.html"
+    source = (evaluated / "report/index.html").read_text()
+    page.write_text(source.replace("</body>", PROBE + "</body>"))
+    dom = _chromium(page, "--dump-dom").stdout
+    probe = json.loads(html_unescape(re.search(r"<title>PROBE(.*?)</title>", dom, re.S).group(1)))
+    assert len(probe["images"]) == source.count("<img") == len(list((evaluated / "report/figures").iterdir()))
+    assert len(probe["tables"]) == source.count("<table>") >= 5
+    shot = tmp_path / "shot.png"
+    _chromium(page, f"--screenshot={shot}", height=int(probe["height"]) + 10)
+    image = cv2.imread(str(shot), cv2.IMREAD_GRAYSCALE)
+    assert image is not None and image.shape[0] >= probe["height"]
+
+    def region(box):
+        x, y, w, h = (int(round(v)) for v in box)
+        assert w > 50 and h > 20, box
+        return image[y + 2:y + h - 2, x + 2:x + w - 2]  # inside the border
+
+    for figure in probe["images"]:
+        assert figure["decoded"], figure
+        pixels = region(figure["box"])
+        # drawn: not one flat colour; lines, bars, text and points make dark and varied pixels
+        assert pixels.std() > 10 and (pixels < 128).mean() > 0.002, figure
+    for table in probe["tables"]:
+        assert table["rows"] >= 2, table
+        pixels = region(table["box"])
+        assert pixels.std() > 10 and (pixels < 128).mean() > 0.005, table
+
+
+def html_unescape(text: str) -> str:
+    import html
+
+    return html.unescape(text)
 
 
 def _text_overlaps(fig) -> list[tuple[str, str]]:
