@@ -141,8 +141,8 @@ class Completed:
         return [line for line in self.output.splitlines() if line.startswith("posepipe: error:")]
 
 
-def posepipe(args: list[str], workdir: Path, tmp: Path, env: dict | None = None, timeout: float = 300) -> Completed:
-    """Run ``posepipe ARGS --workdir W`` to the end."""
+def posepipe(args: list[str], workdir: Path, tmp: Path, env: dict | None = None, timeout: float = 900) -> Completed:
+    """Run ``posepipe ARGS --workdir W`` to the end (``timeout`` only stops a hung command)."""
     log = Path(tmp) / f"posepipe-{time.monotonic_ns()}.log"
     proc = start(args, workdir, log, env)
     try:

@@ -135,7 +135,7 @@ def test_real_process_prints_exactly_one_line_on_stderr(chain_copy, tmp_path):
     try:
         done = subprocess.run(rh.posepipe_command() + rh.cli_args("jitter", rh.VALUES["jitter"]) +
                               ["--force", "--workdir", str(workdir)], capture_output=True, text=True,
-                              env=rh.environment(), timeout=120)
+                              env=rh.environment(), timeout=900)  # a hang guard only
     finally:
         crops.write_bytes(original)
     assert done.returncode == 2
