@@ -367,10 +367,11 @@ def status_command(workdir, verbose):
     """
     from .cache import DigestCache
     from .execute import plan_stage
+    from .h5io import stored_root
 
     workdir = Path(workdir)
     digests = DigestCache(workdir)
-    rows = []
+    rows, roots = [], []
     with reported_errors(verbose, what="status"):
         for entry in registry.ENTRIES:
             label = " ".join(entry.command)
@@ -392,11 +393,20 @@ def status_command(workdir, verbose):
                 rel = os.path.relpath(plan.output, workdir.absolute())
                 name = f"{label} {rel.split(os.sep, 1)[-1]}" if values else label
                 rows.append((name, rel, state, why))
+                root = stage.dataset_root(plan.manifest, workdir) if stage.dataset_root else None
+                if root is not None:
+                    roots.append((name, root))
         digests.save()
     widths = [max(len(r[i]) for r in rows + [("stage", "output", "state", "")]) for i in range(3)]
     click.echo(f"{'stage':<{widths[0]}}  {'output':<{widths[1]}}  {'state':<{widths[2]}}  why")
     for r in rows:
         click.echo(f"{r[0]:<{widths[0]}}  {r[1]:<{widths[1]}}  {r[2]:<{widths[2]}}  {r[3]}")
+    if roots:
+        click.echo("dataset roots read:")
+        width = max(len(name) for name, _ in roots)
+        for name, root in roots:
+            shown = stored_root(root, workdir)
+            click.echo(f"  {name:<{width}}  {shown}" + ("" if Path(root).is_dir() else "  (not found)"))
     click.echo(str(workdir.absolute()))
 
 

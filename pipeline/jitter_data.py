@@ -26,7 +26,7 @@ import h5py
 import numpy as np
 
 from .errors import InputError
-from .h5io import read_strings
+from .h5io import read_strings, recorded_root
 from .images import read_image_rgb
 from .jitter_geometry import flip_matrix
 
@@ -230,8 +230,7 @@ class _SourceImages:
                                  hint="rerun `posepipe prepare pascal3d`")
             if "objects/image" not in fh:
                 raise InputError("annotations.h5 has no objects/image", path=path)
-            root = fh.attrs["root"]
-            root = Path(root.decode() if isinstance(root, bytes) else str(root))
+            root = recorded_root(path, fh)
             g = fh["objects"]
             expected = (np.stack([g["record_width"][()], g["record_height"][()]], -1)
                         if "record_width" in g and "record_height" in g else None)

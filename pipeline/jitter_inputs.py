@@ -21,7 +21,7 @@ import numpy as np
 
 from .camera import Viewpoint
 from .errors import InputError
-from .h5io import read_strings
+from .h5io import read_strings, recorded_root
 from .jitter_geometry import CropFrame
 from .jitter_work import WorkItem, find_cad_group
 
@@ -113,8 +113,7 @@ def select_crops(crops_path: Path, annotations_path: Path, splits=None, crop_row
         expected = (np.stack([g["record_width"][()], g["record_height"][()]], -1)
                     if "record_width" in g and "record_height" in g else None)
         quarter_turns = np.asarray(g["quarter_turns"][()]) if "quarter_turns" in g else None
-        root = fh.attrs.get("root")
-        root = None if root is None else Path(root.decode() if isinstance(root, bytes) else str(root))
+        root = recorded_root(annotations_path, fh, must_exist=need_images)
         if need_images and root is None:
             raise InputError("annotations.h5 has no 'root' attribute, so the source images cannot be found",
                              path=annotations_path, hint="rerun `posepipe prepare pascal3d`")

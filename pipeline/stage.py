@@ -121,6 +121,9 @@ class Stage:
     # For stages with arguments (train MODEL, evaluate RUN): the CLI values of each existing
     # output in a work directory, so `posepipe status` can list them.
     instances: Callable[[Path], list[dict]] | None = None
+    # The dataset folder whose files the stage reads, ``(manifest, workdir) -> Path | None``
+    # (shown by `posepipe status`).
+    dataset_root: Callable[[dict, Path], Path | None] | None = None
 
     def output_path(self, manifest: dict) -> str:
         return self.output(manifest) if callable(self.output) else self.output

@@ -31,7 +31,8 @@ Output ``crops.h5``, one row per crop, in ``annotations.h5`` row order:
 - added here: ``bbox`` (N, 4 float64, the 1-based box that was cut), ``turn`` (N, 3, 3,
   ``R_turn``; the identity for plain crops).
 
-Root attrs: ``size``, ``mode``, ``annotations`` (path of the annotations file), ``root``.
+Root attrs: ``size``, ``mode``, ``annotations`` (path of the annotations file), ``root`` (both
+relative to the work directory when inside it, e.g. ``annotations.h5``, ``data/pascal3d``).
 
 Convention: angles in degrees, axis-angle in radians, quaternions scalar first; rotations act on
     column vectors (object to camera).
@@ -47,7 +48,7 @@ import numpy as np
 
 from posepipe.errors import InputError
 from posepipe.geometry import (rotmat_to_quat, rotmat_to_rotvec, rotmat_to_viewpoint, viewpoint_to_rotmat)
-from posepipe.h5io import read_strings, write_strings
+from posepipe.h5io import read_strings, recorded_root, stored_root, write_strings
 from posepipe.prepare_chunks import create_image_stack, encode_chunk
 from posepipe.pascal3d_format import CLASSES
 from posepipe.stage import Check, Option, Stage
@@ -61,18 +62,19 @@ def _annotations_path(workdir: Path) -> Path:
 
 
 def dataset_root(manifest: dict, workdir: Path) -> Path:
-    """``root`` of the manifest; when empty, the ``root`` attr of ``annotations.h5`` (else the
-    synth default ``WORKDIR/data/pascal3d``)."""
+    """``root`` of the manifest; when empty, the ``root`` attr of ``annotations.h5`` (relative to
+    the work directory when it lies inside it; an :class:`InputError` naming it when it is gone),
+    else the synth default ``WORKDIR/data/pascal3d``."""
     if manifest["root"]:
         return Path(manifest["root"]).absolute()
     annotations = _annotations_path(workdir)
     if annotations.is_file():
         try:
-            with h5py.File(annotations, "r") as fh:
-                if "root" in fh.attrs:
-                    return Path(str(fh.attrs["root"]))
+            root = recorded_root(annotations)  # InputError when that folder is gone
         except OSError:
-            pass  # a damaged file is reported by run()
+            root = None  # a damaged file is reported by run()
+        if root is not None:
+            return root
     return (Path(workdir) / "data" / "pascal3d").absolute()
 
 
@@ -214,8 +216,8 @@ def run(manifest: dict, inputs) -> dict:
         out.create_dataset("turn", data=turn)
         out.attrs["size"] = size
         out.attrs["mode"] = mode
-        out.attrs["annotations"] = str(annotations)
-        out.attrs["root"] = str(root)
+        out.attrs["annotations"] = stored_root(annotations, inputs.workdir)
+        out.attrs["root"] = stored_root(root, inputs.workdir)
 
     counts = Counter(zip(classes, splits))
     class_list = [c for c in CLASSES if any(c == k[0] for k in counts)]
@@ -239,6 +241,7 @@ STAGE = Stage(
     output="crops.h5",
     inputs=_inputs,
     upstream=("prepare-pascal3d",),
+    dataset_root=dataset_root,
     options=(
         Option(("--size",), "size", "Crop side in pixels (default 224).", metavar="PIXELS"),
         Option(("--mode",), "mode", "stretch (the paper: box scaled per axis), pad (aspect ratio kept) or "

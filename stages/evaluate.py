@@ -54,7 +54,7 @@ import numpy as np
 from posepipe import detections as detmod
 from posepipe import metrics as M
 from posepipe.errors import InputError
-from posepipe.h5io import read_strings, write_strings
+from posepipe.h5io import read_strings, recorded_root, write_strings
 from posepipe.pascal3d_format import CLASSES, VOC_MAIN
 from posepipe.progress import progress
 from posepipe.report_runs import run_info, trial_dirs
@@ -114,12 +114,9 @@ def _output(manifest) -> str:
 def _dataset_root(annotations: Path) -> Path | None:
     try:
         with h5py.File(annotations, "r") as fh:
-            root = fh.attrs.get("root")
+            return recorded_root(annotations, fh, must_exist=False)
     except OSError:
         return None
-    if root is None:
-        return None
-    return Path(root.decode() if isinstance(root, bytes) else str(root))
 
 
 def _image_list_path(manifest, annotations: Path) -> Path | None:
@@ -213,8 +210,7 @@ def _read_objects(path: Path) -> dict:
                 out[name] = g[name][()].astype(np.float64)
         for name in ("difficult", "has_viewpoint", "truncated", "occluded"):
             out[name] = g[name][()].astype(bool) if name in g else np.zeros(len(out["class"]), bool)
-        root = fh.attrs.get("root")
-    out["root"] = None if root is None else Path(root.decode() if isinstance(root, bytes) else str(root))
+        out["root"] = recorded_root(path, fh, must_exist=False)
     out["count"] = len(out["class"])
     if "bbox" not in out:
         raise InputError("objects lack 'bbox'", path=path)
@@ -399,6 +395,7 @@ def _detection_poses(manifest, inputs, predictors, det, match, gt, objects) -> l
     if predictors:
         if objects["root"] is None:
             raise InputError("annotations.h5 has no attribute 'root' (the dataset folder)", path=inputs.paths["annotations"])
+        recorded_root(inputs.paths["annotations"])  # one line naming the root when it is gone
         tp = np.flatnonzero(match.true_positive)
         obj_rows = gt.object[match.gt[tp]]
         # group the true positives by source image, in first-seen order (deterministic)

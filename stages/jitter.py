@@ -39,6 +39,7 @@ import h5py
 import numpy as np
 
 from posepipe.errors import InputError
+from posepipe.h5io import recorded_root
 from posepipe.jitter_geometry import SKIP_REASONS, VISIBLE_MODES, Guard
 from posepipe.jitter_grid import check_axis, grid_offsets, parse_grid
 from posepipe.jitter_inputs import select_crops
@@ -53,6 +54,18 @@ OUTPUT = "jitter.h5"
 
 def inputs(manifest: dict, workdir: Path) -> dict[str, Path]:
     return {"annotations": Path(workdir) / "annotations.h5", "crops": Path(workdir) / "crops.h5"}
+
+
+def images_root(manifest: dict, workdir: Path) -> Path | None:
+    """The dataset root recorded in ``annotations.h5``: where materialised patches (and, for a
+    lazy ``jitter.h5``, training) read the photos; None without annotations."""
+    annotations = inputs(manifest, workdir)["annotations"]
+    if not annotations.is_file():
+        return None
+    try:
+        return recorded_root(annotations, must_exist=False)
+    except OSError:
+        return None
 
 
 def parse_azimuth(text: str) -> list[float]:
@@ -208,6 +221,7 @@ STAGE = Stage(
     output=OUTPUT,
     inputs=inputs,
     upstream=("prepare-pascal3d", "crop"),
+    dataset_root=images_root,
     options=(
         Option(("--az",), "grid.azimuth", "Azimuth offsets in degrees: a list -1,0,1 or a range A..B[:STEP].",
                parse=parse_azimuth, metavar="LIST"),

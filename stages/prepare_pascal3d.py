@@ -50,7 +50,7 @@ import numpy as np
 
 from posepipe.errors import InputError, ManifestError
 from posepipe.geometry import viewpoint_to_rotmat
-from posepipe.h5io import STR, write_strings
+from posepipe.h5io import STR, stored_root, write_strings
 from posepipe.pascal3d_format import CLASSES, VOC_MAIN, annotation_dir, image_dir, image_extension
 from posepipe.prepare_splits import SOURCE_KINDS, build_split_table, protocol_sources
 from posepipe.stage import Check, Option, Stage
@@ -303,7 +303,7 @@ def run(manifest: dict, inputs) -> dict:
         _write_objects(fh.create_group("objects"), rows)
         _write_cad(fh.create_group("cad"), root, sorted({r["class"] for r in rows}, key=CLASSES.index), strict,
                    inputs.log, notes)
-        fh.attrs["root"] = str(root)
+        fh.attrs["root"] = stored_root(root, inputs.workdir)
         fh.attrs["classes"] = json.dumps(classes)
         fh.attrs["splits"] = json.dumps(manifest["splits"], sort_keys=True)
 
@@ -326,6 +326,7 @@ STAGE = Stage(
     output="annotations.h5",
     inputs=_inputs,
     upstream=("synth-pascal3d",),
+    dataset_root=dataset_root,
     options=(
         Option(("--root",), "root", "PASCAL3D+ release folder (default: WORKDIR/data/pascal3d, where "
                "`posepipe synth pascal3d` writes).", metavar="DIR"),

@@ -35,7 +35,7 @@ import numpy as np
 
 from posepipe.errors import InputError
 from posepipe.geometry import rotmat_to_quat, rotmat_to_rotvec, viewpoint_to_rotmat, wrap_degrees
-from posepipe.h5io import write_strings
+from posepipe.h5io import stored_root, write_strings
 from posepipe.prepare_chunks import create_image_stack, encode_chunk
 from posepipe.pascal3d_format import CLASS_OF_SYNSET, CLASSES, RENDERFORCNN_DIR, SYNSETS
 from posepipe.stage import Check, Option, Stage
@@ -172,7 +172,7 @@ def run(manifest: dict, inputs) -> dict:
             out.create_dataset(f"rotation{suffix}", data=rotation)
             out.create_dataset(f"rotvec{suffix}", data=rotmat_to_rotvec(rotation).reshape(-1, 3))
             out.create_dataset(f"quat{suffix}", data=rotmat_to_quat(rotation).reshape(-1, 4))
-        out.attrs["root"] = str(tree)
+        out.attrs["root"] = stored_root(tree, inputs.workdir)
         out.attrs["size"] = size
     if not keep:
         raise InputError("no readable Render-for-CNN image", path=tree)
@@ -199,6 +199,7 @@ STAGE = Stage(
     run=run,
     output="rendered.h5",
     inputs=_inputs,
+    dataset_root=image_tree,
     upstream=("synth-renderforcnn",),
     options=(
         Option(("--root",), "root", "Folder holding syn_images_cropped_bkg_overlaid (or that folder itself; "
