@@ -1,5 +1,7 @@
 """crop on a small release written by the tests: values, modes, selection, bad input, determinism, rerun."""
 
+import hashlib
+
 import h5py
 import numpy as np
 import pytest
@@ -88,11 +90,9 @@ def test_perspective_labels_are_turned(work):
 def test_same_bytes_for_one_and_two_jobs_and_rerun_does_nothing(work, tmp_path):
     a = execute_stage("crop", work, values={"size": 32})
     assert execute_stage("crop", work, values={"size": 32}).skipped
-    first = _read(a.output)
+    first = hashlib.sha256(a.output.read_bytes()).hexdigest()
     b = execute_stage("crop", work, values={"size": 32}, force=True, runner=Runner(jobs=2, show_progress=False))
-    second = _read(b.output)
-    for key in first:
-        np.testing.assert_array_equal(np.asarray(first[key]), np.asarray(second[key]), err_msg=key)
+    assert hashlib.sha256(b.output.read_bytes()).hexdigest() == first  # the file, not only its datasets
     with h5py.File(a.output, "r") as fh:
         chunk = fh["images"].id.read_direct_chunk((0, 0, 0, 0))[1]
     assert len(chunk) < 32 * 32 * 3 + 100  # compressed (gzip 1)

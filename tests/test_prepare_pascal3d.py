@@ -1,5 +1,6 @@
 """prepare-pascal3d on small releases written by the tests, and on the real records in ../shared."""
 
+import hashlib
 import shutil
 from pathlib import Path
 
@@ -121,10 +122,7 @@ def test_same_bytes_for_one_and_two_jobs(tmp_path, release):
     a = _prepare(tmp_path / "a", release).output
     b = execute_stage("prepare-pascal3d", tmp_path / "b", values={"root": str(release)},
                       runner=Runner(jobs=2, show_progress=False)).output
-    oa, ob = _objects(a), _objects(b)
-    assert oa.keys() == ob.keys()
-    for key in oa:
-        np.testing.assert_array_equal(np.asarray(oa[key]), np.asarray(ob[key]), err_msg=key)
+    assert hashlib.sha256(a.read_bytes()).hexdigest() == hashlib.sha256(b.read_bytes()).hexdigest()
 
 
 def test_unreadable_record_is_skipped_with_a_warning(tmp_path, release):

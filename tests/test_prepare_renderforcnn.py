@@ -1,5 +1,6 @@
 """prepare-renderforcnn on a small tree written by the tests."""
 
+import hashlib
 from pathlib import Path
 
 import cv2
@@ -84,10 +85,7 @@ def test_determinism_jobs_and_rerun(tmp_path, tree):
     a = execute_stage("prepare-renderforcnn", tmp_path / "a", values=values)
     assert execute_stage("prepare-renderforcnn", tmp_path / "a", values=values).skipped
     b = execute_stage("prepare-renderforcnn", tmp_path / "b", values=values, runner=Runner(jobs=2, show_progress=False))
-    with h5py.File(a.output, "r") as fa, h5py.File(b.output, "r") as fb:
-        for key in fa:
-            if key != "_posepipe":
-                np.testing.assert_array_equal(fa[key][()], fb[key][()], err_msg=key)
+    assert hashlib.sha256(a.output.read_bytes()).hexdigest() == hashlib.sha256(b.output.read_bytes()).hexdigest()
 
 
 def test_bad_input(tmp_path, tree):
