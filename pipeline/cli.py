@@ -353,6 +353,26 @@ def status_of(stage: Stage, plan, workdir: Path, digests) -> tuple[str, str]:
     return "stale", "; ".join(own.reasons)
 
 
+def _dataset_root_of(stage: Stage, plan, workdir: Path) -> Path | None:
+    """The dataset folder a stage reads: with the manifest its output was made with, if any."""
+    from .cache import read_stamp
+
+    if stage.dataset_root is None:
+        return None
+    stamp = plan.stamp
+    if stamp is None:  # not read when an input of today's manifest is missing
+        try:
+            stamp = read_stamp(plan.output, stage.output_kind)
+        except Exception:  # status reports a damaged output on its own row
+            stamp = None
+    if stamp:
+        try:
+            return stage.dataset_root({**plan.manifest, **stamp.get("manifest", {})}, workdir)
+        except Exception:  # a stamp from an older stage version: today's manifest below
+            pass
+    return stage.dataset_root(plan.manifest, workdir)
+
+
 @main.command("status")
 @click.option("--workdir", type=click.Path(file_okay=False), envvar="POSEPIPE_WORKDIR", default=DEFAULT_WORKDIR,
               show_default=True, help="Work directory.")
@@ -393,7 +413,7 @@ def status_command(workdir, verbose):
                 rel = os.path.relpath(plan.output, workdir.absolute())
                 name = f"{label} {rel.split(os.sep, 1)[-1]}" if values else label
                 rows.append((name, rel, state, why))
-                root = stage.dataset_root(plan.manifest, workdir) if stage.dataset_root else None
+                root = _dataset_root_of(stage, plan, workdir)
                 if root is not None:
                     roots.append((name, root))
         digests.save()
