@@ -1,9 +1,10 @@
-"""Scaling out: the data stages on a dask.distributed LocalCluster write the bytes of ``--jobs 1``.
+"""Scaling out: every data stage writes the same file bytes with ``--jobs 1``, ``--jobs 2`` and dask.
 
-One loopback cluster (2 worker processes, one thread each) for the module; the synthetic
-chain is built once with ``--jobs 1``, then each stage is rerun (``force``) on the cluster in
-the same work directory (outputs hold absolute paths, so the same directory is needed for
-byte equality) and its output compared file by file.
+One loopback dask.distributed cluster (2 worker processes, one thread each) for the module.
+The synthetic chain up to ``dictionary``, then a materialised ``jitter.h5``, is built three
+times, each in its own work directory: ``--jobs 1``, ``--jobs 2`` (loky) and ``--backend dask``.
+Every output is compared by the SHA-256 of its file(s), so this also shows that no output holds
+its work directory's absolute path (dataset roots are stored relative to it).
 """
 
 from __future__ import annotations
@@ -16,7 +17,10 @@ from posepipe.runner import Runner
 
 distributed = pytest.importorskip("distributed")
 
-DASK_STAGES = ["synth-pascal3d", "synth-renderforcnn", "prepare-pascal3d", "prepare-renderforcnn", "crop", "jitter"]
+STAGES = ["synth-pascal3d", "synth-renderforcnn", "prepare-pascal3d", "prepare-renderforcnn", "crop", "jitter",
+          "dictionary"]
+MATERIALIZED = "jitter --materialize"
+BACKENDS = ("jobs 1", "jobs 2", "dask")
 
 
 @pytest.fixture(scope="module")
@@ -32,43 +36,50 @@ def client(cluster):
         yield watcher
 
 
-@pytest.fixture(scope="module")
-def one_job(tmp_path_factory):
-    """The chain up to jitter with ``--jobs 1``, and every output's digests."""
-    workdir = tmp_path_factory.mktemp("dask") / "work"
-    rh.build_chain(workdir, "jitter")
-    digests = {name: rh.output_digests(rh.stage_output(name, workdir)) for name in DASK_STAGES}
-    return workdir, digests
-
-
 def dask_runner(cluster) -> Runner:
     return Runner(backend="dask", scheduler=cluster.scheduler_address, show_progress=False)
 
 
-@pytest.mark.parametrize("name", DASK_STAGES)
-def test_stage_on_local_cluster_writes_the_bytes_of_one_job(name, cluster, client, one_job):
-    workdir, expected = one_job
-    with distributed.get_task_stream(client) as tasks:
-        result = execute_stage(name, workdir, values=rh.VALUES[name], force=True, runner=dask_runner(cluster))
-    assert not result.skipped
-    assert tasks.data, "nothing ran on the cluster's workers"
-    assert rh.output_digests(result.output) == expected[name]
-    assert plan_stage(name, workdir, rh.VALUES[name]).up_to_date
+@pytest.fixture(scope="module")
+def chains(tmp_path_factory, cluster, client):
+    """``{backend: (workdir, {stage: output digests})}`` and, per stage, whether its dask run
+    sent tasks to the cluster's workers."""
+    base = tmp_path_factory.mktemp("backends")
+    runners = {"jobs 1": rh.quiet_runner(1), "jobs 2": rh.quiet_runner(2), "dask": dask_runner(cluster)}
+    built, on_workers = {}, {}
+    for backend, runner in runners.items():
+        workdir = base / backend.replace(" ", "")
+        digests = {}
+        steps = rh.chain_until("dictionary") + [(MATERIALIZED, {**rh.VALUES["jitter"], "materialize": True})]
+        for name, values in steps:
+            stage = "jitter" if name == MATERIALIZED else name
+            with distributed.get_task_stream(client) as tasks:
+                result = execute_stage(stage, workdir, values=values, runner=runner, force=name == MATERIALIZED)
+            assert not result.skipped
+            assert plan_stage(stage, workdir, values).up_to_date
+            digests[name] = rh.output_digests(result.output)
+            if backend == "dask":
+                on_workers[name] = bool(tasks.data)
+        # put the lazy jitter.h5 back: the chain's state for the command-line tests below
+        execute_stage("jitter", workdir, values=rh.VALUES["jitter"], runner=rh.quiet_runner(), force=True)
+        built[backend] = (workdir, digests)
+    return built, on_workers
 
 
-def test_materialised_jitter_on_local_cluster_equals_one_job(cluster, one_job, tmp_path):
-    """The patches path (worker-side warps and chunks) too."""
-    workdir, _ = one_job
-    values = {**rh.VALUES["jitter"], "materialize": True}
-    stage_out = rh.stage_output("jitter", workdir, values)
-    keep = rh.move_aside(stage_out, tmp_path)  # the lazy jitter.h5 of the module's chain
-    try:
-        one = rh.output_digests(execute_stage("jitter", workdir, values=values, runner=rh.quiet_runner()).output)
-        on_dask = execute_stage("jitter", workdir, values=values, force=True, runner=dask_runner(cluster))
-        assert rh.output_digests(on_dask.output) == one
-    finally:
-        rh.remove(stage_out)
-        keep.rename(stage_out)
+@pytest.mark.parametrize("name", STAGES + [MATERIALIZED])
+def test_every_backend_writes_the_same_file_bytes(name, chains):
+    built, on_workers = chains
+    one = built["jobs 1"][1][name]
+    for backend in BACKENDS[1:]:
+        assert built[backend][1][name] == one, f"{name}: {backend} wrote other bytes than --jobs 1"
+    assert on_workers[name], "nothing ran on the cluster's workers"
+
+
+@pytest.fixture(scope="module")
+def one_job(chains):
+    """The ``--jobs 1`` work directory and its outputs' digests."""
+    workdir, digests = chains[0]["jobs 1"]
+    return workdir, digests
 
 
 def test_cli_backend_dask_with_scheduler_address(cluster, one_job, tmp_path):
