@@ -353,6 +353,26 @@ def status_of(stage: Stage, plan, workdir: Path, digests) -> tuple[str, str]:
     return "stale", "; ".join(own.reasons)
 
 
+def _dataset_root_of(stage: Stage, plan, workdir: Path) -> Path | None:
+    """The dataset folder a stage reads: with the manifest its output was made with, if any."""
+    from .cache import read_stamp
+
+    if stage.dataset_root is None:
+        return None
+    stamp = plan.stamp
+    if stamp is None:  # not read when an input of today's manifest is missing
+        try:
+            stamp = read_stamp(plan.output, stage.output_kind)
+        except Exception:  # status reports a damaged output on its own row
+            stamp = None
+    if stamp:
+        try:
+            return stage.dataset_root({**plan.manifest, **stamp.get("manifest", {})}, workdir)
+        except Exception:  # a stamp from an older stage version: today's manifest below
+            pass
+    return stage.dataset_root(plan.manifest, workdir)
+
+
 @main.command("status")
 @click.option("--workdir", type=click.Path(file_okay=False), envvar="POSEPIPE_WORKDIR", default=DEFAULT_WORKDIR,
               show_default=True, help="Work directory.")
@@ -367,10 +387,11 @@ def status_command(workdir, verbose):
     """
     from .cache import DigestCache
     from .execute import plan_stage
+    from .h5io import stored_root
 
     workdir = Path(workdir)
     digests = DigestCache(workdir)
-    rows = []
+    rows, roots = [], []
     with reported_errors(verbose, what="status"):
         for entry in registry.ENTRIES:
             label = " ".join(entry.command)
@@ -392,11 +413,20 @@ def status_command(workdir, verbose):
                 rel = os.path.relpath(plan.output, workdir.absolute())
                 name = f"{label} {rel.split(os.sep, 1)[-1]}" if values else label
                 rows.append((name, rel, state, why))
+                root = _dataset_root_of(stage, plan, workdir)
+                if root is not None:
+                    roots.append((name, root))
         digests.save()
     widths = [max(len(r[i]) for r in rows + [("stage", "output", "state", "")]) for i in range(3)]
     click.echo(f"{'stage':<{widths[0]}}  {'output':<{widths[1]}}  {'state':<{widths[2]}}  why")
     for r in rows:
         click.echo(f"{r[0]:<{widths[0]}}  {r[1]:<{widths[1]}}  {r[2]:<{widths[2]}}  {r[3]}")
+    if roots:
+        click.echo("dataset roots read:")
+        width = max(len(name) for name, _ in roots)
+        for name, root in roots:
+            shown = stored_root(root, workdir)
+            click.echo(f"  {name:<{width}}  {shown}" + ("" if Path(root).is_dir() else "  (not found)"))
     click.echo(str(workdir.absolute()))
 
 
