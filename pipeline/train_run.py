@@ -45,7 +45,19 @@ def check_distributed_launch() -> None:
 
 def train_all(manifest: dict, inputs, write: bool = True, stop_after_steps: int | None = None) -> dict:
     """Train every trial into ``inputs.scratch`` and (``write``) assemble ``inputs.output``."""
+    import torch
+
     check_distributed_launch()
+    threads = torch.get_num_threads()
+    # a fixed thread count: CPU float reductions are split by thread, so the result depends on it
+    torch.set_num_threads(manifest["threads"])
+    try:
+        return _train_all(manifest, inputs, write, stop_after_steps)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train_all(manifest: dict, inputs, write: bool, stop_after_steps: int | None) -> dict:
     info = DistInfo.current()
     device = resolve_device(manifest["device"])
     data, config = prepare(manifest, inputs.paths, inputs.log)

@@ -19,7 +19,9 @@ Output ``runs/<model>-<repr>[-<name>]/`` (a folder):
   model for warm-up epochs), ``lr``, ``steps``, ``samples``, ``loss`` (mean), ``step_losses``;
   plus ``trial`` and ``seed``;
 - ``trial-<i>/manifest.json``: the effective manifest plus ``trial`` and ``trial_seed``.
-Timings are not in these files (same seed, same bytes); they are printed.
+Timings are not in these files (same seed, same bytes); they are printed. The torch CPU thread
+count is the manifest's ``threads`` (default 2, whatever the machine's cores or load), so fresh
+processes with the same manifest write the same bytes.
 
 Resume: checkpoints are written into the executor's scratch folder of this cache key, which
 survives an interruption (kill -9 included); rerunning the same command resumes every trial
@@ -52,6 +54,7 @@ CHECKS = {
     "convention": Check(choices=CONVENTIONS),
     "device": Check(choices=DEVICES),
     "trials": Check(min=1),
+    "threads": Check(min=1),
     "epochs": Check(min=1),
     "data.sources": Check(choices=("both", "rendered", "real")),
     "data.per_category": Check(min=1),
@@ -231,6 +234,8 @@ STAGE = Stage(
         Option(("--trials",), "trials", "Number of seeded runs (trial-0 ... trial-<N-1>).", metavar="N"),
         Option(("--epochs",), "epochs", "Epochs of the model's loss (after warm-up epochs).", metavar="N"),
         Option(("--device",), "device", "Where to train.", choices=DEVICES),
+        Option(("--threads",), "threads", "torch CPU threads (part of the result: same threads, same bytes).",
+               metavar="N"),
         Option(("--seed",), "seed", "Base seed of the trials.", metavar="N"),
         Option(("--backbone",), "network.backbone", "Feature network.", choices=BACKBONES),
         Option(("--pretrained",), "network.pretrained", "torchvision weights (IMAGENET1K_V1, DEFAULT, ...).",

@@ -1,0 +1,68 @@
+"""Determinism under CPU load: the same command in fresh ``posepipe`` processes writes the same bytes.
+
+For every stage of the small synthetic chain (``reliability_helpers.CHAIN``; train with 2
+epochs of 2 steps, so two checkpoints), the stage is run twice as a fresh ``posepipe ...
+--force`` process: once on an idle machine, once while busy processes spin on every core
+(started before and stopped in a ``finally``). Every output file (``model.pt``, every
+``checkpoint-epoch<j>.pt``, ``history.json``, ``manifest.json``, ``run.json``, the h5 files,
+the report) must have the same SHA-256 both times.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from contextlib import contextmanager
+
+import pytest
+
+import reliability_helpers as rh
+from posepipe.execute import execute_stage
+
+TRAIN = {**rh.VALUES["train"], "epochs": 2, "data.steps_per_epoch": 2}
+CHAIN = [(name, TRAIN if name == "train" else values) for name, values in rh.CHAIN]
+NAMES = [name for name, _ in CHAIN]
+
+
+@contextmanager
+def cpu_load():
+    """One busy-looping process per core while the block runs."""
+    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(os.cpu_count() or 2)]
+    try:
+        yield
+    finally:
+        for proc in procs:
+            proc.kill()
+        for proc in procs:
+            proc.wait()
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory):
+    return tmp_path_factory.mktemp("determinism") / "work"
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_fresh_processes_write_the_same_bytes_with_and_without_cpu_load(name, workdir, tmp_path):
+    for upstream, values in CHAIN[: NAMES.index(name)]:  # a no-op when the previous tests built them
+        execute_stage(upstream, workdir, values=values, runner=rh.quiet_runner())
+    values = dict(CHAIN)[name]
+    output = rh.stage_output(name, workdir, values)
+    args = rh.cli_args(name, values) + ["--jobs", "1", "--force"]
+
+    idle = rh.posepipe(args, workdir, tmp_path)
+    assert idle.returncode == 0, idle.output
+    expected = rh.output_digests(output)
+    assert expected
+    if name == "train":
+        files = set(expected)
+        assert {"trial-0/model.pt", "trial-0/history.json", "trial-0/checkpoint-epoch1.pt",
+                "trial-0/checkpoint-epoch2.pt"} <= files, files
+    rh.remove(output)
+
+    with cpu_load():
+        loaded = rh.posepipe(args, workdir, tmp_path)
+    assert loaded.returncode == 0, loaded.output
+    got = rh.output_digests(output)
+    assert got == expected, sorted(k for k in expected if got.get(k) != expected[k])
