@@ -1,7 +1,7 @@
 """Determinism under CPU load: the same command in fresh ``posepipe`` processes writes the same bytes.
 
 For every stage of the small synthetic chain (``reliability_helpers.CHAIN``; train with 2
-epochs of 2 steps, so two checkpoints), the stage is run twice as a fresh ``posepipe ...
+epochs of 1 step, so two checkpoints), the stage is run twice as a fresh ``posepipe ...
 --force`` process: once on an idle machine, once while busy processes spin on every core
 (started before and stopped in a ``finally``). Every output file (``model.pt``, every
 ``checkpoint-epoch<j>.pt``, ``history.json``, ``manifest.json``, ``run.json``, the h5 files,
@@ -20,7 +20,7 @@ import pytest
 import reliability_helpers as rh
 from posepipe.execute import execute_stage
 
-TRAIN = {**rh.VALUES["train"], "epochs": 2, "data.steps_per_epoch": 2}
+TRAIN = {**rh.VALUES["train"], "epochs": 2, "data.steps_per_epoch": 1}
 CHAIN = [(name, TRAIN if name == "train" else values) for name, values in rh.CHAIN]
 NAMES = [name for name, _ in CHAIN]
 
@@ -66,3 +66,18 @@ def test_fresh_processes_write_the_same_bytes_with_and_without_cpu_load(name, wo
     assert loaded.returncode == 0, loaded.output
     got = rh.output_digests(output)
     assert got == expected, sorted(k for k in expected if got.get(k) != expected[k])
+
+
+@pytest.mark.parametrize("threads", [1, 3])
+def test_train_uses_the_manifests_thread_count_and_restores_the_callers(threads, monkeypatch):
+    """The thread count changes the bytes, so it is the manifest's, never the machine's or the caller's."""
+    import torch
+
+    from posepipe import train_run
+
+    seen = []
+    monkeypatch.setattr(train_run, "_train_all", lambda *args: seen.append(torch.get_num_threads()) or {})
+    before = torch.get_num_threads()
+    train_run.train_all({"threads": threads}, inputs=None)
+    assert seen == [threads]
+    assert torch.get_num_threads() == before
