@@ -28,9 +28,9 @@ from pathlib import Path
 
 os.environ.setdefault("POSEPIPE_PROGRESS", "0")
 
-from posepipe.execute import execute_stage  # noqa: E402
-from posepipe.manifest import manifest_dir, read_toml  # noqa: E402
-from posepipe.runner import Runner  # noqa: E402
+from posepipe.core.executor import execute_stage  # noqa: E402
+from posepipe.core.manifest import manifest_dir, read_toml  # noqa: E402
+from posepipe.core.parallel import Runner  # noqa: E402
 
 CLASSES = ["aeroplane", "bicycle", "bus", "car", "chair", "tvmonitor"]
 ONE_DELTA = ["ms", "mg", "mr", "mp", "mx", "mxp", "mle"]

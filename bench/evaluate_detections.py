@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from posepipe import detections as D
+from posepipe.pascal3d import detections as D
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "pascal3d" / "detections"
 

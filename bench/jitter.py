@@ -6,7 +6,7 @@ Both methods run on the same objects (synthetic 500 x 375 JPEG photos of a rende
 the paper's 90-sample grid), through the same runner (``--jobs`` loky workers, OpenCV single
 threaded in each), and return the patches to the parent process:
 
-- ``posepipe``: the stage's work function (:func:`posepipe.jitter_work.jitter_item`): visible
+- ``posepipe``: the stage's work function (:func:`posepipe.jitter.worker.jitter_item`): visible
   points by a depth test, one DLT per (azimuth, elevation) pair, exact tilts, and one 224 x 224
   ``warpPerspective`` per patch from the original photo (flip included in the matrix);
 - ``naive``: the paper's MATLAB code (``get_augmented_patches``) transcribed: the nearest 25 %
@@ -33,13 +33,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from posepipe.execute import execute_stage  # noqa: E402
-from posepipe.jitter_fixture import FixtureObject, write_fixture  # noqa: E402
-from posepipe.jitter_geometry import Guard, project_zero_based  # noqa: E402
-from posepipe.jitter_grid import grid_offsets  # noqa: E402
-from posepipe.jitter_inputs import select_crops  # noqa: E402
-from posepipe.jitter_work import JitterParams, jitter_item, load_cad  # noqa: E402
-from posepipe.runner import Runner  # noqa: E402
+from posepipe.core.executor import execute_stage  # noqa: E402
+from posepipe.testing.jitter_fixture import FixtureObject, write_fixture  # noqa: E402
+from posepipe.jitter.homographies import Guard, project_zero_based  # noqa: E402
+from posepipe.jitter.grid import grid_offsets  # noqa: E402
+from posepipe.jitter.selection import select_crops  # noqa: E402
+from posepipe.jitter.worker import JitterParams, jitter_item, load_cad  # noqa: E402
+from posepipe.core.parallel import Runner  # noqa: E402
 
 PAPER_GRID = grid_offsets([-1, 0, 1], [-1, 0, 1], [-4, -2, 0, 2, 4])
 
@@ -48,7 +48,7 @@ def naive_object(job) -> int:
     """The paper's augmentation of one object; returns the number of patches (kept in memory)."""
     annotations, item, size = job
     cv2.setNumThreads(1)
-    from posepipe.jitter_data import read_source_image
+    from posepipe.jitter.dataset import read_source_image
 
     image = read_source_image(item.image_path)
     rows, cols = image.shape[:2]
@@ -63,7 +63,7 @@ def naive_object(job) -> int:
     x2, y2 = (int(round(v)) for v in box.max(axis=0) - 0.5)
     mask = np.zeros((rows, cols), np.uint8)
     mask[max(0, y1):y2 + 1, max(0, x1):x2 + 1] = 1
-    from posepipe.geometry import viewpoint_to_rotmat
+    from posepipe.geometry.so3 import viewpoint_to_rotmat
 
     patches = []
     for d_az, d_el, d_ct in PAPER_GRID:

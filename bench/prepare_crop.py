@@ -26,15 +26,15 @@ import numpy as np
 
 os.environ.setdefault("POSEPIPE_PROGRESS", "0")
 
-from posepipe.execute import execute_stage  # noqa: E402
-from posepipe.runner import Runner  # noqa: E402
+from posepipe.core.executor import execute_stage  # noqa: E402
+from posepipe.core.parallel import Runner  # noqa: E402
 
 
 def baseline_crops(work: Path, size: int) -> tuple[int, float]:
     """Sequential: decode each selected object's image, crop, write with h5py's gzip filter."""
-    from posepipe.crop_geometry import crop_image
-    from posepipe.h5io import create_images, read_strings
-    from posepipe.images import read_image_rgb
+    from posepipe.geometry.crops import crop_image
+    from posepipe.io.h5 import create_images, read_strings
+    from posepipe.io.images import read_image_rgb
 
     with h5py.File(work / "crops.h5", "r") as fh:
         rows = fh["object"][()]

@@ -22,7 +22,7 @@ vanish when K reaches the number of distinct training poses.
 Prints Markdown (pasted into docs/dictionary.md).
 
 Convention: degrees for the printed floors; Pascal3D+ angles (degrees, mod 360) to rotations
-by posepipe.geometry.viewpoint_to_rotmat in the ``camera`` or ``paper`` convention.
+by posepipe.geometry.so3.viewpoint_to_rotmat in the ``camera`` or ``paper`` convention.
 """
 
 from __future__ import annotations
@@ -35,9 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
-from posepipe import geometry
-from posepipe import pose_dictionary as pdict
-from posepipe.pascal3d_format import CLASSES, SHORT_NAMES
+from posepipe.geometry import so3 as geometry
+from posepipe.dictionary import kmeans as pdict
+from posepipe.pascal3d.layout import CLASSES, SHORT_NAMES
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_LABELS = ROOT.parent / "shared" / "pascal3d" / "labels"
@@ -76,9 +76,9 @@ def time_stage(samples: int, k: int, jobs: int) -> None:
 
     import h5py
 
-    from posepipe.execute import execute_stage
-    from posepipe.h5io import write_strings
-    from posepipe.runner import Runner
+    from posepipe.core.executor import execute_stage
+    from posepipe.io.h5 import write_strings
+    from posepipe.core.parallel import Runner
 
     rng = np.random.default_rng(0)
     az, el, th = rng.uniform(0, 360, samples), rng.normal(10, 12, samples), rng.normal(0, 6, samples)

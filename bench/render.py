@@ -1,4 +1,4 @@
-"""Speed of the Embree renderer (``posepipe.render``).
+"""Speed of the Embree renderer (``posepipe.geometry.render``).
 
 Usage: ``.venv/bin/python bench/render.py [--repeats N]``.
 
@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from posepipe.camera import Viewpoint
-from posepipe.procedural_cad import procedural_model
-from posepipe.render import SceneObject, render
+from posepipe.geometry.camera import Viewpoint
+from posepipe.synth.procedural_cad import procedural_model
+from posepipe.geometry.render import SceneObject, render
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "pascal3d"
 
@@ -60,7 +60,7 @@ def main() -> None:
           f"{fast * 1e3:6.1f} ms: {base / fast:4.1f}x faster")
 
     if (SHARED / "CAD" / "aeroplane.mat").exists():
-        from posepipe.cad import load_cad_class
+        from posepipe.pascal3d.cad import load_cad_class
 
         plane = max(load_cad_class(SHARED, "aeroplane"), key=lambda m: len(m.faces))
         vp = Viewpoint(60.0, 15.0, 5.0, 8.0, 1.0, 3000.0, 250.5, 200.5)

@@ -16,8 +16,8 @@ import os
 import tempfile
 import time
 
-from posepipe.execute import execute_stage
-from posepipe.runner import Runner
+from posepipe.core.executor import execute_stage
+from posepipe.core.parallel import Runner
 
 
 def timed(stage: str, workdir: str, values: dict, jobs: int) -> tuple[float, int]:

@@ -5,8 +5,8 @@ jitter data loader's rate against what the step consumes.
 
 Step: model mg+ (K = 16, one Delta network per bin), 12 categories, a balanced batch of
 12 x (3 + 3) = 72 images (ResNet-50: 12 x (1 + 1) = 24, it is slow on CPU), Adam step included.
-Loader: ``posepipe.train_data.TrainDataset`` over a fixture ``jitter.h5`` through
-``posepipe.jitter_data.JitterSource`` (stored patches; warping from source photos is measured
+Loader: ``posepipe.training.data.TrainDataset`` over a fixture ``jitter.h5`` through
+``posepipe.jitter.dataset.JitterSource`` (stored patches; warping from source photos is measured
 by the jitter stage's own bench) plus resizing to the network size, with 0 and 2 DataLoader
 workers. The ratio loader / step must stay above 1 (the loader is not the bottleneck).
 """
@@ -24,9 +24,9 @@ import torch
 
 from posepipe.models.losses import per_sample_loss
 from posepipe.models.network import PoseNetwork
-from posepipe.train_data import RENDERED, REAL, TrainDataset, load_training_data
-from posepipe.train_fixtures import write_fixture
-from posepipe.pascal3d_format import CLASSES
+from posepipe.training.data import RENDERED, REAL, TrainDataset, load_training_data
+from posepipe.testing.train_fixtures import write_fixture
+from posepipe.pascal3d.layout import CLASSES
 
 
 def step_rate(backbone: str, size: int, per_category: int, steps: int) -> float:
@@ -67,7 +67,7 @@ def loader_rate(size: int, workers: int, batches: int, folder: Path) -> float:
     rng = np.random.default_rng(0)
     batch = 72
     sampler = [[(REAL, int(r)) for r in rng.integers(0, 400, batch)] for _ in range(batches)]
-    from posepipe.train_loop import _collate
+    from posepipe.training.loop import _collate
 
     loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, num_workers=workers, collate_fn=_collate)
     tic = time.perf_counter()

@@ -1,1 +1,1 @@
-"""posepipe's stages, one module each; see :mod:`posepipe.registry`."""
+"""posepipe's stages, one module each; see :mod:`posepipe.core.registry`."""

@@ -3,7 +3,7 @@
 Reads ``annotations.h5`` (``posepipe prepare pascal3d``) and the images under its ``root``.
 The objects are selected by the manifest's ``[select]`` table (default, the paper's protocol:
 a fine viewpoint, neither truncated nor occluded, every split). Each box is cut and resized
-to ``size`` x ``size`` by one bilinear warp (:mod:`posepipe.crop_geometry`):
+to ``size`` x ``size`` by one bilinear warp (:mod:`posepipe.geometry.crops`):
 
 - ``stretch`` (default, the paper): the box scaled per axis to the square;
 - ``pad``: aspect ratio kept, the longer side fills the square, the rest is ``fill``;
@@ -20,14 +20,14 @@ Output ``crops.h5``, one row per crop, in ``annotations.h5`` row order:
 
 - ``images`` (N, S, S, 3) uint8 RGB, one image a chunk, gzip level ``compression`` (default 1;
   compressed in the workers and written with ``write_direct_chunk``: the same bytes as h5py's
-  own filter; 0 stores them uncompressed, see :mod:`posepipe.prepare_chunks`);
+  own filter; 0 stores them uncompressed, see :mod:`posepipe.io.image_stacks`);
 - ``object`` (int64, row of ``annotations.h5``), ``class``, ``split`` (strings);
 - ``azimuth``, ``elevation``, ``theta`` (float64 degrees), ``rotation`` (``camera`` convention,
   ``Rz(-theta) Rx(90 + elevation) Rz(-azimuth)``), ``rotation_paper`` (``Rz(theta) Rx(elevation)
   Rz(azimuth)``), ``rotvec``/``rotvec_paper`` (N, 3, radians), ``quat``/``quat_paper`` (N, 4,
   ``(w, x, y, z)``, ``w >= 0``);
 - ``homography`` (N, 3, 3): 0-based source-image pixels to 0-based crop pixels (pixel centres at
-  integers; see :mod:`posepipe.crop_geometry`);
+  integers; see :mod:`posepipe.geometry.crops`);
 - added here: ``bbox`` (N, 4 float64, the 1-based box that was cut), ``turn`` (N, 3, 3,
   ``R_turn``; the identity for plain crops).
 
@@ -46,12 +46,12 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from posepipe.errors import InputError
-from posepipe.geometry import (rotmat_to_quat, rotmat_to_rotvec, rotmat_to_viewpoint, viewpoint_to_rotmat)
-from posepipe.h5io import read_strings, recorded_root, stored_root, write_strings
-from posepipe.prepare_chunks import create_image_stack, encode_chunk
-from posepipe.pascal3d_format import CLASSES
-from posepipe.stage import Check, Option, Stage
+from posepipe.core.errors import InputError
+from posepipe.geometry.so3 import (rotmat_to_quat, rotmat_to_rotvec, rotmat_to_viewpoint, viewpoint_to_rotmat)
+from posepipe.io.h5 import read_strings, recorded_root, stored_root, write_strings
+from posepipe.io.image_stacks import create_image_stack, encode_chunk
+from posepipe.pascal3d.layout import CLASSES
+from posepipe.core.stage import Check, Option, Stage
 
 MODES = ("stretch", "pad", "perspective")
 SPLIT_CHOICES = ("train", "val", "test", "none")
@@ -114,8 +114,8 @@ def crop_image_objects(item: tuple) -> list[tuple]:
     """
     import cv2
 
-    from posepipe.crop_geometry import crop_homography, image_centre, letterbox, warp_to_crop
-    from posepipe.images import read_image_rgb
+    from posepipe.geometry.crops import crop_homography, image_centre, letterbox, warp_to_crop
+    from posepipe.io.images import read_image_rgb
 
     cv2.setNumThreads(1)  # one image per worker process; threads inside would oversubscribe
     path, expected, turns, (width, height), (size, mode, border, fill, level), jobs = item

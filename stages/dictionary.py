@@ -3,7 +3,7 @@
 The Bin & Delta models and the classification baseline discretise orientation space with a
 dictionary of key poses ``z_k`` learnt by K-Means on the training targets ``y*`` (by default
 of the rendered images, as the paper), one dictionary per class (or one shared). The math is
-in :mod:`posepipe.pose_dictionary`; this module reads the files and writes the labels.
+in :mod:`posepipe.dictionary.kmeans`; this module reads the files and writes the labels.
 
 Convention: targets ``y*`` are the source file's ``rotvec`` / ``quat`` (``camera`` convention)
     or ``rotvec_paper`` / ``quat_paper`` (``paper``) column: axis-angle in radians, or
@@ -56,12 +56,12 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from posepipe import geometry
-from posepipe import pose_dictionary as pdict
-from posepipe.errors import InputError, ManifestError
-from posepipe.h5io import read_strings, write_strings
-from posepipe.pascal3d_format import CLASSES, SHORT_NAMES
-from posepipe.stage import Check, Option, Stage
+from posepipe.geometry import so3 as geometry
+from posepipe.dictionary import kmeans as pdict
+from posepipe.core.errors import InputError, ManifestError
+from posepipe.io.h5 import read_strings, write_strings
+from posepipe.pascal3d.layout import CLASSES, SHORT_NAMES
+from posepipe.core.stage import Check, Option, Stage
 
 FILES = {"rendered": "rendered.h5", "crops": "crops.h5", "jitter": "jitter.h5"}
 SOURCES = {"rendered": ("rendered",), "crops": ("crops",), "real": ("crops", "jitter"),

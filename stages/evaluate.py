@@ -7,7 +7,7 @@ the ``--predictions`` / ``--detections`` file):
     ``name``, ``run``, ``split``, ``source`` (``run`` | ``predictions`` | ``detections``),
     ``trials``, ``conventions``, ``objects`` (objects scored), ``skipped_classes`` (classes the
     predictor does not know), ``run_info`` (model, its paper label and the ablation factors, see
-    :mod:`posepipe.report_runs`), and ``metrics[convention]`` with ``trials`` (per trial:
+    :mod:`posepipe.io.runs`), and ``metrics[convention]`` with ``trials`` (per trial:
     ``per_class[cls] = {"MedErr", "Acc_pi/6", "n"}``, ``mean``) and the aggregate over trials
     ``per_class[cls][metric] = {"mean", "std", "trials"}`` and ``mean[metric]``. MedErr in
     degrees, Acc_pi/6 a fraction; means are over classes (the paper's mean column); std is the
@@ -35,11 +35,11 @@ Ground truth: with a RUN, the crops of the split in ``crops.h5`` (their ``rotati
 ``rotation_paper``, which include the perspective crop's camera turn when that mode made
 them); with ``--predictions``, ``annotations.h5`` rows named by ``object`` (objects of other
 splits are left out and counted). Detected boxes are cut from the source images with
-:func:`posepipe.crop_geometry.crop_image` (``stretch`` or ``pad``) at the predictor's size.
+:func:`posepipe.geometry.crops.crop_image` (``stretch`` or ``pad``) at the predictor's size.
 
 Convention: ``camera`` rotations ``Rz(-theta) Rx(90 + elevation) Rz(-azimuth)``, ``paper``
     rotations ``Rz(theta) Rx(elevation) Rz(azimuth)`` (degrees); a predictor's output is in its
-    run's convention and converted through the angles (:func:`posepipe.metrics.rotations_in_both`).
+    run's convention and converted through the angles (:func:`posepipe.evaluation.metrics.rotations_in_both`).
 """
 
 from __future__ import annotations
@@ -51,20 +51,20 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from posepipe import detections as detmod
-from posepipe import metrics as M
-from posepipe.errors import InputError
-from posepipe.h5io import read_strings, recorded_root, write_strings
-from posepipe.pascal3d_format import CLASSES, VOC_MAIN
-from posepipe.progress import progress
-from posepipe.report_runs import run_info, trial_dirs
-from posepipe.report_tables import fmt_stat
-from posepipe.stage import Argument, Check, Option, Stage
+from posepipe.pascal3d import detections as detmod
+from posepipe.evaluation import metrics as M
+from posepipe.core.errors import InputError
+from posepipe.io.h5 import read_strings, recorded_root, write_strings
+from posepipe.pascal3d.layout import CLASSES, VOC_MAIN
+from posepipe.core.progress import progress
+from posepipe.io.runs import run_info, trial_dirs
+from posepipe.report.tables import fmt_stat
+from posepipe.core.stage import Argument, Check, Option, Stage
 
 CONVENTION_CHOICES = ("camera", "paper", "both")
 CROP_MODES = ("stretch", "pad")
 # How a trial folder becomes a predictor; tests replace it with a fake (same interface as
-# posepipe.predict.load_predictor: .image_size, .convention, .classes, .predict(...)).
+# posepipe.training.predict.load_predictor: .image_size, .convention, .classes, .predict(...)).
 PREDICTOR_LOADER = None
 
 
@@ -72,9 +72,9 @@ def _load_predictor(trial_dir: Path, device: str):
     loader = PREDICTOR_LOADER
     if loader is None:
         try:
-            from posepipe.predict import load_predictor as loader
+            from posepipe.training.predict import load_predictor as loader
         except ImportError as exc:
-            raise InputError(f"cannot load trained models: posepipe.predict is not available ({exc})",
+            raise InputError(f"cannot load trained models: posepipe.training.predict is not available ({exc})",
                              path=trial_dir) from None
     return loader(trial_dir, device=device)
 
@@ -160,8 +160,8 @@ def _inputs(manifest, workdir: Path) -> dict[str, Path]:
 
 def _instances(workdir: Path) -> list[dict]:
     """CLI values of every evaluation in the work directory (for ``posepipe status``)."""
-    from posepipe.cache import STAMP_FILE
-    from posepipe.manifest import default_manifest
+    from posepipe.core.cache import STAMP_FILE
+    from posepipe.core.manifest import default_manifest
 
     defaults, _ = default_manifest(STAGE)
     flat_defaults = _flatten(defaults)
@@ -381,8 +381,8 @@ def _errors(pred: dict, truth: dict, convention: str) -> np.ndarray:
 
 def _crop_image_boxes(item) -> np.ndarray:
     """Cut the boxes of one image: ``(path, boxes (k, 4) 1-based, size, mode, expected (w, h) or None)``."""
-    from posepipe.crop_geometry import crop_image
-    from posepipe.images import read_image_rgb
+    from posepipe.geometry.crops import crop_image
+    from posepipe.io.images import read_image_rgb
 
     path, boxes, size, mode, expected = item
     image = read_image_rgb(path, expected_size=expected)

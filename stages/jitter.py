@@ -4,7 +4,7 @@ For each crop of ``crops.h5`` (split ``train`` by default) the object's CAD mode
 visible points at the annotated pose; their projections at the annotated pose and at each
 grid pose give a homography (normalised DLT; tilts are exact in-plane rotations), which is
 composed with the crop and resize of the warped crop region (and the flip) into one matrix
-from source-image pixels to patch pixels. See :mod:`posepipe.jitter_geometry` for the
+from source-image pixels to patch pixels. See :mod:`posepipe.jitter.homographies` for the
 geometry and docs/jitter.md for the figures.
 
 Convention: angles in degrees (Pascal3D+ azimuth, elevation, theta); ``rotation`` is the
@@ -38,16 +38,16 @@ import cv2
 import h5py
 import numpy as np
 
-from posepipe.errors import InputError
-from posepipe.h5io import recorded_root
-from posepipe.jitter_geometry import SKIP_REASONS, VISIBLE_MODES, Guard
-from posepipe.jitter_grid import check_axis, grid_offsets, parse_grid
-from posepipe.jitter_inputs import select_crops
-from posepipe.jitter_preview import preview_grid
-from posepipe.jitter_store import JitterWriter
-from posepipe.jitter_validate import format_table, summarise, validate_item
-from posepipe.jitter_work import COMPRESSIONS, JitterParams, jitter_item
-from posepipe.stage import Check, Option, Stage
+from posepipe.core.errors import InputError
+from posepipe.io.h5 import recorded_root
+from posepipe.jitter.homographies import SKIP_REASONS, VISIBLE_MODES, Guard
+from posepipe.jitter.grid import check_axis, grid_offsets, parse_grid
+from posepipe.jitter.selection import select_crops
+from posepipe.jitter.preview import preview_grid
+from posepipe.jitter.writer import JitterWriter
+from posepipe.jitter.validate import format_table, summarise, validate_item
+from posepipe.jitter.worker import COMPRESSIONS, JitterParams, jitter_item
+from posepipe.core.stage import Check, Option, Stage
 
 OUTPUT = "jitter.h5"
 

@@ -1,8 +1,8 @@
 """``posepipe prepare pascal3d``: a PASCAL3D+ release 1.1 folder into ``annotations.h5``.
 
 Reads every annotation file ``Annotations/{cls}_{imagenet,pascal}/*.mat`` of the manifest's
-classes (MAT v5, or v7.3 through h5py: :mod:`posepipe.records`), the CAD models
-(:func:`posepipe.cad.load_cad_class`) and the split lists (:mod:`posepipe.prepare_splits`),
+classes (MAT v5, or v7.3 through h5py: :mod:`posepipe.pascal3d.records`), the CAD models
+(:func:`posepipe.pascal3d.cad.load_cad_class`) and the split lists (:mod:`posepipe.pascal3d.splits`),
 and the header of every image (true size; nothing is decoded).
 
 Output ``annotations.h5``: group ``objects``, one row per kept object, 1-D (or N x k) datasets:
@@ -15,7 +15,7 @@ Output ``annotations.h5``: group ``objects``, one row per kept object, 1-D (or N
   ``cad_index`` (1-based, 0 = none), ``truncated``, ``occluded``, ``difficult`` (bool),
   ``rotation`` (N x 3 x 3 float64, object-to-camera, ``camera`` convention
   ``Rz(-theta) Rx(90 + elevation) Rz(-azimuth)``; NaN where there is no viewpoint at all),
-  ``width``, ``height`` (int32, the true size of the image as :func:`posepipe.images.read_image_rgb`
+  ``width``, ``height`` (int32, the true size of the image as :func:`posepipe.io.images.read_image_rgb`
   returns it).
 - added here: ``source`` (``imagenet``/``pascal``), ``coarse`` (bool: ``distance == 0``, only
   the coarse angles, which are then in ``azimuth``/``elevation`` with ``theta = 0``),
@@ -30,13 +30,13 @@ Group ``cad/{cls}/{cad_index}`` (1-based, as ``cad_index``): ``vertices`` (V x 3
 Root attrs: ``root`` (absolute dataset root), ``classes``, ``splits`` (JSON of the protocol).
 
 Convention: angles in degrees; pixels 1-based in ``bbox``/``bbox_clipped``; ``rotation`` in the
-    ``camera`` convention of :mod:`posepipe.geometry` (column vectors, ``x_cam = R x_obj``).
+    ``camera`` convention of :mod:`posepipe.geometry.so3` (column vectors, ``x_cam = R x_obj``).
 
 Left out (counted in the summary): objects whose class is not one of the 12; objects of
 another class than the record's folder (each Pascal image is annotated in every class folder
 it belongs to; the object is kept from its own folder); objects without a box, or whose box lies
 wholly outside the image; records whose image is missing. Unreadable records: a warning line
-each, or with ``--strict`` an :class:`~posepipe.errors.InputError` (exit 2) at the first.
+each, or with ``--strict`` an :class:`~posepipe.core.errors.InputError` (exit 2) at the first.
 """
 
 from __future__ import annotations
@@ -48,12 +48,12 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from posepipe.errors import InputError, ManifestError
-from posepipe.geometry import viewpoint_to_rotmat
-from posepipe.h5io import STR, stored_root, write_strings
-from posepipe.pascal3d_format import CLASSES, VOC_MAIN, annotation_dir, image_dir, image_extension
-from posepipe.prepare_splits import SOURCE_KINDS, build_split_table, protocol_sources
-from posepipe.stage import Check, Option, Stage
+from posepipe.core.errors import InputError, ManifestError
+from posepipe.geometry.so3 import viewpoint_to_rotmat
+from posepipe.io.h5 import STR, stored_root, write_strings
+from posepipe.pascal3d.layout import CLASSES, VOC_MAIN, annotation_dir, image_dir, image_extension
+from posepipe.pascal3d.splits import SOURCE_KINDS, build_split_table, protocol_sources
+from posepipe.core.stage import Check, Option, Stage
 
 SPLITS = ("train", "val", "test")
 
@@ -97,8 +97,8 @@ def _parse_rotations(entries: list[str]) -> dict[str, int]:
 # --------------------------------------------------------------------------- per record (worker)
 
 def _oriented_size(image_path: Path, imgsize, turns: int) -> tuple[int, int]:
-    """The (width, height) :func:`posepipe.images.read_image_rgb` will return, from the header only."""
-    from posepipe.images import image_info
+    """The (width, height) :func:`posepipe.io.images.read_image_rgb` will return, from the header only."""
+    from posepipe.io.images import image_info
 
     return image_info(image_path).size_for(imgsize, turns)
 
@@ -108,7 +108,7 @@ def read_one(item: tuple) -> dict:
 
     Returns ``{"rows": [...], "left_out": Counter, "notes": Counter, "error": str | None}``.
     """
-    from posepipe.records import read_record
+    from posepipe.pascal3d.records import read_record
 
     root, rel, cls, source, turns = item
     root = Path(root)
@@ -195,7 +195,7 @@ def _write_objects(group: h5py.Group, rows: list[dict]) -> None:
 
 
 def _write_cad(group: h5py.Group, root: Path, classes: list[str], strict: bool, log, notes: Counter) -> None:
-    from posepipe.cad import cad_sources, load_cad_class
+    from posepipe.pascal3d.cad import cad_sources, load_cad_class
 
     for cls in classes:
         if not cad_sources(root, cls):

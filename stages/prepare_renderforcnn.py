@@ -9,11 +9,11 @@ with its folders, or whose synset is not one of the 12 classes, is reported and 
 
 ``per_class > 0`` takes a seeded sample of that many images per class (``numpy`` generator seeded
 by ``(seed, class index)``; the sample is kept in path order). Each image is resized to
-``size`` x ``size`` by the ``stretch`` rule of :func:`posepipe.crop_geometry.crop_image` (the
+``size`` x ``size`` by the ``stretch`` rule of :func:`posepipe.geometry.crops.crop_image` (the
 whole image is the box), as the crops are.
 
 Output ``rendered.h5``: ``images`` (N, S, S, 3) uint8 RGB (one image a chunk, gzip level
-``compression``, default 1; see :mod:`posepipe.prepare_chunks`),
+``compression``, default 1; see :mod:`posepipe.io.image_stacks`),
 ``class``, ``model`` (md5), ``path`` (relative to the ``syn_images_cropped_bkg_overlaid``
 folder) strings; ``azimuth``, ``elevation``, ``theta`` (float64 degrees), ``rotation``
 (``camera`` convention ``Rz(-theta) Rx(90 + elevation) Rz(-azimuth)``), ``rotation_paper``,
@@ -33,12 +33,12 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from posepipe.errors import InputError
-from posepipe.geometry import rotmat_to_quat, rotmat_to_rotvec, viewpoint_to_rotmat, wrap_degrees
-from posepipe.h5io import stored_root, write_strings
-from posepipe.prepare_chunks import create_image_stack, encode_chunk
-from posepipe.pascal3d_format import CLASS_OF_SYNSET, CLASSES, RENDERFORCNN_DIR, SYNSETS
-from posepipe.stage import Check, Option, Stage
+from posepipe.core.errors import InputError
+from posepipe.geometry.so3 import rotmat_to_quat, rotmat_to_rotvec, viewpoint_to_rotmat, wrap_degrees
+from posepipe.io.h5 import stored_root, write_strings
+from posepipe.io.image_stacks import create_image_stack, encode_chunk
+from posepipe.pascal3d.layout import CLASS_OF_SYNSET, CLASSES, RENDERFORCNN_DIR, SYNSETS
+from posepipe.core.stage import Check, Option, Stage
 
 NAME = re.compile(r"^(?P<synset>\d{8})_(?P<model>[0-9A-Za-z]+)_a(?P<a>-?\d+)_e(?P<e>-?\d+)_t(?P<t>-?\d+)"
                   r"_d(?P<d>-?\d+)\.(?P<ext>png|jpg|jpeg|PNG|JPG|JPEG)$")
@@ -114,8 +114,8 @@ def resize_one(item: tuple) -> tuple:
     """Decode and resize one image; returns ``(gzip chunk bytes, None)`` or ``(None, error line)``."""
     import cv2
 
-    from posepipe.crop_geometry import crop_image
-    from posepipe.images import read_image_rgb
+    from posepipe.geometry.crops import crop_image
+    from posepipe.io.images import read_image_rgb
 
     cv2.setNumThreads(1)
     path, size, level = item

@@ -33,15 +33,15 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from posepipe import report_figures as F
-from posepipe.errors import InputError, PosepipeError
-from posepipe.metrics import ACC, MEDERR, METRICS
-from posepipe.report_html import Figure, Heading, Text, to_html, to_markdown
-from posepipe.report_runs import trial_dirs
-from posepipe.report_tables import (PAPER_SOURCE, Evaluation, ablation_groups, ablation_table, category_table,
+from posepipe.report import figures as F
+from posepipe.core.errors import InputError, PosepipeError
+from posepipe.evaluation.metrics import ACC, MEDERR, METRICS
+from posepipe.report.html import Figure, Heading, Text, to_html, to_markdown
+from posepipe.io.runs import trial_dirs
+from posepipe.report.tables import (PAPER_SOURCE, Evaluation, ablation_groups, ablation_table, category_table,
                                     detection_table, load_evaluation, nested_table, paper_results, paper_table,
                                     quantization_table, side_by_side)
-from posepipe.stage import Argument, Check, Option, Stage
+from posepipe.core.stage import Argument, Check, Option, Stage
 
 CONVENTIONS = ("camera", "paper", "both")
 
@@ -172,7 +172,7 @@ def _jitter_validation(path: Path) -> list[tuple[str, dict]]:
 
 
 def _jitter_preview(inputs, count: int, dpi: int) -> bytes | None:
-    from posepipe.jitter_data import JitterSource
+    from posepipe.jitter.dataset import JitterSource
 
     source = JitterSource(inputs.paths["jitter"], inputs.paths.get("annotations"))
     try:

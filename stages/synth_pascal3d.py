@@ -3,7 +3,7 @@
 Output (a folder, default ``data/pascal3d`` in the work directory; ``--out`` overrides):
 
 - ``Annotations/{cls}_{imagenet,pascal}/*.mat``: MAT v5 ``record`` structs (see
-  :mod:`posepipe.synth_records` for every field), ``Images/{cls}_imagenet/*.JPEG`` and
+  :mod:`posepipe.synth.records` for every field), ``Images/{cls}_imagenet/*.JPEG`` and
   ``Images/{cls}_pascal/*.jpg``;
 - ``CAD/{cls}.mat`` (1 x K struct array: ``vertices``, 1-based ``faces``, ``pnames``, one
   field per keypoint) and ``CAD/{cls}/NN.off``;
@@ -40,16 +40,16 @@ from pathlib import Path
 
 import numpy as np
 
-from posepipe.cad import cad_sources, write_cad_class
-from posepipe.camera import Viewpoint, project_points
-from posepipe.errors import InputError
-from posepipe.pascal3d_format import CLASSES, SYNSETS, VOC_MAIN, annotation_dir, check_class, image_dir, \
+from posepipe.pascal3d.cad import cad_sources, write_cad_class
+from posepipe.geometry.camera import Viewpoint, project_points
+from posepipe.core.errors import InputError
+from posepipe.pascal3d.layout import CLASSES, SYNSETS, VOC_MAIN, annotation_dir, check_class, image_dir, \
     image_extension
-from posepipe.render import visible_points
-from posepipe.stage import Check, Option, Stage
-from posepipe.synth_matio import mat_bytes
-from posepipe.synth_records import record_struct
-from posepipe.synth_scene import background, class_models, encode_jpeg, face_colors, finish_image, model_radius, \
+from posepipe.geometry.render import visible_points
+from posepipe.core.stage import Check, Option, Stage
+from posepipe.pascal3d.matio import mat_bytes
+from posepipe.synth.records import record_struct
+from posepipe.synth.scene import background, class_models, encode_jpeg, face_colors, finish_image, model_radius, \
     part_palette, random_light, render_object, sample_pose, training_indices
 
 DEFAULT_OUT = "data/pascal3d"

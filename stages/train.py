@@ -13,7 +13,7 @@ Output ``runs/<model>-<repr>[-<name>]/`` (a folder):
 - ``run.json``: ``model``, ``repr``, ``convention``, ``backbone``, ``trials``, ``image_size``,
   ``classes`` (category order of the heads), ``k``, ``manifest`` (the effective manifest);
 - ``trial-<i>/model.pt``: ``{"format": "posepipe-train-model", "version": 1, "config",
-  "state_dict"}``, loaded by :func:`posepipe.predict.load_predictor`;
+  "state_dict"}``, loaded by :func:`posepipe.training.predict.load_predictor`;
 - ``trial-<i>/checkpoint-epoch<j>.pt`` (model, Adam state, history after epoch j);
 - ``trial-<i>/history.json``: per epoch ``epoch``, ``model`` (the loss used: the warm-up
   model for warm-up epochs), ``lr``, ``steps``, ``samples``, ``loss`` (mean), ``step_losses``;
@@ -35,9 +35,9 @@ import json
 import shutil
 from pathlib import Path
 
-from posepipe.errors import InputError
-from posepipe.manifest import manifest_dir, merge, read_toml
-from posepipe.stage import Argument, Check, Option, Stage
+from posepipe.core.errors import InputError
+from posepipe.core.manifest import manifest_dir, merge, read_toml
+from posepipe.core.stage import Argument, Check, Option, Stage
 
 MODELS = ("re", "rg", "c", "ms", "ms+", "mg", "mg+", "mr", "mr+", "mp", "mp+", "mx", "mx+", "mxp", "mxp+",
           "mle", "mle+")
@@ -176,7 +176,7 @@ def check_manifest(manifest: dict) -> None:
     widths = manifest["network"]["head_widths"]
     if not all(isinstance(w, int) and not isinstance(w, bool) and w > 0 for w in widths):
         raise InputError(f"network.head_widths must be positive integers, got {widths!r}", path="manifest")
-    from posepipe.pascal3d_format import CLASSES
+    from posepipe.pascal3d.layout import CLASSES
 
     for cls in manifest["data"]["classes"]:
         if cls not in CLASSES:
@@ -188,14 +188,14 @@ def check_manifest(manifest: dict) -> None:
 
 def run(manifest: dict, inputs) -> dict:
     check_manifest(manifest)
-    from posepipe.train_run import train_all
+    from posepipe.training.run import train_all
 
     return train_all(manifest, inputs)
 
 
 def resume_action(value, manifest: dict, workdir: Path, log) -> Path:
     """``--resume``: continue an interrupted run from its checkpoints (refuse if there are none)."""
-    from posepipe.execute import execute_stage, plan_stage
+    from posepipe.core.executor import execute_stage, plan_stage
 
     plan = plan_stage(STAGE, workdir, manifest=manifest)
     if plan.missing:
@@ -266,6 +266,6 @@ posepipe train mg+ --dictionary dictionary-k16.h5   # the + models use K = 16
 posepipe train mg+ --weights resnet50.pth   # feature network from a saved state_dict
 posepipe train mxp --sources rendered       # data ablation: rendered images only
 posepipe train mg+ --resume                 # after an interruption (kill -9 included)
-torchrun --nproc-per-node 2 -m posepipe.train_distributed mg+ --workdir W   # several processes
+torchrun --nproc-per-node 2 -m posepipe.cli.train_distributed mg+ --workdir W   # several processes
 """,
 )

@@ -8,7 +8,7 @@
   reaches every worker it started).
 - :func:`kill_mid_work`: start a command, wait until its temporary output
   ``.posepipe-tmp-*`` appears (the stage is working), wait a seeded random extra delay, SIGKILL.
-  The command runs with ``POSEPIPE_TEST_HOLD`` (see :func:`posepipe.execute._test_hold`) on a
+  The command runs with ``POSEPIPE_TEST_HOLD`` (see :func:`posepipe.core.executor._test_hold`) on a
   file never created, so it cannot finish before the kill however slow the machine is.
 - :func:`hold` / :func:`wait_for`: drive concurrent commands by marker files, never by sleeps.
 - :func:`output_digests`: SHA-256 of an output file, or of every file of a folder output.
@@ -27,11 +27,11 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from posepipe import registry
-from posepipe.execute import HOLD_ENV, TMP_PREFIX, execute_stage, output_path
-from posepipe.manifest import effective_manifest
-from posepipe.runner import Runner
-from posepipe.stage import Argument
+from posepipe.core import registry
+from posepipe.core.executor import HOLD_ENV, TMP_PREFIX, execute_stage, output_path
+from posepipe.core.manifest import effective_manifest
+from posepipe.core.parallel import Runner
+from posepipe.core.stage import Argument
 
 CLASSES = ["car", "chair", "bus"]
 SIZE = 48
@@ -114,7 +114,7 @@ def posepipe_command() -> list[str]:
     found = shutil.which("posepipe")
     if found:
         return [found]
-    return [sys.executable, "-c", "from posepipe.cli import main; main(prog_name='posepipe')"]
+    return [sys.executable, "-c", "from posepipe.cli.app import main; main(prog_name='posepipe')"]
 
 
 def environment(extra: dict | None = None) -> dict:
@@ -285,7 +285,7 @@ def cli(workdir: Path, *args: str, env: dict | None = None):
     """``posepipe ARGS --workdir W --jobs 1`` in-process (click's CliRunner); stdout and stderr together."""
     from click.testing import CliRunner
 
-    from posepipe.cli import main
+    from posepipe.cli.app import main
 
     jobs = [] if "--jobs" in args or (args and args[0] == "status") else ["--jobs", "1"]
     return CliRunner().invoke(main, [*args, "--workdir", str(workdir), *jobs], env=environment(env))

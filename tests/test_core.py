@@ -16,12 +16,12 @@ from click.testing import CliRunner
 
 import toy_stages
 from reliability_helpers import wait_for
-from posepipe import registry
-from posepipe.cli import main
-from posepipe.errors import InputError, ManifestError
-from posepipe.execute import HOLD_ENV, execute_stage, plan_stage
-from posepipe.manifest import effective_manifest
-from posepipe.runner import Runner
+from posepipe.core import registry
+from posepipe.cli.app import main
+from posepipe.core.errors import InputError, ManifestError
+from posepipe.core.executor import HOLD_ENV, execute_stage, plan_stage
+from posepipe.core.manifest import effective_manifest
+from posepipe.core.parallel import Runner
 
 HERE = Path(__file__).resolve().parent
 
@@ -341,7 +341,7 @@ def test_help_lists_every_stage():
 
 
 def test_list_flags_take_the_element_type():
-    from posepipe.cli import convert_flag
+    from posepipe.cli.app import convert_flag
 
     assert convert_flag("1,2", [0.5], "--x") == [1.0, 2.0]
     assert convert_flag("32,16", [], "--w") == [32, 16]

@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from posepipe.crop_geometry import crop_image, perspective_crop_homography
-from posepipe.errors import InputError
-from posepipe.execute import execute_stage
-from posepipe.h5io import read_strings
-from posepipe.images import read_image_rgb
-from posepipe.runner import Runner
+from posepipe.geometry.crops import crop_image, perspective_crop_homography
+from posepipe.core.errors import InputError
+from posepipe.core.executor import execute_stage
+from posepipe.io.h5 import read_strings
+from posepipe.io.images import read_image_rgb
+from posepipe.core.parallel import Runner
 
 from test_prepare_helpers import small_release
 

@@ -6,10 +6,10 @@ import pytest
 from hypothesis import given, settings, strategies as st
 from scipy.spatial.transform import Rotation
 
-from posepipe.camera import project_camera_points
-from posepipe.crop_geometry import (apply_homography, box_crop_homography, box_edges, crop_image, image_centre,
+from posepipe.geometry.camera import project_camera_points
+from posepipe.geometry.crops import (apply_homography, box_crop_homography, box_edges, crop_image, image_centre,
                                     perspective_crop, perspective_crop_homography, perspective_label, turn_toward)
-from posepipe.errors import InputError
+from posepipe.core.errors import InputError
 
 
 def _image(h=100, w=120, seed=0):
@@ -84,7 +84,7 @@ def test_turn_toward_is_scipys_minimal_alignment(x, y):
 def test_perspective_crop_sees_the_object_as_a_centred_camera_with_the_turned_label(du, dv, az, el, th):
     """Oracle: project an off-centre object with the source camera, map by H, and compare with the
     projection of the same object centred on the axis with rotation R_turn R."""
-    from posepipe.geometry import viewpoint_to_rotmat
+    from posepipe.geometry.so3 import viewpoint_to_rotmat
 
     f, principal = 800.0, np.array([319.5, 239.5])
     rotation = viewpoint_to_rotmat(az, el, th)

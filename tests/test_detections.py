@@ -1,4 +1,4 @@
-"""posepipe.detections: the toolkit's matching, AP, ARP, AVP on hand-computed cases, and the file readers."""
+"""posepipe.pascal3d.detections: the toolkit's matching, AP, ARP, AVP on hand-computed cases, and the file readers."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import scipy.io
 
-from posepipe import detections as D
-from posepipe.errors import InputError
+from posepipe.pascal3d import detections as D
+from posepipe.core.errors import InputError
 
 
 def dets(rows, classes=("car",), pose=None):

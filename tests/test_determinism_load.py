@@ -18,7 +18,7 @@ from contextlib import contextmanager
 import pytest
 
 import reliability_helpers as rh
-from posepipe.execute import execute_stage
+from posepipe.core.executor import execute_stage
 
 TRAIN = {**rh.VALUES["train"], "epochs": 2, "data.steps_per_epoch": 1}
 CHAIN = [(name, TRAIN if name == "train" else values) for name, values in rh.CHAIN]
@@ -73,7 +73,7 @@ def test_train_uses_the_manifests_thread_count_and_restores_the_callers(threads,
     """The thread count changes the bytes, so it is the manifest's, never the machine's or the caller's."""
     import torch
 
-    from posepipe import train_run
+    from posepipe.training import run as train_run
 
     seen = []
     monkeypatch.setattr(train_run, "_train_all", lambda *args: seen.append(torch.get_num_threads()) or {})

@@ -17,13 +17,13 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from posepipe import geometry
-from posepipe import pose_dictionary as pdict
-from posepipe.cli import main
-from posepipe.errors import InputError, ManifestError
-from posepipe.execute import execute_stage, plan_stage
-from posepipe.h5io import read_strings, write_strings
-from posepipe.runner import Runner
+from posepipe.geometry import so3 as geometry
+from posepipe.dictionary import kmeans as pdict
+from posepipe.cli.app import main
+from posepipe.core.errors import InputError, ManifestError
+from posepipe.core.executor import execute_stage, plan_stage
+from posepipe.io.h5 import read_strings, write_strings
+from posepipe.core.parallel import Runner
 
 CLASSES = ("boat", "car", "chair")
 FAST = {"k": 6, "n_init": 1}

@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from posepipe import metrics as M
-from posepipe.errors import InputError
-from posepipe.execute import execute_stage
-from posepipe.h5io import write_strings
+from posepipe.evaluation import metrics as M
+from posepipe.core.errors import InputError
+from posepipe.core.executor import execute_stage
+from posepipe.io.h5 import write_strings
 from posepipe.stages import evaluate as evaluate_stage
 
 SIZE = 8
@@ -385,8 +385,8 @@ def test_detections_with_a_run_crop_and_predict(tmp_path, fake_predictor):
 @pytest.mark.slow
 def test_a_real_trained_run_through_posepipe_predict(tmp_path):
     """The real train stage's predictor (small CNN, a few steps) through evaluate: the interface fits."""
-    pytest.importorskip("posepipe.predict")
-    from posepipe.train_fixtures import write_fixture
+    pytest.importorskip("posepipe.training.predict")
+    from posepipe.testing.train_fixtures import write_fixture
 
     workdir = make_workdir(tmp_path, trials=1)
     write_fixture(workdir, classes=("aeroplane", "car"), size=32)

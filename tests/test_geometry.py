@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from posepipe import geometry as g
+from posepipe.geometry import so3 as g
 
 N = 3000
 
@@ -139,7 +139,7 @@ def test_flip_identities():
 def test_flip_matches_mirrored_projection():
     """Mirroring the image about the principal point equals rendering the mirrored pose of the mirrored object;
     for the x = 0 symmetric CAD frame, S R S is the rotation that projects X to the mirrored pixel of S X."""
-    from posepipe.camera import Viewpoint, project_points
+    from posepipe.geometry.camera import Viewpoint, project_points
 
     rng = np.random.default_rng(4)
     pts = rng.uniform(-0.5, 0.5, (50, 3))
@@ -159,7 +159,7 @@ def test_rotmat_mean_is_on_so3_and_exact_for_identical():
 
 
 def test_shape_errors_are_typed():
-    from posepipe.errors import ShapeError
+    from posepipe.core.errors import ShapeError
 
     with pytest.raises(ShapeError):
         g.rotmat_to_rotvec(np.zeros((4, 3)))

@@ -6,11 +6,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from posepipe.camera import Viewpoint
-from posepipe.homography import (DegeneratePoints, apply_homography, fit_homography, normalising_transform,
+from posepipe.geometry.camera import Viewpoint
+from posepipe.geometry.homography import (DegeneratePoints, apply_homography, fit_homography, normalising_transform,
                                  projective_depth)
-from posepipe.jitter_fixture import plate_mesh
-from posepipe.jitter_geometry import jittered_rotmat, out_of_plane_fit, project_zero_based
+from posepipe.testing.jitter_fixture import plate_mesh
+from posepipe.jitter.homographies import jittered_rotmat, out_of_plane_fit, project_zero_based
 
 
 def random_homography(rng) -> np.ndarray:

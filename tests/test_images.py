@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from posepipe.errors import InputError
-from posepipe.images import image_info, read_image_rgb
+from posepipe.core.errors import InputError
+from posepipe.io.images import image_info, read_image_rgb
 
 
 def _rgb(h=30, w=40, seed=0):

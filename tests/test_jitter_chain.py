@@ -4,10 +4,10 @@ import h5py
 import numpy as np
 import pytest
 
-from posepipe import registry
-from posepipe.execute import execute_stage
-from posepipe.jitter_data import JitterSource
-from posepipe.runner import Runner
+from posepipe.core import registry
+from posepipe.core.executor import execute_stage
+from posepipe.jitter.dataset import JitterSource
+from posepipe.core.parallel import Runner
 
 ONE = Runner(jobs=1, show_progress=False)
 

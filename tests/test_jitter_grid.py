@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from posepipe.errors import InputError
-from posepipe.jitter_grid import check_axis, grid_offsets, parse_grid
+from posepipe.core.errors import InputError
+from posepipe.jitter.grid import check_axis, grid_offsets, parse_grid
 
 
 @pytest.mark.parametrize("text, values", [

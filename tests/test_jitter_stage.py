@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from posepipe import geometry
-from posepipe.errors import InputError, ManifestError
-from posepipe.execute import execute_stage
-from posepipe.jitter_data import JitterSource, warp_patch
-from posepipe.jitter_fixture import FixtureObject, car_mesh, plate_mesh, write_fixture
-from posepipe.runner import Runner
+from posepipe.geometry import so3 as geometry
+from posepipe.core.errors import InputError, ManifestError
+from posepipe.core.executor import execute_stage
+from posepipe.jitter.dataset import JitterSource, warp_patch
+from posepipe.testing.jitter_fixture import FixtureObject, car_mesh, plate_mesh, write_fixture
+from posepipe.core.parallel import Runner
 
 ONE = Runner(jobs=1, show_progress=False)
 OBJECTS = [FixtureObject(azimuth=30.0, elevation=10.0, theta=0.0),
@@ -147,7 +147,7 @@ def test_validation_figures_on_a_solid_object(work):
 
 
 def test_preview_writes_a_png_grid(work):
-    from posepipe.manifest import effective_manifest
+    from posepipe.core.manifest import effective_manifest
     from posepipe.stages import jitter
 
     path = jitter.preview("1", effective_manifest(jitter.STAGE, SMALL), work, log=lambda line: None)
@@ -160,7 +160,7 @@ def test_preview_writes_a_png_grid(work):
 
 
 def test_cli_grid_flags_and_errors(work):
-    from posepipe.cli import main
+    from posepipe.cli.app import main
 
     runner = CliRunner()
     out = runner.invoke(main, ["jitter", "--workdir", str(work), "--size", "32", "--az", "0..1", "--el", "0",

@@ -1,4 +1,4 @@
-"""posepipe.metrics on constructed errors, against scipy and hand-computed answers."""
+"""posepipe.evaluation.metrics on constructed errors, against scipy and hand-computed answers."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings, strategies as st
 from scipy.spatial.transform import Rotation
 
-from posepipe import metrics as M
-from posepipe.errors import InputError
+from posepipe.evaluation import metrics as M
+from posepipe.core.errors import InputError
 
 
 def test_rotation_errors_equal_scipy_magnitude():

@@ -4,7 +4,7 @@ import pytest
 import torch
 from torch import nn
 
-from posepipe.errors import InputError
+from posepipe.core.errors import InputError
 from posepipe.models.backbones import build_backbone
 from posepipe.models.heads import GroupedMLP, GroupLayout, PerBinDelta, PoseHead, scaled_widths
 

@@ -1,8 +1,8 @@
-"""posepipe.pose_dictionary: labels, soft labels, hemisphere, Bin & Delta targets, K-Means, and the
+"""posepipe.dictionary.kmeans: labels, soft labels, hemisphere, Bin & Delta targets, K-Means, and the
 quantization floor on the real Pascal3D+ pose labels (skipped where ../shared is absent).
 
 Oracles: brute-force nearest centres, the soft-label formula written out, scipy's Rotation for
-relative rotations and geodesic angles, and posepipe.geometry.rotmat_mean for the chordal mean.
+relative rotations and geodesic angles, and posepipe.geometry.so3.rotmat_mean for the chordal mean.
 """
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from posepipe import geometry
-from posepipe import pose_dictionary as pdict
-from posepipe.errors import ComputeError, InputError
+from posepipe.geometry import so3 as geometry
+from posepipe.dictionary import kmeans as pdict
+from posepipe.core.errors import ComputeError, InputError
 
 FAST = pdict.KMeansSettings(n_init=1, max_iter=100)
 

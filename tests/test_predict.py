@@ -1,4 +1,4 @@
-"""posepipe.predict: the API the evaluate stage uses, and a model that overfits 20 samples."""
+"""posepipe.training.predict: the API the evaluate stage uses, and a model that overfits 20 samples."""
 
 from pathlib import Path
 
@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from posepipe import geometry as geo
-from posepipe.errors import InputError
-from posepipe.execute import execute_stage
-from posepipe.predict import load_predictor
-from posepipe.train_fixtures import write_fixture
+from posepipe.geometry import so3 as geo
+from posepipe.core.errors import InputError
+from posepipe.core.executor import execute_stage
+from posepipe.training.predict import load_predictor
+from posepipe.testing.train_fixtures import write_fixture
 
 SMALL = {"network.backbone": "small", "network.image_size": 16, "network.head_widths": [64, 32],
          "network.bin_delta_width": 8, "epochs": 1, "data.steps_per_epoch": 2, "data.workers": 0,

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import scipy.io
 
-from posepipe.pascal3d_format import VOC_MAIN
+from posepipe.pascal3d.layout import VOC_MAIN
 
 VIEWPOINT_FIELDS = ("azimuth_coarse", "elevation_coarse", "azimuth", "elevation", "distance", "focal", "px", "py",
                     "theta", "error", "interval_azimuth", "interval_elevation", "num_anchor", "viewport")

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from posepipe.errors import InputError
-from posepipe.execute import execute_stage
-from posepipe.h5io import read_strings
-from posepipe.records import read_record
-from posepipe.runner import Runner
+from posepipe.core.errors import InputError
+from posepipe.core.executor import execute_stage
+from posepipe.io.h5 import read_strings
+from posepipe.pascal3d.records import read_record
+from posepipe.core.parallel import Runner
 
 from test_prepare_helpers import obj, small_release, viewpoint, write_image, write_lists, write_record
 
@@ -95,7 +95,7 @@ def test_protocol_is_one_manifest_key(tmp_path, release):
 
 
 def test_cad_models_are_stored_zero_based(tmp_path, release):
-    from posepipe.cad import load_cad_class
+    from posepipe.pascal3d.cad import load_cad_class
 
     out = _prepare(tmp_path / "work", release).output
     models = load_cad_class(release, "car")
@@ -174,7 +174,7 @@ def test_missing_image_leaves_its_objects_out(tmp_path, release):
 
 
 def test_bad_manifest_values_are_rejected(tmp_path, release):
-    from posepipe.errors import ManifestError
+    from posepipe.core.errors import ManifestError
 
     with pytest.raises(ManifestError):
         _prepare(tmp_path / "work", release, classes=["cars"])

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import scipy.io
 
-from posepipe import registry
-from posepipe.execute import execute_stage
-from posepipe.h5io import read_strings
+from posepipe.core import registry
+from posepipe.core.executor import execute_stage
+from posepipe.io.h5 import read_strings
 
 
 def _have(name):
@@ -89,7 +89,7 @@ def test_split_counts_match_the_lists_synth_wrote(synth_work):
 
 
 def test_cad_models_equal_the_release_files(synth_work):
-    from posepipe.cad import load_cad_class
+    from posepipe.pascal3d.cad import load_cad_class
 
     root = synth_work / "data" / "pascal3d"
     with h5py.File(synth_work / "annotations.h5", "r") as fh:
@@ -116,8 +116,8 @@ def test_crop_after_synth_and_rerun_does_nothing(synth_work):
 
 @pytest.mark.skipif(not _have("synth-renderforcnn"), reason="synth-renderforcnn stage not available yet")
 def test_prepare_renderforcnn_after_synth(tmp_path):
-    from posepipe.geometry import wrap_degrees
-    from posepipe.pascal3d_format import RENDERFORCNN_DIR
+    from posepipe.geometry.so3 import wrap_degrees
+    from posepipe.pascal3d.layout import RENDERFORCNN_DIR
     from posepipe.stages.prepare_renderforcnn import NAME
 
     work = tmp_path / "work"

@@ -72,7 +72,7 @@ def _rewrite(path, column: str, row: int, value) -> None:
         data[row] = value
         del fh[column]
         if data.dtype == object:
-            from posepipe.h5io import write_strings
+            from posepipe.io.h5 import write_strings
 
             write_strings(fh, column, [v.decode() if isinstance(v, bytes) else v for v in data])
         else:

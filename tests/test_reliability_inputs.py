@@ -17,7 +17,7 @@ import numpy as np
 import scipy.io
 
 import reliability_helpers as rh
-from posepipe.h5io import read_strings
+from posepipe.io.h5 import read_strings
 from reliability_helpers import synthetic_data  # noqa: F401  (a fixture)
 
 PASCAL = Path("data/pascal3d")

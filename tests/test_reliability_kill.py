@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 import reliability_helpers as rh
-from posepipe import registry
-from posepipe.cli import COMMON, make_stage_command, stage_values
-from posepipe.execute import plan_stage
-from posepipe.manifest import effective_manifest
+from posepipe.core import registry
+from posepipe.cli.app import COMMON, make_stage_command, stage_values
+from posepipe.core.executor import plan_stage
+from posepipe.core.manifest import effective_manifest
 
 NAMES = [name for name, _ in rh.CHAIN]
 

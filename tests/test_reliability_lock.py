@@ -13,7 +13,7 @@ from __future__ import annotations
 import pytest
 
 import reliability_helpers as rh
-from posepipe.execute import plan_stage
+from posepipe.core.executor import plan_stage
 
 SLOW = {"per_class": 24, "classes": rh.CLASSES, "seed": 1, "out": "data/slow"}
 

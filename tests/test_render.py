@@ -10,10 +10,10 @@ import pytest
 import trimesh
 from scipy.spatial import Delaunay
 
-from posepipe.camera import Viewpoint, project_points
-from posepipe.errors import InputError
-from posepipe.geometry import viewpoint_to_rotmat
-from posepipe.render import SceneObject, render, visible_points, visible_vertices
+from posepipe.geometry.camera import Viewpoint, project_points
+from posepipe.core.errors import InputError
+from posepipe.geometry.so3 import viewpoint_to_rotmat
+from posepipe.geometry.render import SceneObject, render, visible_points, visible_vertices
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 PASCAL = SHARED / "pascal3d"
@@ -87,7 +87,7 @@ def test_bad_input_is_refused():
 
 def _check_official_camera(model, vp: Viewpoint, width, height):
     """Keypoints projected with the official formula land on (or next to) the silhouette."""
-    from posepipe.synth_scene import render_object
+    from posepipe.synth.scene import render_object
 
     colors = np.full((len(model.faces), 3), 0.5)
     res = render_object(model, colors, vp, width, height, np.array([0.0, 0.5, 1.0]), 0.3)
@@ -107,7 +107,7 @@ def _check_official_camera(model, vp: Viewpoint, width, height):
 
 
 def test_procedural_model_at_a_pascal3d_viewpoint_matches_the_official_projection():
-    from posepipe.procedural_cad import procedural_model
+    from posepipe.synth.procedural_cad import procedural_model
 
     m = procedural_model("car", 0).cad
     _check_official_camera(m, Viewpoint(130.0, 12.0, -8.0, 14.0, 1.0, 3000.0, 160.5, 120.5), 320, 240)
@@ -115,7 +115,7 @@ def test_procedural_model_at_a_pascal3d_viewpoint_matches_the_official_projectio
 
 @pytest.mark.skipif(not (PASCAL / "CAD" / "tvmonitor.mat").exists(), reason="../shared/pascal3d absent")
 def test_real_cad_model_renders_with_the_official_camera():
-    from posepipe.cad import load_cad_class
+    from posepipe.pascal3d.cad import load_cad_class
 
     m = load_cad_class(PASCAL, "tvmonitor")[1]
     _check_official_camera(m, Viewpoint(-25.0, 8.0, 5.0, 12.0, 1.0, 3000.0, 150.5, 140.5), 300, 280)

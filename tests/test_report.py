@@ -14,10 +14,10 @@ import h5py
 import numpy as np
 import pytest
 
-from posepipe.errors import InputError
-from posepipe.execute import execute_stage
-from posepipe.pascal3d_format import CLASSES, SHORT_NAMES
-from posepipe.report_tables import fmt_stat, paper_results
+from posepipe.core.errors import InputError
+from posepipe.core.executor import execute_stage
+from posepipe.pascal3d.layout import CLASSES, SHORT_NAMES
+from posepipe.report.tables import fmt_stat, paper_results
 from test_evaluate import FakePredictor, make_workdir, metrics_of  # noqa: F401  (fixture helpers)
 
 from posepipe.stages import evaluate as evaluate_stage
@@ -274,7 +274,7 @@ def _text_overlaps(fig) -> list[tuple[str, str]]:
 
 def test_figure_labels_do_not_overlap(evaluated, tmp_path, monkeypatch):
     """Every figure the report makes, drawn in-process: no text of one axes lies on another's."""
-    from posepipe import report_figures
+    from posepipe.report import figures as report_figures
 
     checked, overlaps = [], {}
     png = report_figures._png
@@ -297,7 +297,7 @@ def test_figure_labels_do_not_overlap(evaluated, tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("models", [2, 3, 5])
 def test_azimuth_polar_labels_do_not_overlap_for_any_number_of_models(models, monkeypatch):
-    from posepipe import report_figures
+    from posepipe.report import figures as report_figures
 
     rng = np.random.default_rng(models)
     series = [(f"model-{i} (M_G+) axis-angle", rng.uniform(0, 360, 30), rng.uniform(0, 360, 30))

@@ -12,8 +12,8 @@ from __future__ import annotations
 import pytest
 
 import reliability_helpers as rh
-from posepipe.execute import execute_stage, plan_stage
-from posepipe.runner import Runner
+from posepipe.core.executor import execute_stage, plan_stage
+from posepipe.core.parallel import Runner
 
 distributed = pytest.importorskip("distributed")
 

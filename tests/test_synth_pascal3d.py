@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 import scipy.io
 
-from posepipe.cad import load_cad_class
-from posepipe.camera import Viewpoint, project_points
-from posepipe.errors import InputError
-from posepipe.execute import execute_stage
-from posepipe.pascal3d_format import CLASSES, VOC_MAIN
-from posepipe.runner import Runner
+from posepipe.pascal3d.cad import load_cad_class
+from posepipe.geometry.camera import Viewpoint, project_points
+from posepipe.core.errors import InputError
+from posepipe.core.executor import execute_stage
+from posepipe.pascal3d.layout import CLASSES, VOC_MAIN
+from posepipe.core.parallel import Runner
 from posepipe.stages.synth_pascal3d import parse_classes, parse_int_list
-from posepipe.synth_scene import render_object
+from posepipe.synth.scene import render_object
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 PASCAL = SHARED / "pascal3d"

@@ -12,12 +12,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from posepipe.errors import InputError
-from posepipe.execute import execute_stage
-from posepipe.geometry import viewpoint_to_rotmat
-from posepipe.pascal3d_format import RENDERFORCNN_DIR, SYNSETS
-from posepipe.procedural_cad import procedural_model
-from posepipe.runner import Runner
+from posepipe.core.errors import InputError
+from posepipe.core.executor import execute_stage
+from posepipe.geometry.so3 import viewpoint_to_rotmat
+from posepipe.pascal3d.layout import RENDERFORCNN_DIR, SYNSETS
+from posepipe.synth.procedural_cad import procedural_model
+from posepipe.core.parallel import Runner
 from posepipe.stages.synth_renderforcnn import image_name, model_md5, theta_of_tilt
 
 NAME = re.compile(r"^(\d{8})_([0-9a-f]{32})_a(\d{3})_e(-?\d{2,3})_t(\d{3})_d(\d{3})\.jpg$")

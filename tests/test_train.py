@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from posepipe.errors import InputError
-from posepipe.execute import execute_stage, plan_stage
-from posepipe.registry import load
-from posepipe.train_fixtures import write_fixture
+from posepipe.core.errors import InputError
+from posepipe.core.executor import execute_stage, plan_stage
+from posepipe.core.registry import load
+from posepipe.testing.train_fixtures import write_fixture
 
 from posepipe.models.losses import AXIS_ANGLE_ONLY, MODELS
 
@@ -156,8 +156,8 @@ def test_missing_target_column_names_the_file(workdir):
 
 def test_weights_option_initialises_the_feature_network(workdir):
     from posepipe.models.backbones import small_cnn
-    from posepipe.train_loop import build_network
-    from posepipe.train_run import prepare
+    from posepipe.training.loop import build_network
+    from posepipe.training.run import prepare
 
     torch.manual_seed(5)
     saved = small_cnn().state_dict()
@@ -178,7 +178,7 @@ def test_weights_option_initialises_the_feature_network(workdir):
 def test_cli_help_shows_models_and_examples():
     from click.testing import CliRunner
 
-    from posepipe.cli import main
+    from posepipe.cli.app import main
 
     result = CliRunner().invoke(main, ["train", "--help"])
     assert result.exit_code == 0, result.output
@@ -188,7 +188,7 @@ def test_cli_help_shows_models_and_examples():
 def test_cli_trains_and_resume_refuses_without_checkpoint(workdir):
     from click.testing import CliRunner
 
-    from posepipe.cli import main
+    from posepipe.cli.app import main
 
     args = ["train", "rg", "--workdir", str(workdir), "--backbone", "small", "--image-size", "32", "--epochs", "1",
             "--steps-per-epoch", "2", "--workers", "0", "--device", "cpu", "--seed", "3"]

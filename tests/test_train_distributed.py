@@ -19,8 +19,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from posepipe.execute import execute_stage
-from posepipe.train_fixtures import write_fixture
+from posepipe.core.executor import execute_stage
+from posepipe.testing.train_fixtures import write_fixture
 
 SETS = {"network.backbone": "small", "network.image_size": 16, "network.head_widths": [32, 16], "epochs": 2,
         "data.steps_per_epoch": 3, "data.workers": 0, "device": "cpu", "loss.k": 4, "optim.lr": 1e-4}
@@ -40,7 +40,7 @@ def test_two_gloo_processes_match_one_process(tmp_path):
     finally:
         torch.set_num_threads(torch_threads)
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-           "-m", "posepipe.train_distributed", "ms", "--workdir", str(two)]
+           "-m", "posepipe.cli.train_distributed", "ms", "--workdir", str(two)]
     for key, value in SETS.items():
         cmd += ["--set", f"{key}={','.join(map(str, value)) if isinstance(value, list) else value}"]
     env = {**os.environ, "POSEPIPE_PROGRESS": "0", "OMP_NUM_THREADS": "1"}

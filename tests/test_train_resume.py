@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from posepipe.errors import InputError
-from posepipe.execute import execute_stage
-from posepipe.train_fixtures import write_fixture
+from posepipe.core.errors import InputError
+from posepipe.core.executor import execute_stage
+from posepipe.testing.train_fixtures import write_fixture
 from reliability_helpers import wait_for
 
 VALUES = {"model": "mg", "network.backbone": "small", "network.image_size": 16, "network.head_widths": [32, 16],
@@ -26,8 +26,8 @@ FILES = ("run.json", "trial-0/model.pt", "trial-0/history.json", "trial-0/checkp
 CHILD = """
 import json, sys, time, torch
 torch.set_num_threads(1)
-from posepipe import train_loop
-from posepipe.execute import execute_stage
+from posepipe.training import loop as train_loop
+from posepipe.core.executor import execute_stage
 write, written = train_loop.atomic_write_bytes, []
 def write_then_stop(path, data):
     write(path, data)
@@ -76,9 +76,9 @@ def test_sigkill_then_rerun_equals_uninterrupted_run(tmp_path):
 
 def test_interrupted_in_process_resumes_through_resume_action(tmp_path):
     """An interruption (KeyboardInterrupt mid-epoch) and `--resume` (the CLI action)."""
-    from posepipe.registry import load
+    from posepipe.core.registry import load
     from posepipe.stages.train import resume_action
-    from posepipe.manifest import effective_manifest
+    from posepipe.core.manifest import effective_manifest
 
     write_fixture(tmp_path / "a")
     write_fixture(tmp_path / "b")
@@ -91,7 +91,7 @@ def test_interrupted_in_process_resumes_through_resume_action(tmp_path):
 
     # interrupt the stage's run after 8 of its 12 steps (epoch 1 checkpointed); the stage's run
     # looks train_all up at call time, so patching the module attribute reaches it
-    import posepipe.train_run as train_run
+    import posepipe.training.run as train_run
 
     real = train_run.train_all
     train_run.train_all = lambda m, inputs: real(m, inputs, stop_after_steps=8)

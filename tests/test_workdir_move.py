@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 import reliability_helpers as rh
-from posepipe.errors import InputError
-from posepipe.execute import execute_stage, plan_stage
+from posepipe.core.errors import InputError
+from posepipe.core.executor import execute_stage, plan_stage
 
 STEPS = ["synth-pascal3d", "synth-renderforcnn", "prepare-pascal3d", "prepare-renderforcnn", "crop", "jitter"]
 MATERIALIZED = {**rh.VALUES["jitter"], "materialize": True}
@@ -112,7 +112,7 @@ def test_removed_external_root_is_one_error_line_naming_it(external):
 
 
 def test_lazy_training_source_names_a_removed_root(external):
-    from posepipe.jitter_data import _SourceImages
+    from posepipe.jitter.dataset import _SourceImages
 
     workdir, root = external
     shutil.rmtree(root)

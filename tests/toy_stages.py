@@ -14,9 +14,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from posepipe.errors import InputError
-from posepipe.registry import Entry
-from posepipe.stage import Check, Option, Stage
+from posepipe.core.errors import InputError
+from posepipe.core.registry import Entry
+from posepipe.core.stage import Check, Option, Stage
 
 
 def _source_inputs(manifest, workdir: Path):
@@ -85,7 +85,7 @@ TOY_STAGES = {"toy-source": TOY_SOURCE, "toy-square": TOY_SQUARE}
 
 def install() -> None:
     """Add the toy stages to the registry (for this process)."""
-    from posepipe import registry
+    from posepipe.core import registry
 
     if "toy-source" in registry.BY_NAME:
         return
@@ -101,6 +101,6 @@ def install() -> None:
 
 if __name__ == "__main__":  # used by subprocess tests: python tests/toy_stages.py <posepipe args>
     install()
-    from posepipe.cli import main
+    from posepipe.cli.app import main
 
     main()

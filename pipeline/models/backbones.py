@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from ..errors import InputError
+from posepipe.core.errors import InputError
 
 BACKBONES = ("resnet50", "resnet18", "vgg13_bn", "small")
 IMAGENET_MEAN = (0.485, 0.456, 0.406)

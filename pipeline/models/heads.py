@@ -166,7 +166,7 @@ class PoseHead(nn.Module):
     def __init__(self, family: str, repr: str, categories: int, feature_dim: int, k: int = 0,
                  per_bin: bool = False, widths: list[int] | None = None, bin_delta_width: int | None = None):
         super().__init__()
-        from .losses import POSE_DIM
+        from posepipe.models.losses import POSE_DIM
 
         self.family, self.repr, self.categories = family, repr, categories
         d = POSE_DIM[repr]

@@ -7,9 +7,9 @@ the sample's category), ``l*`` the true bin, ``p`` the Bin network's softmax, ``
 
 Convention: poses are axis-angle vectors (radians, ``r = angle * axis``, 3 numbers) or
     quaternions (scalar first ``(w, x, y, z)``, 4 numbers), in the run's target convention
-    (``camera`` or ``paper``, see :mod:`posepipe.geometry`); the loss does not care which.
+    (``camera`` or ``paper``, see :mod:`posepipe.geometry.so3`); the loss does not care which.
 Convention: ``L_R`` is the geodesic angle in radians (``torch_rotvec_geodesic`` /
-    ``torch_quat_geodesic`` / ``torch_rotmat_geodesic`` of :mod:`posepipe.geometry`: finite
+    ``torch_quat_geodesic`` / ``torch_rotmat_geodesic`` of :mod:`posepipe.geometry.so3`: finite
     gradients at angle 0 and pi); it is not squared.
 Convention: ``g(z, dy)`` is ``z + dy`` for axis-angle and ``(z + dy) / ||z + dy||`` for
     quaternions; ``mr`` / ``mr+`` use ``R(z) exp(dy)`` (right multiplication, dy in the
@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from .. import geometry as geo
+from posepipe.geometry import so3 as geo
 
 REPRS = ("axis-angle", "quaternion")
 POSE_DIM = {"axis-angle": 3, "quaternion": 4}

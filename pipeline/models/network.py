@@ -16,9 +16,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from .backbones import build_backbone
-from .heads import PoseHead
-from .losses import POSE_DIM, model_kind
+from posepipe.models.backbones import build_backbone
+from posepipe.models.heads import PoseHead
+from posepipe.models.losses import POSE_DIM, model_kind
 
 
 def network_config(manifest: dict, classes: list[str], k: int) -> dict:

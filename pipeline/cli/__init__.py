@@ -1,0 +1,1 @@
+"""The Click layer over the stage registry: the stage commands, status, run and demo."""

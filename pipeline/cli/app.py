@@ -1,0 +1,508 @@
+"""The command line: a thin Click layer over the stage registry.
+
+Stage commands are built from each stage's declared options when they are invoked (stage
+modules import lazily), so ``posepipe --help`` stays fast and lists every stage from
+:data:`posepipe.core.registry.ENTRIES`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+import time
+import traceback
+from pathlib import Path
+
+import click
+
+from posepipe import __version__
+from posepipe.core import registry
+from posepipe.core.errors import InputError, ManifestError, PosepipeError
+from posepipe.core.stage import Argument, Option, Stage
+
+DEFAULT_WORKDIR = "posepipe-work"
+
+
+# --------------------------------------------------------------------------- errors
+
+@contextlib.contextmanager
+def reported_errors(verbose: bool, what: str = ""):
+    """Turn exceptions into one ``posepipe: error: ...`` line and an exit status (2 bad input, 1 failure)."""
+    try:
+        yield
+    except PosepipeError as exc:
+        if verbose:
+            traceback.print_exc()
+        click.echo(f"posepipe: error: {exc.line()}", err=True)
+        sys.exit(exc.exit_code)
+    except KeyboardInterrupt:
+        click.echo("posepipe: interrupted; no output was changed", err=True)
+        sys.exit(130)
+    except (click.exceptions.Exit, click.exceptions.Abort, click.ClickException, SystemExit):
+        raise
+    except Exception as exc:  # a failed computation
+        if verbose:
+            traceback.print_exc()
+        prefix = f"{what} failed: " if what else ""
+        click.echo(f"posepipe: error: {prefix}{type(exc).__name__}: {exc} (rerun with -v for the traceback)",
+                   err=True)
+        sys.exit(1)
+
+
+def echo(line: str) -> None:
+    click.echo(line)
+
+
+# --------------------------------------------------------------------------- common options
+
+def common_options() -> list[click.Parameter]:
+    return [
+        click.Option(["--workdir", "workdir"], type=click.Path(file_okay=False), envvar="POSEPIPE_WORKDIR",
+                     default=DEFAULT_WORKDIR, show_default=True, show_envvar=True,
+                     help="Work directory holding every stage's output."),
+        click.Option(["--manifest", "manifest_file"], type=click.Path(dir_okay=False), default=None,
+                     help="TOML file overriding keys of the stage's default manifest."),
+        click.Option(["--force", "force"], is_flag=True, help="Recompute even if the output is up to date."),
+        click.Option(["--jobs", "jobs"], type=click.IntRange(min=1), default=2, show_default=True,
+                     help="Parallel workers."),
+        click.Option(["--backend", "backend"], type=click.Choice(["loky", "threading", "dask"]), default="loky",
+                     show_default=True, help="joblib backend; dask runs on a dask.distributed cluster."),
+        click.Option(["--scheduler", "scheduler"], default=None, metavar="ADDRESS",
+                     help="dask.distributed scheduler address for --backend dask, e.g. tcp://host:8786."),
+        click.Option(["-v", "--verbose", "verbose"], is_flag=True, help="Show tracebacks and more detail."),
+    ]
+
+
+COMMON = {"workdir", "manifest_file", "force", "jobs", "backend", "scheduler", "verbose"}
+
+
+def _dest(key: str) -> str:
+    return "opt_" + key.replace(".", "__").replace("-", "_")
+
+
+def _lookup(manifest: dict, dotted: str):
+    node = manifest
+    for part in dotted.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return None
+        node = node[part]
+    return node
+
+
+def convert_flag(text, default, flag: str):
+    """Turn a flag's string into the type of the manifest default (lists split on commas)."""
+    if not isinstance(text, str):
+        return text
+    try:
+        if isinstance(default, bool):
+            low = text.strip().lower()
+            if low in ("1", "true", "yes", "on"):
+                return True
+            if low in ("0", "false", "no", "off"):
+                return False
+            raise ValueError
+        if isinstance(default, int):
+            return int(text)
+        if isinstance(default, float):
+            return float(text)
+        if isinstance(default, list):
+            items = [t.strip() for t in text.split(",") if t.strip()]
+            if default:
+                return [convert_flag(t, default[0], flag) for t in items]
+            return [_guess_scalar(t) for t in items]  # no example element: int, float, else string
+    except ValueError:
+        kind = type(default).__name__
+        raise ManifestError(f"{flag} expects a {kind}, got {text!r}", path="command line") from None
+    return text
+
+
+def _guess_scalar(text: str):
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
+def stage_values(stage: Stage, kwargs: dict) -> dict:
+    """Manifest values set by this invocation's flags and arguments (dotted keys)."""
+    raw = {}
+    for param in stage.options:
+        if isinstance(param, Option) and param.action is not None:
+            continue
+        value = kwargs.get(_dest(param.key))
+        if value is None or (param.multiple and not value):
+            continue
+        if isinstance(param, Option) and param.is_flag and value is False:
+            continue
+        label = param.flags[0].split("/")[0] if isinstance(param, Option) else param.name.upper()
+        if param.multiple:  # each value may itself parse to a list (``a,b c``): flatten
+            parsed = [param.parse(v) if param.parse is not None else v for v in value]
+            value = [x for p in parsed for x in (p if isinstance(p, list) else [p])]
+        elif param.parse is not None and isinstance(value, str):
+            value = param.parse(value)
+        raw[param.key] = (value, label)
+    values = {k: v for k, (v, _) in raw.items()}
+    # convert plain strings to the default's type (defaults may depend on arguments, e.g. train MODEL)
+    from posepipe.core.manifest import default_manifest
+
+    defaults, _ = default_manifest(stage, values)
+    return {key: convert_flag(value, _lookup(defaults, key), label) for key, (value, label) in raw.items()}
+
+
+def click_params(stage: Stage) -> list[click.Parameter]:
+    params: list[click.Parameter] = []
+    for p in stage.options:
+        if isinstance(p, Argument):
+            if p.multiple:
+                params.append(click.Argument([_dest(p.key)], nargs=-1, required=p.required,
+                                             metavar=p.name.upper() + " ..."))
+            else:
+                params.append(click.Argument([_dest(p.key)], required=p.required, metavar=p.name.upper()))
+            continue
+        kwargs = dict(default=None, help=p.help)
+        if p.is_flag:
+            kwargs.update(is_flag=True, default=False)
+        elif "/" in p.flags[0]:
+            pass  # boolean pair --x/--no-x: stays None unless given
+        else:
+            kwargs["type"] = click.Choice(p.choices) if p.choices else str
+            kwargs["metavar"] = p.metavar
+            kwargs["multiple"] = p.multiple
+        params.append(click.Option(list(p.flags) + [_dest(p.key)], **kwargs))
+    return params + common_options()
+
+
+def stage_help(stage: Stage) -> str:
+    text = stage.summary
+    if stage.examples:
+        lines = stage.examples.strip().splitlines()
+        if lines and lines[0].lower().startswith("example"):
+            lines = lines[1:]
+        text += "\n\n\b\nExamples:\n" + "\n".join("  " + line.strip() for line in lines)
+    text += "\n\nOutput: the path in the work directory printed as the last line."
+    return text
+
+
+def run_stage_cli(stage: Stage, values: dict, common: dict) -> Path:
+    from posepipe.core.executor import execute_stage
+    from posepipe.core.lock import workdir_lock
+    from posepipe.core.parallel import Runner
+
+    workdir = Path(common["workdir"])
+    runner = Runner(jobs=common["jobs"], backend=common["backend"], scheduler=common["scheduler"])
+    with workdir_lock(workdir, command=f"posepipe {' '.join(registry.entry(stage.name).command)}", log=echo):
+        result = execute_stage(stage, workdir, values=values, manifest_file=common["manifest_file"],
+                               force=common["force"], runner=runner, log=echo, verbose=common["verbose"])
+    if result.skipped:
+        echo(f"{stage.name}: up to date, nothing to do")
+    else:
+        if result.summary:
+            echo(result.summary.rstrip())
+        why = f" (was: {'; '.join(result.reasons)})" if result.reasons and common["verbose"] else ""
+        echo(f"{stage.name}: done in {result.seconds:.1f} s{why}")
+    echo(str(result.output))
+    return result.output
+
+
+def make_stage_command(entry: registry.Entry) -> click.Command:
+    stage = registry.load(entry.name)
+    cmd_name = entry.command[-1]
+
+    def callback(**kwargs):
+        common = {k: kwargs.pop(k) for k in list(kwargs) if k in COMMON}
+        with reported_errors(common["verbose"], what=stage.name):
+            for p in stage.options:
+                if isinstance(p, Option) and p.action is not None and kwargs.get(_dest(p.key)) not in (None, False):
+                    run_action(stage, p, kwargs, common)
+                    return
+            run_stage_cli(stage, stage_values(stage, kwargs), common)
+
+    return click.Command(cmd_name, callback=callback, params=click_params(stage), help=stage_help(stage),
+                         short_help=entry.summary)
+
+
+def run_action(stage: Stage, option: Option, kwargs: dict, common: dict) -> None:
+    from posepipe.core.lock import workdir_lock
+    from posepipe.core.manifest import effective_manifest
+
+    value = kwargs[_dest(option.key)]
+    if option.parse is not None and isinstance(value, str):
+        value = option.parse(value)
+    manifest = effective_manifest(stage, stage_values(stage, kwargs), common["manifest_file"])
+    workdir = Path(common["workdir"])
+    with workdir_lock(workdir, command=f"posepipe {stage.name} {option.flags[0]}", log=echo):
+        path = option.action(value, manifest, workdir, echo)
+    echo(str(path))
+
+
+# --------------------------------------------------------------------------- lazy groups
+
+class StageGroup(click.Group):
+    """A group whose stage subcommands are built (and their modules imported) only when used."""
+
+    def __init__(self, *args, prefix: tuple[str, ...] = (), **kwargs):
+        super().__init__(*args, **kwargs)
+        self.prefix = prefix
+
+    def _entries(self) -> dict[str, registry.Entry]:
+        n = len(self.prefix)
+        return {e.command[n]: e for e in registry.ENTRIES
+                if e.command[:n] == self.prefix and len(e.command) == n + 1}
+
+    def _subgroups(self) -> dict[str, str]:
+        n = len(self.prefix)
+        groups = {}
+        for e in registry.ENTRIES:
+            if e.command[:n] == self.prefix and len(e.command) > n + 1:
+                groups.setdefault(e.command[n], e.summary)
+        return groups
+
+    def list_commands(self, ctx):
+        names = set(super().list_commands(ctx)) | set(self._entries()) | set(self._subgroups())
+        order = [e.command[len(self.prefix)] for e in registry.ENTRIES if e.command[:len(self.prefix)] == self.prefix]
+        ordered = list(dict.fromkeys(order))
+        return ordered + sorted(names - set(ordered))
+
+    def get_command(self, ctx, name):
+        cmd = super().get_command(ctx, name)
+        if cmd is not None:
+            return cmd
+        if name in self._subgroups():
+            subs = [e for e in registry.ENTRIES if e.command[:len(self.prefix) + 1] == self.prefix + (name,)]
+            return StageGroup(name, prefix=self.prefix + (name,),
+                              help=f"Stages: {', '.join(' '.join(e.command) for e in subs)}.",
+                              short_help=" / ".join(e.summary.split('.')[0] for e in subs)[:80])
+        entry = self._entries().get(name)
+        if entry is None:
+            return None
+        try:
+            return make_stage_command(entry)
+        except ImportError as exc:
+            reason = str(exc)
+            return click.Command(name, help=f"(not available: {reason})", short_help=f"(not available: {reason})",
+                                 callback=lambda: _unavailable(entry, reason))
+
+    def format_commands(self, ctx, formatter):
+        # short help from the registry table, without importing the stage modules
+        rows = []
+        entries, groups = self._entries(), self._subgroups()
+        for name in self.list_commands(ctx):
+            if name in entries:
+                rows.append((name, entries[name].summary))
+            elif name in groups:
+                subs = [e for e in registry.ENTRIES if e.command[:len(self.prefix) + 1] == self.prefix + (name,)]
+                rows.append((name, "; ".join(f"{e.command[-1]}: {e.summary.rstrip('.')}" for e in subs)))
+            else:
+                cmd = super().get_command(ctx, name)
+                if cmd is not None and not cmd.hidden:
+                    rows.append((name, cmd.get_short_help_str(limit=200)))
+        if rows:
+            with formatter.section("Commands"):
+                formatter.write_dl(rows)
+
+
+def _unavailable(entry, exc):
+    click.echo(f"posepipe: error: stage {entry.name} is not available: {exc}", err=True)
+    sys.exit(1)
+
+
+@click.group(cls=StageGroup, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.version_option(__version__, prog_name="posepipe")
+def main():
+    """posepipe: Pascal3D+ to training data for monocular 3D orientation estimation, and the
+    models of Mahendran et al. (geodesic regression, Bin & Delta, 3D pose jittering).
+
+    \b
+    Typical chain (each stage caches its output in the work directory):
+      posepipe synth pascal3d && posepipe synth renderforcnn
+      posepipe prepare pascal3d && posepipe prepare renderforcnn
+      posepipe crop && posepipe jitter && posepipe dictionary
+      posepipe train mg+ && posepipe evaluate mg+-axis-angle && posepipe report
+    or all at once on the built-in synthetic data: posepipe demo
+    """
+
+
+# --------------------------------------------------------------------------- status / run
+
+def stage_instances(stage: Stage, workdir: Path) -> list[dict]:
+    """CLI values of each output of a stage to show in status: the stage's own list when it has one."""
+    if stage.instances is not None:
+        return stage.instances(workdir)
+    required = [p for p in stage.options if isinstance(p, Argument) and p.required]
+    return [] if required else [{}]
+
+
+def status_of(stage: Stage, plan, workdir: Path, digests) -> tuple[str, str]:
+    """State and reasons of one output. An output made with other manifest keys than the defaults
+    (by flags, --manifest or the demo) is up to date if its own recorded manifest still gives the
+    same key; the keys that differ from the defaults are named."""
+    from posepipe.core.executor import plan_stage
+
+    if plan.up_to_date or plan.stamp is None:
+        return ("up to date" if plan.up_to_date else "stale"), "; ".join(plan.reasons)
+    try:
+        own = plan_stage(stage, workdir, manifest=plan.stamp.get("manifest", {}), digests=digests)
+    except Exception:  # a stamp from an older stage version whose manifest lacks today's keys
+        return "stale", "; ".join(plan.reasons)
+    keyed = [r[len("changed manifest key "):] for r in plan.reasons if r.startswith("changed manifest key ")]
+    if own.up_to_date:
+        return "up to date", (f"made with non-default {', '.join(keyed)} (`posepipe run` would redo it)"
+                              if keyed else "")
+    return "stale", "; ".join(own.reasons)
+
+
+def _dataset_root_of(stage: Stage, plan, workdir: Path) -> Path | None:
+    """The dataset folder a stage reads: with the manifest its output was made with, if any."""
+    from posepipe.core.cache import read_stamp
+
+    if stage.dataset_root is None:
+        return None
+    stamp = plan.stamp
+    if stamp is None:  # not read when an input of today's manifest is missing
+        try:
+            stamp = read_stamp(plan.output, stage.output_kind)
+        except Exception:  # status reports a damaged output on its own row
+            stamp = None
+    if stamp:
+        try:
+            return stage.dataset_root({**plan.manifest, **stamp.get("manifest", {})}, workdir)
+        except Exception:  # a stamp from an older stage version: today's manifest below
+            pass
+    return stage.dataset_root(plan.manifest, workdir)
+
+
+@main.command("status")
+@click.option("--workdir", type=click.Path(file_okay=False), envvar="POSEPIPE_WORKDIR", default=DEFAULT_WORKDIR,
+              show_default=True, help="Work directory.")
+@click.option("-v", "--verbose", is_flag=True, help="Show tracebacks.")
+def status_command(workdir, verbose):
+    """Every stage with its output path, whether it is up to date, and why not.
+
+    \b
+    Examples:
+      posepipe status
+      posepipe status --workdir runs-on-real-data
+    """
+    from posepipe.core.cache import DigestCache
+    from posepipe.core.executor import plan_stage
+    from posepipe.io.h5 import stored_root
+
+    workdir = Path(workdir)
+    digests = DigestCache(workdir)
+    rows, roots = [], []
+    with reported_errors(verbose, what="status"):
+        for entry in registry.ENTRIES:
+            label = " ".join(entry.command)
+            try:
+                stage = registry.load(entry.name)
+            except ImportError as exc:
+                rows.append((label, "-", "not available", str(exc)))
+                continue
+            instances = stage_instances(stage, workdir)
+            if not instances:
+                rows.append((label, "-", "no runs yet", ""))
+            for values in instances:
+                try:
+                    plan = plan_stage(stage, workdir, values, digests=digests)
+                    state, why = status_of(stage, plan, workdir, digests)
+                except PosepipeError as exc:
+                    rows.append((label, "-", "cannot plan", exc.line()))
+                    continue
+                rel = os.path.relpath(plan.output, workdir.absolute())
+                name = f"{label} {rel.split(os.sep, 1)[-1]}" if values else label
+                rows.append((name, rel, state, why))
+                root = _dataset_root_of(stage, plan, workdir)
+                if root is not None:
+                    roots.append((name, root))
+        digests.save()
+    widths = [max(len(r[i]) for r in rows + [("stage", "output", "state", "")]) for i in range(3)]
+    click.echo(f"{'stage':<{widths[0]}}  {'output':<{widths[1]}}  {'state':<{widths[2]}}  why")
+    for r in rows:
+        click.echo(f"{r[0]:<{widths[0]}}  {r[1]:<{widths[1]}}  {r[2]:<{widths[2]}}  {r[3]}")
+    if roots:
+        click.echo("dataset roots read:")
+        width = max(len(name) for name, _ in roots)
+        for name, root in roots:
+            shown = stored_root(root, workdir)
+            click.echo(f"  {name:<{width}}  {shown}" + ("" if Path(root).is_dir() else "  (not found)"))
+    click.echo(str(workdir.absolute()))
+
+
+@main.command("run", context_settings={"ignore_unknown_options": False})
+@click.option("--until", "until", default=None, metavar="STAGE",
+              help="Last stage to run (a registry name such as crop or prepare-pascal3d).")
+@click.pass_context
+def run_command(ctx, until, **common):
+    """Run the chain in order with each stage's default manifest, skipping what is up to date.
+
+    \b
+    Examples:
+      posepipe run --until crop
+      posepipe run --workdir work --jobs 2
+    """
+    from posepipe.core.executor import execute_stage
+    from posepipe.core.lock import workdir_lock
+    from posepipe.core.parallel import Runner
+
+    with reported_errors(common["verbose"], what="run"):
+        if common["manifest_file"]:
+            raise InputError("posepipe run uses each stage's default manifest; pass --manifest to a stage command")
+        names = registry.chain(until)
+        workdir = Path(common["workdir"])
+        runner = Runner(jobs=common["jobs"], backend=common["backend"], scheduler=common["scheduler"])
+        with workdir_lock(workdir, command="posepipe run", log=echo):
+            last = None
+            chained: dict[str, dict] = {}
+            for i, name in enumerate(names, 1):
+                start = time.monotonic()
+                result = execute_stage(name, workdir, values=chained.get(name), force=common["force"],
+                                       runner=runner, log=echo, verbose=common["verbose"])
+                if name == "train":  # evaluate scores the run the chain just trained
+                    chained["evaluate"] = {"run": result.output.name}
+                state = "up to date" if result.skipped else f"done in {time.monotonic() - start:.1f} s"
+                echo(f"[{i}/{len(names)}] {name}: {state}")
+                last = result.output
+        echo(str(last))
+
+
+for _param in common_options():
+    run_command.params.append(_param)
+
+
+@main.command("demo")
+@click.option("--quick", is_flag=True, help="A smaller chain (3 classes, 2 models, 1 epoch): under 2 minutes.")
+@click.pass_context
+def demo_command(ctx, quick, **common):
+    """The whole chain on the built-in synthetic Pascal3D+: synth, prepare, crop, jitter,
+    dictionary, train (re, rg, c, mg, mg+ on the small CNN), evaluate and report.
+
+    Rerunning does nothing (every stage is cached). --manifest FILE overrides keys of the
+    [full] / [quick] tables of manifests/demo.toml.
+
+    \b
+    Examples:
+      posepipe demo
+      posepipe demo --quick --workdir /tmp/demo
+    """
+    from posepipe.cli.demo import run_demo
+    from posepipe.core.lock import workdir_lock
+    from posepipe.core.parallel import Runner
+
+    with reported_errors(common["verbose"], what="demo"):
+        workdir = Path(common["workdir"])
+        runner = Runner(jobs=common["jobs"], backend=common["backend"], scheduler=common["scheduler"])
+        with workdir_lock(workdir, command="posepipe demo", log=echo):
+            report = run_demo(workdir, quick, runner, echo, force=common["force"], verbose=common["verbose"],
+                              manifest_file=common["manifest_file"])
+        echo(str(report / "index.html"))
+
+
+for _param in common_options():
+    demo_command.params.append(_param)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

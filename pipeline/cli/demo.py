@@ -1,0 +1,71 @@
+"""``posepipe demo``: every stage of the chain on the built-in synthetic data.
+
+The demo is not a stage of its own: it runs the ordinary stages with the values of one table
+of ``manifests/demo.toml`` (``full`` or ``quick``), so each output is cached as usual and a
+second ``posepipe demo`` does nothing.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from posepipe.core.executor import execute_stage
+from posepipe.core.manifest import manifest_dir, merge, read_toml
+from posepipe.core.parallel import Runner
+
+
+def demo_settings(quick: bool, manifest_file: Path | None = None) -> dict:
+    path = manifest_dir() / "demo.toml"
+    table = read_toml(path)
+    mode = "quick" if quick else "full"
+    settings = table[mode]
+    if manifest_file is not None:
+        override = read_toml(manifest_file)
+        settings = merge(settings, override.get(mode, override), {}, Path(manifest_file))
+    return settings
+
+
+def demo_plan(s: dict) -> list[tuple[str, dict]]:
+    """The stages to run, in order, each with its manifest values (dotted keys)."""
+    classes = list(s["classes"])
+    plan: list[tuple[str, dict]] = [
+        ("synth-pascal3d", {"per_class": s["pascal_per_class"], "classes": classes, "seed": s["seed"]}),
+        ("synth-renderforcnn", {"per_class": s["rendered_per_class"], "classes": classes, "seed": s["seed"]}),
+        ("prepare-pascal3d", {}),
+        ("prepare-renderforcnn", {"size": s["size"]}),
+        ("crop", {"size": s["size"]}),
+        ("jitter", {"size": s["size"]}),
+        ("dictionary", {"k": s["k"], "reduce_k": True}),
+    ]
+    runs = []
+    for model in s["models"]:
+        values = {"model": model, "network.backbone": s["backbone"], "network.image_size": s["size"],
+                  "epochs": s["epochs"], "trials": s["trials"], "seed": s["seed"],
+                  "data.steps_per_epoch": s["steps_per_epoch"], "device": "cpu"}
+        if model not in ("re", "rg"):
+            values["loss.k"] = s["k"]
+        plan.append(("train", values))
+        runs.append(model)
+    for name in runs:
+        plan.append(("evaluate", {"run": f"{name}-axis-angle"}))
+    plan.append(("report", {"runs": [f"{name}-axis-angle" for name in runs]}))
+    return plan
+
+
+def run_demo(workdir: Path, quick: bool, runner: Runner, log, force: bool = False, verbose: bool = False,
+             manifest_file: Path | None = None) -> Path:
+    plan = demo_plan(demo_settings(quick, manifest_file))
+    start = time.monotonic()
+    last = Path(workdir)
+    for i, (name, values) in enumerate(plan, 1):
+        t0 = time.monotonic()
+        label = name + (f" {values['model']}" if "model" in values else "") + \
+            (f" {values['run']}" if "run" in values else "")
+        log(f"[{i}/{len(plan)}] {label} ...")
+        result = execute_stage(name, workdir, values=values, force=force, runner=runner, log=log, verbose=verbose)
+        state = "up to date" if result.skipped else f"done in {time.monotonic() - t0:.1f} s"
+        log(f"[{i}/{len(plan)}] {label}: {state}")
+        last = result.output
+    log(f"demo finished in {time.monotonic() - start:.1f} s; the report: {Path(last) / 'index.html'}")
+    return Path(last)

@@ -1,0 +1,117 @@
+"""Multi-process and multi-host training of the train stage through torch.distributed.
+
+Launch with torchrun (every process runs this module)::
+
+    torchrun --nproc-per-node 2 -m posepipe.cli.train_distributed mg+ --workdir W --set epochs=1
+    torchrun --nnodes 2 --node-rank 0 --master-addr HOST --nproc-per-node 4 \\
+        -m posepipe.cli.train_distributed mg+ --workdir /shared/W
+
+Rank 0 plans and runs the stage through the executor (work-directory lock, cache, scratch
+checkpoints, output folder); the other ranks train with the same manifest and write nothing.
+Backend: ``gloo`` on CPU, ``nccl`` with ``--set device=cuda`` (one GPU per local rank). The
+work directory's input files must be readable at the same path on every host. Each rank trains
+the categories ``rank::world`` of every balanced batch (see :mod:`posepipe.training.loop`), so
+with the GroupNorm small CNN the result equals one process up to float rounding; with
+torchvision backbones their BatchNorm statistics are per rank (averaged at epoch ends).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+
+def parse_sets(items: list[str]) -> dict:
+    from posepipe.cli.app import _lookup, convert_flag
+    from posepipe.core.errors import InputError
+    from posepipe.core.registry import load
+
+    values = {}
+    for item in items:
+        if "=" not in item:
+            raise InputError(f"--set expects KEY=VALUE, got {item!r}")
+        key, value = item.split("=", 1)
+        values[key.strip()] = value
+    stage = load("train")
+    base = stage.defaults({"model": values.get("model")} if "model" in values else {})
+    out = {}
+    for key, text in values.items():
+        value = convert_flag(text, _lookup(base, key), f"--set {key}")
+        if isinstance(value, list) and all(isinstance(v, str) and v.isdigit() for v in value):
+            value = [int(v) for v in value]  # a list whose default is empty, e.g. network.head_widths
+        out[key] = value
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    import torch.distributed as dist
+
+    from posepipe.core.errors import PosepipeError
+
+    parser = argparse.ArgumentParser(prog="python -m posepipe.cli.train_distributed", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("model")
+    parser.add_argument("--workdir", default="posepipe-work")
+    parser.add_argument("--manifest", dest="manifest_file", default=None)
+    parser.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                        help="a manifest key, e.g. --set epochs=1 --set network.backbone=small")
+    parser.add_argument("--force", action="store_true")
+    args = parser.parse_args(argv)
+    try:
+        values = {"model": args.model, **parse_sets(args.sets)}
+        device = str(values.get("device", "cpu"))
+        dist.init_process_group(backend="nccl" if device == "cuda" else "gloo")
+        try:
+            return _run(args, values)
+        finally:
+            dist.destroy_process_group()
+    except PosepipeError as exc:
+        print(f"posepipe: error: {exc.line()}", file=sys.stderr)
+        return exc.exit_code
+
+
+def _run(args, values: dict) -> int:
+    import torch.distributed as dist
+
+    from posepipe.core.executor import execute_stage, plan_stage
+    from posepipe.core.lock import workdir_lock
+    from posepipe.core.registry import load
+    from posepipe.training.run import train_all
+
+    stage = load("train")
+    workdir = Path(args.workdir).absolute()
+    rank = dist.get_rank()
+    if rank == 0:
+        with workdir_lock(workdir, command="posepipe.cli.train_distributed"):
+            plan = plan_stage(stage, workdir, values, args.manifest_file)
+            run_it = args.force or not plan.up_to_date
+            box = [(plan.manifest, {k: str(v) for k, v in plan.inputs.items()}, run_it and not plan.missing)]
+            dist.broadcast_object_list(box, src=0)
+            if not run_it:
+                print(f"train: up to date, nothing to do\n{plan.output}")
+                return 0
+            result = execute_stage(stage, workdir, plan=plan, force=args.force, log=print)
+            if result.summary:
+                print(result.summary.rstrip())
+            print(f"train: done in {result.seconds:.1f} s with {dist.get_world_size()} processes\n{result.output}")
+        return 0
+    box = [None]
+    dist.broadcast_object_list(box, src=0)
+    manifest, paths, run_it = box[0]
+    if not run_it:
+        return 0
+    # ranks > 0 never read or write the scratch folder (rank 0 holds the checkpoints)
+    inputs = SimpleNamespace(paths={k: Path(v) for k, v in paths.items()}, scratch=workdir / ".posepipe-unused",
+                             output=None,
+                             log=lambda line: None)
+    from posepipe.stages.train import check_manifest
+
+    check_manifest(manifest)  # what rank 0's run checks first
+    train_all(manifest, inputs, write=False)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

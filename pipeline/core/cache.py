@@ -1,0 +1,228 @@
+"""The stage cache: content digests of inputs, cache keys, and the stamp an output carries.
+
+A stage's output is trusted only if its stamp's key equals the key computed now from:
+stage name, stage version, effective manifest and the content digests of every input.
+The stamp lives inside the output: HDF5 root attributes (``posepipe.*``) for ``h5`` outputs,
+``posepipe-stage.json`` for folder outputs. Both are written last, just before the
+temporary output is renamed into place, so an interrupted run never leaves a stamped file.
+
+Content digests are SHA-256 of file bytes; a per-workdir table of (size, mtime_ns) lets
+unchanged files skip re-hashing (the cheap short-cut of doit and make).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import threading
+from pathlib import Path
+
+from posepipe.core.manifest import canonical_json
+
+STAMP_FILE = "posepipe-stage.json"
+STAMP_DATASET = "_posepipe/stamp"  # a dataset, not an attribute: per-file digests can exceed 64 KiB
+
+
+class DigestCache:
+    """SHA-256 of files, memoised by (path, size, mtime_ns) in ``<workdir>/.posepipe/digests.json``."""
+
+    def __init__(self, workdir: Path | None):
+        self.path = Path(workdir) / ".posepipe" / "digests.json" if workdir else None
+        self._table: dict[str, list] = {}
+        self._dirty = False
+        self._lock = threading.Lock()
+        if self.path and self.path.exists():
+            try:
+                self._table = json.loads(self.path.read_text())
+            except (OSError, ValueError):
+                self._table = {}
+
+    def file_digest(self, path: Path) -> str:
+        path = Path(path)
+        st = path.stat()
+        key = str(path.resolve())
+        entry = self._table.get(key)
+        if entry and entry[0] == st.st_size and entry[1] == st.st_mtime_ns:
+            return entry[2]
+        h = hashlib.sha256()
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+        digest = h.hexdigest()
+        with self._lock:
+            self._table[key] = [st.st_size, st.st_mtime_ns, digest]
+            self._dirty = True
+        return digest
+
+    def tree_digests(self, path: Path) -> dict[str, str]:
+        """``{relative path: digest}`` for a file (key ``"."``) or every file below a folder.
+
+        The stamp of a folder output (``posepipe-stage.json``) is left out: it changes with the
+        stamp, not the content.
+        """
+        path = Path(path)
+        if path.is_file():
+            return {".": self.file_digest(path)}
+        out = {}
+        for root, dirs, files in os.walk(path):
+            dirs.sort()
+            for name in sorted(files):
+                full = Path(root) / name
+                rel = full.relative_to(path).as_posix()
+                if rel == STAMP_FILE or name.startswith(".posepipe-tmp"):
+                    continue
+                out[rel] = self.file_digest(full)
+        return out
+
+    def save(self) -> None:
+        if not (self.path and self._dirty):
+            return
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_name(f".digests.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(self._table))
+        os.replace(tmp, self.path)
+        self._dirty = False
+
+
+def combine(digests: dict[str, str]) -> str:
+    h = hashlib.sha256()
+    for rel in sorted(digests):
+        h.update(rel.encode())
+        h.update(b"\0")
+        h.update(digests[rel].encode())
+        h.update(b"\n")
+    return h.hexdigest()
+
+
+def cache_key(stage_name: str, version: int, manifest: dict, input_digests: dict[str, str]) -> str:
+    payload = json.dumps({"stage": stage_name, "version": version, "manifest": canonical_json(manifest),
+                          "inputs": input_digests}, sort_keys=True)
+    return hashlib.sha256(payload.encode()).hexdigest()
+
+
+def make_stamp(stage_name: str, version: int, manifest: dict, key: str, inputs: dict[str, dict[str, str]],
+               extra: dict | None = None) -> dict:
+    """The stamp: everything needed to say later why an output is (not) up to date.
+
+    ``inputs`` maps each input name to its per-file digests (so a stale stamp can name the
+    changed file) and is stored with its combined digest.
+    """
+    return {
+        "stage": stage_name,
+        "version": version,
+        "key": key,
+        "manifest": manifest,
+        "inputs": {name: {"digest": combine(files), "files": files} for name, files in inputs.items()},
+        "extra": extra or {},
+    }
+
+
+class StampError(Exception):
+    """The output exists but cannot be read as a posepipe output (truncated, foreign, corrupt)."""
+
+
+def read_stamp(path: Path, kind: str) -> dict | None:
+    """The stamp of an output, None if the output does not exist.
+
+    Raises :class:`StampError` if something is there but is not a complete posepipe output.
+    """
+    path = Path(path)
+    if kind == "dir":
+        if not path.exists():
+            return None
+        stamp = path / STAMP_FILE
+        if not path.is_dir():
+            raise StampError("is a file where a folder output was expected")
+        if not stamp.exists():
+            raise StampError("has no posepipe-stage.json (not written by posepipe, or interrupted)")
+        try:
+            return json.loads(stamp.read_text())
+        except (OSError, ValueError) as exc:
+            raise StampError(f"posepipe-stage.json is unreadable: {exc}") from None
+    if not path.exists():
+        return None
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as fh:
+            node = fh.get(STAMP_DATASET)
+            text = None if node is None else bytes(node[()]).decode()
+    except (OSError, KeyError, TypeError, UnicodeDecodeError) as exc:
+        raise StampError(f"is not a readable HDF5 file ({exc.__class__.__name__}: truncated or foreign)") from None
+    if text is None:
+        raise StampError("is an HDF5 file without a posepipe stamp (not written by posepipe)")
+    try:
+        return json.loads(text)
+    except ValueError:
+        raise StampError("has a corrupt posepipe stamp") from None
+
+
+def write_stamp(path: Path, kind: str, stamp: dict) -> None:
+    """Write the stamp into a (temporary) output, flushed to disk."""
+    text = json.dumps(stamp, sort_keys=True)
+    if kind == "dir":
+        target = Path(path) / STAMP_FILE
+        with open(target, "w") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        return
+    import h5py
+
+    import numpy as np
+
+    with h5py.File(path, "a") as fh:
+        if STAMP_DATASET in fh:
+            del fh[STAMP_DATASET]
+        fh.create_dataset(STAMP_DATASET, data=np.frombuffer(text.encode(), dtype=np.uint8))
+        fh.attrs["posepipe.stage"] = stamp["stage"]
+        fh.attrs["posepipe.version"] = stamp["version"]
+        fh.attrs["posepipe.manifest"] = canonical_json(stamp["manifest"])
+        fh.attrs["posepipe.key"] = stamp["key"]
+        for name, value in (stamp.get("extra") or {}).items():
+            fh.attrs[name] = value if not isinstance(value, (dict, list)) else json.dumps(value, sort_keys=True)
+    with open(path, "rb+") as fh:
+        os.fsync(fh.fileno())
+
+
+def stale_reasons(stamp: dict | None, stage_name: str, version: int, manifest: dict,
+                  inputs: dict[str, dict[str, str]], key: str) -> list[str]:
+    """Why an output with ``stamp`` is not up to date (empty list: it is)."""
+    from posepipe.core.manifest import diff_keys
+
+    if stamp is None:
+        return ["missing output"]
+    if stamp.get("key") == key:
+        return []
+    reasons = []
+    if stamp.get("stage") != stage_name:
+        reasons.append(f"written by another stage ({stamp.get('stage')})")
+    if stamp.get("version") != version:
+        reasons.append(f"new stage version ({stamp.get('version')} -> {version})")
+    for k in diff_keys(stamp.get("manifest", {}), manifest):
+        reasons.append(f"changed manifest key {k}")
+    old_inputs = stamp.get("inputs", {})
+    for name, files in inputs.items():
+        old = old_inputs.get(name)
+        if old is None:
+            reasons.append(f"new input {name}")
+            continue
+        if old.get("digest") == combine(files):
+            continue
+        old_files = old.get("files", {})
+        changed = sorted(rel for rel in set(files) | set(old_files) if files.get(rel) != old_files.get(rel))
+        for rel in changed[:5]:
+            label = name if rel == "." else f"{name}/{rel}"
+            if rel not in files:
+                reasons.append(f"removed input file {label}")
+            elif rel not in old_files:
+                reasons.append(f"new input file {label}")
+            else:
+                reasons.append(f"changed input file {label}")
+        if len(changed) > 5:
+            reasons.append(f"... and {len(changed) - 5} more changed files in {name}")
+    for name in old_inputs:
+        if name not in inputs:
+            reasons.append(f"input {name} no longer used")
+    return reasons or ["cache key differs"]

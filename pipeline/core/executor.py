@@ -1,0 +1,212 @@
+"""Run a stage through the cache: plan (key, reasons), run into a temporary output, stamp, rename.
+
+Used by the CLI and by the tests, with the same registry.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from posepipe.core import registry
+from posepipe.core.cache import DigestCache, StampError, cache_key, make_stamp, read_stamp, stale_reasons, write_stamp
+from posepipe.core.errors import InputError
+from posepipe.core.manifest import effective_manifest
+from posepipe.core.parallel import Runner
+from posepipe.core.stage import Stage, StageInputs
+
+TMP_PREFIX = ".posepipe-tmp-"
+HOLD_ENV = "POSEPIPE_TEST_HOLD"  # the one test hook of the product: see _test_hold
+
+
+def _test_hold(stage: Stage) -> None:
+    """Test hook: with ``POSEPIPE_TEST_HOLD=FILE`` set, pause a stage between its work and its install.
+
+    The stage has written its temporary output and the command still holds the work-directory
+    lock; this writes ``FILE.started`` (the pid and the stage name) and waits until ``FILE``
+    exists, so tests drive concurrent commands by marker files instead of sleeps.
+    """
+    hold = os.environ.get(HOLD_ENV)
+    if not hold:
+        return
+    Path(hold + ".part").write_text(f"{os.getpid()} {stage.name}\n")
+    os.replace(hold + ".part", hold + ".started")  # appears complete
+    while not Path(hold).exists():
+        time.sleep(0.01)
+
+
+@dataclass
+class Plan:
+    stage: Stage
+    manifest: dict
+    output: Path
+    key: str = ""
+    inputs: dict[str, Path] = field(default_factory=dict)
+    input_files: dict[str, dict[str, str]] = field(default_factory=dict)
+    stamp: dict | None = None
+    stamp_error: str | None = None
+    missing: list[str] = field(default_factory=list)
+    reasons: list[str] = field(default_factory=list)
+
+    @property
+    def up_to_date(self) -> bool:
+        return not self.reasons
+
+
+@dataclass
+class StageResult:
+    name: str
+    output: Path
+    skipped: bool
+    reasons: list[str]
+    summary: str = ""
+    seconds: float = 0.0
+    manifest: dict = field(default_factory=dict)
+
+
+def _resolve(stage: Stage | str) -> Stage:
+    return registry.load(stage) if isinstance(stage, str) else stage
+
+
+def output_path(stage: Stage, manifest: dict, workdir: Path) -> Path:
+    return (Path(workdir) / stage.output_path(manifest)).absolute()
+
+
+def _producer_hint(stage: Stage, path: Path, workdir: Path) -> str | None:
+    for name in stage.upstream:
+        try:
+            up = registry.load(name)
+            up_output = output_path(up, effective_manifest(up), workdir)
+        except Exception:  # only a hint: an upstream that cannot say its default output gives none
+            continue
+        if up_output == Path(path).absolute():
+            return f"run `posepipe {' '.join(registry.entry(name).command)}` first"
+    return None
+
+
+def plan_stage(stage: Stage | str, workdir: Path, values: dict | None = None, manifest_file=None,
+               digests: DigestCache | None = None, manifest: dict | None = None) -> Plan:
+    """Everything known before running: effective manifest, output, key, and why it would rerun."""
+    stage = _resolve(stage)
+    workdir = Path(workdir)
+    manifest = effective_manifest(stage, values, manifest_file) if manifest is None else manifest
+    plan = Plan(stage=stage, manifest=manifest, output=output_path(stage, manifest, workdir))
+    plan.inputs = {name: Path(p) for name, p in stage.inputs(manifest, workdir).items()}
+    digests = digests or DigestCache(workdir)
+    for name, path in plan.inputs.items():
+        if not Path(path).exists():
+            plan.missing.append(name)
+            continue
+        plan.input_files[name] = digests.tree_digests(path)
+    if plan.missing:
+        plan.reasons = [f"missing input {name} ({plan.inputs[name]})" for name in plan.missing]
+        return plan
+    plan.key = cache_key(stage.name, stage.version, manifest, {n: f for n, f in plan.input_files.items()})
+    try:
+        plan.stamp = read_stamp(plan.output, stage.output_kind)
+    except StampError as exc:
+        plan.stamp_error = str(exc)
+        plan.reasons = [f"output {exc}"]
+        return plan
+    plan.reasons = stale_reasons(plan.stamp, stage.name, stage.version, manifest, plan.input_files, plan.key)
+    return plan
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    elif path.exists() or path.is_symlink():
+        path.unlink()
+
+
+def _clean_temporaries(output: Path) -> None:
+    """Leftovers of interrupted runs of this output (we hold the workdir lock, so none is live).
+
+    A folder output is replaced by two renames (old aside, new in); a run killed between them
+    leaves the old, complete folder aside: it is put back rather than deleted.
+    """
+    aside = sorted(glob.glob(str(output.parent / f"{TMP_PREFIX}{output.name}-old-*")))
+    if aside and not output.exists():
+        os.replace(aside[0], output)
+    for leftover in glob.glob(str(output.parent / f"{TMP_PREFIX}{output.name}-*")):
+        _remove(Path(leftover))
+
+
+def execute_stage(stage: Stage | str, workdir: Path | str, values: dict | None = None, manifest_file=None,
+                  force: bool = False, runner: Runner | None = None, log=None, verbose: bool = False,
+                  plan: Plan | None = None) -> StageResult:
+    """Run one stage unless its output is up to date; return what happened.
+
+    The caller holds the work-directory lock (the CLI does; tests calling this directly
+    run one command at a time).
+    """
+    stage = _resolve(stage)
+    workdir = Path(workdir).absolute()
+    workdir.mkdir(parents=True, exist_ok=True)
+    log = log or (lambda line: None)
+    runner = runner or Runner(jobs=1)
+    digests = DigestCache(workdir)
+    if plan is None:
+        manifest = effective_manifest(stage, values, manifest_file)
+        _clean_temporaries(output_path(stage, manifest, workdir))  # also when the output is up to date
+        plan = plan_stage(stage, workdir, manifest=manifest, digests=digests)
+    if plan.missing:
+        name = plan.missing[0]
+        path = plan.inputs[name]
+        raise InputError(f"input {name!r} not found", path=path, hint=_producer_hint(stage, path, workdir))
+    if plan.up_to_date and not force:
+        digests.save()
+        return StageResult(stage.name, plan.output, True, [], manifest=plan.manifest)
+    if plan.stamp_error and not force:
+        raise InputError(f"{plan.stamp_error}; nothing was changed", path=plan.output,
+                         hint="rerun with --force to replace it")
+
+    output = plan.output
+    output.parent.mkdir(parents=True, exist_ok=True)
+    _clean_temporaries(output)
+    tmp = output.parent / f"{TMP_PREFIX}{output.name}-{os.getpid()}"
+    if stage.output_kind == "dir":
+        tmp.mkdir()
+    scratch = workdir / ".posepipe" / "scratch" / f"{stage.name}-{plan.key[:16]}"
+    inputs = StageInputs(paths=plan.inputs, output=tmp, final_output=output, workdir=workdir, scratch=scratch,
+                         runner=runner, log=log, key=plan.key, verbose=verbose)
+    start = time.monotonic()
+    try:
+        result = stage.run(plan.manifest, inputs) or {}
+        if stage.output_kind == "h5" and not tmp.exists():
+            raise RuntimeError(f"stage {stage.name} wrote no output")
+        _test_hold(stage)
+        stamp = make_stamp(stage.name, stage.version, plan.manifest, plan.key, plan.input_files,
+                           extra=result.get("attrs"))
+        write_stamp(tmp, stage.output_kind, stamp)
+        _install(tmp, output)
+    except BaseException:
+        _remove(tmp)
+        raise
+    shutil.rmtree(scratch, ignore_errors=True)
+    digests.save()
+    return StageResult(stage.name, output, False, plan.reasons, summary=result.get("summary", ""),
+                       seconds=time.monotonic() - start, manifest=plan.manifest)
+
+
+def _install(tmp: Path, output: Path) -> None:
+    """Move the finished temporary output into place (atomic for files)."""
+    if tmp.is_dir():
+        old = None
+        if output.exists():
+            old = output.parent / f"{TMP_PREFIX}{output.name}-old-{os.getpid()}"
+            os.replace(output, old)
+        os.replace(tmp, output)
+        if old is not None:
+            _remove(old)
+    else:
+        os.replace(tmp, output)
+    fd = os.open(output.parent, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)

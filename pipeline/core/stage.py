@@ -1,0 +1,129 @@
+"""What a stage is: a plain ``run(manifest, inputs) -> outputs`` function and its description.
+
+A stage module in ``posepipe.stages`` defines one module-level ``STAGE = Stage(...)``.
+No Click in here: :mod:`posepipe.cli.app` turns the declared :class:`Option` and
+:class:`Argument` entries into command-line flags, and the tests call
+:func:`posepipe.core.executor.execute_stage` (or ``STAGE.run`` directly) with the same registry.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+
+@dataclass(frozen=True)
+class Option:
+    """A command-line flag that sets one manifest key.
+
+    ``flags``: e.g. ``("--k",)`` or ``("--flip/--no-flip",)`` for a boolean pair.
+    ``key``: dotted manifest key it sets. ``parse``: turns the flag's string into the manifest
+    value (e.g. a grid ``-4..4:2`` into a list); it may raise :class:`~posepipe.core.errors.InputError`.
+    ``is_flag``: a boolean switch (``--strict``) that sets True when given.
+    ``action``: makes the flag a separate action instead of a manifest key (e.g. ``jitter
+    --preview OBJECT``): when given, the CLI calls ``action(value, manifest, workdir, log)``
+    (the stage's effective manifest, without this flag) instead of running the stage, and prints
+    the path it returns as the last line. ``key`` is then only a name.
+    """
+
+    flags: tuple[str, ...]
+    key: str
+    help: str
+    parse: Callable[[str], Any] | None = None
+    is_flag: bool = False
+    metavar: str | None = None
+    choices: tuple[str, ...] | None = None
+    multiple: bool = False
+    action: Callable[..., Any] | None = None
+
+
+@dataclass(frozen=True)
+class Argument:
+    """A positional command-line argument that sets one manifest key."""
+
+    name: str
+    key: str
+    help: str
+    required: bool = True
+    parse: Callable[[str], Any] | None = None
+    multiple: bool = False  # takes any number of values (``report RUN ...``): the key gets a list
+
+
+@dataclass(frozen=True)
+class Check:
+    """Extra validation of one manifest key beyond the type of its default value.
+
+    ``types``: accepted Python types (default: the default value's type; int is accepted
+    for float). ``choices``: allowed values. ``min`` / ``max``: inclusive bounds for numbers
+    (applied to every element of a list).
+    """
+
+    types: tuple[type, ...] | None = None
+    choices: tuple[Any, ...] | None = None
+    min: float | None = None
+    max: float | None = None
+
+
+@dataclass
+class StageInputs:
+    """Everything a stage's ``run`` gets besides its manifest.
+
+    ``paths``: named, resolved input paths (dataset folders or files, upstream outputs).
+    ``output``: where to write; a temporary path in the output's folder, renamed into place by
+    the executor only after ``run`` returns. ``final_output``: where it will end up.
+    ``scratch``: a folder that survives an interrupted run of the same cache key (for
+    checkpoints and resume); removed after success. ``runner``: the parallel map helper.
+    ``log``: prints one line for the user. ``key``: the cache key of this run.
+    """
+
+    paths: dict[str, Path]
+    output: Path
+    final_output: Path
+    workdir: Path
+    scratch: Path
+    runner: Any
+    log: Callable[[str], None]
+    key: str = ""
+    verbose: bool = False
+
+
+@dataclass(frozen=True)
+class Stage:
+    """A stage of the pipeline.
+
+    ``name``: registry name, e.g. ``"prepare-pascal3d"``. ``version``: bump to invalidate caches
+    when the stage's computation changes. ``output``: the output path relative to the work
+    directory (a string, or a function of the effective manifest). ``output_kind``: ``"h5"``
+    (one HDF5 file; the cache stamp goes into its attributes) or ``"dir"`` (a folder; the stamp
+    is ``posepipe-stage.json`` inside it). ``inputs``: ``(manifest, workdir) -> {name: path}``,
+    every file or folder the result depends on (upstream outputs and dataset files).
+    ``upstream``: stage names whose outputs are inputs (``posepipe run`` order and status).
+    ``defaults``: optional ``(cli_values) -> dict`` returning the default manifest; the default
+    is ``manifests/<module>.toml``. ``checks``: extra validation per dotted key.
+    ``instances``: see the field's comment. ``run``: ``(manifest, StageInputs) -> dict``; the dict may hold ``"summary"`` (text printed
+    before the last line) and ``"attrs"`` (extra HDF5 root attributes / stamp entries).
+    """
+
+    name: str
+    version: int
+    summary: str
+    run: Callable[[dict, StageInputs], dict]
+    output: str | Callable[[dict], str]
+    inputs: Callable[[dict, Path], dict[str, Path]]
+    output_kind: str = "h5"
+    upstream: tuple[str, ...] = ()
+    options: tuple[Option | Argument, ...] = ()
+    checks: dict[str, Check] = field(default_factory=dict)
+    defaults: Callable[[dict], dict] | None = None
+    examples: str = ""
+    manifest_name: str | None = None
+    # For stages with arguments (train MODEL, evaluate RUN): the CLI values of each existing
+    # output in a work directory, so `posepipe status` can list them.
+    instances: Callable[[Path], list[dict]] | None = None
+    # The dataset folder whose files the stage reads, ``(manifest, workdir) -> Path | None``
+    # (shown by `posepipe status`).
+    dataset_root: Callable[[dict, Path], Path | None] | None = None
+
+    def output_path(self, manifest: dict) -> str:
+        return self.output(manifest) if callable(self.output) else self.output

@@ -1,0 +1,1 @@
+"""K-Means pose dictionaries, labels and soft labels."""

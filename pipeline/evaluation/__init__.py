@@ -1,0 +1,1 @@
+"""Metrics: MedErr, Acc_pi/6, detection AP / ARP / AVP."""

@@ -1,0 +1,165 @@
+"""Pose metrics of the reference paper: geodesic errors, MedErr and Acc_pi/6, per class and over trials.
+
+Convention: rotation matrices act on column vectors (object to camera); errors are geodesic
+    angles ``arccos((tr(A^T B) - 1) / 2)`` reported in degrees, in [0, 180].
+Convention: ``camera`` rotations are ``Rz(-theta) Rx(90 + elevation) Rz(-azimuth)``, ``paper``
+    rotations ``Rz(theta) Rx(elevation) Rz(azimuth)`` of the same Pascal3D+ angles (degrees);
+    see :mod:`posepipe.geometry.so3`.
+Convention: ``MedErr`` is the median error of a class (degrees); ``Acc_pi/6`` the fraction of
+    its objects with error strictly under 30 degrees (pi/6), as the paper and the toolkits
+    (``R_angle < pi/6``). The mean over classes is the mean of the per-class values (the
+    paper's "mean" column), not the median over all objects.
+Convention: the standard deviation over trials is the sample standard deviation (ddof = 1);
+    with one trial it is None.
+
+Everything here is pure NumPy on arrays; the stages do the file work.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from posepipe.core.errors import InputError
+from posepipe.geometry.so3 import geodesic_distance, rotmat_to_viewpoint, viewpoint_to_rotmat
+from posepipe.pascal3d.layout import CLASSES
+
+ACC_THRESHOLD_DEG = 30.0
+MEDERR = "MedErr"
+ACC = "Acc_pi/6"
+METRICS = (MEDERR, ACC)
+# Which way is better, for bold-facing the best value of a table.
+LOWER_IS_BETTER = {MEDERR: True, ACC: False}
+
+
+def rotation_errors_deg(predicted, true) -> np.ndarray:
+    """Geodesic angle between predicted and true rotations (..., 3, 3), in degrees.
+
+    Convention: degrees in [0, 180]; the same convention must be used for both arguments.
+    """
+    return np.rad2deg(geodesic_distance(predicted, true))
+
+
+def azimuth_errors_deg(predicted_azimuth, true_azimuth) -> np.ndarray:
+    """Absolute azimuth difference on the circle, degrees in [0, 180]."""
+    d = np.mod(np.asarray(predicted_azimuth, float) - np.asarray(true_azimuth, float), 360.0)
+    return np.minimum(d, 360.0 - d)
+
+
+def rotations_in_both(rotation, convention: str) -> dict[str, np.ndarray]:
+    """A predicted rotation in one convention to the angles and the rotation in both.
+
+    Returns ``{"rotation": camera (N,3,3), "rotation_paper": (N,3,3), "azimuth", "elevation",
+    "theta"}``. Convention: degrees; ``convention`` names the input's convention. From the
+    paper's form the angles are those with elevation in [0, 180] (the paper's rotation does not
+    tell the sign of the elevation: (az + 180, -el, theta + 180) is the same paper rotation),
+    so a paper-convention model cannot express negative elevations in the camera convention.
+    """
+    rotation = np.asarray(rotation, dtype=np.float64)
+    az, el, th = rotmat_to_viewpoint(rotation, convention)
+    if convention == "camera":
+        camera, paper = rotation, viewpoint_to_rotmat(az, el, th, "paper")
+    else:
+        camera, paper = viewpoint_to_rotmat(az, el, th, "camera"), rotation
+    return {"rotation": camera, "rotation_paper": paper, "azimuth": az, "elevation": el, "theta": th}
+
+
+def angles_to_both(azimuth, elevation, theta) -> dict[str, np.ndarray]:
+    """Angles (degrees) to the rotations of both conventions, same keys as :func:`rotations_in_both`."""
+    az, el, th = (np.asarray(v, dtype=np.float64) for v in (azimuth, elevation, theta))
+    return {"rotation": viewpoint_to_rotmat(az, el, th, "camera"),
+            "rotation_paper": viewpoint_to_rotmat(az, el, th, "paper"),
+            "azimuth": np.mod(az, 360.0), "elevation": el, "theta": th}
+
+
+def summarize_errors(errors) -> dict:
+    """``{"MedErr": median degrees, "Acc_pi/6": fraction < 30 degrees, "n": count}`` of an error list.
+
+    NaN errors (no prediction) count as failures for Acc and as +inf for the median, so a
+    missing prediction never improves a score. An empty list gives None values.
+    """
+    e = np.asarray(errors, dtype=np.float64).ravel()
+    if e.size == 0:
+        return {MEDERR: None, ACC: None, "n": 0}
+    e = np.where(np.isnan(e), np.inf, e)
+    med = float(np.median(e))
+    return {MEDERR: med if math.isfinite(med) else None,
+            ACC: float(np.mean(e < ACC_THRESHOLD_DEG)), "n": int(e.size)}
+
+
+def class_metrics(errors, classes: Sequence[str], class_order: Iterable[str] = CLASSES) -> dict:
+    """Per-class MedErr and Acc_pi/6 and their mean over the classes present.
+
+    ``errors`` (N,) degrees, ``classes`` (N,) class names. Returns ``{"per_class": {cls: summary},
+    "mean": {"MedErr", "Acc_pi/6"}, "classes": [classes with objects]}``; ``mean`` averages the
+    per-class values over the classes that have objects (all 12 in the paper's protocol).
+    """
+    errors = np.asarray(errors, dtype=np.float64).ravel()
+    classes = np.asarray(list(classes), dtype=object)
+    if classes.shape != errors.shape:
+        raise InputError(f"{errors.size} errors but {classes.size} class names")
+    known = list(class_order)
+    unknown = sorted(set(classes.tolist()) - set(known))
+    if unknown:
+        raise InputError(f"unknown class names {unknown}", hint=f"classes: {', '.join(known)}")
+    per_class = {}
+    for cls in known:
+        mask = classes == cls
+        if mask.any():
+            per_class[cls] = summarize_errors(errors[mask])
+    mean = {}
+    for metric in METRICS:
+        values = [s[metric] for s in per_class.values()]
+        mean[metric] = None if not values or any(v is None for v in values) else float(np.mean(values))
+    return {"per_class": per_class, "mean": mean, "classes": list(per_class)}
+
+
+def mean_std(values: Sequence[float | None]) -> dict:
+    """``{"mean", "std", "trials"}`` of per-trial values; None values make the result None.
+
+    Convention: sample standard deviation (ddof = 1); None for a single trial.
+    """
+    vals = list(values)
+    if not vals or any(v is None for v in vals):
+        return {"mean": None, "std": None, "trials": len(vals)}
+    arr = np.asarray(vals, dtype=np.float64)
+    return {"mean": float(arr.mean()), "std": float(arr.std(ddof=1)) if arr.size > 1 else None,
+            "trials": int(arr.size)}
+
+
+def aggregate_trials(trials: Sequence[dict], metrics: Sequence[str] = METRICS) -> dict:
+    """Mean and standard deviation over trials of :func:`class_metrics`-shaped results.
+
+    Returns ``{"per_class": {cls: {metric: {"mean", "std", "trials"}, "n": count}},
+    "mean": {metric: {"mean", "std", "trials"}}}``. A class must be present in every trial.
+    """
+    if not trials:
+        return {"per_class": {}, "mean": {}}
+    classes = list(trials[0]["per_class"])
+    per_class = {}
+    for cls in classes:
+        entry = {m: mean_std([t["per_class"].get(cls, {}).get(m) for t in trials]) for m in metrics}
+        entry["n"] = trials[0]["per_class"][cls].get("n")
+        per_class[cls] = entry
+    mean = {m: mean_std([t["mean"].get(m) for t in trials]) for m in metrics}
+    return {"per_class": per_class, "mean": mean}
+
+
+def azimuth_bins(azimuth, k: int) -> np.ndarray:
+    """Index of the azimuth bin, K bins of width 360/K centred on 0, 360/K, 2*360/K, ...
+
+    Convention: degrees (any real value, taken mod 360); bin i covers
+    ``[i*w - w/2, i*w + w/2)`` with ``w = 360/K``, so bin 0 straddles 0. (The toolkit's
+    ``find_interval`` puts an azimuth of exactly ``360 - w/2`` into bin K-1 instead of 0; a
+    measure-zero difference.) NaN azimuths give -1.
+    """
+    if int(k) < 1:
+        raise InputError(f"number of azimuth bins must be at least 1, got {k}")
+    a = np.asarray(azimuth, dtype=np.float64)
+    width = 360.0 / int(k)
+    shifted = np.mod(np.nan_to_num(a, nan=0.0) + width / 2.0, 360.0)
+    bins = np.floor(shifted / width).astype(np.int64)
+    bins = np.where(bins >= k, 0, bins)  # rounding at 360 - eps
+    return np.where(np.isnan(a), -1, bins)

@@ -1,0 +1,196 @@
+"""The per-object work of the jitter stage, run in worker processes by ``runner.map``.
+
+Work items are small (a crop's row numbers, viewpoint and crop homography); each worker
+process reads the CAD models it needs from ``annotations.h5`` itself and keeps them (at most
+256), so nothing large is pickled per item and memory stays bounded however many crops there
+are.
+
+Convention: as :mod:`posepipe.jitter.homographies` (degrees, official camera, 0-based pixels).
+"""
+
+from __future__ import annotations
+
+import os
+import zlib
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import cv2
+import h5py
+import numpy as np
+
+from posepipe.geometry.camera import Viewpoint
+from posepipe.core.errors import InputError
+from posepipe.jitter.dataset import read_source_image, sample_patch
+from posepipe.jitter.homographies import CropFrame, Guard, SampleSet, flip_matrix, jitter_object, visible_cad_points
+
+COMPRESSIONS = ("gzip", "none")
+GZIP_LEVEL = 1  # the contract's image compression (gzip level 1)
+
+
+@dataclass(frozen=True)
+class CadModel:
+    """A CAD mesh from ``annotations.h5`` ``cad/{cls}/{index}``: vertices (V, 3), faces (F, 3)
+    0-based, keypoints {name: (3,)} (only the finite ones)."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    keypoints: dict
+
+
+@dataclass(frozen=True)
+class JitterParams:
+    """Settings shared by every work item (from the manifest)."""
+
+    annotations: str
+    offsets: np.ndarray
+    flip: bool
+    size: int
+    visible: str
+    nearest_fraction: float
+    guard: Guard
+    materialize: bool = False
+    compression: str = "gzip"
+    single_thread: bool = False
+
+
+@dataclass(frozen=True)
+class WorkItem:
+    """One crop to jitter: its rows, its object's viewpoint, its crop framing and where its
+    pixels are (``expected_size`` and ``quarter_turns`` as :func:`posepipe.io.images.read_image_rgb`
+    takes them, so the photo decodes exactly as the crop stage decoded it)."""
+
+    crop: int
+    object: int
+    cls: str
+    split: str
+    cad_index: int
+    viewpoint: Viewpoint
+    image_size: tuple[int, int]
+    crop_frame: CropFrame
+    image_path: str | None = None
+    expected_size: tuple[int, int] | None = None
+    quarter_turns: int = 0
+
+
+@dataclass
+class ItemResult:
+    item: WorkItem
+    samples: SampleSet
+    patches: list = field(default_factory=list)  # compressed chunks (bytes) or uint8 arrays
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+
+def cad_group_names(cad_index: int) -> tuple[str, ...]:
+    """Names ``cad/{cls}/{index}`` may use for a record's (1-based) ``cad_index``: ``3``, ``03``."""
+    return (str(int(cad_index)), f"{int(cad_index):02d}")
+
+
+def find_cad_group(fh: h5py.File, cls: str, cad_index: int):
+    """The h5py group of a CAD model, or None."""
+    for name in cad_group_names(cad_index):
+        node = fh.get(f"cad/{cls}/{name}")
+        if isinstance(node, h5py.Group):
+            return node
+    return None
+
+
+def file_identity(path) -> tuple:
+    """(path, inode, size, mtime_ns): a rewritten file gets a new identity, so caches keyed by
+    it never serve a previous file's content."""
+    st = os.stat(path)
+    return (str(path), st.st_ino, st.st_size, st.st_mtime_ns)
+
+
+@lru_cache(maxsize=256)
+def _load_cad_cached(identity: tuple, cls: str, cad_index: int) -> CadModel:
+    path = identity[0]
+    # opened per cache miss and closed at once: a handle kept open would stop other stages
+    # (and other processes, through HDF5 file locking) from rewriting annotations.h5
+    with h5py.File(path, "r") as fh:
+        group = find_cad_group(fh, cls, cad_index)
+        if group is None:
+            raise InputError(f"no CAD model cad/{cls}/{cad_index}", path=path,
+                             hint="rerun `posepipe prepare pascal3d`")
+        keypoints = {}
+        if "keypoints" in group:
+            for name, node in group["keypoints"].items():
+                value = np.asarray(node[()], dtype=np.float64).reshape(-1)
+                if value.shape == (3,) and np.all(np.isfinite(value)):
+                    keypoints[name] = value
+        return CadModel(vertices=np.asarray(group["vertices"][()], dtype=np.float64),
+                        faces=np.asarray(group["faces"][()], dtype=np.int64), keypoints=keypoints)
+
+
+def load_cad(path, cls: str, cad_index: int) -> CadModel:
+    """The CAD model ``cad/{cls}/{cad_index}`` of an annotations.h5, cached per process."""
+    return _load_cad_cached(file_identity(path), cls, int(cad_index))
+
+
+_CV_THREADS_SET = False
+
+
+def _single_thread() -> None:
+    # two worker processes on two cores: OpenCV's own threads would only oversubscribe
+    global _CV_THREADS_SET
+    if not _CV_THREADS_SET:
+        cv2.setNumThreads(1)
+        _CV_THREADS_SET = True
+
+
+def samples_of(params: JitterParams, item: WorkItem) -> SampleSet:
+    """The jittered samples (homographies and targets) of one crop."""
+    cad = load_cad(params.annotations, item.cls, item.cad_index)
+    points = visible_cad_points(cad.vertices, cad.faces, item.viewpoint, params.visible, params.nearest_fraction)
+    return jitter_object(points, item.viewpoint, item.image_size, item.crop_frame, params.offsets, params.flip,
+                         params.size, params.guard)
+
+
+def encode_patch(patch: np.ndarray, compression: str):
+    """A patch as stored: a gzip-1 chunk (zlib stream, what HDF5's deflate filter stores), or raw."""
+    if compression == "gzip":
+        return zlib.compress(np.ascontiguousarray(patch).tobytes(), GZIP_LEVEL)
+    return patch
+
+
+def jitter_item(job: tuple[JitterParams, WorkItem]) -> ItemResult:
+    """Work function of the stage (module level, picklable): samples, and patches when materialising.
+
+    Patches are compressed here, in the worker, so that compression runs in parallel; the
+    writer stores the chunks as they are.
+    """
+    params, item = job
+    if params.single_thread:
+        _single_thread()
+    samples = samples_of(params, item)
+    patches = []
+    if params.materialize and len(samples):
+        image = read_source_image(item.image_path, item.expected_size, item.quarter_turns)
+        check_image_size(image, item)
+        patches = [encode_patch(p, params.compression) for p in make_patches(image, samples, params.size)]
+    return ItemResult(item=item, samples=samples, patches=patches)
+
+
+def make_patches(image: np.ndarray, samples: SampleSet, size: int) -> list[np.ndarray]:
+    """Every sample's patch, as :func:`posepipe.jitter.dataset.sample_patch` makes it, with one
+    warp per flip pair: a flipped sample right after its unflipped one whose homography is
+    ``M @ H`` bit for bit is the mirror of that patch."""
+    mirror = flip_matrix(size)
+    patches: list[np.ndarray] = []
+    for k, (homography, flipped) in enumerate(zip(samples.homography, samples.flip)):
+        if flipped and k > 0 and not samples.flip[k - 1] and np.array_equal(mirror @ homography,
+                                                                             samples.homography[k - 1]):
+            patches.append(np.ascontiguousarray(patches[-1][:, ::-1]))
+        else:
+            patches.append(sample_patch(image, homography, bool(flipped), size))
+    return patches
+
+
+def check_image_size(image: np.ndarray, item: WorkItem) -> None:
+    height, width = image.shape[:2]
+    if (width, height) != tuple(item.image_size):
+        raise InputError(f"image is {width} x {height} but annotations.h5 says {item.image_size[0]} x "
+                         f"{item.image_size[1]} (object {item.object})", path=item.image_path,
+                         hint="the annotations and the images are from different releases")

@@ -1,0 +1,83 @@
+"""Writing ``jitter.h5`` incrementally: per-sample columns and, materialised, the patches.
+
+Rows are appended one object at a time as the workers' results arrive (in item order), so
+memory is bounded by a few objects' samples. Patches arrive already compressed by the
+workers (a zlib stream, which is what HDF5's deflate filter stores) and are written as raw
+chunks: compression runs in parallel and the file reads back with any HDF5 gzip reader.
+
+Not :class:`posepipe.io.h5.RowWriter`: it stores every column with 2-D rows (here the
+(3, 3) homographies and rotations) one row a chunk, gzip-compressed, which is meant for
+images and makes these small columns many times larger and slower.
+"""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+
+from posepipe.io.h5 import STR
+from posepipe.jitter.worker import GZIP_LEVEL, ItemResult
+
+ROW_CHUNK = 4096
+
+# name: (dtype, row shape); all per sample, in order of jitter.h5's rows
+COLUMNS = {
+    "homography": (np.float64, (3, 3)),
+    "object": (np.int64, ()),
+    "crop": (np.int64, ()),
+    "offset": (np.float64, (3,)),
+    "flip": (np.bool_, ()),
+    "class": (STR, ()),
+    "split": (STR, ()),
+    "azimuth": (np.float64, ()),
+    "elevation": (np.float64, ()),
+    "theta": (np.float64, ()),
+    "rotation": (np.float64, (3, 3)),
+    "rotation_paper": (np.float64, (3, 3)),
+    "rotvec": (np.float64, (3,)),
+    "rotvec_paper": (np.float64, (3,)),
+    "quat": (np.float64, (4,)),
+    "quat_paper": (np.float64, (4,)),
+}
+
+
+class JitterWriter:
+    """Append each object's samples (and patches) to an open ``jitter.h5``."""
+
+    def __init__(self, fh: h5py.File, size: int, materialize: bool, compression: str = "gzip"):
+        self.fh = fh
+        self.size = int(size)
+        self.count = 0
+        self.compression = compression
+        self.datasets = {
+            name: fh.create_dataset(name, shape=(0,) + shape, maxshape=(None,) + shape, dtype=dtype,
+                                    chunks=(ROW_CHUNK,) + shape)
+            for name, (dtype, shape) in COLUMNS.items()}
+        self.patches = None
+        if materialize:
+            s = self.size
+            kwargs = dict(compression="gzip", compression_opts=GZIP_LEVEL) if compression == "gzip" else {}
+            self.patches = fh.create_dataset("patches", shape=(0, s, s, 3), maxshape=(None, s, s, 3), dtype=np.uint8,
+                                             chunks=(1, s, s, 3), shuffle=False, **kwargs)
+
+    def add(self, result: ItemResult) -> None:
+        samples, item = result.samples, result.item
+        n = len(samples)
+        if n == 0:
+            return
+        values = {"homography": samples.homography, "object": np.full(n, item.object), "crop": np.full(n, item.crop),
+                  "offset": samples.offset, "flip": samples.flip, "class": np.array([item.cls] * n, dtype=object),
+                  "split": np.array([item.split] * n, dtype=object)}
+        values.update({name: samples.targets[name] for name in COLUMNS if name in samples.targets})
+        start = self.count
+        for name, ds in self.datasets.items():
+            ds.resize(start + n, axis=0)
+            ds[start:start + n] = values[name]
+        if self.patches is not None:
+            self.patches.resize(start + n, axis=0)
+            for k, patch in enumerate(result.patches):
+                if self.compression == "gzip":
+                    self.patches.id.write_direct_chunk((start + k, 0, 0, 0), patch, filter_mask=0)
+                else:
+                    self.patches[start + k] = patch
+        self.count += n

@@ -1,0 +1,300 @@
+"""Tables of the report, shaped like the paper's: per-category MedErr / Acc_pi/6 rows per model.
+
+A :class:`Table` is plain data (header, rows of cells, bold flags); :mod:`posepipe.report.html`
+renders it as Markdown and HTML. Every number comes from an evaluation's ``metrics.json``
+(see ``stages/evaluate.py``) or from the paper's published numbers shipped in
+``posepipe/data/paper_results.csv``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+from posepipe.evaluation.metrics import ACC, LOWER_IS_BETTER, MEDERR
+from posepipe.pascal3d.layout import CLASSES, SHORT_NAMES
+from posepipe.io.runs import FACTORS
+
+DIGITS = {MEDERR: 1, ACC: 2}
+MEAN_DIGITS = {MEDERR: 2, ACC: 3}
+
+
+@dataclass
+class Table:
+    title: str
+    header: list[str]
+    rows: list[list[str]] = field(default_factory=list)
+    bold: list[list[bool]] = field(default_factory=list)
+    note: str = ""
+
+    def add(self, cells: list[str], bold: list[bool] | None = None) -> None:
+        self.rows.append([str(c) for c in cells])
+        self.bold.append(bold or [False] * len(cells))
+
+
+def fmt_stat(stat: dict | None, digits: int, separator: str = " ± ") -> str:
+    """``mean ± std`` of a ``{"mean", "std"}`` entry of metrics.json (``-`` when absent)."""
+    if not stat or stat.get("mean") is None:
+        return "-"
+    text = f"{stat['mean']:.{digits}f}"
+    if stat.get("std") is not None:
+        text += f"{separator}{stat['std']:.{digits}f}"
+    return text
+
+
+def fmt_value(value, digits: int) -> str:
+    return "-" if value is None else f"{float(value):.{digits}f}"
+
+
+@dataclass
+class Evaluation:
+    """One ``evaluations/<name>/<split>/`` folder: its metrics.json and where it lies."""
+
+    name: str
+    folder: Path
+    metrics: dict
+
+    @property
+    def label(self) -> str:
+        info = self.metrics.get("run_info") or {}
+        label = info.get("label")
+        return f"{self.name} ({label})" if label and label != self.name else self.name
+
+    def block(self, convention: str) -> dict | None:
+        return (self.metrics.get("metrics") or {}).get(convention)
+
+
+def load_evaluation(folder: Path) -> Evaluation:
+    folder = Path(folder)
+    return Evaluation(name=folder.parent.name, folder=folder, metrics=json.loads((folder / "metrics.json").read_text()))
+
+
+def _best(values: list[float | None], lower: bool) -> float | None:
+    present = [v for v in values if v is not None]
+    if not present:
+        return None
+    return min(present) if lower else max(present)
+
+
+def _mean_of(block: dict, metric: str) -> float | None:
+    return (block.get("mean") or {}).get(metric, {}).get("mean")
+
+
+def category_table(evaluations: list[Evaluation], convention: str, metric: str) -> Table | None:
+    """Per-category ``metric`` (mean ± std over trials) of every evaluation, sorted by the mean;
+    the best value of each column in bold."""
+    rows = [(e, e.block(convention)) for e in evaluations]
+    rows = [(e, b) for e, b in rows if b]
+    if not rows:
+        return None
+    lower = LOWER_IS_BETTER[metric]
+    rows.sort(key=lambda eb: (_mean_of(eb[1], metric) is None,
+                              (_mean_of(eb[1], metric) or 0.0) * (1 if lower else -1), eb[0].name))
+    unit = "degrees, lower is better" if metric == MEDERR else "fraction under 30 degrees, higher is better"
+    table = Table(title=f"{metric} per category ({convention} convention; {unit}; mean ± std over trials)",
+                  header=["model", "trials"] + [SHORT_NAMES[c] for c in CLASSES] + ["mean"])
+    columns = []
+    for _, block in rows:
+        per_class = block.get("per_class") or {}
+        columns.append([(per_class.get(c) or {}).get(metric) for c in CLASSES] + [(block.get("mean") or {}).get(metric)])
+    best = [_best([col[i]["mean"] if col[i] else None for col in columns], lower) for i in range(len(CLASSES) + 1)]
+    for (e, block), col in zip(rows, columns):
+        cells, bold = [e.label, str(e.metrics.get("trials", ""))], [False, False]
+        for i, stat in enumerate(col):
+            digits = MEAN_DIGITS[metric] if i == len(CLASSES) else DIGITS[metric]
+            cells.append(fmt_stat(stat, digits))
+            bold.append(stat is not None and stat.get("mean") is not None and stat["mean"] == best[i]
+                        and len(rows) > 1)
+        table.add(cells, bold)
+    return table
+
+
+# --------------------------------------------------------------------------- the paper's numbers
+
+PAPER_SOURCE = ("Mahendran, Lu, Ali & Vidal, \"Monocular Object Orientation Estimation using Riemannian "
+                "Regression and Classification Networks\"")
+
+
+def paper_results() -> list[dict]:
+    """Rows of ``posepipe/data/paper_results.csv`` (comment lines skipped): ``table``, ``metric``,
+    ``model``, the 12 short class names and ``mean`` (floats)."""
+    text = resources.files("posepipe.data").joinpath("paper_results.csv").read_text()
+    lines = [line for line in text.splitlines() if line.strip() and not line.startswith("#")]
+    rows = []
+    for row in csv.DictReader(io.StringIO("\n".join(lines))):
+        for key in list(row):
+            if key not in ("table", "metric", "model"):
+                row[key] = float(row[key])
+        rows.append(row)
+    return rows
+
+
+def paper_row(label: str, metric: str, table: str | None = None) -> dict | None:
+    """The paper's row of a model label (e.g. ``M_G+``), from ``table`` or the first that has it."""
+    for row in paper_results():
+        if row["metric"] == metric and row["model"] == label and (table is None or row["table"] == table):
+            return row
+    return None
+
+
+def paper_table(table_name: str, metric: str) -> Table:
+    rows = [r for r in paper_results() if r["table"] == table_name and r["metric"] == metric]
+    lower = LOWER_IS_BETTER[metric]
+    table = Table(title=f"Paper, table '{table_name}': {metric} (real Pascal3D+, paper's rotation form)",
+                  header=["model"] + [SHORT_NAMES[c] for c in CLASSES] + ["mean"])
+    keys = [SHORT_NAMES[c] for c in CLASSES] + ["mean"]
+    best = [_best([r[k] for r in rows], lower) for k in keys]
+    for r in rows:
+        digits = [DIGITS[metric]] * len(CLASSES) + [MEAN_DIGITS[metric]]
+        table.add([r["model"]] + [fmt_value(r[k], d) for k, d in zip(keys, digits)],
+                  [False] + [r[k] == b and len(rows) > 1 for k, b in zip(keys, best)])
+    return table
+
+
+def side_by_side(evaluations: list[Evaluation], convention: str, metric: str) -> Table | None:
+    """Each run that is one of the paper's models beside the paper's published row."""
+    pairs = []
+    for e in evaluations:
+        label = (e.metrics.get("run_info") or {}).get("label")
+        block = e.block(convention)
+        row = paper_row(label, metric) if label and block else None
+        if row is not None:
+            pairs.append((e, block, row))
+    if not pairs:
+        return None
+    keys = [SHORT_NAMES[c] for c in CLASSES] + ["mean"]
+    table = Table(title=f"{metric}: measured here ({convention} convention) beside the paper (measured on real "
+                        "Pascal3D+, paper's rotation form)",
+                  header=["model", "source"] + keys)
+    digits = [DIGITS[metric]] * len(CLASSES) + [MEAN_DIGITS[metric]]
+    # our runs of one paper model, then the paper's row of that model once
+    for label in dict.fromkeys(row["model"] for _, _, row in pairs):
+        group = [(e, b, r) for e, b, r in pairs if r["model"] == label]
+        for e, block, _ in group:
+            per_class = block.get("per_class") or {}
+            ours = [fmt_stat((per_class.get(c) or {}).get(metric), DIGITS[metric]) for c in CLASSES]
+            ours.append(fmt_stat((block.get("mean") or {}).get(metric), MEAN_DIGITS[metric]))
+            table.add([e.label, "this work directory"] + ours)
+        row = group[0][2]
+        table.add([row["model"], f"paper ({row['table']})"] + [fmt_value(row[k], d) for k, d in zip(keys, digits)])
+    return table
+
+
+# --------------------------------------------------------------------------- ablations
+
+def ablation_groups(evaluations: list[Evaluation]) -> list[tuple[str, list[Evaluation]]]:
+    """``(factor, evaluations)`` for runs of one model that differ in exactly that factor."""
+    infos = []
+    for e in evaluations:
+        info = e.metrics.get("run_info")
+        if info and info.get("model"):
+            infos.append((e, info))
+    groups = []
+    for factor in FACTORS:
+        buckets: dict[str, list] = {}
+        for e, info in infos:
+            rest = {k: v for k, v in (info.get("factors") or {}).items() if k != factor}
+            key = json.dumps([info["model"], info.get("convention"), rest], sort_keys=True)
+            buckets.setdefault(key, []).append((e, info))
+        for members in buckets.values():
+            values = {json.dumps((i.get("factors") or {}).get(factor)) for _, i in members}
+            if len(members) > 1 and len(values) == len(members):
+                groups.append((factor, [e for e, _ in members]))
+    return groups
+
+
+def ablation_table(factor: str, evaluations: list[Evaluation], convention: str, metric: str) -> Table | None:
+    model = (evaluations[0].metrics.get("run_info") or {}).get("label") or evaluations[0].name
+    rows = [(e, e.block(convention)) for e in evaluations if e.block(convention)]
+    if len(rows) < 2:
+        return None
+    lower = LOWER_IS_BETTER[metric]
+    table = Table(title=f"Ablation of {factor} for {model}: {metric} ({convention} convention)",
+                  header=[factor, "run"] + [SHORT_NAMES[c] for c in CLASSES] + ["mean"])
+    cols = [[((b.get("per_class") or {}).get(c) or {}).get(metric) for c in CLASSES] + [(b.get("mean") or {}).get(metric)]
+            for _, b in rows]
+    best = [_best([c[i]["mean"] if c[i] else None for c in cols], lower) for i in range(len(CLASSES) + 1)]
+    order = sorted(range(len(rows)), key=lambda i: str((rows[i][0].metrics["run_info"]["factors"] or {}).get(factor)))
+    for i in order:
+        e, _ = rows[i]
+        value = (e.metrics["run_info"].get("factors") or {}).get(factor)
+        cells, bold = [str(value), e.name], [False, False]
+        for j, stat in enumerate(cols[i]):
+            cells.append(fmt_stat(stat, MEAN_DIGITS[metric] if j == len(CLASSES) else DIGITS[metric]))
+            bold.append(bool(stat and stat.get("mean") is not None and stat["mean"] == best[j]))
+        table.add(cells, bold)
+    return table
+
+
+# --------------------------------------------------------------------------- detections
+
+def detection_table(evaluation: Evaluation, convention: str) -> Table | None:
+    det = evaluation.metrics.get("detection")
+    if not det:
+        return None
+    block = (det.get("per_convention") or {}).get(convention)
+    if not block:
+        return None
+    classes = [c for c in CLASSES if c in (block.get("per_class") or {})]
+    table = Table(title=f"Detections of {evaluation.label} ({det['format']}, {det['detections']} boxes, IoU >= "
+                        f"{det['iou']}; {convention} convention; mean ± std over trials)",
+                  header=["metric"] + [SHORT_NAMES[c] for c in classes] + ["mean"],
+                  note="AP, ARP and AVP as the Pascal3D+ toolkit computes them (fractions); %Detected: the "
+                       "ground-truth-box objects a true positive took; %Correct and MedErr (degrees) over those.")
+    for name in block.get("metrics", []):
+        digits = 1 if name == MEDERR else 3
+        cells = [name] + [fmt_stat(block["per_class"][c].get(name), digits) for c in classes]
+        cells.append(fmt_stat((block.get("mean") or {}).get(name), digits))
+        table.add(cells)
+    return table
+
+
+# --------------------------------------------------------------------------- attribute tables
+
+def quantization_table(floors: dict) -> Table | None:
+    """``quantization_floor_deg`` of dictionary.h5 (``{group: {"k", "samples", metric: floor}}``)."""
+    if not floors:
+        return None
+    metrics = sorted({k for v in floors.values() if isinstance(v, dict) for k in v if k not in ("k", "samples")})
+    table = Table(title="Quantization floor of the pose dictionaries (median geodesic error of a perfect "
+                        "classifier, degrees)", header=["group", "K", "samples"] + metrics)
+    for group, entry in floors.items():
+        if not isinstance(entry, dict):
+            entry = {"floor": entry}
+        table.add([group, fmt_value(entry.get("k"), 0), fmt_value(entry.get("samples"), 0)]
+                  + [fmt_value(entry.get(m), 2) for m in metrics])
+    return table
+
+
+def nested_table(title: str, data: dict) -> Table | None:
+    """A table from nested dicts of numbers (e.g. the jitter validation summary): one row per
+    leaf dict, named by its path, one column per number."""
+    rows: list[tuple[str, dict]] = []
+
+    def walk(node, path):
+        if isinstance(node, dict) and node and all(not isinstance(v, dict) for v in node.values()):
+            rows.append((path or "all", node))
+        elif isinstance(node, dict):
+            for k, v in node.items():
+                walk(v, f"{path} / {k}" if path else str(k))
+
+    walk(data, "")
+    if not rows:
+        return None
+    columns: list[str] = []
+    for _, leaf in rows:
+        for k, v in leaf.items():
+            if k not in columns and (isinstance(v, (int, float)) or v is None):
+                columns.append(k)
+    table = Table(title=title, header=["group"] + columns)
+    for name, leaf in rows:
+        cells = [name]
+        for c in columns:
+            v = leaf.get(c)
+            cells.append("-" if v is None else (str(v) if isinstance(v, int) else f"{v:.3f}"))
+        table.add(cells)
+    return table

@@ -1,0 +1,1 @@
+"""The built-in synthetic Pascal3D+: procedural CAD models, records and scenes."""

@@ -1,0 +1,1 @@
+"""Fixtures for tests and benchmarks; never imported by the product."""

@@ -1,0 +1,1 @@
+"""Training data, the training loop, runs and the predictor of trained models."""

@@ -1,0 +1,93 @@
+"""Load a trained model and predict rotations (the API the evaluate stage uses).
+
+``load_predictor(trial_dir, device="cpu")`` reads ``trial_dir/model.pt`` (written by the train
+stage, see ``stages/train.py``) and returns a :class:`Predictor` with ``image_size``,
+``convention``, ``classes``, ``repr``, ``model`` and
+``predict(images, classes, batch_size=64) -> {"rotation", "probabilities"}``.
+
+Convention: ``rotation`` (N, 3, 3) float64, object-to-camera, in the run's target convention
+    (``camera``: ``Rz(-theta) Rx(90 + elevation) Rz(-azimuth)``; ``paper``:
+    ``Rz(theta) Rx(elevation) Rz(azimuth)``, degrees in those formulas); ``probabilities``
+    (N, K) float64 softmax of the Bin / classification network over the category's K key
+    poses, None for the regression models ``re`` / ``rg``.
+Images: uint8 RGB (N, S, S, 3), any S (resized to ``image_size`` with OpenCV as in training).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from posepipe.core.errors import InputError
+
+
+class Predictor:
+    def __init__(self, network, device):
+        self.network = network.eval()
+        self.device = device
+        config = network.config
+        self.config = config
+        self.model, self.repr, self.convention = config["model"], config["repr"], config["convention"]
+        self.classes: list[str] = list(config["classes"])
+        self.image_size: int = int(config["image_size"])
+        self.k: int = int(config["k"])
+
+    def predict(self, images, classes, batch_size: int = 64) -> dict:
+        import torch
+
+        from posepipe.models.losses import predict_rotmat, model_kind
+        from posepipe.models.network import resize_images
+
+        images = np.asarray(images)
+        if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
+            raise InputError(f"images must be uint8 (N, S, S, 3), got {images.dtype} {images.shape}")
+        classes = list(classes)
+        if len(classes) != len(images):
+            raise InputError(f"{len(images)} images but {len(classes)} classes")
+        index = {c: i for i, c in enumerate(self.classes)}
+        unknown = sorted({c for c in classes if c not in index})
+        if unknown:
+            raise InputError(f"the model was not trained on class {unknown[0]!r}",
+                             hint=f"it knows {', '.join(self.classes)}")
+        category = np.array([index[c] for c in classes], dtype=np.int64)
+        family = model_kind(self.model).family
+        rotations = np.empty((len(images), 3, 3), dtype=np.float64)
+        probabilities = None if family == "regression" else np.empty((len(images), self.k), dtype=np.float64)
+        with torch.no_grad():
+            for start in range(0, len(images), batch_size):
+                chunk = resize_images(images[start:start + batch_size], self.image_size)
+                x = self.network.normalise(torch.from_numpy(np.ascontiguousarray(chunk)).to(self.device))
+                cat = torch.from_numpy(category[start:start + batch_size]).to(self.device)
+                outputs = self.network(x, cat)
+                centers = self.network.centers[cat] if self.k else None
+                # float64 for the last geometric step, as the evaluation measures small angles
+                outputs64 = {key: v.double() for key, v in outputs.items()}
+                r = predict_rotmat(self.model, self.repr, outputs64, None if centers is None else centers.double())
+                rotations[start:start + len(chunk)] = r.cpu().numpy()
+                if probabilities is not None:
+                    probabilities[start:start + len(chunk)] = torch.softmax(outputs64["logits"], -1).cpu().numpy()
+        return {"rotation": rotations, "probabilities": probabilities}
+
+
+def load_predictor(trial_dir, device: str = "cpu") -> Predictor:
+    """The predictor of ``trial_dir/model.pt`` on ``device`` (``cpu``, ``cuda``, ``auto``)."""
+    import torch
+
+    from posepipe.models.network import PoseNetwork
+    from posepipe.training.loop import MODEL_FORMAT, resolve_device
+
+    path = Path(trial_dir) / "model.pt"
+    if not path.is_file():
+        raise InputError("no model.pt here (not a finished train trial)", path=Path(trial_dir),
+                         hint="pass runs/<name>/trial-<i> of a finished `posepipe train`")
+    try:
+        saved = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:
+        raise InputError(f"cannot read the model: {exc.__class__.__name__}", path=path) from None
+    if not isinstance(saved, dict) or saved.get("format") != MODEL_FORMAT:
+        raise InputError("is not a posepipe train model", path=path)
+    network = PoseNetwork(saved["config"])
+    network.load_state_dict(saved["state_dict"])
+    dev = resolve_device(device)
+    return Predictor(network.to(dev), dev)
