@@ -22,10 +22,9 @@ Output ``crops.h5``, one row per crop, in ``annotations.h5`` row order:
   compressed in the workers and written with ``write_direct_chunk``: the same bytes as h5py's
   own filter; 0 stores them uncompressed, see :mod:`posepipe.io.image_stacks`);
 - ``object`` (int64, row of ``annotations.h5``), ``class``, ``split`` (strings);
-- ``azimuth``, ``elevation``, ``theta`` (float64 degrees), ``rotation`` (``camera`` convention,
-  ``Rz(-theta) Rx(90 + elevation) Rz(-azimuth)``), ``rotation_paper`` (``Rz(theta) Rx(elevation)
-  Rz(azimuth)``), ``rotvec``/``rotvec_paper`` (N, 3, radians), ``quat``/``quat_paper`` (N, 4,
-  ``(w, x, y, z)``, ``w >= 0``);
+- ``azimuth``, ``elevation``, ``theta`` (float64 degrees), ``rotation`` (convention camera of
+  :mod:`posepipe.geometry`), ``rotation_paper`` (paper), ``rotvec``/``rotvec_paper`` (N, 3,
+  axis-angle, radians), ``quat``/``quat_paper`` (N, 4, quaternion order, ``w >= 0``);
 - ``homography`` (N, 3, 3): 0-based source-image pixels to 0-based crop pixels (pixel centres at
   integers; see :mod:`posepipe.geometry.crops`);
 - added here: ``bbox`` (N, 4 float64, the 1-based box that was cut), ``turn`` (N, 3, 3,
@@ -34,8 +33,8 @@ Output ``crops.h5``, one row per crop, in ``annotations.h5`` row order:
 Root attrs: ``size``, ``mode``, ``annotations`` (path of the annotations file), ``root`` (both
 relative to the work directory when inside it, e.g. ``annotations.h5``, ``data/pascal3d``).
 
-Convention: angles in degrees, axis-angle in radians, quaternions scalar first; rotations act on
-    column vectors (object to camera).
+Convention: units, axis-angle, quaternion order, column vectors (posepipe.geometry); rotations
+    object to camera.
 """
 
 from __future__ import annotations

@@ -5,9 +5,9 @@ dictionary of key poses ``z_k`` learnt by K-Means on the training targets ``y*``
 of the rendered images, as the paper), one dictionary per class (or one shared). The math is
 in :mod:`posepipe.dictionary.kmeans`; this module reads the files and writes the labels.
 
-Convention: targets ``y*`` are the source file's ``rotvec`` / ``quat`` (``camera`` convention)
-    or ``rotvec_paper`` / ``quat_paper`` (``paper``) column: axis-angle in radians, or
-    quaternions ``(w, x, y, z)`` put on the hemisphere ``w >= 0``. The rotation ``R*`` is the
+Convention: targets ``y*`` are the source file's ``rotvec`` / ``quat`` (camera) or
+    ``rotvec_paper`` / ``quat_paper`` (paper) column: axis-angle, or quaternions (quaternion
+    order; all posepipe.geometry) put on the hemisphere ``w >= 0``. The rotation ``R*`` is the
     matching ``rotation`` / ``rotation_paper`` column (object-to-camera for ``camera``); a
     target column that disagrees with its rotation column (by more than 1e-5 rad) is refused.
 Convention: angles in attributes named ``*_deg`` are degrees (geodesic), everything else radians.
@@ -223,7 +223,7 @@ def read_samples(name: str, path: Path, manifest: dict, crop_is_train: np.ndarra
             raise InputError(f"row {row}: {target_col!r} is a zero quaternion", path=path)
     targets = pdict.canonical_targets(targets, repr)
     if len(targets):
-        gap = geometry.geodesic_distance(pdict.to_rotations(targets, repr), rotations)
+        gap = geometry.rotmat_geodesic_distance(pdict.to_rotations(targets, repr), rotations)
         bad = np.flatnonzero(~(gap <= CONSISTENCY_RAD))
         if len(bad):
             row = index[bad[0]]

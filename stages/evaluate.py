@@ -37,8 +37,7 @@ them); with ``--predictions``, ``annotations.h5`` rows named by ``object`` (obje
 splits are left out and counted). Detected boxes are cut from the source images with
 :func:`posepipe.geometry.crops.crop_image` (``stretch`` or ``pad``) at the predictor's size.
 
-Convention: ``camera`` rotations ``Rz(-theta) Rx(90 + elevation) Rz(-azimuth)``, ``paper``
-    rotations ``Rz(theta) Rx(elevation) Rz(azimuth)`` (degrees); a predictor's output is in its
+Convention: camera and paper (posepipe.geometry), degrees; a predictor's output is in its
     run's convention and converted through the angles (:func:`posepipe.evaluation.metrics.rotations_in_both`).
 """
 

@@ -7,10 +7,9 @@ composed with the crop and resize of the warped crop region (and the flip) into 
 from source-image pixels to patch pixels. See :mod:`posepipe.jitter.homographies` for the
 geometry and docs/jitter.md for the figures.
 
-Convention: angles in degrees (Pascal3D+ azimuth, elevation, theta); ``rotation`` is the
-    ``camera`` rotation ``Rz(-theta) Rx(90 + elevation) Rz(-azimuth)``, ``rotation_paper``
-    ``Rz(theta) Rx(elevation) Rz(azimuth)``; ``rotvec*`` radians; ``quat*`` canonical
-    ``(w, x, y, z)``; homographies map 0-based source pixels to 0-based patch pixels.
+Convention: angles in degrees (Pascal3D+ azimuth, elevation, theta); ``rotation`` camera,
+    ``rotation_paper`` paper; ``rotvec*`` axis-angle; ``quat*`` canonical, quaternion order
+    (all posepipe.geometry); homographies map 0-based source pixels to 0-based patch pixels.
 
 ``jitter.h5`` (rows are samples, object by object in crops.h5 order, each object's samples
 in grid order: azimuth, elevation, tilt, with the flip right after its unflipped sample):

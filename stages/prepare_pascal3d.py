@@ -13,8 +13,8 @@ Output ``annotations.h5``: group ``objects``, one row per kept object, 1-D (or N
   record, 1-based), ``azimuth``, ``elevation``, ``theta``, ``distance``, ``focal``, ``viewport``,
   ``px``, ``py`` (float64; angles in degrees), ``has_viewpoint`` (fine 3D annotation),
   ``cad_index`` (1-based, 0 = none), ``truncated``, ``occluded``, ``difficult`` (bool),
-  ``rotation`` (N x 3 x 3 float64, object-to-camera, ``camera`` convention
-  ``Rz(-theta) Rx(90 + elevation) Rz(-azimuth)``; NaN where there is no viewpoint at all),
+  ``rotation`` (N x 3 x 3 float64, object-to-camera, convention camera of
+  :mod:`posepipe.geometry`; NaN where there is no viewpoint at all),
   ``width``, ``height`` (int32, the true size of the image as :func:`posepipe.io.images.read_image_rgb`
   returns it).
 - added here: ``source`` (``imagenet``/``pascal``), ``coarse`` (bool: ``distance == 0``, only
@@ -29,8 +29,8 @@ Group ``cad/{cls}/{cad_index}`` (1-based, as ``cad_index``): ``vertices`` (V x 3
 ``faces`` (F x 3 int64, 0-based), ``keypoints/{name}`` (3,) float64; attr ``name``.
 Root attrs: ``root`` (absolute dataset root), ``classes``, ``splits`` (JSON of the protocol).
 
-Convention: angles in degrees; pixels 1-based in ``bbox``/``bbox_clipped``; ``rotation`` in the
-    ``camera`` convention of :mod:`posepipe.geometry.so3` (column vectors, ``x_cam = R x_obj``).
+Convention: angles in degrees; pixels 1-based in ``bbox``/``bbox_clipped``; ``rotation``:
+    camera, column vectors (posepipe.geometry).
 
 Left out (counted in the summary): objects whose class is not one of the 12; objects of
 another class than the record's folder (each Pascal image is annotated in every class folder

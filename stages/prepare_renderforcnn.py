@@ -16,8 +16,8 @@ Output ``rendered.h5``: ``images`` (N, S, S, 3) uint8 RGB (one image a chunk, gz
 ``compression``, default 1; see :mod:`posepipe.io.image_stacks`),
 ``class``, ``model`` (md5), ``path`` (relative to the ``syn_images_cropped_bkg_overlaid``
 folder) strings; ``azimuth``, ``elevation``, ``theta`` (float64 degrees), ``rotation``
-(``camera`` convention ``Rz(-theta) Rx(90 + elevation) Rz(-azimuth)``), ``rotation_paper``,
-``rotvec``, ``rotvec_paper`` (radians), ``quat``, ``quat_paper`` (``(w, x, y, z)``, ``w >= 0``);
+(convention camera, posepipe.geometry), ``rotation_paper`` (paper), ``rotvec``, ``rotvec_paper``
+(axis-angle, radians), ``quat``, ``quat_paper`` (quaternion order, ``w >= 0``);
 added here: ``distance`` (float64, the name's ``d`` value as written) and ``tilt`` (float64
 degrees, as written). Root attrs ``root``, ``size``.
 

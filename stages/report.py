@@ -21,7 +21,7 @@ cumulative distribution of errors per model, training loss curves, the jitter pr
 predicted against true azimuth on polar axes.
 
 Convention: MedErr in degrees, Acc_pi/6 and detection metrics as fractions; the paper's
-    numbers are in its rotation form ``Rz(theta) Rx(elevation) Rz(azimuth)``; ours in the
+    numbers are in its rotation form, convention paper (posepipe.geometry); ours in the
     convention each table names.
 """
 

@@ -17,8 +17,8 @@ generated: manifest, the model md5 of each ``cad_index``, counts; not part of th
   rendered, so a Pascal-part test object on a held-out model is on a model no training
   image shows. The models are the procedural ones, or the real ones with ``--cad-root``.
 
-Convention: Pascal3D+ official camera (``Rz(-theta) Rx(90 + elevation) Rz(-azimuth)``,
-    distance d, principal point at the object's centre), degrees.
+Convention: camera (posepipe.geometry): the Pascal3D+ official camera, distance d, principal
+    point at the object's centre; degrees.
 Deterministic: poses are drawn in the main process from ``default_rng([seed, class, index])``
 (names that would repeat are redrawn); each image draws from
 ``default_rng([seed, class, index, 1])``.

@@ -112,7 +112,7 @@ def test_default_dictionary_schema_labels_and_soft_labels(workdir):
             keys = g["key_rotations"][()]
             logs = s["log_euclidean_targets"][()]
             assert np.allclose(keys[brute] @ geometry.rotvec_to_rotmat(logs), rotation[index], atol=1e-10)
-            errors = np.rad2deg(geometry.geodesic_distance(rotation[index], keys[brute]))
+            errors = np.rad2deg(geometry.rotmat_geodesic_distance(rotation[index], keys[brute]))
             assert g.attrs["floor_deg"] == pytest.approx(np.median(errors))
             assert floors[cls]["euclidean"] == pytest.approx(np.median(errors))
             assert 0 < g.attrs["floor_deg_geodesic"] < 90 and g.attrs["floor_deg_euclidean"] == g.attrs["floor_deg"]
@@ -175,7 +175,7 @@ def test_shared_dictionary_paper_convention_quaternions(workdir):
         y = g["rendered/targets"][()]
         assert len(y) == 240 and np.all(y[:, 0] >= 0)
         assert np.allclose(y, geometry.rotmat_to_quat(rotation))
-        angles = geometry.geodesic_distance(rotation[:, None], g["key_rotations"][()][None])
+        angles = geometry.rotmat_geodesic_distance(rotation[:, None], g["key_rotations"][()][None])
         assert np.array_equal(g["rendered/labels"][()], angles.argmin(axis=1))
 
 

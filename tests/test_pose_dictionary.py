@@ -154,7 +154,7 @@ def test_geodesic_kmeans_recovers_separated_clusters_with_chordal_mean_centres()
     truth = random_rotations(5, 11)
     rotations = clustered_rotations(truth, 40, 0.05, seed=12)
     keys, labels, cost = pdict.geodesic_kmeans(rotations, 5, seed=3, settings=pdict.KMeansSettings(n_init=3))
-    angles = np.rad2deg(geometry.geodesic_distance(keys[:, None], truth[None]))
+    angles = np.rad2deg(geometry.rotmat_geodesic_distance(keys[:, None], truth[None]))
     assert np.all(angles.min(axis=1) < 2.0) and len(set(angles.argmin(axis=1))) == 5
     for j in range(5):  # each centre is the chordal L2 mean of its members
         assert np.allclose(keys[j], geometry.rotmat_mean(rotations[labels == j]), atol=1e-12)

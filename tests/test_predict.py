@@ -36,7 +36,7 @@ def test_overfits_20_samples(tmp_path):
     for name, column in (("rendered.h5", "images"), ("jitter.h5", "patches")):
         images, classes, rotations = images_and_rotations(tmp_path, name, column)
         out = predictor.predict(images, classes, batch_size=7)
-        errors += list(np.degrees(geo.geodesic_distance(out["rotation"], rotations)))
+        errors += list(np.degrees(geo.rotmat_geodesic_distance(out["rotation"], rotations)))
     assert len(errors) == 20
     assert np.median(errors) < 10.0, np.round(errors, 1)
 

@@ -4,11 +4,12 @@ Used by the ``dictionary`` stage and by the training code (which may relabel tar
 :func:`assign` / :func:`soft_labels` against the stored ``centers``).
 
 Convention: targets ``y*`` and key poses ``z_k`` are in a representation ``repr``:
-    ``"axis-angle"``: (N, 3) radians, ``r = angle * axis`` (the exponential map gives the rotation);
-    ``"quaternion"``: (N, 4) scalar first ``(w, x, y, z)``, unit, on the canonical hemisphere
-    ``w >= 0`` (:func:`posepipe.geometry.so3.canonical_quat`) before clustering; centres renormalised.
-Convention: rotation matrices act on column vectors, object-to-camera in whichever
-    convention (``camera`` or ``paper``) the caller's targets are in; nothing here depends on it.
+    ``"axis-angle"``: (N, 3), axis-angle (posepipe.geometry; the exponential map gives the
+    rotation); ``"quaternion"``: (N, 4), quaternion order (posepipe.geometry), unit, on the
+    canonical hemisphere ``w >= 0`` (:func:`posepipe.geometry.so3.canonical_quat`) before
+    clustering; centres renormalised.
+Convention: column vectors (posepipe.geometry), object-to-camera in whichever of camera or
+    paper (posepipe.geometry) the caller's targets are in; nothing here depends on it.
 Convention: geodesic angles are radians inside this module; :func:`quantization_error_deg`
     and everything named ``*_deg`` is in degrees.
 
@@ -81,7 +82,7 @@ def canonical_targets(targets, repr: str) -> np.ndarray:
     """Targets ready for clustering: axis-angle unchanged (float64), quaternions unit and on
     the hemisphere ``w >= 0`` (q and -q are the same rotation).
 
-    Convention: axis-angle radians; quaternion ``(w, x, y, z)``.
+    Convention: axis-angle, quaternion order (posepipe.geometry).
     """
     targets = _as_targets(targets, repr)
     if repr == "quaternion":
@@ -99,8 +100,8 @@ def targets_from_rotations(rotations, repr: str) -> np.ndarray:
 def to_rotations(values, repr: str) -> np.ndarray:
     """Targets or centres (N, D) to rotation matrices (N, 3, 3).
 
-    Convention: axis-angle through the exponential map (any norm, not only <= pi);
-    quaternions ``(w, x, y, z)`` normalised first.
+    Convention: axis-angle (posepipe.geometry) through the exponential map (any norm, not only
+    <= pi); quaternion order (posepipe.geometry), normalised first.
     """
     values = _as_targets(values, repr, "values")
     if repr == "axis-angle":
@@ -141,7 +142,7 @@ def distances(targets, centers, repr: str, metric: str = "euclidean") -> np.ndar
         block = np.arccos(cos)
         i, j = np.nonzero(np.abs(cos) > NEAR_COS)
         if len(i):
-            block[i, j] = geometry.geodesic_distance(ra[rows][i].reshape(-1, 3, 3), rb[j].reshape(-1, 3, 3))
+            block[i, j] = geometry.rotmat_geodesic_distance(ra[rows][i].reshape(-1, 3, 3), rb[j].reshape(-1, 3, 3))
         out[rows] = block
     return out
 
@@ -245,7 +246,7 @@ def quantization_error_deg(rotations, keys, labels) -> np.ndarray:
     """Geodesic angle in degrees between each R* and its key rotation R_{l*}: the error of a
     perfect classifier. ``rotations`` (N, 3, 3), ``keys`` (K, 3, 3), ``labels`` (N,)."""
     chosen = np.asarray(keys, dtype=np.float64)[np.asarray(labels, dtype=np.int64)]
-    return np.rad2deg(geometry.geodesic_distance(rotations, chosen))
+    return np.rad2deg(geometry.rotmat_geodesic_distance(rotations, chosen))
 
 
 # --------------------------------------------------------------------------- clustering

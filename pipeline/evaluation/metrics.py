@@ -1,10 +1,8 @@
 """Pose metrics of the reference paper: geodesic errors, MedErr and Acc_pi/6, per class and over trials.
 
-Convention: rotation matrices act on column vectors (object to camera); errors are geodesic
+Convention: column vectors (posepipe.geometry), object to camera; errors are geodesic
     angles ``arccos((tr(A^T B) - 1) / 2)`` reported in degrees, in [0, 180].
-Convention: ``camera`` rotations are ``Rz(-theta) Rx(90 + elevation) Rz(-azimuth)``, ``paper``
-    rotations ``Rz(theta) Rx(elevation) Rz(azimuth)`` of the same Pascal3D+ angles (degrees);
-    see :mod:`posepipe.geometry.so3`.
+Convention: camera and paper (posepipe.geometry), from the same Pascal3D+ angles (degrees).
 Convention: ``MedErr`` is the median error of a class (degrees); ``Acc_pi/6`` the fraction of
     its objects with error strictly under 30 degrees (pi/6), as the paper and the toolkits
     (``R_angle < pi/6``). The mean over classes is the mean of the per-class values (the
@@ -23,7 +21,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from posepipe.core.errors import InputError
-from posepipe.geometry.so3 import geodesic_distance, rotmat_to_viewpoint, viewpoint_to_rotmat
+from posepipe.geometry.so3 import rotmat_geodesic_distance, rotmat_to_viewpoint, viewpoint_to_rotmat
 from posepipe.pascal3d.layout import CLASSES
 
 ACC_THRESHOLD_DEG = 30.0
@@ -39,7 +37,7 @@ def rotation_errors_deg(predicted, true) -> np.ndarray:
 
     Convention: degrees in [0, 180]; the same convention must be used for both arguments.
     """
-    return np.rad2deg(geodesic_distance(predicted, true))
+    return np.rad2deg(rotmat_geodesic_distance(predicted, true))
 
 
 def azimuth_errors_deg(predicted_azimuth, true_azimuth) -> np.ndarray:

@@ -2,8 +2,8 @@
 
 Convention: angles in degrees; object points in the CAD frame (front toward -Y, +X the
     object's right, +Z up); camera frame x right, y down, z forward (depth > 0).
-Convention: ``X_cam = R X + (0, 0, distance)`` with the ``camera`` rotation
-    ``R = Rz(-theta) Rx(90 + elevation) Rz(-azimuth)``;
+Convention: ``X_cam = R X + (0, 0, distance)`` with R the camera rotation (posepipe.geometry);
+    ``distance`` in the CAD model's units;
     ``u = focal * viewport * X_cam_x / X_cam_z + px``, ``v = focal * viewport * X_cam_y / X_cam_z + py``.
 Convention: pixel coordinates as the toolkit gives them (1-based MATLAB image coordinates:
     the centre of the top-left pixel is (1, 1)). :func:`intrinsics` can return the matrix for

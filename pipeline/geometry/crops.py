@@ -12,8 +12,8 @@ Convention: ``bbox_1based`` is the Pascal3D+ record box ``x1 y1 x2 y2``, 1-based
 Convention: a crop of ``size`` S covers ``[-0.5, S - 0.5]^2`` in its own 0-based pixels; the box's
     outer edges map to the crop's outer edges (``stretch``), so ``H`` maps the box's 0-based
     corner ``(x1 - 1.5, y1 - 1.5)`` to ``(-0.5, -0.5)`` (OpenCV ``resize`` / ``align_corners=False``).
-Convention: rotations act on column vectors, camera x right, y down, z forward (the ``camera``
-    convention of :mod:`posepipe.geometry.so3`); radians nowhere in the API (no angles are taken).
+Convention: column vectors, camera (posepipe.geometry): camera x right, y down, z forward;
+    radians nowhere in the API (no angles are taken).
 
 Modes:
 

@@ -16,8 +16,8 @@ crops keep their aspect ratio and virtual camera. Everything is one 3 x 3 matrix
 source-image pixels to patch pixels, so a patch is one interpolation of the original photo.
 
 Convention: angles in degrees, Pascal3D+ viewpoint (azimuth, elevation, theta) and the
-    official camera of :mod:`posepipe.geometry.camera`: ``X_cam = Rz(-theta) Rx(90 + elevation)
-    Rz(-azimuth) X + (0, 0, distance)``; the ``camera`` rotation is object-to-camera.
+    official camera of :mod:`posepipe.geometry.camera`: ``X_cam = R X + (0, 0, distance)`` with
+    R the camera rotation (posepipe.geometry), object-to-camera.
 Convention: a jittered sample with grid offset (d_az, d_el, d_ct) has the pose
     (azimuth + d_az, elevation + d_el, theta + d_ct); its camera rotation is
     ``Rz(-d_ct) R(azimuth + d_az, elevation + d_el, theta)``.
@@ -25,9 +25,8 @@ Convention: pixels are 0-based pixel centres (the centre of the top-left pixel i
     as OpenCV and :mod:`posepipe.geometry.render`); the official camera's 1-based pixels are shifted
     by -1. A region's edges are half a pixel outside its outer pixel centres, so an S-pixel
     patch spans [-0.5, S - 0.5] in both axes.
-Convention: a flip mirrors the patch, ``x -> S - 1 - x``; its targets are ``S R S`` with
-    ``S = diag(-1, 1, 1)``, angles (-azimuth, elevation, -theta)
-    (:func:`posepipe.geometry.so3.flip_viewpoint`), in both rotation conventions.
+Convention: a flip mirrors the patch, ``x -> S - 1 - x`` (S the patch size here); its targets
+    follow the flip convention (posepipe.geometry; :func:`posepipe.geometry.so3.flip_viewpoint`).
 Convention: stored angles are azimuth in [0, 360), elevation as annotated plus the offset
     (not wrapped), theta in (-180, 180].
 Convention: a crop with a turn ``R_turn`` (``perspective`` crops: a virtual camera turned
@@ -216,10 +215,9 @@ def flip_matrix(size: int) -> np.ndarray:
 def jitter_targets(azimuth: float, elevation: float, theta: float, offsets, flips, turn=None) -> dict[str, np.ndarray]:
     """Targets of jittered samples: angles, rotations, axis-angles and quaternions.
 
-    Convention: degrees in; ``rotation`` (camera) and ``rotation_paper`` as in
-    :func:`posepipe.geometry.so3.viewpoint_to_rotmat`; a flipped sample has angles
-    (-az, el, -ct) of the jittered pose, which is ``S R S`` in both conventions;
-    ``rotvec*`` radians, ``quat*`` canonical ``(w, x, y, z)``. With a crop ``turn`` (not the
+    Convention: degrees in; ``rotation`` camera and ``rotation_paper`` paper (posepipe.geometry);
+    a flipped sample has the angles of the flip convention (posepipe.geometry) of the jittered
+    pose; ``rotvec*`` axis-angle, ``quat*`` canonical, quaternion order (posepipe.geometry). With a crop ``turn`` (not the
     identity) the camera label is ``turn @ R`` (then flipped), its angles come from
     :func:`posepipe.geometry.so3.rotmat_to_viewpoint` and ``rotation_paper`` from those angles.
     """

@@ -5,11 +5,11 @@ the sample's category), ``l*`` the true bin, ``p`` the Bin network's softmax, ``
 ``dy`` the Delta output (one Delta network) or ``dy^k`` the k-th bin's Delta (``+`` models),
 ``L_R`` the geodesic loss, ``alpha`` its weight.
 
-Convention: poses are axis-angle vectors (radians, ``r = angle * axis``, 3 numbers) or
-    quaternions (scalar first ``(w, x, y, z)``, 4 numbers), in the run's target convention
-    (``camera`` or ``paper``, see :mod:`posepipe.geometry.so3`); the loss does not care which.
-Convention: ``L_R`` is the geodesic angle in radians (``torch_rotvec_geodesic`` /
-    ``torch_quat_geodesic`` / ``torch_rotmat_geodesic`` of :mod:`posepipe.geometry.so3`: finite
+Convention: axis-angle, quaternion order (posepipe.geometry): poses are axis-angle vectors
+    (radians, 3 numbers) or quaternions (4 numbers), in the run's target convention, camera or
+    paper (posepipe.geometry); the loss does not care which.
+Convention: ``L_R`` is the geodesic angle in radians (``rotvec_geodesic_distance`` /
+    ``quat_geodesic_distance`` / ``rotmat_geodesic_distance`` of :mod:`posepipe.geometry.so3_torch`: finite
     gradients at angle 0 and pi); it is not squared.
 Convention: ``g(z, dy)`` is ``z + dy`` for axis-angle and ``(z + dy) / ||z + dy||`` for
     quaternions; ``mr`` / ``mr+`` use ``R(z) exp(dy)`` (right multiplication, dy in the
@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from posepipe.geometry import so3 as geo
+from posepipe.geometry import so3_torch as geo
 
 REPRS = ("axis-angle", "quaternion")
 POSE_DIM = {"axis-angle": 3, "quaternion": 4}
@@ -73,22 +73,22 @@ def model_kind(name: str) -> ModelKind:
 def geodesic(repr: str, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """L_R between poses (..., d) in radians."""
     if repr == "axis-angle":
-        return geo.torch_rotvec_geodesic(a, b)
-    return geo.torch_quat_geodesic(a, b)
+        return geo.rotvec_geodesic_distance(a, b)
+    return geo.quat_geodesic_distance(a, b)
 
 
 def compose(repr: str, z: torch.Tensor, dy: torch.Tensor) -> torch.Tensor:
     """g(z, dy): ``z + dy`` (axis-angle) or ``(z + dy) / ||z + dy||`` (quaternion)."""
     s = z + dy
     if repr == "quaternion":
-        s = s / geo._safe_norm(s).clamp(min=1e-12)[..., None]
+        s = s / geo.safe_norm(s).clamp(min=1e-12)[..., None]
     return s
 
 
 def to_rotmat(repr: str, pose: torch.Tensor) -> torch.Tensor:
     if repr == "axis-angle":
-        return geo.torch_rotvec_to_rotmat(pose)
-    return geo.torch_quat_to_rotmat(pose)
+        return geo.rotvec_to_rotmat(pose)
+    return geo.quat_to_rotmat(pose)
 
 
 def _delta_per_bin(delta: torch.Tensor, k: int) -> torch.Tensor:
@@ -136,16 +136,16 @@ def per_sample_loss(model: str, repr: str, outputs: dict, target: torch.Tensor, 
     if base == "mle":
         with torch.no_grad():
             z_true = _pick(centers, label)
-            log_target = geo.torch_rotmat_to_rotvec(to_rotmat(repr, z_true).transpose(-1, -2)
-                                                    @ to_rotmat(repr, target))
+            log_target = geo.rotmat_to_rotvec(to_rotmat(repr, z_true).transpose(-1, -2)
+                                              @ to_rotmat(repr, target))
         return ce + alpha * ((log_target - _pick(delta, label)) ** 2).sum(-1)
     if base in ("mg", "mx"):
         best = logits.argmax(-1)
         geodesic_term = geodesic(repr, target, compose(repr, _pick(centers, best), _pick(delta, best)))
     elif base == "mr":
         best = logits.argmax(-1)
-        predicted = to_rotmat(repr, _pick(centers, best)) @ geo.torch_rotvec_to_rotmat(_pick(delta, best))
-        geodesic_term = geo.torch_rotmat_geodesic(to_rotmat(repr, target), predicted)
+        predicted = to_rotmat(repr, _pick(centers, best)) @ geo.rotvec_to_rotmat(_pick(delta, best))
+        geodesic_term = geo.rotmat_geodesic_distance(to_rotmat(repr, target), predicted)
     elif base in ("mp", "mxp"):
         p = F.softmax(logits, -1)
         per_bin = geodesic(repr, target[:, None, :].expand_as(centers), compose(repr, centers, delta))
@@ -174,5 +174,5 @@ def predict_rotmat(model: str, repr: str, outputs: dict, centers: torch.Tensor |
         return to_rotmat(repr, z)
     dy = _pick(_delta_per_bin(outputs["delta"], logits.shape[-1]), best)
     if kind.base in ("mr", "mle"):
-        return to_rotmat(repr, z) @ geo.torch_rotvec_to_rotmat(dy)
+        return to_rotmat(repr, z) @ geo.rotvec_to_rotmat(dy)
     return to_rotmat(repr, compose(repr, z, dy))

@@ -5,8 +5,8 @@ be loaded without its manifest); ``forward(images, category)`` takes float image
 normalised (N, 3, S, S) and category indices (N,), and returns the head's dict.
 ``prepare_images`` turns uint8 RGB (N, S, S, 3) into that input (resize + normalisation).
 
-Convention: ``centers`` buffer (C, K, d): the key poses z_k of each category, axis-angle
-    (radians) or quaternion ``(w, x, y, z)``, in the run's target convention; zeros (C, 0, d)
+Convention: ``centers`` buffer (C, K, d): the key poses z_k of each category, axis-angle or
+    quaternion order (posepipe.geometry), in the run's target convention; zeros (C, 0, d)
     for regression models.
 """
 

@@ -3,8 +3,8 @@ the pose prior, the CAD models of a run, object colours, cluttered backgrounds, 
 one object with the official camera, and the camera "look" of the final image.
 
 Convention: Pascal3D+ viewpoints in degrees (azimuth, elevation, theta); the official
-    camera of :mod:`posepipe.geometry.camera` (``X_cam = Rz(-theta) Rx(90 + elevation) Rz(-azimuth) X
-    + (0, 0, distance)``, ``u = focal * viewport * x / z + px``, 1-based pixels).
+    camera of :mod:`posepipe.geometry.camera` (``X_cam = R X + (0, 0, distance)``, R the camera
+    rotation (posepipe.geometry), ``u = focal * viewport * x / z + px``, 1-based pixels).
 Convention: images are float RGB in [0, 1] until :func:`finish_image` makes uint8.
 Deterministic: every function takes a :class:`numpy.random.Generator` made by the caller
 from the manifest seed and the item index; nothing reads global random state.

@@ -113,7 +113,7 @@ def write_dictionary(path: Path, rows: dict, classes, k: int, gamma: float, conv
                 labels, cols = rows[name]
                 index = np.flatnonzero(labels == cls)
                 rot = cols["rotation" + suffix][index]
-                d = geo.geodesic_distance(rot[:, None], center_rot[None])  # (n, K)
+                d = geo.rotmat_geodesic_distance(rot[:, None], center_rot[None])  # (n, K)
                 lab = d.argmin(1)
                 soft = np.exp(-gamma * d ** 2)
                 soft /= soft.sum(1, keepdims=True)

@@ -5,8 +5,8 @@ Sources: ``rendered`` rows of ``rendered.h5`` (its ``images``) and ``real`` rows
 patches warped on the fly from the source photos inside the DataLoader workers). Every row of
 ``jitter.h5`` is a training sample (the jitter stage jitters the training split only).
 
-Convention: targets y* are the files' ``rotvec`` / ``quat`` columns (``camera`` convention)
-    or ``rotvec_paper`` / ``quat_paper`` (``paper``): axis-angle radians or ``(w, x, y, z)``.
+Convention: targets y* are the files' ``rotvec`` / ``quat`` columns (camera) or
+    ``rotvec_paper`` / ``quat_paper`` (paper); axis-angle, quaternion order (posepipe.geometry).
 Labels l* and soft labels p* come from ``dictionary.h5`` (``/{class}`` or ``/shared``, its
 ``rendered`` and ``jitter`` subgroups: ``index`` rows of the data file, ``labels``,
 ``soft_labels``). Rows the dictionary does not label are left out for dictionary models.

@@ -5,9 +5,8 @@ stage, see ``stages/train.py``) and returns a :class:`Predictor` with ``image_si
 ``convention``, ``classes``, ``repr``, ``model`` and
 ``predict(images, classes, batch_size=64) -> {"rotation", "probabilities"}``.
 
-Convention: ``rotation`` (N, 3, 3) float64, object-to-camera, in the run's target convention
-    (``camera``: ``Rz(-theta) Rx(90 + elevation) Rz(-azimuth)``; ``paper``:
-    ``Rz(theta) Rx(elevation) Rz(azimuth)``, degrees in those formulas); ``probabilities``
+Convention: ``rotation`` (N, 3, 3) float64, object-to-camera, in the run's target convention,
+    camera or paper (posepipe.geometry); ``probabilities``
     (N, K) float64 softmax of the Bin / classification network over the category's K key
     poses, None for the regression models ``re`` / ``rg``.
 Images: uint8 RGB (N, S, S, 3), any S (resized to ``image_size`` with OpenCV as in training).
