@@ -1,6 +1,6 @@
 """roma (a maintained PyTorch rotation library) against posepipe.geometry.so3_torch, map by map.
 
-    .venv/bin/pip install roma && .venv/bin/python bench/roma_vs_ours.py
+    .venv/bin/pip install roma && .venv/bin/python bench/roma_vs_ours.py [--train]
 
 For each map of so3_torch that roma also computes, on float64 and float32 inputs (random
 rotations plus the special angles 0, 1e-7, 1e-3, pi - 1e-3, pi about four axes):
@@ -14,11 +14,19 @@ rotations plus the special angles 0, 1e-7, 1e-3, pi - 1e-3, pi about four axes):
 - ``gradcheck``: ``torch.autograd.gradcheck`` in float64, in the rotation vector (so inputs stay
   rotations), away from exactly 0 and pi (as our tests); ``ours`` gives the same check of ours.
 
+``--train`` also trains tiny models (the train tests' fixture and sizes, one thread) twice with
+ours and once with roma's maps patched into so3_torch, and compares the sha256 of ``model.pt``.
+
 Convention: quaternion order (posepipe.geometry) is ``(w, x, y, z)``; roma's is ``(x, y, z, w)``
 and is converted here with ``roma.quat_xyzw_to_wxyz`` / ``roma.quat_wxyz_to_xyzw``.
 """
 
 from __future__ import annotations
+
+import argparse
+import hashlib
+import tempfile
+from pathlib import Path
 
 import numpy as np
 import roma
@@ -107,7 +115,60 @@ def gradcheck(fn, build):
         return False
 
 
+SMALL = {"network.backbone": "small", "network.image_size": 16, "network.head_widths": [32, 16],
+         "network.bin_delta_width": 8, "epochs": 1, "data.steps_per_epoch": 2, "data.workers": 0,
+         "device": "cpu", "loss.k": 4}
+
+
+def _normalised(q):
+    return q / q.norm(dim=-1, keepdim=True)
+
+
+ROMA_MAPS = {  # roma behind our names and our (w, x, y, z) order; ours normalise quaternion inputs
+    "rotvec_to_rotmat": roma.rotvec_to_rotmat,
+    "rotvec_to_quat": lambda v: wxyz(roma.rotvec_to_unitquat(v)),
+    "quat_to_rotmat": lambda q: roma.unitquat_to_rotmat(xyzw(_normalised(q))),
+    "quat_to_rotvec": lambda q: roma.unitquat_to_rotvec(xyzw(q)),
+    "rotmat_to_quat": lambda m: wxyz(roma.rotmat_to_unitquat(m)),
+    "rotmat_to_rotvec": roma.rotmat_to_rotvec,
+    "rotmat_geodesic_distance": roma.rotmat_geodesic_distance,
+    "quat_geodesic_distance": lambda a, b: roma.unitquat_geodesic_distance(xyzw(_normalised(a)), xyzw(_normalised(b))),
+    "rotvec_geodesic_distance": roma.rotvec_geodesic_distance,
+}
+
+
+def train_sha(model: str, repr: str, use_roma: bool) -> str:
+    from posepipe.core.executor import execute_stage
+    from posepipe.testing.train_fixtures import write_fixture
+
+    saved = {k: getattr(ours, k) for k in ROMA_MAPS}
+    try:
+        if use_roma:
+            for k, fn in ROMA_MAPS.items():
+                setattr(ours, k, fn)
+        with tempfile.TemporaryDirectory() as tmp:
+            write_fixture(Path(tmp), repr=repr)
+            result = execute_stage("train", Path(tmp), values={"model": model, "repr": repr, **SMALL},
+                                   log=lambda *a: None)
+            return hashlib.sha256((Path(result.output) / "trial-0" / "model.pt").read_bytes()).hexdigest()[:16]
+    finally:
+        for k, fn in saved.items():
+            setattr(ours, k, fn)
+
+
+def train_table() -> None:
+    torch.set_num_threads(1)
+    print("| model | repr | model.pt sha256 ours / ours again / roma | identical |")
+    print("| --- | --- | --- | --- |")
+    for model, repr in (("rg", "axis-angle"), ("mr", "axis-angle"), ("mle", "axis-angle"), ("rg", "quaternion")):
+        a, a2, b = (train_sha(model, repr, r) for r in (False, False, True))
+        print(f"| {model} | {repr} | {a} / {a2} / {b} | {a == a2 == b} |", flush=True)
+
+
 def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--train", action="store_true", help="also compare tiny training runs (sha256 of model.pt)")
+    train = parser.parse_args().train
     print(f"roma {roma.__version__}, torch {torch.__version__}")
     print("| map | max abs diff (float64) | bit-equal float64 / float32 | roma finite grad float64 / float32 "
           "| gradcheck roma / ours |")
@@ -124,6 +185,9 @@ def main() -> None:
         finite = [finite_grad(theirs, build, d) for d in (torch.float64, torch.float32)]
         print(f"| `{name}` | {diff64:.1e} | {equal[0]} / {equal[1]} | {finite[0]} / {finite[1]} "
               f"| {gradcheck(theirs, build)} / {gradcheck(mine, build)} |")
+    if train:
+        print()
+        train_table()
 
 
 if __name__ == "__main__":
