@@ -44,8 +44,8 @@ def special_rotvecs(dtype):
 
 
 def inputs(dtype):
-    rv = torch.cat([special_rotvecs(dtype), torch.tensor(Rotation.random(2000, random_state=0).as_rotvec(), dtype=dtype)])
-    return rv
+    random = torch.tensor(Rotation.random(2000, random_state=0).as_rotvec(), dtype=dtype)
+    return torch.cat([special_rotvecs(dtype), random])
 
 
 def wxyz(q):

@@ -276,7 +276,8 @@ def test_torch_values_and_gradients_match_roma():
         "rotmat_to_rotvec": (lambda v: gt.rotmat_to_rotvec(gt.rotvec_to_rotmat(v)),
                              lambda v: roma.rotmat_to_rotvec(roma.rotvec_to_rotmat(v))),
         "rotmat_to_quat": (lambda v: gt.rotmat_to_quat(gt.rotvec_to_rotmat(v)),
-                           lambda v: hemisphere(roma.quat_xyzw_to_wxyz(roma.rotmat_to_unitquat(roma.rotvec_to_rotmat(v))))),
+                           lambda v: hemisphere(roma.quat_xyzw_to_wxyz(
+                               roma.rotmat_to_unitquat(roma.rotvec_to_rotmat(v))))),
         "quat_to_rotmat": (lambda v: gt.quat_to_rotmat(gt.rotvec_to_quat(v)),
                            lambda v: roma.unitquat_to_rotmat(roma.rotvec_to_unitquat(v))),
         "quat_to_rotvec": (lambda v: gt.quat_to_rotvec(gt.rotvec_to_quat(v)),

@@ -10,6 +10,9 @@ Convention: pixel arrays are 0-based: the centre of pixel (row i, column j) is a
     (see :func:`posepipe.geometry.camera.intrinsics` with ``zero_based=True``).
 Convention: depth is the camera-frame z of the hit point (not the ray length); background
     pixels have depth ``inf`` and object id -1.
+Convention: lengths (vertices, translations, depth) are in the meshes' units (Pascal3D+ CAD
+    units for posepipe's scenes); ``focal_pixels`` and ``principal`` are in pixels; rotations:
+    column vectors (posepipe.geometry).
 
 Speed: rays are cast only inside ``region`` (default: the box of the projected vertices,
 clipped to the image, which holds every pixel an object can cover), so a small object in

@@ -217,8 +217,8 @@ def jitter_targets(azimuth: float, elevation: float, theta: float, offsets, flip
 
     Convention: degrees in; ``rotation`` camera and ``rotation_paper`` paper (posepipe.geometry);
     a flipped sample has the angles of the flip convention (posepipe.geometry) of the jittered
-    pose; ``rotvec*`` axis-angle, ``quat*`` canonical, quaternion order (posepipe.geometry). With a crop ``turn`` (not the
-    identity) the camera label is ``turn @ R`` (then flipped), its angles come from
+    pose; ``rotvec*`` axis-angle, ``quat*`` canonical, quaternion order (posepipe.geometry).
+    With a crop ``turn`` (not the identity) the camera label is ``turn @ R`` (then flipped), its angles come from
     :func:`posepipe.geometry.so3.rotmat_to_viewpoint` and ``rotation_paper`` from those angles.
     """
     offsets = np.asarray(offsets, dtype=np.float64).reshape(-1, 3)
