@@ -27,12 +27,9 @@ HERE = Path(__file__).resolve().parent
 
 
 @pytest.fixture
-def toy(monkeypatch):
-    monkeypatch.setattr(registry, "ENTRIES", registry.ENTRIES + toy_stages.TOY_ENTRIES)
-    monkeypatch.setattr(registry, "BY_NAME", {**registry.BY_NAME, **{e.name: e for e in toy_stages.TOY_ENTRIES}})
-    original = registry.load
-    monkeypatch.setattr(registry, "load", lambda n: toy_stages.TOY_STAGES.get(n) or original(n))
-    return toy_stages
+def toy():
+    with registry.use_registry(toy_stages.toy_registry()):
+        yield toy_stages
 
 
 @pytest.fixture
@@ -115,7 +112,7 @@ def test_effective_manifest_is_stored_in_hdf5(toy, workdir):
         assert fh.attrs["posepipe.stage"] == "toy-source"
 
 
-def test_new_stage_version_is_a_reason(toy, workdir, monkeypatch):
+def test_new_stage_version_is_a_reason(toy, workdir):
     import dataclasses
 
     execute_stage("toy-source", workdir)
@@ -199,8 +196,8 @@ def test_cli_last_line_is_output_and_status_says_why(toy, workdir):
     assert "missing output" in line or "missing input" in line
 
 
-def test_run_chain_in_order_skipping_up_to_date(toy, workdir, monkeypatch):
-    monkeypatch.setattr(registry, "ENTRIES", toy.TOY_ENTRIES)  # a chain of just the toys
+def test_run_chain_in_order_skipping_up_to_date(toy, workdir):
+    registry.set_registry(toy.toy_registry(only=True))  # a chain of just the toys (the fixture restores)
     result = CliRunner().invoke(main, ["run", "--workdir", str(workdir)])
     assert result.exit_code == 0, result.output
     assert "[1/2] toy-source: done" in result.output and "[2/2] toy-square: done" in result.output
@@ -209,14 +206,15 @@ def test_run_chain_in_order_skipping_up_to_date(toy, workdir, monkeypatch):
     assert "[1/1] toy-source: up to date" in result.output and "toy-square" not in result.output
 
 
-def test_unexpected_exception_is_one_line_exit_1_and_traceback_with_v(toy, workdir, monkeypatch):
+def test_unexpected_exception_is_one_line_exit_1_and_traceback_with_v(toy, workdir):
     def boom(manifest, inputs):
         raise ZeroDivisionError("division by zero")
 
     import dataclasses
 
     broken = dataclasses.replace(toy.TOY_SOURCE, run=boom)
-    monkeypatch.setitem(toy.TOY_STAGES, "toy-source", broken)
+    entry = dataclasses.replace(toy.TOY_ENTRIES[0], stage=broken)
+    registry.set_registry(registry.DEFAULT.with_entries(entry, *toy.TOY_ENTRIES[1:]))  # the fixture restores
     result = CliRunner().invoke(main, ["toy", "source", "--workdir", str(workdir)])
     assert result.exit_code == 1
     assert "posepipe: error: toy-source failed: ZeroDivisionError" in result.output
@@ -334,14 +332,14 @@ def test_runner_on_dask_local_cluster_same_bytes(toy, tmp_path):
 def test_help_lists_every_stage():
     result = CliRunner().invoke(main, ["--help"])
     assert result.exit_code == 0
-    for entry in registry.ENTRIES:
+    for entry in registry.DEFAULT:
         assert entry.command[0] in result.output
     for extra in ("status", "run"):
         assert extra in result.output
 
 
 def test_list_flags_take_the_element_type():
-    from posepipe.cli.app import convert_flag
+    from posepipe.cli.flags import convert_flag
 
     assert convert_flag("1,2", [0.5], "--x") == [1.0, 2.0]
     assert convert_flag("32,16", [], "--w") == [32, 16]
@@ -385,3 +383,95 @@ def test_folder_output_set_aside_by_a_killed_install_is_restored(tmp_path):
     os.replace(first.output, aside)  # as if killed between the two renames of a --force rerun
     again = execute_stage(stage, tmp_path)
     assert again.skipped and (tmp_path / "folder" / "data.txt").read_text() == "1" and not aside.exists()
+
+
+# --------------------------------------------------------------------------- registry, chain, tables, flags
+
+def test_registry_is_swapped_and_restored(toy):
+    assert "toy-source" in registry.current() and "toy-source" not in registry.DEFAULT
+    assert registry.load("toy-source") is toy.TOY_SOURCE  # an in-memory stage, no import
+    only = toy.toy_registry(only=True)
+    with registry.use_registry(only):
+        assert registry.chain() == ["toy-source", "toy-square"]
+        assert registry.chain("toy-source") == ["toy-source"]
+        with pytest.raises(InputError, match="did you mean 'toy-square'"):
+            registry.entry("toy-squar")
+    assert registry.chain()[:len(registry.DEFAULT.entries)] == registry.DEFAULT.chain()
+    with pytest.raises(ValueError, match="twice"):
+        registry.DEFAULT.with_entries(registry.DEFAULT.entries[0])
+
+
+def test_default_registry_is_the_chain_of_the_ten_stages():
+    assert registry.DEFAULT.chain() == ["synth-pascal3d", "synth-renderforcnn", "prepare-pascal3d",
+                                        "prepare-renderforcnn", "crop", "jitter", "dictionary", "train",
+                                        "evaluate", "report"]
+    assert registry.current() is registry.DEFAULT
+
+
+def test_run_chain_logs_each_step_and_calls_its_hook(toy, workdir):
+    from posepipe.core.executor import Step, run_chain
+
+    seen = []
+    lines = []
+
+    def hand_over(result, rest):
+        seen.append((result.name, [s.stage for s in rest]))
+        rest[0].values = {"scale": 3.0}
+
+    steps = [Step("toy-source", {"count": 4}, after=hand_over), Step("toy-square", label="square it")]
+    results = run_chain(steps, workdir, log=lines.append)
+    assert seen == [("toy-source", ["toy-square"])]
+    assert [r.skipped for r in results] == [False, False]
+    assert results[1].manifest == {"scale": 3.0}  # the hook's hand-over reached the next step
+    assert lines[-2].startswith("[1/2] toy-source: done in ") and lines[-1].startswith("[2/2] square it: done in ")
+    steps = [Step("toy-source", {"count": 4}), Step("toy-square", {"scale": 3.0})]
+    lines.clear()
+    run_chain(steps, workdir, log=lines.append, announce=True)
+    assert lines == ["[1/2] toy-source ...", "[1/2] toy-source: up to date",
+                     "[2/2] toy-square ...", "[2/2] toy-square: up to date"]
+
+
+def _old_evaluate_table(header, rows):  # the hand-written table text_table replaced, as the oracle
+    widths = [max(len(str(r[i])) for r in [header] + rows) for i in range(len(header))]
+    fmt = lambda r: "  ".join(str(v).rjust(w) if i else str(v).ljust(w) for i, (v, w) in enumerate(zip(r, widths)))
+    return [fmt(header)] + [fmt(r) for r in rows]
+
+
+def _old_markdown_table(headers, rows):
+    cells = [headers] + rows
+    widths = [max(len(r[i]) for r in cells) for i in range(len(headers))]
+    line = lambda r: "| " + " | ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths))) + " |"
+    sep = "|" + "|".join("-" * (w + 2) for w in widths) + "|"
+    return [line(cells[0]), sep] + [line(r) for r in cells[1:]]
+
+
+def test_text_table_prints_what_the_hand_written_tables_printed():
+    from posepipe.core.tables import text_table
+
+    header = ["metric", "aeroplane", "car", "mean"]
+    rows = [["MedErr", "12.5+-1.0", "3.2", "7.85"], ["Acc_pi/6", "0.51", "0.90+-0.01", "0.705"]]
+    assert text_table(header, rows) == _old_evaluate_table(header, rows)
+    assert text_table(header, rows, markdown=True) == _old_markdown_table(header, rows)
+    status = [("crop", "crops.h5", "up to date", ""), ("train mg+", "runs/mg+", "stale", "missing output")]
+    widths = [max(len(r[i]) for r in status + [("stage", "output", "state", "")]) for i in range(3)]
+    old = [f"{r[0]:<{widths[0]}}  {r[1]:<{widths[1]}}  {r[2]:<{widths[2]}}  {r[3]}"
+           for r in [("stage", "output", "state", "why")] + status]
+    assert text_table(("stage", "output", "state", "why"), status, align="<<<<") == old
+    s = {"samples": 40, "keypoints": 512, "m": "0.123", "p": "1.500", "i": "0.9870", "q": "0.9500"}
+    old = [f"{'group':<24} {'samples':>7} {'kp':>6} {'kp med':>7} {'kp p95':>7} {'IoU med':>8} {'IoU p5':>7}",
+           f"{'all':<24} {s['samples']:>7} {s['keypoints']:>6} {s['m']:>7} {s['p']:>7} {s['i']:>8} {s['q']:>7}"]
+    new = text_table(["group", "samples", "kp", "kp med", "kp p95", "IoU med", "IoU p5"],
+                     [["all", 40, 512, "0.123", "1.500", "0.9870", "0.9500"]], min_widths=(24, 7, 6, 7, 7, 8, 7),
+                     sep=" ")
+    assert new == old
+    with pytest.raises(ValueError):
+        text_table(["a", "b"], [["x"]])
+
+
+def test_set_flags_take_the_train_defaults_types():
+    from posepipe.cli.flags import parse_sets
+
+    values = parse_sets(registry.load("train"), ["epochs=3", "network.backbone=small", "network.head_widths=32,16"])
+    assert values == {"epochs": 3, "network.backbone": "small", "network.head_widths": [32, 16]}
+    with pytest.raises(InputError, match="KEY=VALUE"):
+        parse_sets(registry.load("train"), ["epochs"])

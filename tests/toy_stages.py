@@ -1,8 +1,8 @@
 """Two tiny stages for testing the core (cache, manifests, CLI, runner) without real data.
 
 ``toy-source`` writes ``numbers.h5`` from a seed and an input text file; ``toy-square``
-reads it and writes ``squares.h5`` using the runner. Registered into the registry by the
-``toy_registry`` fixture in the core tests.
+reads it and writes ``squares.h5`` using the runner. Put in force by the ``toy``
+fixture of the core tests (``use_registry(toy_registry())``).
 """
 
 from __future__ import annotations
@@ -77,26 +77,25 @@ TOY_SQUARE = Stage(
 )
 
 TOY_ENTRIES = (
-    Entry("toy-source", "toy_source", ("toy", "source"), "Toy source stage."),
-    Entry("toy-square", "toy_square", ("toy-square",), "Toy squaring stage."),
+    Entry("toy-source", "toy_source", ("toy", "source"), "Toy source stage.", stage=TOY_SOURCE),
+    Entry("toy-square", "toy_square", ("toy-square",), "Toy squaring stage.", stage=TOY_SQUARE),
 )
 TOY_STAGES = {"toy-source": TOY_SOURCE, "toy-square": TOY_SQUARE}
 
 
+def toy_registry(only: bool = False):
+    """The default registry with the toy stages appended (``only``: a chain of just the toys)."""
+    from posepipe.core.registry import DEFAULT, Registry
+
+    return Registry(TOY_ENTRIES) if only else DEFAULT.with_entries(*TOY_ENTRIES)
+
+
 def install() -> None:
-    """Add the toy stages to the registry (for this process)."""
+    """Make the default registry plus the toys the registry in force for this process (subprocess tests)."""
     from posepipe.core import registry
 
-    if "toy-source" in registry.BY_NAME:
-        return
-    registry.ENTRIES = registry.ENTRIES + TOY_ENTRIES
-    registry.BY_NAME.update({e.name: e for e in TOY_ENTRIES})
-    original = registry.load
-
-    def load(name):
-        return TOY_STAGES[name] if name in TOY_STAGES else original(name)
-
-    registry.load = load
+    if "toy-source" not in registry.current():
+        registry.set_registry(toy_registry())
 
 
 if __name__ == "__main__":  # used by subprocess tests: python tests/toy_stages.py <posepipe args>

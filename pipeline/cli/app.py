@@ -2,7 +2,7 @@
 
 Stage commands are built from each stage's declared options when they are invoked (stage
 modules import lazily), so ``posepipe --help`` stays fast and lists every stage from
-:data:`posepipe.core.registry.ENTRIES`.
+:func:`posepipe.core.registry.entries`.
 """
 
 from __future__ import annotations
@@ -10,7 +10,6 @@ from __future__ import annotations
 import contextlib
 import os
 import sys
-import time
 import traceback
 from pathlib import Path
 
@@ -18,8 +17,9 @@ import click
 
 from posepipe import __version__
 from posepipe.core import registry
-from posepipe.core.errors import InputError, ManifestError, PosepipeError
+from posepipe.core.errors import InputError, PosepipeError
 from posepipe.core.stage import Argument, Option, Stage
+from posepipe.cli.flags import _dest, stage_values
 
 DEFAULT_WORKDIR = "posepipe-work"
 
@@ -75,81 +75,6 @@ def common_options() -> list[click.Parameter]:
 
 
 COMMON = {"workdir", "manifest_file", "force", "jobs", "backend", "scheduler", "verbose"}
-
-
-def _dest(key: str) -> str:
-    return "opt_" + key.replace(".", "__").replace("-", "_")
-
-
-def _lookup(manifest: dict, dotted: str):
-    node = manifest
-    for part in dotted.split("."):
-        if not isinstance(node, dict) or part not in node:
-            return None
-        node = node[part]
-    return node
-
-
-def convert_flag(text, default, flag: str):
-    """Turn a flag's string into the type of the manifest default (lists split on commas)."""
-    if not isinstance(text, str):
-        return text
-    try:
-        if isinstance(default, bool):
-            low = text.strip().lower()
-            if low in ("1", "true", "yes", "on"):
-                return True
-            if low in ("0", "false", "no", "off"):
-                return False
-            raise ValueError
-        if isinstance(default, int):
-            return int(text)
-        if isinstance(default, float):
-            return float(text)
-        if isinstance(default, list):
-            items = [t.strip() for t in text.split(",") if t.strip()]
-            if default:
-                return [convert_flag(t, default[0], flag) for t in items]
-            return [_guess_scalar(t) for t in items]  # no example element: int, float, else string
-    except ValueError:
-        kind = type(default).__name__
-        raise ManifestError(f"{flag} expects a {kind}, got {text!r}", path="command line") from None
-    return text
-
-
-def _guess_scalar(text: str):
-    for kind in (int, float):
-        try:
-            return kind(text)
-        except ValueError:
-            pass
-    return text
-
-
-def stage_values(stage: Stage, kwargs: dict) -> dict:
-    """Manifest values set by this invocation's flags and arguments (dotted keys)."""
-    raw = {}
-    for param in stage.options:
-        if isinstance(param, Option) and param.action is not None:
-            continue
-        value = kwargs.get(_dest(param.key))
-        if value is None or (param.multiple and not value):
-            continue
-        if isinstance(param, Option) and param.is_flag and value is False:
-            continue
-        label = param.flags[0].split("/")[0] if isinstance(param, Option) else param.name.upper()
-        if param.multiple:  # each value may itself parse to a list (``a,b c``): flatten
-            parsed = [param.parse(v) if param.parse is not None else v for v in value]
-            value = [x for p in parsed for x in (p if isinstance(p, list) else [p])]
-        elif param.parse is not None and isinstance(value, str):
-            value = param.parse(value)
-        raw[param.key] = (value, label)
-    values = {k: v for k, (v, _) in raw.items()}
-    # convert plain strings to the default's type (defaults may depend on arguments, e.g. train MODEL)
-    from posepipe.core.manifest import default_manifest
-
-    defaults, _ = default_manifest(stage, values)
-    return {key: convert_flag(value, _lookup(defaults, key), label) for key, (value, label) in raw.items()}
 
 
 def click_params(stage: Stage) -> list[click.Parameter]:
@@ -249,20 +174,20 @@ class StageGroup(click.Group):
 
     def _entries(self) -> dict[str, registry.Entry]:
         n = len(self.prefix)
-        return {e.command[n]: e for e in registry.ENTRIES
+        return {e.command[n]: e for e in registry.entries()
                 if e.command[:n] == self.prefix and len(e.command) == n + 1}
 
     def _subgroups(self) -> dict[str, str]:
         n = len(self.prefix)
         groups = {}
-        for e in registry.ENTRIES:
+        for e in registry.entries():
             if e.command[:n] == self.prefix and len(e.command) > n + 1:
                 groups.setdefault(e.command[n], e.summary)
         return groups
 
     def list_commands(self, ctx):
         names = set(super().list_commands(ctx)) | set(self._entries()) | set(self._subgroups())
-        order = [e.command[len(self.prefix)] for e in registry.ENTRIES if e.command[:len(self.prefix)] == self.prefix]
+        order = [e.command[len(self.prefix)] for e in registry.entries() if e.command[:len(self.prefix)] == self.prefix]
         ordered = list(dict.fromkeys(order))
         return ordered + sorted(names - set(ordered))
 
@@ -271,7 +196,7 @@ class StageGroup(click.Group):
         if cmd is not None:
             return cmd
         if name in self._subgroups():
-            subs = [e for e in registry.ENTRIES if e.command[:len(self.prefix) + 1] == self.prefix + (name,)]
+            subs = [e for e in registry.entries() if e.command[:len(self.prefix) + 1] == self.prefix + (name,)]
             return StageGroup(name, prefix=self.prefix + (name,),
                               help=f"Stages: {', '.join(' '.join(e.command) for e in subs)}.",
                               short_help=" / ".join(e.summary.split('.')[0] for e in subs)[:80])
@@ -293,7 +218,7 @@ class StageGroup(click.Group):
             if name in entries:
                 rows.append((name, entries[name].summary))
             elif name in groups:
-                subs = [e for e in registry.ENTRIES if e.command[:len(self.prefix) + 1] == self.prefix + (name,)]
+                subs = [e for e in registry.entries() if e.command[:len(self.prefix) + 1] == self.prefix + (name,)]
                 rows.append((name, "; ".join(f"{e.command[-1]}: {e.summary.rstrip('.')}" for e in subs)))
             else:
                 cmd = super().get_command(ctx, name)
@@ -388,13 +313,14 @@ def status_command(workdir, verbose):
     """
     from posepipe.core.cache import DigestCache
     from posepipe.core.executor import plan_stage
+    from posepipe.core.tables import text_table
     from posepipe.io.h5 import stored_root
 
     workdir = Path(workdir)
     digests = DigestCache(workdir)
     rows, roots = [], []
     with reported_errors(verbose, what="status"):
-        for entry in registry.ENTRIES:
+        for entry in registry.entries():
             label = " ".join(entry.command)
             try:
                 stage = registry.load(entry.name)
@@ -418,16 +344,14 @@ def status_command(workdir, verbose):
                 if root is not None:
                     roots.append((name, root))
         digests.save()
-    widths = [max(len(r[i]) for r in rows + [("stage", "output", "state", "")]) for i in range(3)]
-    click.echo(f"{'stage':<{widths[0]}}  {'output':<{widths[1]}}  {'state':<{widths[2]}}  why")
-    for r in rows:
-        click.echo(f"{r[0]:<{widths[0]}}  {r[1]:<{widths[1]}}  {r[2]:<{widths[2]}}  {r[3]}")
+    for line in text_table(("stage", "output", "state", "why"), rows, align="<<<<"):
+        click.echo(line)
     if roots:
         click.echo("dataset roots read:")
-        width = max(len(name) for name, _ in roots)
-        for name, root in roots:
-            shown = stored_root(root, workdir)
-            click.echo(f"  {name:<{width}}  {shown}" + ("" if Path(root).is_dir() else "  (not found)"))
+        shown = [(name, stored_root(root, workdir) + ("" if Path(root).is_dir() else "  (not found)"))
+                 for name, root in roots]
+        for line in text_table(("", ""), shown, align="<<")[1:]:  # no header row
+            click.echo("  " + line)
     click.echo(str(workdir.absolute()))
 
 
@@ -443,28 +367,25 @@ def run_command(ctx, until, **common):
       posepipe run --until crop
       posepipe run --workdir work --jobs 2
     """
-    from posepipe.core.executor import execute_stage
+    from posepipe.core.executor import Step, run_chain
     from posepipe.core.lock import workdir_lock
     from posepipe.core.parallel import Runner
+
+    def hand_over(result, rest):  # evaluate scores the run the chain just trained
+        for step in rest:
+            if step.stage == "evaluate":
+                step.values = {"run": result.output.name}
 
     with reported_errors(common["verbose"], what="run"):
         if common["manifest_file"]:
             raise InputError("posepipe run uses each stage's default manifest; pass --manifest to a stage command")
-        names = registry.chain(until)
+        steps = [Step(name, after=hand_over if name == "train" else None) for name in registry.chain(until)]
         workdir = Path(common["workdir"])
         runner = Runner(jobs=common["jobs"], backend=common["backend"], scheduler=common["scheduler"])
         with workdir_lock(workdir, command="posepipe run", log=echo):
-            last = None
-            chained: dict[str, dict] = {}
-            for i, name in enumerate(names, 1):
-                start = time.monotonic()
-                result = execute_stage(name, workdir, values=chained.get(name), force=common["force"],
-                                       runner=runner, log=echo, verbose=common["verbose"])
-                if name == "train":  # evaluate scores the run the chain just trained
-                    chained["evaluate"] = {"run": result.output.name}
-                state = "up to date" if result.skipped else f"done in {time.monotonic() - start:.1f} s"
-                echo(f"[{i}/{len(names)}] {name}: {state}")
-                last = result.output
+            results = run_chain(steps, workdir, force=common["force"], runner=runner, log=echo,
+                                verbose=common["verbose"])
+            last = results[-1].output if results else None
         echo(str(last))
 
 

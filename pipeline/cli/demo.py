@@ -10,7 +10,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from posepipe.core.executor import execute_stage
+from posepipe.core.executor import Step, run_chain
 from posepipe.core.manifest import manifest_dir, merge, read_toml
 from posepipe.core.parallel import Runner
 
@@ -57,15 +57,9 @@ def run_demo(workdir: Path, quick: bool, runner: Runner, log, force: bool = Fals
              manifest_file: Path | None = None) -> Path:
     plan = demo_plan(demo_settings(quick, manifest_file))
     start = time.monotonic()
-    last = Path(workdir)
-    for i, (name, values) in enumerate(plan, 1):
-        t0 = time.monotonic()
-        label = name + (f" {values['model']}" if "model" in values else "") + \
-            (f" {values['run']}" if "run" in values else "")
-        log(f"[{i}/{len(plan)}] {label} ...")
-        result = execute_stage(name, workdir, values=values, force=force, runner=runner, log=log, verbose=verbose)
-        state = "up to date" if result.skipped else f"done in {time.monotonic() - t0:.1f} s"
-        log(f"[{i}/{len(plan)}] {label}: {state}")
-        last = result.output
+    steps = [Step(name, values, label=name + (f" {values['model']}" if "model" in values else "")
+                  + (f" {values['run']}" if "run" in values else "")) for name, values in plan]
+    results = run_chain(steps, workdir, force=force, runner=runner, log=log, verbose=verbose, announce=True)
+    last = results[-1].output if results else Path(workdir)
     log(f"demo finished in {time.monotonic() - start:.1f} s; the report: {Path(last) / 'index.html'}")
     return Path(last)

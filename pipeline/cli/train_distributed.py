@@ -24,25 +24,11 @@ from types import SimpleNamespace
 
 
 def parse_sets(items: list[str]) -> dict:
-    from posepipe.cli.app import _lookup, convert_flag
-    from posepipe.core.errors import InputError
+    """``--set KEY=VALUE`` items to train manifest values (the CLI's flag conversion)."""
+    from posepipe.cli.flags import parse_sets as parse
     from posepipe.core.registry import load
 
-    values = {}
-    for item in items:
-        if "=" not in item:
-            raise InputError(f"--set expects KEY=VALUE, got {item!r}")
-        key, value = item.split("=", 1)
-        values[key.strip()] = value
-    stage = load("train")
-    base = stage.defaults({"model": values.get("model")} if "model" in values else {})
-    out = {}
-    for key, text in values.items():
-        value = convert_flag(text, _lookup(base, key), f"--set {key}")
-        if isinstance(value, list) and all(isinstance(v, str) and v.isdigit() for v in value):
-            value = [int(v) for v in value]  # a list whose default is empty, e.g. network.head_widths
-        out[key] = value
-    return out
+    return parse(load("train"), items)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -210,3 +210,44 @@ def _install(tmp: Path, output: Path) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+@dataclass
+class Step:
+    """One step of a chain: a stage (registry name or :class:`Stage`) with its manifest values.
+
+    ``label`` is what the log shows (default: the stage name). ``after`` is a hook called with the
+    step's :class:`StageResult` and the steps still to run, e.g. to hand the run that ``train``
+    made over to ``evaluate``.
+    """
+
+    stage: Stage | str
+    values: dict = field(default_factory=dict)
+    label: str = ""
+    after: object = None  # callable(StageResult, list[Step]) -> None
+
+
+def run_chain(steps: list[Step], workdir: Path | str, force: bool = False, runner: Runner | None = None,
+              log=None, verbose: bool = False, announce: bool = False) -> list[StageResult]:
+    """Run ``steps`` in order through :func:`execute_stage`, each skipped when up to date.
+
+    Logs ``[i/N] label: done in S s`` or ``[i/N] label: up to date`` after each step (and
+    ``[i/N] label ...`` before it with ``announce``). The caller holds the work-directory lock.
+    """
+    log = log or (lambda line: None)
+    steps = list(steps)
+    results: list[StageResult] = []
+    for i, step in enumerate(steps, 1):
+        name = step.stage if isinstance(step.stage, str) else step.stage.name
+        label = step.label or name
+        if announce:
+            log(f"[{i}/{len(steps)}] {label} ...")
+        start = time.monotonic()
+        result = execute_stage(step.stage, workdir, values=step.values or None, force=force, runner=runner,
+                               log=log, verbose=verbose)
+        state = "up to date" if result.skipped else f"done in {time.monotonic() - start:.1f} s"
+        log(f"[{i}/{len(steps)}] {label}: {state}")
+        results.append(result)
+        if step.after is not None:
+            step.after(result, steps[i:])
+    return results
