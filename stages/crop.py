@@ -1,38 +1,7 @@
 """``posepipe crop``: cut the ground-truth box of every selected object into ``crops.h5``.
 
-Reads ``annotations.h5`` (``posepipe prepare pascal3d``) and the images under its ``root``.
-The objects are selected by the manifest's ``[select]`` table (default, the paper's protocol:
-a fine viewpoint, neither truncated nor occluded, every split). Each box is cut and resized
-to ``size`` x ``size`` by one bilinear warp (:mod:`posepipe.geometry.crops`):
-
-- ``stretch`` (default, the paper): the box scaled per axis to the square;
-- ``pad``: aspect ratio kept, the longer side fills the square, the rest is ``fill``;
-- ``perspective``: a virtual camera (same centre, focal ``focal * viewport`` of the record,
-  principal point at the image centre) is turned toward the box centre by ``R_turn``; the image
-  is warped by the induced homography, and the label becomes ``R_turn @ R``, so the crop and its
-  label agree as if the object had been photographed on the optical axis. The angles, rotations,
-  axis-angle and quaternion targets below are then those of the turned label.
-
-With ``clip_boxes`` (default) the box is first clipped to the image (``bbox_clipped`` of
-``annotations.h5``), so a box reaching outside the image does not bring in ``fill`` pixels.
-
-Output ``crops.h5``, one row per crop, in ``annotations.h5`` row order:
-
-- ``images`` (N, S, S, 3) uint8 RGB, one image a chunk, gzip level ``compression`` (default 1;
-  compressed in the workers and written with ``write_direct_chunk``: the same bytes as h5py's
-  own filter; 0 stores them uncompressed, see :mod:`posepipe.io.image_stacks`);
-- ``object`` (int64, row of ``annotations.h5``), ``class``, ``split`` (strings);
-- ``azimuth``, ``elevation``, ``theta`` (float64 degrees), ``rotation`` (``camera`` convention,
-  ``Rz(-theta) Rx(90 + elevation) Rz(-azimuth)``), ``rotation_paper`` (``Rz(theta) Rx(elevation)
-  Rz(azimuth)``), ``rotvec``/``rotvec_paper`` (N, 3, radians), ``quat``/``quat_paper`` (N, 4,
-  ``(w, x, y, z)``, ``w >= 0``);
-- ``homography`` (N, 3, 3): 0-based source-image pixels to 0-based crop pixels (pixel centres at
-  integers; see :mod:`posepipe.geometry.crops`);
-- added here: ``bbox`` (N, 4 float64, the 1-based box that was cut), ``turn`` (N, 3, 3,
-  ``R_turn``; the identity for plain crops).
-
-Root attrs: ``size``, ``mode``, ``annotations`` (path of the annotations file), ``root`` (both
-relative to the work directory when inside it, e.g. ``annotations.h5``, ``data/pascal3d``).
+Reference (inputs, outputs and every stored field): ``docs/prepare.md``, section
+"Reference: `posepipe crop`".
 
 Convention: angles in degrees, axis-angle in radians, quaternions scalar first; rotations act on
     column vectors (object to camera).
@@ -52,6 +21,7 @@ from posepipe.io.h5 import read_strings, recorded_root, stored_root, write_strin
 from posepipe.io.image_stacks import create_image_stack, encode_chunk
 from posepipe.pascal3d.layout import CLASSES
 from posepipe.core.stage import Check, Option, Stage
+from posepipe.core.tables import text_table
 
 MODES = ("stretch", "pad", "perspective")
 SPLIT_CHOICES = ("train", "val", "test", "none")
@@ -222,10 +192,10 @@ def run(manifest: dict, inputs) -> dict:
     counts = Counter(zip(classes, splits))
     class_list = [c for c in CLASSES if any(c == k[0] for k in counts)]
     split_list = [s for s in ("train", "val", "test", "") if any(s == k[1] for k in counts)]
-    width = max(len(c) for c in class_list + ["class"])
-    lines = [f"{n} crops of {len(items)} images, {size} x {size}, mode {mode}", "",
-             "  ".join([f"{'class':<{width}}"] + [f"{(s or 'none'):>7}" for s in split_list])]
-    lines += ["  ".join([f"{c:<{width}}"] + [f"{counts[(c, s)]:>7}" for s in split_list]) for c in class_list]
+    lines = [f"{n} crops of {len(items)} images, {size} x {size}, mode {mode}", ""]
+    lines += text_table(["class"] + [s or "none" for s in split_list],
+                        [[c] + [counts[(c, s)] for s in split_list] for c in class_list],
+                        min_widths=[0] + [7] * len(split_list))
     return {"summary": "\n".join(lines), "attrs": {"crops": n, "size": size, "mode": mode}}
 
 

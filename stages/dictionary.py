@@ -1,9 +1,7 @@
 """Stage ``dictionary``: K-Means pose dictionaries, hard and soft labels -> ``dictionary.h5``.
 
-The Bin & Delta models and the classification baseline discretise orientation space with a
-dictionary of key poses ``z_k`` learnt by K-Means on the training targets ``y*`` (by default
-of the rendered images, as the paper), one dictionary per class (or one shared). The math is
-in :mod:`posepipe.dictionary.kmeans`; this module reads the files and writes the labels.
+Reference (inputs, outputs and every stored field): ``docs/dictionary.md``, section
+"Reference: `posepipe dictionary`".
 
 Convention: targets ``y*`` are the source file's ``rotvec`` / ``quat`` (``camera`` convention)
     or ``rotvec_paper`` / ``quat_paper`` (``paper``) column: axis-angle in radians, or
@@ -11,40 +9,6 @@ Convention: targets ``y*`` are the source file's ``rotvec`` / ``quat`` (``camera
     matching ``rotation`` / ``rotation_paper`` column (object-to-camera for ``camera``); a
     target column that disagrees with its rotation column (by more than 1e-5 rad) is refused.
 Convention: angles in attributes named ``*_deg`` are degrees (geodesic), everything else radians.
-
-Sources (``source``): the files the K-Means is fit on. ``rendered``: every row of
-``rendered.h5``; ``crops``: rows of ``crops.h5`` whose ``split`` is in ``train_splits``;
-``real``: those crops and the rows of ``jitter.h5`` whose ``crop`` is such a crop; ``all``: the
-three. ``label`` names further files whose training samples get labels against the same
-dictionaries (default ``["jitter"]``: the train stage's rendered + jittered mix). Reading
-``jitter.h5`` always reads ``crops.h5`` too, for the split of each jittered crop.
-
-Output ``dictionary.h5`` (docs/contracts.md), one group per dictionary, ``/{class}`` or ``/shared``:
-
-- ``centers`` (K, 3) or (K, 4) float64: the key poses ``z_k`` in ``repr``;
-- ``key_rotations`` (K, 3, 3) float64 (added field): ``R(z_k)``, in the manifest's convention;
-- attributes ``k`` (used), ``k_requested``, ``gamma``, ``repr``, ``convention``, ``metric``,
-  ``samples`` (fit samples), ``floor_deg`` (the quantization floor: median geodesic angle in
-  degrees between each fit sample's rotation and its key rotation, the error of a perfect
-  classifier), ``mean_error_deg``, and with ``compare = true``
-  ``floor_deg_euclidean`` / ``floor_deg_geodesic`` (the same floor for a dictionary fit with
-  each metric: the Euclidean-vs-geodesic comparison);
-- one subgroup per labelled file (``rendered``, ``crops``, ``jitter``) with, for each of its
-  training samples of the group's class: ``index`` (int64, row in that file), ``targets``
-  (N, D) float64 ``y*``, ``labels`` (int64, ``l* = argmin_k d(y*, z_k)``), ``soft_labels``
-  (N, K) float32 ``exp(-gamma d^2) / sum exp(-gamma d^2)``, ``simple_targets`` (N, D)
-  ``y* - z_{l*}``, ``log_euclidean_targets`` (N, 3) ``log(R_{l*}^T R*)``; attributes
-  ``samples`` and ``floor_deg`` (that file's median quantization error, degrees).
-  ``d`` is the metric's distance: ``||y* - z_k||`` (euclidean, the paper) or the geodesic
-  angle (geodesic); ``gamma = 0.5 / min_{i != j} d(z_i, z_j)^2`` unless the manifest sets it.
-- root attributes ``repr``, ``convention``, ``metric``, ``source``, ``per_class``,
-  ``groups`` (JSON list), ``label_files`` (JSON list) and ``quantization_floor_deg`` (JSON
-  ``{group: {"k": K, "samples": n, "<metric>": floor, ...}}``, also in the stamp's extra).
-
-A sweep (``k`` a list, ``--k 16,50,100,200,400``) writes ``dictionary-sweep.h5`` instead:
-root datasets ``group`` (strings), ``k`` (requested), ``k_used``, ``samples`` and
-``floor_deg_<metric>`` for each metric fit (both with ``compare``), one row per group and K,
-and prints the table; root attribute ``quantization_floor_sweep`` holds the same as JSON.
 """
 
 from __future__ import annotations
@@ -62,6 +26,7 @@ from posepipe.core.errors import InputError, ManifestError
 from posepipe.io.h5 import read_strings, write_strings
 from posepipe.pascal3d.layout import CLASSES, SHORT_NAMES
 from posepipe.core.stage import Check, Option, Stage
+from posepipe.core.tables import text_table
 
 FILES = {"rendered": "rendered.h5", "crops": "crops.h5", "jitter": "jitter.h5"}
 SOURCES = {"rendered": ("rendered",), "crops": ("crops",), "real": ("crops", "jitter"),
@@ -357,11 +322,7 @@ def _fmt(value) -> str:
 
 def table(headers: list[str], rows: list[list]) -> str:
     """A Markdown table, columns padded."""
-    cells = [headers] + [[_fmt(v) for v in row] for row in rows]
-    widths = [max(len(r[i]) for r in cells) for i in range(len(headers))]
-    line = lambda r: "| " + " | ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths))) + " |"
-    sep = "|" + "|".join("-" * (w + 2) for w in widths) + "|"
-    return "\n".join([line(cells[0]), sep] + [line(r) for r in cells[1:]])
+    return "\n".join(text_table(headers, [[_fmt(v) for v in row] for row in rows], markdown=True))
 
 
 def _label(group: str) -> str:

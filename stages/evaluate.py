@@ -1,41 +1,7 @@
 """``posepipe evaluate [RUN]``: predict and score a run, predictions made elsewhere, or detections.
 
-Output folder ``evaluations/<name>/<split>/`` (``name`` = RUN, else ``--name``, else the stem of
-the ``--predictions`` / ``--detections`` file):
-
-``metrics.json``
-    ``name``, ``run``, ``split``, ``source`` (``run`` | ``predictions`` | ``detections``),
-    ``trials``, ``conventions``, ``objects`` (objects scored), ``skipped_classes`` (classes the
-    predictor does not know), ``run_info`` (model, its paper label and the ablation factors, see
-    :mod:`posepipe.io.runs`), and ``metrics[convention]`` with ``trials`` (per trial:
-    ``per_class[cls] = {"MedErr", "Acc_pi/6", "n"}``, ``mean``) and the aggregate over trials
-    ``per_class[cls][metric] = {"mean", "std", "trials"}`` and ``mean[metric]``. MedErr in
-    degrees, Acc_pi/6 a fraction; means are over classes (the paper's mean column); std is the
-    sample standard deviation over trials (None for one trial). With detections, also
-    ``detection`` = {``format``, ``path``, ``iou``, ``detections``, ``ground_truth``,
-    ``per_convention[convention]`` shaped like ``metrics`` with the metrics ``AP``,
-    ``ARP_pi/6``, ``AVP_<K>``, ``%Detected``, ``%Correct``, ``MedErr`` (fractions, MedErr
-    in degrees)}. ``AP`` does not depend on the pose; ``ARP``/``AVP`` only count true
-    positives with a correct pose; ``%Detected`` is the fraction of the scored objects (the
-    ground-truth-box evaluation's objects) that a true positive took, ``%Correct`` the fraction
-    of those with a pose error under 30 degrees, ``MedErr`` their median error.
-``predictions.h5``
-    Root: ``object`` (N, rows of ``annotations.h5``), ``class``, ``true_azimuth``,
-    ``true_elevation``, ``true_theta`` (degrees). Per trial a group ``trial-<i>/`` with
-    ``rotation`` (N x 3 x 3, camera convention), ``rotation_paper``, ``azimuth``,
-    ``elevation``, ``theta`` (degrees), ``error`` and ``error_paper`` (geodesic, degrees) and,
-    for Bin & Delta and classification models, ``probabilities`` (N x K). With detections: a
-    group ``detections/`` (``image``, ``class``, ``bbox`` 1-based, ``score``, ``object`` = the
-    annotation row a true positive took or -1, ``iou``) and ``trial-<i>/detections/`` with the
-    predicted ``rotation``, ``azimuth``, ``elevation``, ``theta`` (NaN for false positives:
-    their pose changes no metric, so it is not predicted). Root attributes ``name``, ``split``,
-    ``trials``.
-
-Ground truth: with a RUN, the crops of the split in ``crops.h5`` (their ``rotation`` /
-``rotation_paper``, which include the perspective crop's camera turn when that mode made
-them); with ``--predictions``, ``annotations.h5`` rows named by ``object`` (objects of other
-splits are left out and counted). Detected boxes are cut from the source images with
-:func:`posepipe.geometry.crops.crop_image` (``stretch`` or ``pad``) at the predictor's size.
+Reference (inputs, outputs and every stored field): ``docs/evaluate.md``, section
+"Reference: `posepipe evaluate`".
 
 Convention: ``camera`` rotations ``Rz(-theta) Rx(90 + elevation) Rz(-azimuth)``, ``paper``
     rotations ``Rz(theta) Rx(elevation) Rz(azimuth)`` (degrees); a predictor's output is in its
@@ -58,7 +24,7 @@ from posepipe.io.h5 import read_strings, recorded_root, write_strings
 from posepipe.pascal3d.layout import CLASSES, VOC_MAIN
 from posepipe.core.progress import progress
 from posepipe.io.runs import run_info, trial_dirs
-from posepipe.report.tables import fmt_stat
+from posepipe.core.tables import fmt_stat, text_table
 from posepipe.core.stage import Argument, Check, Option, Stage
 
 CONVENTION_CHOICES = ("camera", "paper", "both")
@@ -562,7 +528,7 @@ def _summary(result: dict) -> str:
         header = ["metric"] + classes + ["mean"]
         rows = [[M.MEDERR] + [_fmt(block["per_class"][c][M.MEDERR], 1) for c in classes] + [_fmt(block["mean"][M.MEDERR], 2)],
                 [M.ACC] + [_fmt(block["per_class"][c][M.ACC], 2) for c in classes] + [_fmt(block["mean"][M.ACC], 3)]]
-        lines += _text_table(header, rows)
+        lines += text_table(header, rows)
     det = result.get("detection")
     if det:
         for convention, block in det["per_convention"].items():
@@ -571,14 +537,8 @@ def _summary(result: dict) -> str:
             header = ["metric"] + classes + ["mean"]
             rows = [[name] + [_fmt(block["per_class"][c][name], 3) for c in classes] + [_fmt(block["mean"][name], 3)]
                     for name in block["metrics"]]
-            lines += _text_table(header, rows)
+            lines += text_table(header, rows)
     return "\n".join(lines)
-
-
-def _text_table(header, rows) -> list[str]:
-    widths = [max(len(str(r[i])) for r in [header] + rows) for i in range(len(header))]
-    fmt = lambda r: "  ".join(str(v).rjust(w) if i else str(v).ljust(w) for i, (v, w) in enumerate(zip(r, widths)))
-    return [fmt(header)] + [fmt(r) for r in rows]
 
 
 # --------------------------------------------------------------------------- run

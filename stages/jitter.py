@@ -1,32 +1,12 @@
 """``posepipe jitter``: 3D pose jittering through CAD-point homographies -> ``jitter.h5``.
 
-For each crop of ``crops.h5`` (split ``train`` by default) the object's CAD model gives its
-visible points at the annotated pose; their projections at the annotated pose and at each
-grid pose give a homography (normalised DLT; tilts are exact in-plane rotations), which is
-composed with the crop and resize of the warped crop region (and the flip) into one matrix
-from source-image pixels to patch pixels. See :mod:`posepipe.jitter.homographies` for the
-geometry and docs/jitter.md for the figures.
+Reference (inputs, outputs and every stored field): ``docs/jitter.md``, section
+"Reference: `posepipe jitter`".
 
 Convention: angles in degrees (Pascal3D+ azimuth, elevation, theta); ``rotation`` is the
     ``camera`` rotation ``Rz(-theta) Rx(90 + elevation) Rz(-azimuth)``, ``rotation_paper``
     ``Rz(theta) Rx(elevation) Rz(azimuth)``; ``rotvec*`` radians; ``quat*`` canonical
     ``(w, x, y, z)``; homographies map 0-based source pixels to 0-based patch pixels.
-
-``jitter.h5`` (rows are samples, object by object in crops.h5 order, each object's samples
-in grid order: azimuth, elevation, tilt, with the flip right after its unflipped sample):
-
-- ``homography`` (N, 3, 3), ``object`` (row in annotations.h5), ``crop`` (row in crops.h5),
-  ``offset`` (N, 3: d_az, d_el, d_ct of the grid, before any flip), ``flip`` (bool),
-  ``class``, ``azimuth``, ``elevation``, ``theta`` (targets, after the flip), ``rotation``,
-  ``rotation_paper``, ``rotvec``, ``rotvec_paper``, ``quat``, ``quat_paper``;
-- added here beyond the contract: ``split`` (the crop's split);
-- with ``--materialize``: ``patches`` (N, size, size, 3) uint8, one gzip-1 chunk a patch;
-- attributes: ``size``, ``grid_azimuth``, ``grid_elevation``, ``grid_theta`` (degrees),
-  ``flip``, ``visible``, ``materialized``, ``compression``, ``samples``, ``objects``,
-  ``skipped`` (JSON {reason: samples}), ``skipped_without_viewpoint`` (crops);
-  with ``--validate``: ``validation`` (JSON: overall, by_class, by_offset figures) and
-  ``validation_keypoint_median_px``, ``validation_keypoint_p95_px``,
-  ``validation_iou_median``, ``validation_iou_p5``, ``validation_samples``.
 """
 
 from __future__ import annotations

@@ -1,42 +1,10 @@
 """``posepipe prepare pascal3d``: a PASCAL3D+ release 1.1 folder into ``annotations.h5``.
 
-Reads every annotation file ``Annotations/{cls}_{imagenet,pascal}/*.mat`` of the manifest's
-classes (MAT v5, or v7.3 through h5py: :mod:`posepipe.pascal3d.records`), the CAD models
-(:func:`posepipe.pascal3d.cad.load_cad_class`) and the split lists (:mod:`posepipe.pascal3d.splits`),
-and the header of every image (true size; nothing is decoded).
-
-Output ``annotations.h5``: group ``objects``, one row per kept object, 1-D (or N x k) datasets:
-
-- contract fields: ``image`` (path relative to the root), ``record`` (annotation file, relative),
-  ``index`` (0-based position in ``record.objects``), ``class``, ``split`` (``train``/``val``/
-  ``test``, or ``""`` when no split list names the image), ``bbox`` (N x 4, x1 y1 x2 y2 as in the
-  record, 1-based), ``azimuth``, ``elevation``, ``theta``, ``distance``, ``focal``, ``viewport``,
-  ``px``, ``py`` (float64; angles in degrees), ``has_viewpoint`` (fine 3D annotation),
-  ``cad_index`` (1-based, 0 = none), ``truncated``, ``occluded``, ``difficult`` (bool),
-  ``rotation`` (N x 3 x 3 float64, object-to-camera, ``camera`` convention
-  ``Rz(-theta) Rx(90 + elevation) Rz(-azimuth)``; NaN where there is no viewpoint at all),
-  ``width``, ``height`` (int32, the true size of the image as :func:`posepipe.io.images.read_image_rgb`
-  returns it).
-- added here: ``source`` (``imagenet``/``pascal``), ``coarse`` (bool: ``distance == 0``, only
-  the coarse angles, which are then in ``azimuth``/``elevation`` with ``theta = 0``),
-  ``azimuth_coarse``, ``elevation_coarse`` (float64 degrees, NaN when absent),
-  ``bbox_clipped`` (N x 4 float64: ``bbox`` clipped to the image, ``[1, width] x [1, height]``),
-  ``box_outside`` (bool: the record's box reaches outside the image), ``record_width``,
-  ``record_height`` (int32: the record's ``imgsize``, 0 when absent), ``quarter_turns`` (int8:
-  clockwise 90-degree turns applied on reading, from the manifest's ``rotated_images``).
-
-Group ``cad/{cls}/{cad_index}`` (1-based, as ``cad_index``): ``vertices`` (V x 3 float64),
-``faces`` (F x 3 int64, 0-based), ``keypoints/{name}`` (3,) float64; attr ``name``.
-Root attrs: ``root`` (absolute dataset root), ``classes``, ``splits`` (JSON of the protocol).
+Reference (inputs, outputs and every stored field): ``docs/prepare.md``, section
+"Reference: `posepipe prepare pascal3d`".
 
 Convention: angles in degrees; pixels 1-based in ``bbox``/``bbox_clipped``; ``rotation`` in the
     ``camera`` convention of :mod:`posepipe.geometry.so3` (column vectors, ``x_cam = R x_obj``).
-
-Left out (counted in the summary): objects whose class is not one of the 12; objects of
-another class than the record's folder (each Pascal image is annotated in every class folder
-it belongs to; the object is kept from its own folder); objects without a box, or whose box lies
-wholly outside the image; records whose image is missing. Unreadable records: a warning line
-each, or with ``--strict`` an :class:`~posepipe.core.errors.InputError` (exit 2) at the first.
 """
 
 from __future__ import annotations
@@ -54,6 +22,7 @@ from posepipe.io.h5 import STR, stored_root, write_strings
 from posepipe.pascal3d.layout import CLASSES, VOC_MAIN, annotation_dir, image_dir, image_extension
 from posepipe.pascal3d.splits import SOURCE_KINDS, build_split_table, protocol_sources
 from posepipe.core.stage import Check, Option, Stage
+from posepipe.core.tables import text_table
 
 SPLITS = ("train", "val", "test")
 
@@ -224,14 +193,14 @@ def _write_cad(group: h5py.Group, root: Path, classes: list[str], strict: bool, 
 def _table(rows: list[dict], classes: list[str]) -> str:
     counts = Counter((r["class"], r["split"] or "none") for r in rows)
     columns = list(SPLITS) + (["none"] if any(r["split"] == "" for r in rows) else [])
-    width = max(len(c) for c in classes + ["class", "total"])
-    lines = ["  ".join([f"{'class':<{width}}"] + [f"{c:>7}" for c in columns + ["total"]])]
+    rows = []
     for cls in classes:
         values = [counts[(cls, c)] for c in columns]
-        lines.append("  ".join([f"{cls:<{width}}"] + [f"{v:>7}" for v in values + [sum(values)]]))
+        rows.append([cls] + values + [sum(values)])
     totals = [sum(counts[(cls, c)] for cls in classes) for c in columns]
-    lines.append("  ".join([f"{'total':<{width}}"] + [f"{v:>7}" for v in totals + [sum(totals)]]))
-    return "\n".join(lines)
+    rows.append(["total"] + totals + [sum(totals)])
+    header = ["class"] + columns + ["total"]
+    return "\n".join(text_table(header, rows, min_widths=[0] + [7] * (len(header) - 1)))
 
 
 def run(manifest: dict, inputs) -> dict:

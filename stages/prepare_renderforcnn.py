@@ -1,25 +1,7 @@
 """``posepipe prepare renderforcnn``: index and resize Render-for-CNN images into ``rendered.h5``.
 
-Reads a ``syn_images_cropped_bkg_overlaid/{synset}/{md5}/*.{png,jpg}`` tree (the real one or
-one written by ``posepipe synth renderforcnn``). Names are
-``{synset}_{md5}_a{az}_e{el}_t{tilt}_d{dist}.{png|jpg}`` with integer values that may be
-negative (``t-01``); the renderer wrote ``tilt = (-theta) mod 360``, so ``theta`` is
-``-tilt`` wrapped to (-180, 180]. A name that does not parse, or whose synset / md5 disagree
-with its folders, or whose synset is not one of the 12 classes, is reported and skipped.
-
-``per_class > 0`` takes a seeded sample of that many images per class (``numpy`` generator seeded
-by ``(seed, class index)``; the sample is kept in path order). Each image is resized to
-``size`` x ``size`` by the ``stretch`` rule of :func:`posepipe.geometry.crops.crop_image` (the
-whole image is the box), as the crops are.
-
-Output ``rendered.h5``: ``images`` (N, S, S, 3) uint8 RGB (one image a chunk, gzip level
-``compression``, default 1; see :mod:`posepipe.io.image_stacks`),
-``class``, ``model`` (md5), ``path`` (relative to the ``syn_images_cropped_bkg_overlaid``
-folder) strings; ``azimuth``, ``elevation``, ``theta`` (float64 degrees), ``rotation``
-(``camera`` convention ``Rz(-theta) Rx(90 + elevation) Rz(-azimuth)``), ``rotation_paper``,
-``rotvec``, ``rotvec_paper`` (radians), ``quat``, ``quat_paper`` (``(w, x, y, z)``, ``w >= 0``);
-added here: ``distance`` (float64, the name's ``d`` value as written) and ``tilt`` (float64
-degrees, as written). Root attrs ``root``, ``size``.
+Reference (inputs, outputs and every stored field): ``docs/prepare.md``, section
+"Reference: `posepipe prepare renderforcnn`".
 
 Convention: degrees for angles; rotations act on column vectors (object to camera).
 """
@@ -39,6 +21,7 @@ from posepipe.io.h5 import stored_root, write_strings
 from posepipe.io.image_stacks import create_image_stack, encode_chunk
 from posepipe.pascal3d.layout import CLASS_OF_SYNSET, CLASSES, RENDERFORCNN_DIR, SYNSETS
 from posepipe.core.stage import Check, Option, Stage
+from posepipe.core.tables import text_table
 
 NAME = re.compile(r"^(?P<synset>\d{8})_(?P<model>[0-9A-Za-z]+)_a(?P<a>-?\d+)_e(?P<e>-?\d+)_t(?P<t>-?\d+)"
                   r"_d(?P<d>-?\d+)\.(?P<ext>png|jpg|jpeg|PNG|JPG|JPEG)$")
@@ -179,10 +162,9 @@ def run(manifest: dict, inputs) -> dict:
 
     counts = Counter(c for c, _, _ in kept)
     available = {c: len(v) for c, v in found.items()}
-    width = max(len(c) for c in classes + ["class"])
-    lines = [f"{len(kept)} rendered images, {size} x {size}", "",
-             f"{'class':<{width}}  {'found':>8}  {'kept':>8}"]
-    lines += [f"{c:<{width}}  {available[c]:>8}  {counts[c]:>8}" for c in classes if available[c]]
+    lines = [f"{len(kept)} rendered images, {size} x {size}", ""]
+    lines += text_table(["class", "found", "kept"], [[c, available[c], counts[c]] for c in classes if available[c]],
+                        min_widths=[max(len(c) for c in classes), 8, 8])
     if bad or unreadable:
         lines += ["", "left out:"]
         if bad:

@@ -1,24 +1,7 @@
 """``posepipe report [RUN[,RUN...]]``: tables and figures of evaluated runs beside the paper's numbers.
 
-Output folder ``report/``: ``report.md`` (figures linked from ``figures/``), ``index.html``
-(one self-contained file: the same tables, figures embedded as base64 PNG, no network
-needed), ``figures/*.png`` and ``numbers.json`` (added: every number the tables show, per
-evaluation, copied from its ``metrics.json``, so a reader or a test can check them).
-
-Inputs: ``evaluations/<run>/<split>/`` of the chosen runs (every one of the split when none
-is named), and when present ``runs/<run>/trial-<i>/history.json`` (loss curves),
-``dictionary.h5`` (its ``quantization_floor_deg`` attribute: the quantization floor table)
-and ``jitter.h5`` (attributes holding the jitter validation summary; the preview grid, with
-``annotations.h5`` for the source images when the patches are not stored).
-
-Tables, for each convention evaluated (camera, then paper): MedErr and Acc_pi/6 per category
-for every run, mean ± std over trials, sorted by the mean, best of each column in bold; the
-runs that are paper models beside the paper's published row; ablation tables for runs of one
-model differing only in representation, K, alpha, gamma, backbone or training data; detection
-tables; the quantization floor; the jitter validation. Then the paper's own tables (real
-Pascal3D+, labelled so). Figures: per-category bars with error bars over trials, the
-cumulative distribution of errors per model, training loss curves, the jitter preview, and
-predicted against true azimuth on polar axes.
+Reference (inputs, outputs and every stored field): ``docs/evaluate.md``, section
+"Reference: `posepipe report`".
 
 Convention: MedErr in degrees, Acc_pi/6 and detection metrics as fractions; the paper's
     numbers are in its rotation form ``Rz(theta) Rx(elevation) Rz(azimuth)``; ours in the

@@ -1,35 +1,9 @@
 """``posepipe synth pascal3d``: a synthetic dataset in the exact PASCAL3D+ release 1.1 layout.
 
-Output (a folder, default ``data/pascal3d`` in the work directory; ``--out`` overrides):
-
-- ``Annotations/{cls}_{imagenet,pascal}/*.mat``: MAT v5 ``record`` structs (see
-  :mod:`posepipe.synth.records` for every field), ``Images/{cls}_imagenet/*.JPEG`` and
-  ``Images/{cls}_pascal/*.jpg``;
-- ``CAD/{cls}.mat`` (1 x K struct array: ``vertices``, 1-based ``faces``, ``pnames``, one
-  field per keypoint) and ``CAD/{cls}/NN.off``;
-- ``Image_sets/{cls}_imagenet_{train,val}.txt``; ``PASCAL/VOCdevkit/VOC2012/ImageSets/Main/``
-  ``{cls}_{train,val}.txt`` (``<id> <flag>``, 1 contains the class, 0 only difficult ones,
-  -1 not), ``train.txt`` and ``val.txt``;
-- ``synth.json``: what was generated (manifest, per-class counts, held-out CAD indices,
-  models per class) for the people who use the data; not part of the release layout.
-
-Each image holds 1 to ``max_objects`` objects of its class, each rendered alone with its own
-official camera (its record's viewpoint: distance, focal 1, viewport 3000, principal point
-px, py at the object's centre) and composited by per-pixel depth, over a cluttered
-background. From the renders: ``bbox`` is the box of the object's visible pixels (1-based,
-inclusive); ``truncated`` when its projection leaves the image; ``occluded`` when more than
-``occluded_fraction`` of its in-image silhouette is hidden by another object; ``difficult``
-when under ``difficult_pixels`` pixels are visible (or, rarely, at random). Anchors are the
-model's keypoints projected with the viewpoint, with a visibility status.
-
-Splits: the ImageNet part (``Image_sets`` train/val) is the training data and never uses the
-held-out CAD models (``heldout_cad``, 1-based); the Pascal part (VOC train = validation, VOC
-val = test) uses every model, so test objects with a held-out ``cad_index`` are on CAD models
-that no training image shows.
+Reference (inputs, outputs and every stored field): ``docs/synth.md``, section
+"Reference: `posepipe synth pascal3d`".
 
 Convention: angles in degrees; Pascal3D+ official camera; pixels 1-based in records.
-Deterministic: every image draws from ``numpy.random.default_rng([seed, class, part, index])``;
-files are written in item order, so the bytes do not depend on ``--jobs`` or the backend.
 """
 
 from __future__ import annotations

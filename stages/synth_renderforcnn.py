@@ -1,27 +1,11 @@
 """``posepipe synth renderforcnn``: synthetic rendered training images in the Render-for-CNN
 layout and naming.
 
-Output (a folder, default ``data/renderforcnn`` in the work directory; ``--out`` overrides):
-``syn_images_cropped_bkg_overlaid/{synset}/{md5}/{synset}_{md5}_a{az:03d}_e{el:03d}_t{tilt:03d}_d{dist:03d}.jpg``:
-a tight crop of one rendered object over a random background, and ``synth.json`` (what was
-generated: manifest, the model md5 of each ``cad_index``, counts; not part of the layout).
-
-- ``md5``: MD5 of the model's float64 vertex and int64 face bytes (a content id, like
-  ShapeNet's model ids), so the same model has the same folder in every run.
-- Angles are whole degrees; the image is rendered with exactly the angles of its name:
-  azimuth ``a`` in [0, 360), elevation ``e``, ``tilt = (-theta) mod 360`` as Render-for-CNN
-  writes it, so ``theta = -tilt`` (wrapped); ``d`` is the camera distance in CAD units.
-- Poses are drawn from the same per-class prior as ``synth pascal3d``; the crop is the
-  silhouette's box grown by a random margin of 0-8 %.
-- ``heldout_cad`` (1-based, the same meaning as in ``synth pascal3d``) models are never
-  rendered, so a Pascal-part test object on a held-out model is on a model no training
-  image shows. The models are the procedural ones, or the real ones with ``--cad-root``.
+Reference (inputs, outputs and every stored field): ``docs/synth.md``, section
+"Reference: `posepipe synth renderforcnn`".
 
 Convention: Pascal3D+ official camera (``Rz(-theta) Rx(90 + elevation) Rz(-azimuth)``,
     distance d, principal point at the object's centre), degrees.
-Deterministic: poses are drawn in the main process from ``default_rng([seed, class, index])``
-(names that would repeat are redrawn); each image draws from
-``default_rng([seed, class, index, 1])``.
 """
 
 from __future__ import annotations

@@ -1,32 +1,7 @@
 """Stage ``train``: train one of the paper's models on the prepared data.
 
-``posepipe train MODEL`` with MODEL one of ``re``, ``rg``, ``c``, ``ms``, ``ms+``, ``mg``,
-``mg+``, ``mr``, ``mr+``, ``mp``, ``mp+``, ``mx``, ``mx+``, ``mxp``, ``mxp+``, ``mle``,
-``mle+``. Default manifest: ``manifests/train.toml`` updated by
-``manifests/models/<MODEL>.toml`` (the paper's K, alpha, gamma, r and warm-up).
-
-Inputs (work-directory relative): ``rendered.h5`` and/or ``jitter.h5`` (``data.sources``),
-``annotations.h5`` when ``jitter.h5`` has no materialised ``patches``, ``dictionary.h5``
-for every model but ``re`` / ``rg``, and the ``--weights`` file.
-
-Output ``runs/<model>-<repr>[-<name>]/`` (a folder):
-- ``run.json``: ``model``, ``repr``, ``convention``, ``backbone``, ``trials``, ``image_size``,
-  ``classes`` (category order of the heads), ``k``, ``manifest`` (the effective manifest);
-- ``trial-<i>/model.pt``: ``{"format": "posepipe-train-model", "version": 1, "config",
-  "state_dict"}``, loaded by :func:`posepipe.training.predict.load_predictor`;
-- ``trial-<i>/checkpoint-epoch<j>.pt`` (model, Adam state, history after epoch j);
-- ``trial-<i>/history.json``: per epoch ``epoch``, ``model`` (the loss used: the warm-up
-  model for warm-up epochs), ``lr``, ``steps``, ``samples``, ``loss`` (mean), ``step_losses``;
-  plus ``trial`` and ``seed``;
-- ``trial-<i>/manifest.json``: the effective manifest plus ``trial`` and ``trial_seed``.
-Timings are not in these files (same seed, same bytes); they are printed. The torch CPU thread
-count is the manifest's ``threads`` (default 2, whatever the machine's cores or load), so fresh
-processes with the same manifest write the same bytes.
-
-Resume: checkpoints are written into the executor's scratch folder of this cache key, which
-survives an interruption (kill -9 included); rerunning the same command resumes every trial
-from its last checkpoint and ends with the bytes an uninterrupted run writes. ``--resume``
-does the same but refuses when there is nothing to resume.
+Reference (inputs, outputs and every stored field): ``docs/train.md``, section
+"Reference: `posepipe train`".
 """
 
 from __future__ import annotations

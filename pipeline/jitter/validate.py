@@ -28,6 +28,7 @@ from posepipe.geometry.homography import apply_homography
 from posepipe.jitter.homographies import jittered_rotmat, project_zero_based, zero_based_intrinsics
 from posepipe.jitter.worker import JitterParams, WorkItem, load_cad, samples_of
 from posepipe.geometry.render import visible_vertices
+from posepipe.core.tables import text_table
 
 
 @dataclass(frozen=True)
@@ -142,17 +143,16 @@ def _fmt(value, digits: int) -> str:
 
 def format_table(summary: dict, size: int) -> str:
     """The validation figures as a printed table."""
-    lines = [f"validation at {size} px: {summary['overall']['samples']} samples of {summary['objects']} objects "
-             "(keypoint error in patch pixels; IoU of silhouettes; p95 / p5 = the worst 5 %)",
-             f"{'group':<24} {'samples':>7} {'kp':>6} {'kp med':>7} {'kp p95':>7} {'IoU med':>8} {'IoU p5':>7}"]
+    title = (f"validation at {size} px: {summary['overall']['samples']} samples of {summary['objects']} objects "
+             "(keypoint error in patch pixels; IoU of silhouettes; p95 / p5 = the worst 5 %)")
+    header = ["group", "samples", "kp", "kp med", "kp p95", "IoU med", "IoU p5"]
 
     def row(name, s):
-        lines.append(f"{name:<24} {s['samples']:>7} {s['keypoints']:>6} {_fmt(s['keypoint_median_px'], 3):>7} "
-                     f"{_fmt(s['keypoint_p95_px'], 3):>7} {_fmt(s['iou_median'], 4):>8} {_fmt(s['iou_p5'], 4):>7}")
+        return [name, s["samples"], s["keypoints"], _fmt(s["keypoint_median_px"], 3), _fmt(s["keypoint_p95_px"], 3),
+                _fmt(s["iou_median"], 4), _fmt(s["iou_p5"], 4)]
 
-    row("all", summary["overall"])
-    for cls, s in summary["by_class"].items():
-        row(cls, s)
-    for label, s in summary["by_offset"].items():
-        row(label, s)
+    rows = [row("all", summary["overall"])]
+    rows += [row(cls, s) for cls, s in summary["by_class"].items()]
+    rows += [row(label, s) for label, s in summary["by_offset"].items()]
+    lines = [title] + text_table(header, rows, min_widths=(24, 7, 6, 7, 7, 8, 7), sep=" ")
     return "\n".join(lines)

@@ -18,6 +18,7 @@ from pathlib import Path
 from posepipe.evaluation.metrics import ACC, LOWER_IS_BETTER, MEDERR
 from posepipe.pascal3d.layout import CLASSES, SHORT_NAMES
 from posepipe.io.runs import FACTORS
+from posepipe.core.tables import fmt_stat  # noqa: F401  (re-exported: the report formats with it)
 
 DIGITS = {MEDERR: 1, ACC: 2}
 MEAN_DIGITS = {MEDERR: 2, ACC: 3}
@@ -34,16 +35,6 @@ class Table:
     def add(self, cells: list[str], bold: list[bool] | None = None) -> None:
         self.rows.append([str(c) for c in cells])
         self.bold.append(bold or [False] * len(cells))
-
-
-def fmt_stat(stat: dict | None, digits: int, separator: str = " ± ") -> str:
-    """``mean ± std`` of a ``{"mean", "std"}`` entry of metrics.json (``-`` when absent)."""
-    if not stat or stat.get("mean") is None:
-        return "-"
-    text = f"{stat['mean']:.{digits}f}"
-    if stat.get("std") is not None:
-        text += f"{separator}{stat['std']:.{digits}f}"
-    return text
 
 
 def fmt_value(value, digits: int) -> str:
