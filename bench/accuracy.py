@@ -14,7 +14,7 @@ in an hour on 2 CPU cores; it is not the paper's (ResNet-50, pretrained, many ep
 models with each other, not with the paper's numbers.
 
 Writes the posepipe report of all runs (``<workdir>/report/``) and ``bench/results/accuracy.md``
-(the summary table and the answers to the questions of issue 9), and prints the summary.
+(the summary table and the answers to the questions of the README's accuracy section), and prints the summary.
 """
 
 from __future__ import annotations

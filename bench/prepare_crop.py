@@ -1,4 +1,4 @@
-"""Speed of ``prepare pascal3d`` and ``crop`` on a synthetic release (issue 4 targets).
+"""Speed of ``prepare pascal3d`` and ``crop`` on a synthetic release (against its speed targets).
 
 Targets: ``prepare pascal3d`` on a 1,200-image synthetic release in under 15 s; ``crop`` at
 500 crops per second or better on 2 cores.

@@ -1,5 +1,5 @@
 """Wall time of ``synth pascal3d --per-class 100`` and ``synth renderforcnn --per-class 500``
-(all 12 classes, --jobs 2, loky), the targets of issue 3 (each under 2 minutes on 2 cores).
+(all 12 classes, --jobs 2, loky), the targets (each under 2 minutes on 2 cores).
 
 Usage: ``.venv/bin/python bench/synth.py [--pascal-per-class N] [--rfc-per-class N] [--jobs J]``.
 Prints seconds and images per second of each command (startup of the worker processes

@@ -1,4 +1,4 @@
-"""Shared pieces of the reliability and scale-out tests (issue 9).
+"""Shared pieces of the reliability and scale-out tests.
 
 - :data:`CHAIN`: a small synthetic chain (three classes, 48-pixel images, one ``rg`` run) as
   ``(stage name, manifest values)`` pairs, each stage's values exactly as the CLI flags of

@@ -1,4 +1,4 @@
-"""Reliability: every stage killed with SIGKILL while it works, then rerun (issue 9).
+"""Reliability: every stage killed with SIGKILL while it works, then rerun.
 
 The module builds the small synthetic chain once, in-process (the uninterrupted reference).
 Each test moves one stage's output aside, starts the same stage as a ``posepipe`` subprocess,

@@ -1,4 +1,4 @@
-"""Reliability: two real ``posepipe`` commands in one work directory at once (issue 9).
+"""Reliability: two real ``posepipe`` commands in one work directory at once.
 
 The first command is ``synth pascal3d --out data/slow``, held by ``POSEPIPE_TEST_HOLD`` after
 its work and before its install (it holds the work-directory lock and its temporary output)

@@ -1,4 +1,4 @@
-"""A work directory copied or moved together with its dataset keeps working (issue 12).
+"""A work directory copied or moved together with its dataset keeps working.
 
 ``annotations.h5`` (and ``rendered.h5``, ``crops.h5``) store a dataset root that lies inside the
 work directory relative to it (``data/pascal3d``), so a copy reads its own copy of the images,

@@ -8,7 +8,7 @@ per-category statistics, and the result is scattered back to the input order. Ba
 batches (the training sampler's) have no padding at all. There is no Python loop over samples
 or categories.
 
-Networks (issue 7; widths scale with the feature size F of the backbone, ``scaled_widths``):
+Networks (widths scale with the feature size F of the backbone, ``scaled_widths``):
 - regression: F-1000-500-d, BatchNorm + ReLU after each hidden layer, then ``pi * tanh``
   (axis-angle, d = 3) or L2 normalisation (quaternion, d = 4);
 - classification: F-1000-500-K (logits; the softmax is in the loss);

@@ -1,6 +1,6 @@
 """The losses of the paper's models, per sample, and the prediction each model makes.
 
-Notation of issue 7: ``y*`` the target pose, ``z_k`` the K key poses (dictionary centers of
+Notation: ``y*`` the target pose, ``z_k`` the K key poses (dictionary centers of
 the sample's category), ``l*`` the true bin, ``p`` the Bin network's softmax, ``l`` its argmax,
 ``dy`` the Delta output (one Delta network) or ``dy^k`` the k-th bin's Delta (``+`` models),
 ``L_R`` the geodesic loss, ``alpha`` its weight.
