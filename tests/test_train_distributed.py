@@ -62,3 +62,14 @@ def test_two_gloo_processes_match_one_process(tmp_path):
     # per-category BatchNorm statistics: each from the rank that trained the category
     bn = "head.bin_net.norms.0.running_mean"
     torch.testing.assert_close(s2[bn], s1[bn], atol=1e-3, rtol=1e-3)
+
+
+def test_launcher_reads_the_train_commands_own_flags_and_sets():
+    from posepipe.cli.train_distributed import parse_sets, train_values
+    from posepipe.core.errors import InputError
+
+    assert train_values(["mg+", "--epochs", "2", "--backbone", "small"]) == \
+        {"model": "mg+", "epochs": 2, "network.backbone": "small"}
+    assert parse_sets(["epochs=3", "network.head_widths=32,16"]) == {"epochs": 3, "network.head_widths": [32, 16]}
+    with pytest.raises(InputError, match="No such option '--bogus'"):
+        train_values(["ms", "--bogus", "1"])

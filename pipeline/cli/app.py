@@ -100,6 +100,18 @@ def click_params(stage: Stage) -> list[click.Parameter]:
     return params + common_options()
 
 
+def parse_stage_flags(stage: Stage, argv: list[str], prog: str) -> dict:
+    """Manifest values from ``argv`` parsed with the stage command's own arguments and flags
+    (without the common options): for launchers such as ``posepipe.cli.train_distributed``."""
+    params = [p for p in click_params(stage) if p.name not in COMMON]
+    command = click.Command(stage.name, params=params)
+    try:
+        ctx = command.make_context(prog, list(argv))
+    except click.ClickException as exc:
+        raise InputError(exc.format_message(), hint=f"see `posepipe {' '.join(registry.entry(stage.name).command)} --help`") from None
+    return stage_values(stage, ctx.params)
+
+
 def stage_help(stage: Stage) -> str:
     text = stage.summary
     if stage.examples:

@@ -3,9 +3,12 @@
 Launch with torchrun (every process runs this module)::
 
     torchrun --nproc-per-node 2 -m posepipe.cli.train_distributed mg+ --workdir W --set epochs=1
+    torchrun --nproc-per-node 2 -m posepipe.cli.train_distributed mg+ --workdir W --epochs 1 --backbone small
     torchrun --nnodes 2 --node-rank 0 --master-addr HOST --nproc-per-node 4 \\
         -m posepipe.cli.train_distributed mg+ --workdir /shared/W
 
+MODEL and the flags are those of ``posepipe train`` (parsed by the same code,
+:func:`posepipe.cli.app.parse_stage_flags`); ``--set KEY=VALUE`` sets any manifest key.
 Rank 0 plans and runs the stage through the executor (work-directory lock, cache, scratch
 checkpoints, output folder); the other ranks train with the same manifest and write nothing.
 Backend: ``gloo`` on CPU, ``nccl`` with ``--set device=cuda`` (one GPU per local rank). The
@@ -31,22 +34,31 @@ def parse_sets(items: list[str]) -> dict:
     return parse(load("train"), items)
 
 
+def train_values(argv: list[str]) -> dict:
+    """MODEL and ``posepipe train`` flags to manifest values, parsed as ``posepipe train`` does."""
+    from posepipe.cli.app import parse_stage_flags
+    from posepipe.core.registry import load
+
+    return parse_stage_flags(load("train"), argv, "python -m posepipe.cli.train_distributed")
+
+
 def main(argv: list[str] | None = None) -> int:
     import torch.distributed as dist
 
     from posepipe.core.errors import PosepipeError
 
     parser = argparse.ArgumentParser(prog="python -m posepipe.cli.train_distributed", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("model")
+                                     formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False,
+                                     epilog="MODEL and every flag of `posepipe train` (see its --help) are "
+                                            "accepted too, e.g. --epochs 1 --backbone small.")
     parser.add_argument("--workdir", default="posepipe-work")
     parser.add_argument("--manifest", dest="manifest_file", default=None)
     parser.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                         help="a manifest key, e.g. --set epochs=1 --set network.backbone=small")
     parser.add_argument("--force", action="store_true")
-    args = parser.parse_args(argv)
+    args, train_argv = parser.parse_known_args(argv)
     try:
-        values = {"model": args.model, **parse_sets(args.sets)}
+        values = {**train_values(train_argv), **parse_sets(args.sets)}
         device = str(values.get("device", "cpu"))
         dist.init_process_group(backend="nccl" if device == "cuda" else "gloo")
         try:
