@@ -3,9 +3,12 @@
 Launch with torchrun (every process runs this module)::
 
     torchrun --nproc-per-node 2 -m posepipe.cli.train_distributed mg+ --workdir W --set epochs=1
+    torchrun --nproc-per-node 2 -m posepipe.cli.train_distributed mg+ --workdir W --epochs 1 --backbone small
     torchrun --nnodes 2 --node-rank 0 --master-addr HOST --nproc-per-node 4 \\
         -m posepipe.cli.train_distributed mg+ --workdir /shared/W
 
+MODEL and the flags are those of ``posepipe train`` (parsed by the same code,
+:func:`posepipe.cli.app.parse_stage_flags`); ``--set KEY=VALUE`` sets any manifest key.
 Rank 0 plans and runs the stage through the executor (work-directory lock, cache, scratch
 checkpoints, output folder); the other ranks train with the same manifest and write nothing.
 Backend: ``gloo`` on CPU, ``nccl`` with ``--set device=cuda`` (one GPU per local rank). The
@@ -24,25 +27,19 @@ from types import SimpleNamespace
 
 
 def parse_sets(items: list[str]) -> dict:
-    from posepipe.cli.app import _lookup, convert_flag
-    from posepipe.core.errors import InputError
+    """``--set KEY=VALUE`` items to train manifest values (the CLI's flag conversion)."""
+    from posepipe.cli.flags import parse_sets as parse
     from posepipe.core.registry import load
 
-    values = {}
-    for item in items:
-        if "=" not in item:
-            raise InputError(f"--set expects KEY=VALUE, got {item!r}")
-        key, value = item.split("=", 1)
-        values[key.strip()] = value
-    stage = load("train")
-    base = stage.defaults({"model": values.get("model")} if "model" in values else {})
-    out = {}
-    for key, text in values.items():
-        value = convert_flag(text, _lookup(base, key), f"--set {key}")
-        if isinstance(value, list) and all(isinstance(v, str) and v.isdigit() for v in value):
-            value = [int(v) for v in value]  # a list whose default is empty, e.g. network.head_widths
-        out[key] = value
-    return out
+    return parse(load("train"), items)
+
+
+def train_values(argv: list[str]) -> dict:
+    """MODEL and ``posepipe train`` flags to manifest values, parsed as ``posepipe train`` does."""
+    from posepipe.cli.app import parse_stage_flags
+    from posepipe.core.registry import load
+
+    return parse_stage_flags(load("train"), argv, "python -m posepipe.cli.train_distributed")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -51,16 +48,17 @@ def main(argv: list[str] | None = None) -> int:
     from posepipe.core.errors import PosepipeError
 
     parser = argparse.ArgumentParser(prog="python -m posepipe.cli.train_distributed", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("model")
+                                     formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False,
+                                     epilog="MODEL and every flag of `posepipe train` (see its --help) are "
+                                            "accepted too, e.g. --epochs 1 --backbone small.")
     parser.add_argument("--workdir", default="posepipe-work")
     parser.add_argument("--manifest", dest="manifest_file", default=None)
     parser.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                         help="a manifest key, e.g. --set epochs=1 --set network.backbone=small")
     parser.add_argument("--force", action="store_true")
-    args = parser.parse_args(argv)
+    args, train_argv = parser.parse_known_args(argv)
     try:
-        values = {"model": args.model, **parse_sets(args.sets)}
+        values = {**train_values(train_argv), **parse_sets(args.sets)}
         device = str(values.get("device", "cpu"))
         dist.init_process_group(backend="nccl" if device == "cuda" else "gloo")
         try:
