@@ -48,12 +48,13 @@ import numpy as np
 
 from posepipe.core.errors import InputError
 from posepipe.geometry.so3 import (rotmat_to_quat, rotmat_to_rotvec, rotmat_to_viewpoint, viewpoint_to_rotmat)
+from posepipe.io import contracts as C
 from posepipe.io.h5 import read_strings, recorded_root, stored_root, write_strings
 from posepipe.io.image_stacks import create_image_stack, encode_chunk
 from posepipe.pascal3d.layout import CLASSES
 from posepipe.core.stage import Check, Option, Stage
+from posepipe.names import CROP_MODES as MODES
 
-MODES = ("stretch", "pad", "perspective")
 SPLIT_CHOICES = ("train", "val", "test", "none")
 
 
@@ -122,7 +123,7 @@ def crop_image_objects(item: tuple) -> list[tuple]:
     image = read_image_rgb(path, expected_size=expected, quarter_turns=turns)
     if image.shape[:2] != (height, width):
         raise InputError(f"image is {image.shape[1]} x {image.shape[0]} pixels, annotations.h5 says "
-                         f"{width} x {height}", path=path, hint="rerun `posepipe prepare pascal3d`")
+                         f"{width} x {height}", path=path, hint=C.rerun_hint("annotations"))
     principal = image_centre(width, height)
     out = []
     for row, box, focal in jobs:
@@ -159,14 +160,7 @@ def run(manifest: dict, inputs) -> dict:
     size, mode = int(manifest["size"]), manifest["mode"]
     level = int(manifest["compression"])
     settings = (size, mode, manifest["border"], int(manifest["fill"]), level)
-    try:
-        fh = h5py.File(annotations, "r")
-    except OSError as exc:
-        raise InputError(f"cannot open annotations file: {exc}", path=annotations,
-                         hint="rerun `posepipe prepare pascal3d`") from None
-    with fh:
-        if "objects" not in fh:
-            raise InputError("no 'objects' group (not written by `posepipe prepare pascal3d`)", path=annotations)
+    with C.open_input(annotations, "annotations", require=("objects/",)) as fh:
         o = fh["objects"]
         rows = select_rows(o, manifest["select"])
         if len(rows) == 0:

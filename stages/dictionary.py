@@ -59,14 +59,14 @@ import numpy as np
 from posepipe.geometry import so3 as geometry
 from posepipe.dictionary import kmeans as pdict
 from posepipe.core.errors import InputError, ManifestError
+from posepipe.io import contracts as C
 from posepipe.io.h5 import read_strings, write_strings
 from posepipe.pascal3d.layout import CLASSES, SHORT_NAMES
 from posepipe.core.stage import Check, Option, Stage
 
-FILES = {"rendered": "rendered.h5", "crops": "crops.h5", "jitter": "jitter.h5"}
+FILES = {name: C.CONTRACTS[name].file for name in ("rendered", "crops", "jitter")}
 SOURCES = {"rendered": ("rendered",), "crops": ("crops",), "real": ("crops", "jitter"),
            "all": ("rendered", "crops", "jitter")}
-PRODUCERS = {"rendered": "posepipe prepare renderforcnn", "crops": "posepipe crop", "jitter": "posepipe jitter"}
 SHARED = "shared"
 CONSISTENCY_RAD = 1e-5
 SOFT_CHUNK_ROWS = 1024
@@ -154,52 +154,37 @@ def _columns(manifest: dict) -> tuple[str, str]:
     return target, "rotation" + suffix
 
 
-def _dataset(fh: h5py.File, name: str, path: Path, producer: str) -> h5py.Dataset:
-    node = fh.get(name)
-    if not isinstance(node, h5py.Dataset):
-        raise InputError(f"has no dataset {name!r}", path=path, hint=f"rerun `{producer}` (docs/contracts.md)")
-    return node
-
-
 def _read_split(path: Path, train_splits: list[str]) -> np.ndarray:
     """Boolean per crops.h5 row: its split is a training split."""
-    try:
-        with h5py.File(path, "r") as fh:
-            split = read_strings(_dataset(fh, "split", path, PRODUCERS["crops"]))
-    except OSError as exc:
-        raise InputError(f"cannot read as HDF5: {exc}", path=path) from None
+    with C.open_input(path, "crops", require=("split",)) as fh:
+        split = read_strings(fh["split"])
     return np.isin(np.asarray(split, dtype=object), list(train_splits))
 
 
 def read_samples(name: str, path: Path, manifest: dict, crop_is_train: np.ndarray | None) -> Samples:
     """Training samples of one source file, in row order, validated."""
     path = Path(path)
-    producer = PRODUCERS[name]
     target_col, rotation_col = _columns(manifest)
     repr = manifest["repr"]
-    try:
-        fh = h5py.File(path, "r")
-    except OSError as exc:
-        raise InputError(f"cannot read as HDF5: {exc}", path=path, hint=f"rerun `{producer}`") from None
-    with fh:
-        classes = np.asarray(read_strings(_dataset(fh, "class", path, producer)), dtype=object)
+    with C.open_input(path, name) as fh:
+        classes = np.asarray(read_strings(C.dataset(fh, "class", path, name)), dtype=object)
         n = len(classes)
-        targets = np.asarray(_dataset(fh, target_col, path, producer)[()], dtype=np.float64)
-        rotations = np.asarray(_dataset(fh, rotation_col, path, producer)[()], dtype=np.float64)
+        targets = np.asarray(C.dataset(fh, target_col, path, name)[()], dtype=np.float64)
+        rotations = np.asarray(C.dataset(fh, rotation_col, path, name)[()], dtype=np.float64)
         keep = np.ones(n, dtype=bool)
         if name == "crops":
-            split = read_strings(_dataset(fh, "split", path, producer))
+            split = read_strings(C.dataset(fh, "split", path, name))
             if len(split) != n:
                 raise InputError(f"'split' has {len(split)} rows but 'class' has {n}", path=path)
             keep = np.isin(np.asarray(split, dtype=object), list(manifest["train_splits"]))
         elif name == "jitter" and crop_is_train is not None:
-            crop = np.asarray(_dataset(fh, "crop", path, producer)[()])
+            crop = np.asarray(C.dataset(fh, "crop", path, name)[()])
             if crop.shape != (n,) or not np.issubdtype(crop.dtype, np.integer):
                 raise InputError(f"'crop' must be {n} integer rows, got {crop.dtype} {crop.shape}", path=path)
             bad = np.flatnonzero((crop < 0) | (crop >= len(crop_is_train)))
             if len(bad):
                 raise InputError(f"row {bad[0]}: crop {crop[bad[0]]} is not a row of crops.h5 "
-                                 f"({len(crop_is_train)} rows)", path=path, hint="rerun `posepipe jitter`")
+                                 f"({len(crop_is_train)} rows)", path=path, hint=C.rerun_hint("jitter"))
             keep = crop_is_train[crop]
     dim = pdict.dimension(repr)
     if targets.shape != (n, dim):
@@ -229,7 +214,7 @@ def read_samples(name: str, path: Path, manifest: dict, crop_is_train: np.ndarra
             row = index[bad[0]]
             raise InputError(f"row {row}: {target_col!r} and {rotation_col!r} are different rotations "
                              f"({np.rad2deg(gap[bad[0]]):.3g} degrees apart)", path=path,
-                             hint=f"rerun `{producer}`")
+                             hint=C.rerun_hint(name))
     return Samples(name, path, index, classes, targets, rotations)
 
 

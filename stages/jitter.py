@@ -39,6 +39,7 @@ import h5py
 import numpy as np
 
 from posepipe.core.errors import InputError
+from posepipe.io import contracts as C
 from posepipe.io.h5 import recorded_root
 from posepipe.jitter.homographies import SKIP_REASONS, VISIBLE_MODES, Guard
 from posepipe.jitter.grid import check_axis, grid_offsets, parse_grid
@@ -181,11 +182,7 @@ def preview(value, manifest: dict, workdir, log=print) -> Path:
     except ValueError:
         raise InputError(f"--preview needs an object number (a row of annotations.h5), got {value!r}") from None
     paths = inputs(manifest, workdir)
-    if not paths["crops"].exists():
-        raise InputError("crops.h5 not found", path=paths["crops"], hint="run `posepipe crop` first")
-    with h5py.File(paths["crops"], "r") as fh:
-        if "object" not in fh:
-            raise InputError("crops.h5 has no 'object' column", path=paths["crops"], hint="rerun `posepipe crop`")
+    with C.open_input(paths["crops"], "crops", require=("object",)) as fh:
         objects = np.asarray(fh["object"][()])
         rows = np.flatnonzero(objects == obj)
         if len(rows) == 0:

@@ -37,13 +37,14 @@ from posepipe.report import figures as F
 from posepipe.core.errors import InputError, PosepipeError
 from posepipe.evaluation.metrics import ACC, MEDERR, METRICS
 from posepipe.report.html import Figure, Heading, Text, to_html, to_markdown
+from posepipe.io import contracts as C
 from posepipe.io.runs import trial_dirs
 from posepipe.report.tables import (PAPER_SOURCE, Evaluation, ablation_groups, ablation_table, category_table,
                                     detection_table, load_evaluation, nested_table, paper_results, paper_table,
                                     quantization_table, side_by_side)
 from posepipe.core.stage import Argument, Check, Option, Stage
+from posepipe.names import CONVENTION_CHOICES as CONVENTIONS
 
-CONVENTIONS = ("camera", "paper", "both")
 
 
 def _parse_runs(text: str) -> list[str]:
@@ -62,7 +63,7 @@ def _inputs(manifest, workdir: Path) -> dict[str, Path]:
     folders = _evaluation_folders(manifest, workdir)
     if not folders:
         raise InputError(f"no evaluations of split {manifest['split']!r} to report",
-                         path=workdir / "evaluations", hint="run `posepipe evaluate RUN` first")
+                         path=workdir / "evaluations", hint=C.first_hint("evaluations", "RUN"))
     paths = {f"evaluation-{f.parent.name}": f for f in folders}
     for f in folders:
         for trial in trial_dirs(workdir / "runs" / f.parent.name):
@@ -87,7 +88,7 @@ def _load(inputs) -> list[Evaluation]:
             evaluations.append(load_evaluation(path))
         except (OSError, ValueError) as exc:
             raise InputError(f"cannot read metrics.json: {exc}", path=path / "metrics.json",
-                             hint="rerun `posepipe evaluate`") from None
+                             hint=C.rerun_hint("evaluations")) from None
     return evaluations
 
 

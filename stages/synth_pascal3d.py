@@ -51,10 +51,10 @@ from posepipe.pascal3d.matio import mat_bytes
 from posepipe.synth.records import record_struct
 from posepipe.synth.scene import background, class_models, encode_jpeg, face_colors, finish_image, model_radius, \
     part_palette, random_light, render_object, sample_pose, training_indices
+from posepipe.names import PASCAL3D_SOURCES as SOURCES
 
 DEFAULT_OUT = "data/pascal3d"
 VIEWPORT = 3000.0
-SOURCES = ("imagenet", "pascal")
 
 
 def parse_classes(text: str) -> list[str]:

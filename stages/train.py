@@ -39,14 +39,7 @@ from posepipe.core.errors import InputError
 from posepipe.core.manifest import manifest_dir, merge, read_toml
 from posepipe.core.stage import Argument, Check, Option, Stage
 
-MODELS = ("re", "rg", "c", "ms", "ms+", "mg", "mg+", "mr", "mr+", "mp", "mp+", "mx", "mx+", "mxp", "mxp+",
-          "mle", "mle+")
-REPRS = ("axis-angle", "quaternion")
-CONVENTIONS = ("camera", "paper")
-BACKBONES = ("resnet50", "resnet18", "vgg13_bn", "small")
-DEVICES = ("auto", "cpu", "cuda")
-AXIS_ANGLE_ONLY = ("mr", "mr+", "mle", "mle+")
-DICTIONARY_FREE = ("re", "rg")
+from posepipe.names import AXIS_ANGLE_ONLY, BACKBONES, CONVENTIONS, DEVICES, DICTIONARY_FREE, MODELS, REPRS
 
 CHECKS = {
     "model": Check(choices=MODELS),

@@ -26,6 +26,7 @@ import h5py
 import numpy as np
 
 from posepipe.core.errors import InputError
+from posepipe.io import contracts as C
 from posepipe.io.h5 import read_strings, recorded_root
 from posepipe.io.images import read_image_rgb
 from posepipe.jitter.homographies import flip_matrix
@@ -123,11 +124,11 @@ class JitterSource:
         self._pid = None
         self._jitter = None
         self._cache = None
-        with _open(self.jitter_h5, "jitter.h5") as fh:
+        with C.open_input(self.jitter_h5, "jitter") as fh:
             for name in ("homography", "object"):
                 if name not in fh:
                     raise InputError(f"not a jitter.h5: no {name!r} dataset", path=self.jitter_h5,
-                                     hint="run `posepipe jitter`")
+                                     hint=C.rerun_hint("jitter"))
             if "size" not in fh.attrs:
                 raise InputError("jitter.h5 has no 'size' attribute", path=self.jitter_h5)
             self._length = int(fh["homography"].shape[0])
@@ -224,10 +225,10 @@ class _SourceImages:
 
     @classmethod
     def read(cls, path: Path) -> "_SourceImages":
-        with _open(path, "annotations.h5") as fh:
+        with C.open_input(path, "annotations") as fh:
             if "root" not in fh.attrs:
                 raise InputError("annotations.h5 has no 'root' attribute (the dataset folder)", path=path,
-                                 hint="rerun `posepipe prepare pascal3d`")
+                                 hint=C.rerun_hint("annotations"))
             if "objects/image" not in fh:
                 raise InputError("annotations.h5 has no objects/image", path=path)
             root = recorded_root(path, fh)
@@ -241,18 +242,10 @@ class _SourceImages:
         """(path, expected_size, quarter_turns) of object ``obj``'s photo."""
         if not 0 <= obj < len(self.images):
             raise InputError(f"jitter.h5 names object {obj}, but annotations.h5 has {len(self.images)}",
-                             path=self.path, hint="rerun `posepipe jitter` after `prepare pascal3d`")
+                             path=self.path,
+                             hint=C.rerun_hint("jitter", suffix=f" after `{C.producer_command('annotations')}`"))
         expected = None
         if self.expected is not None and self.expected[obj].min() > 0:
             expected = (int(self.expected[obj][0]), int(self.expected[obj][1]))
         turns = int(self.turns[obj]) if self.turns is not None else 0
         return self.root / self.images[obj], expected, turns
-
-
-def _open(path: Path, what: str):
-    try:
-        return h5py.File(path, "r")
-    except FileNotFoundError:
-        raise InputError(f"{what} not found", path=path) from None
-    except OSError as exc:
-        raise InputError(f"not a readable HDF5 file ({exc})", path=path) from None

@@ -21,6 +21,7 @@ import numpy as np
 
 from posepipe.geometry.camera import Viewpoint
 from posepipe.core.errors import InputError
+from posepipe.io import contracts as C
 from posepipe.io.h5 import read_strings, recorded_root
 from posepipe.jitter.homographies import CropFrame
 from posepipe.jitter.worker import WorkItem, find_cad_group
@@ -41,20 +42,10 @@ class Selection:
     available_splits: tuple[str, ...] = ()
 
 
-def _open(path: Path, what: str, producer: str) -> h5py.File:
-    try:
-        return h5py.File(path, "r")
-    except FileNotFoundError:
-        raise InputError(f"{what} not found", path=path, hint=f"run `posepipe {producer}` first") from None
-    except OSError as exc:
-        raise InputError(f"not a readable HDF5 file ({exc.__class__.__name__})", path=path,
-                         hint=f"rerun `posepipe {producer}`") from None
-
-
-def _require(group, names, path: Path, where: str, producer: str) -> None:
+def _require(group, names, path: Path, where: str, contract: str) -> None:
     for name in names:
         if name not in group:
-            raise InputError(f"{where} has no {name!r} column", path=path, hint=f"rerun `posepipe {producer}`")
+            raise InputError(f"{where} has no {name!r} column", path=path, hint=C.rerun_hint(contract))
 
 
 def _crop_size(fh: h5py.File, path: Path) -> int:
@@ -73,8 +64,8 @@ def select_crops(crops_path: Path, annotations_path: Path, splits=None, crop_row
     and counted. ``need_images``: check that the dataset root is known (materialising).
     """
     crops_path, annotations_path = Path(crops_path), Path(annotations_path)
-    with _open(crops_path, "crops.h5", "crop") as fh:
-        _require(fh, CROP_COLUMNS, crops_path, "crops.h5", "crop")
+    with C.open_input(crops_path, "crops") as fh:
+        _require(fh, CROP_COLUMNS, crops_path, "crops.h5", "crops")
         crop_size = _crop_size(fh, crops_path)
         split_of_crop = np.array(read_strings(fh["split"]), dtype=object)
         object_of_crop = np.asarray(fh["object"][()], dtype=np.int64)
@@ -94,17 +85,15 @@ def select_crops(crops_path: Path, annotations_path: Path, splits=None, crop_row
     else:
         rows = np.asarray(crop_rows, dtype=np.int64)
 
-    with _open(annotations_path, "annotations.h5", "prepare pascal3d") as fh:
-        if "objects" not in fh:
-            raise InputError("annotations.h5 has no 'objects' group", path=annotations_path,
-                             hint="rerun `posepipe prepare pascal3d`")
+    with C.open_input(annotations_path, "annotations", require=("objects/",)) as fh:
         g = fh["objects"]
-        _require(g, OBJECT_COLUMNS, annotations_path, "annotations.h5 objects", "prepare pascal3d")
+        _require(g, OBJECT_COLUMNS, annotations_path, "annotations.h5 objects", "annotations")
         count = int(g["class"].shape[0])
         bad = object_of_crop[rows][(object_of_crop[rows] < 0) | (object_of_crop[rows] >= count)]
         if len(bad):
             raise InputError(f"crops.h5 names object {int(bad[0])}, but annotations.h5 has {count} objects",
-                             path=crops_path, hint="crops.h5 and annotations.h5 are from different runs; rerun crop")
+                             path=crops_path,
+                             hint=f"crops.h5 and annotations.h5 are from different runs; {C.rerun_hint('crops')}")
         columns = {name: g[name][()] for name in OBJECT_COLUMNS if name not in ("image", "class")}
         classes = read_strings(g["class"])
         images = read_strings(g["image"])
@@ -116,7 +105,7 @@ def select_crops(crops_path: Path, annotations_path: Path, splits=None, crop_row
         root = recorded_root(annotations_path, fh, must_exist=need_images)
         if need_images and root is None:
             raise InputError("annotations.h5 has no 'root' attribute, so the source images cannot be found",
-                             path=annotations_path, hint="rerun `posepipe prepare pascal3d`")
+                             path=annotations_path, hint=C.rerun_hint("annotations"))
         items, without_viewpoint, checked = [], 0, {}
         for crop in rows.tolist():
             obj = int(object_of_crop[crop])
@@ -130,7 +119,7 @@ def select_crops(crops_path: Path, annotations_path: Path, splits=None, crop_row
             if not checked[(cls, cad_index)]:
                 raise InputError(f"crop {crop} (object {obj}, {cls}) needs CAD model cad/{cls}/{cad_index}, "
                                  "which annotations.h5 does not have", path=annotations_path,
-                                 hint="rerun `posepipe prepare pascal3d` with the release's CAD folder")
+                                 hint=C.rerun_hint("annotations", suffix=" with the release's CAD folder"))
             viewpoint = Viewpoint(*(float(columns[n][obj]) for n in ("azimuth", "elevation", "theta", "distance",
                                                                        "focal", "viewport", "px", "py")))
             image_path = str(root / images[obj]) if root is not None else None

@@ -21,6 +21,7 @@ import numpy as np
 
 from posepipe.geometry.camera import Viewpoint
 from posepipe.core.errors import InputError
+from posepipe.io import contracts as C
 from posepipe.jitter.dataset import read_source_image, sample_patch
 from posepipe.jitter.homographies import CropFrame, Guard, SampleSet, flip_matrix, jitter_object, visible_cad_points
 
@@ -113,7 +114,7 @@ def _load_cad_cached(identity: tuple, cls: str, cad_index: int) -> CadModel:
         group = find_cad_group(fh, cls, cad_index)
         if group is None:
             raise InputError(f"no CAD model cad/{cls}/{cad_index}", path=path,
-                             hint="rerun `posepipe prepare pascal3d`")
+                             hint=C.rerun_hint("annotations"))
         keypoints = {}
         if "keypoints" in group:
             for name, node in group["keypoints"].items():

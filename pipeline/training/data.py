@@ -29,6 +29,7 @@ import h5py
 import numpy as np
 
 from posepipe.core.errors import InputError
+from posepipe.io import contracts as C
 from posepipe.io.h5 import read_strings
 from posepipe.pascal3d.layout import CLASSES
 
@@ -88,18 +89,14 @@ def _read_targets(fh: h5py.File, column: str, path: str, dim: int) -> np.ndarray
 def load_dictionary(path: str, classes: list[str], repr: str, convention: str, dim: int, k: int,
                     lengths: dict[int, int], need_soft: bool, gamma: float | None) -> Dictionary:
     subgroup = {RENDERED: "rendered", REAL: "jitter"}
-    try:
-        fh = h5py.File(path, "r")
-    except OSError as exc:
-        raise InputError(f"cannot read the pose dictionary: {exc}", path=path) from None
-    with fh:
+    with C.open_input(path, "dictionary", what="the pose dictionary") as fh:
         shared = "shared" in fh
         centers, group_names = [], []
         for cls in classes:
             name = "shared" if shared else cls
             if name not in fh or "centers" not in fh[name]:
                 raise InputError(f"has no dictionary for class {cls!r}", path=path,
-                                 hint="run `posepipe dictionary` over the same data")
+                                 hint=f"run `{C.producer_command('dictionary')}` over the same data")
             g = fh[name]
             c = np.asarray(g["centers"][()], dtype=np.float32)
             if c.ndim != 2 or c.shape[1] != dim:
@@ -107,7 +104,7 @@ def load_dictionary(path: str, classes: list[str], repr: str, convention: str, d
                                  path=path, hint=f"build the dictionary with the {repr} representation")
             if c.shape[0] != k:
                 raise InputError(f"dictionary {name!r} has K = {c.shape[0]} but this model uses K = {k}", path=path,
-                                 hint=f"run `posepipe dictionary --k {k}`, or set data.dictionary to a file with "
+                                 hint=f"run `{C.producer_command('dictionary')} --k {k}`, or set data.dictionary to a file with "
                                       f"K = {k} (or --k {c.shape[0]})")
             conv = g.attrs.get("convention")
             if conv is not None and str(conv) != convention:
@@ -116,7 +113,7 @@ def load_dictionary(path: str, classes: list[str], repr: str, convention: str, d
             if need_soft and gamma is not None and "gamma" in g.attrs and \
                     not math.isclose(float(g.attrs["gamma"]), gamma, rel_tol=1e-6):
                 raise InputError(f"dictionary {name!r} has soft labels of gamma {float(g.attrs['gamma'])}, the model "
-                                 f"uses gamma {gamma}", path=path, hint=f"run `posepipe dictionary --gamma {gamma}`")
+                                 f"uses gamma {gamma}", path=path, hint=f"run `{C.producer_command('dictionary')} --gamma {gamma}`")
             centers.append(c)
             if name not in group_names:
                 group_names.append(name)
@@ -161,11 +158,7 @@ def load_training_data(manifest: dict, paths: dict[str, Path], k: int, needs_dic
     classes_of, targets, materialized = {}, {}, True
     for source in sources:
         path = file_of[source]
-        try:
-            fh = h5py.File(path, "r")
-        except OSError as exc:
-            raise InputError(f"cannot read: {exc}", path=path) from None
-        with fh:
+        with C.open_input(path, "rendered" if source == RENDERED else "jitter") as fh:
             classes_of[source] = _read_class_column(fh, path)
             targets[source] = _read_targets(fh, column, path, dim)
             if len(targets[source]) != len(classes_of[source]):
@@ -284,7 +277,7 @@ class TrainDataset:
                 self._files[REAL] = h5py.File(d.paths["jitter"], "r")
             else:
                 raise InputError("jitter.h5 has no materialised patches and posepipe.jitter.dataset is not "
-                                 "available", path=d.paths["jitter"], hint="run `posepipe jitter --materialize`")
+                                 "available", path=d.paths["jitter"], hint=f"run `{C.producer_command('jitter')} --materialize`")
         if d.soft_labels and d.dictionary is not None:
             self._files["dictionary"] = h5py.File(d.paths["dictionary"], "r")
 

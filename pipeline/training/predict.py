@@ -91,3 +91,71 @@ def load_predictor(trial_dir, device: str = "cpu") -> Predictor:
     network.load_state_dict(saved["state_dict"])
     dev = resolve_device(device)
     return Predictor(network.to(dev), dev)
+
+
+# --------------------------------------------------------------------------- batched prediction
+# Works with any predictor with ``.image_size``, ``.convention`` and ``.predict(images, classes,
+# batch_size)`` (a :class:`Predictor`, or the fakes of the tests).
+
+def resize_to(images: np.ndarray, size: int) -> np.ndarray:
+    """``images`` (N, H, W, 3) resized to (N, size, size, 3) with OpenCV (area when shrinking)."""
+    import cv2
+
+    if images.shape[1] == size and images.shape[2] == size:
+        return images
+    interp = cv2.INTER_AREA if images.shape[1] > size else cv2.INTER_LINEAR
+    return np.stack([cv2.resize(im, (size, size), interpolation=interp) for im in images])
+
+
+def predict_both(predictor, images: np.ndarray, classes: list[str], batch_size: int) -> dict:
+    """Predict ``images`` and give the rotations in both conventions.
+
+    Returns :func:`posepipe.evaluation.metrics.rotations_in_both` of the predictor's rotations
+    (``rotation`` camera, ``rotation_paper``, ``azimuth``, ``elevation``, ``theta`` degrees)
+    plus ``probabilities`` (N, K) float32 or None.
+
+    Convention: the predictor's output is in ``predictor.convention`` (camera or paper) and
+        converted through the angles.
+    """
+    from posepipe.evaluation import metrics as M
+
+    out = predictor.predict(resize_to(images, int(predictor.image_size)), classes, batch_size=batch_size)
+    rotation = np.asarray(out["rotation"], dtype=np.float64)
+    if rotation.shape != (len(images), 3, 3):
+        raise InputError(f"predictor returned rotations of shape {rotation.shape} for {len(images)} images")
+    result = M.rotations_in_both(rotation, predictor.convention)
+    probs = out.get("probabilities")
+    result["probabilities"] = None if probs is None else np.asarray(probs, dtype=np.float32)
+    return result
+
+
+class TrialPredictions:
+    """Per-trial predicted rotations, angles and probabilities for N rows (NaN until filled)."""
+
+    def __init__(self, n: int):
+        self.data = {"rotation": np.full((n, 3, 3), np.nan), "rotation_paper": np.full((n, 3, 3), np.nan),
+                     "azimuth": np.full(n, np.nan), "elevation": np.full(n, np.nan), "theta": np.full(n, np.nan)}
+        self.probabilities = None
+        self.n = n
+
+    def put(self, idx: np.ndarray, pred: dict) -> None:
+        for key in self.data:
+            self.data[key][idx] = pred[key]
+        probs = pred.get("probabilities")
+        if probs is not None:
+            if self.probabilities is None:
+                self.probabilities = np.full((self.n, probs.shape[1]), np.nan, dtype=np.float32)
+            self.probabilities[idx] = probs
+
+
+def predict_all(predictors, batches, batch_size: int, n: int) -> list[TrialPredictions]:
+    """Fill one :class:`TrialPredictions` of ``n`` rows per predictor.
+
+    ``batches`` yields ``(idx, images, classes)``: the rows ``idx`` of the output, their uint8
+    images (k, S, S, 3) and class names; every predictor predicts every batch.
+    """
+    buffers = [TrialPredictions(n) for _ in predictors]
+    for idx, images, classes in batches:
+        for predictor, buf in zip(predictors, buffers):
+            buf.put(idx, predict_both(predictor, images, classes, batch_size))
+    return buffers

@@ -1,0 +1,493 @@
+"""The three sources ``posepipe evaluate`` scores, one function each, and what they share.
+
+* :func:`evaluate_run` predicts the crops of a split with every trial of a run,
+* :func:`evaluate_predictions` scores a predictions file made elsewhere,
+* :func:`evaluate_detections` scores detected boxes (AP / ARP / AVP), with the poses of a run's
+  predictors, of the detections file, or none.
+
+Each returns one record (:class:`PoseEvaluation`, :class:`DetectionEvaluation`);
+:func:`metrics_record` joins them into the ``metrics.json`` document and
+:func:`write_predictions` writes ``predictions.h5`` (both schemas in ``stages/evaluate.py``).
+Nothing here knows the CLI or the stage executor: paths come in as a plain dict.
+
+Convention: ``camera`` rotations ``Rz(-theta) Rx(90 + elevation) Rz(-azimuth)``, ``paper``
+    rotations ``Rz(theta) Rx(elevation) Rz(azimuth)`` (degrees); a predictor's output is in its
+    run's convention and converted through the angles (:func:`posepipe.evaluation.metrics.rotations_in_both`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import h5py
+import numpy as np
+
+from posepipe.core.errors import InputError
+from posepipe.core.progress import progress
+from posepipe.evaluation import metrics as M
+from posepipe.io import contracts as C
+from posepipe.io.h5 import read_strings, recorded_root, write_strings
+from posepipe.io.runs import run_info, trial_dirs
+from posepipe.pascal3d import detections as detmod
+from posepipe.pascal3d.layout import CLASSES
+from posepipe.training.predict import TrialPredictions, predict_all
+
+ANGLE_KEYS = ("azimuth", "elevation", "theta")
+POSE_KEYS = ("rotation", "rotation_paper") + ANGLE_KEYS
+
+
+@dataclass
+class PoseEvaluation:
+    """Pose errors of one source on the objects of one split (a run or a predictions file).
+
+    ``rows`` (N,) annotation rows, ``classes`` (N,), ``truth`` the true poses (:data:`POSE_KEYS`),
+    ``trials`` per trial the predicted poses plus ``error`` / ``error_paper`` (degrees,
+    geodesic) and ``probabilities`` (or None), ``metrics[convention]`` the scores.
+    """
+
+    source: str  # "run" | "predictions"
+    rows: np.ndarray
+    classes: np.ndarray
+    truth: dict
+    trials: list[dict]
+    metrics: dict
+    skipped_classes: list[str] = field(default_factory=list)
+    run_info: dict | None = None
+    predictors: list = field(default_factory=list, repr=False)
+
+
+@dataclass
+class DetectionEvaluation:
+    """Detected boxes matched to the ground truth and scored: ``section`` is ``metrics.json``'s
+    ``detection``; ``poses`` per trial the predicted poses of every detection row (or None)."""
+
+    section: dict
+    detections: detmod.Detections
+    match: detmod.Match
+    ground_truth: detmod.GroundTruth
+    poses: list[dict] | None
+
+
+def conventions_of(choice: str) -> list[str]:
+    """``camera`` | ``paper`` | ``both`` -> the list of conventions scored."""
+    return ["camera", "paper"] if choice == "both" else [choice]
+
+
+# --------------------------------------------------------------------------- ground truth
+
+def read_objects(path: Path) -> dict:
+    """The ``objects`` columns of ``annotations.h5`` that evaluation needs (plus ``root``, ``count``)."""
+    with C.open_input(path, "annotations", require=("objects/", "objects/class", "objects/split", "objects/image",
+                                                    "objects/bbox")) as fh:
+        g = fh["objects"]
+        out = {}
+        for name in ("class", "split", "image"):
+            out[name] = np.asarray(read_strings(g[name]), dtype=object)
+        for name in ("bbox", "azimuth", "elevation", "theta", "rotation", "width", "height"):
+            if name in g:
+                out[name] = g[name][()].astype(np.float64)
+        for name in ("difficult", "has_viewpoint", "truncated", "occluded"):
+            out[name] = g[name][()].astype(bool) if name in g else np.zeros(len(out["class"]), bool)
+        out["root"] = recorded_root(path, fh, must_exist=False)
+    out["count"] = len(out["class"])
+    return out
+
+
+def gt_from_annotations(objects: dict, rows: np.ndarray) -> dict:
+    if "azimuth" not in objects:
+        raise InputError("annotations.h5 objects lack the angles azimuth, elevation, theta")
+    both = M.angles_to_both(objects["azimuth"][rows], objects["elevation"][rows], objects["theta"][rows])
+    if "rotation" in objects:
+        both["rotation"] = objects["rotation"][rows]
+    return both
+
+
+def read_crops(path: Path, split: str) -> dict:
+    """The crops of ``split`` in ``crops.h5``: their file ``rows``, ``object``, ``class`` and true poses."""
+    with C.open_input(path, "crops", require=("images", "object", "class", "split", "rotation")) as fh:
+        splits = np.asarray(read_strings(fh["split"]), dtype=object)
+        rows = np.flatnonzero(splits == split)
+        out = {"rows": rows, "object": fh["object"][()][rows].astype(np.int64),
+               "class": np.asarray(read_strings(fh["class"]), dtype=object)[rows],
+               "rotation": fh["rotation"][()][rows].astype(np.float64)}
+        for name in ("rotation_paper", "azimuth", "elevation", "theta"):
+            if name in fh:
+                out[name] = fh[name][()][rows].astype(np.float64)
+    if "rotation_paper" not in out:
+        out["rotation_paper"] = M.rotations_in_both(out["rotation"], "camera")["rotation_paper"]
+    if "azimuth" not in out:
+        az, el, th = (M.rotations_in_both(out["rotation"], "camera")[k] for k in ("azimuth", "elevation", "theta"))
+        out.update(azimuth=az, elevation=el, theta=th)
+    return out
+
+
+def _rotation_checked(rot: np.ndarray, path: Path, where: str) -> np.ndarray:
+    rot = np.asarray(rot, dtype=np.float64)
+    if rot.ndim != 3 or rot.shape[1:] != (3, 3):
+        raise InputError(f"{where}rotation has shape {rot.shape}, expected N x 3 x 3", path=path)
+    finite = np.isfinite(rot).all(axis=(1, 2))
+    eye = np.swapaxes(rot, 1, 2) @ rot
+    bad = finite & ((np.abs(eye - np.eye(3)).max(axis=(1, 2)) > 1e-3) | (np.linalg.det(rot) < 0))
+    if bad.any():
+        raise InputError(f"{where}rotation row {int(np.flatnonzero(bad)[0])} is not a rotation matrix "
+                         "(R^T R != I or det < 0)", path=path)
+    return rot
+
+
+def _read_prediction_group(group, path: Path, where: str, n: int) -> dict:
+    if "rotation" in group:
+        rot = _rotation_checked(group["rotation"][()], path, where)
+        if len(rot) != n:
+            raise InputError(f"{where}rotation has {len(rot)} rows but object has {n}", path=path)
+        return M.rotations_in_both(rot, "camera")
+    if all(k in group for k in ("azimuth", "elevation", "theta")):
+        angles = [np.asarray(group[k][()], dtype=np.float64).ravel() for k in ("azimuth", "elevation", "theta")]
+        if any(len(a) != n for a in angles):
+            raise InputError(f"{where}azimuth, elevation, theta must each have {n} rows", path=path)
+        return M.angles_to_both(*angles)
+    raise InputError(f"{where}needs a dataset 'rotation' (N x 3 x 3, camera convention) or 'azimuth', "
+                     "'elevation', 'theta' (degrees)", path=path)
+
+
+def read_prediction_file(path: Path, n_objects: int) -> tuple[np.ndarray, list[dict]]:
+    try:
+        fh = h5py.File(path, "r")
+    except OSError as exc:
+        raise InputError(f"cannot read predictions as HDF5: {exc}", path=path) from None
+    with fh:
+        if "object" not in fh:
+            raise InputError("lacks the dataset 'object' (rows of annotations.h5)", path=path)
+        obj = np.asarray(fh["object"][()])
+        if obj.ndim != 1 or not np.issubdtype(obj.dtype, np.integer):
+            raise InputError(f"'object' must be a 1-D integer dataset, got {obj.dtype} {obj.shape}", path=path)
+        obj = obj.astype(np.int64)
+        if obj.size and (obj.min() < 0 or obj.max() >= n_objects):
+            raise InputError(f"'object' holds rows outside annotations.h5 (0..{n_objects - 1})", path=path)
+        if len(np.unique(obj)) != len(obj):
+            raise InputError("'object' lists an object more than once", path=path)
+        trial_groups = sorted((int(k[6:]), k) for k in fh if k.startswith("trial-") and k[6:].isdigit())
+        if "rotation" in fh or "azimuth" in fh:
+            trials = [_read_prediction_group(fh, path, "", len(obj))]
+        elif trial_groups:
+            trials = [_read_prediction_group(fh[k], path, f"{k}/", len(obj)) for _, k in trial_groups]
+        else:
+            trials = [_read_prediction_group(fh, path, "", len(obj))]
+    return obj, trials
+
+
+# --------------------------------------------------------------------------- metrics
+
+def _score(errors_per_trial: list[np.ndarray], classes) -> dict:
+    trials = [M.class_metrics(e, classes) for e in errors_per_trial]
+    agg = M.aggregate_trials(trials)
+    return {"trials": trials, "per_class": agg["per_class"], "mean": agg["mean"]}
+
+
+def _errors(pred: dict, truth: dict, convention: str) -> np.ndarray:
+    key = "rotation" if convention == "camera" else "rotation_paper"
+    return M.rotation_errors_deg(pred[key], truth[key])
+
+
+# --------------------------------------------------------------------------- detections
+
+def _crop_image_boxes(item) -> np.ndarray:
+    """Cut the boxes of one image: ``(path, boxes (k, 4) 1-based, size, mode, expected (w, h) or None)``."""
+    from posepipe.geometry.crops import crop_image
+    from posepipe.io.images import read_image_rgb
+
+    path, boxes, size, mode, expected = item
+    image = read_image_rgb(path, expected_size=expected)
+    return np.stack([crop_image(image, b, size, mode) for b in boxes])
+
+
+def _detection_poses(manifest, paths, runner, predictors, det, match, gt, objects) -> list[dict] | None:
+    """Predicted poses of every detection row per trial (NaN where not predicted), or None."""
+    m = len(det)
+    if predictors:
+        if objects["root"] is None:
+            raise InputError("annotations.h5 has no attribute 'root' (the dataset folder)", path=paths["annotations"])
+        recorded_root(paths["annotations"])  # one line naming the root when it is gone
+        tp = np.flatnonzero(match.true_positive)
+        obj_rows = gt.object[match.gt[tp]]
+        # group the true positives by source image, in first-seen order (deterministic)
+        by_image: dict[str, list[int]] = {}
+        for pos, row in zip(tp, obj_rows):
+            by_image.setdefault(str(objects["image"][row]), []).append(int(pos))
+        size = int(predictors[0].image_size)
+        mode = manifest["detections"]["crop_mode"]
+        items, members = [], []
+        for image, positions in by_image.items():
+            row = gt.object[match.gt[positions[0]]]
+            expected = None
+            if "width" in objects and "height" in objects and np.isfinite(objects["width"][row]):
+                expected = (int(objects["width"][row]), int(objects["height"][row]))
+            items.append((str(objects["root"] / image), det.bbox[positions], size, mode, expected))
+            members.append(np.asarray(positions))
+        crops = runner.map(_crop_image_boxes, items, desc="cropping detections", unit="image")
+        batches = ((positions, images, [str(c) for c in det.cls[positions]])
+                   for images, positions in zip(crops, members))
+        return [dict(b.data) for b in predict_all(predictors, batches, manifest["batch_size"], m)]
+    if det.has_pose:
+        return [M.angles_to_both(det.azimuth, det.elevation, det.theta)]
+    return None
+
+
+def _score_detections(manifest, det, match, gt, objects, poses, scored_rows, conventions) -> dict:
+    bins = [int(k) for k in manifest["detections"]["avp_bins"]]
+    gt_truth = gt_from_annotations(objects, gt.object)
+    gt_fine = objects["has_viewpoint"][gt.object]
+    # scored objects (ground-truth-box evaluation) -> ground-truth index, via (image, class, box)
+    key_to_gt = {(gt.image[i], gt.cls[i], tuple(gt.bbox[i].tolist())): i for i in range(len(gt.object))}
+    stems = np.asarray([Path(p).stem for p in objects["image"]], dtype=object)
+    scored_gt = np.asarray([key_to_gt.get((stems[r], objects["class"][r], tuple(objects["bbox"][r].tolist())), -1)
+                            for r in scored_rows], dtype=np.int64)
+    scored_cls = objects["class"][scored_rows]
+    classes = [c for c in CLASSES if c in det.classes]
+    tp = match.true_positive
+    out = {}
+    for convention in conventions:
+        key = "rotation" if convention == "camera" else "rotation_paper"
+        trials = []
+        for pose in (poses or [None]):
+            errors = np.full(len(det), np.nan)
+            correct: dict[str, np.ndarray] = {}
+            if pose is not None:
+                idx = np.flatnonzero(tp)
+                truth = gt_truth[key][match.gt[idx]]
+                errors[idx] = M.rotation_errors_deg(pose[key][idx], truth)
+                errors[idx] = np.where(gt_fine[match.gt[idx]], errors[idx], np.nan)
+                correct["ARP_pi/6"] = np.nan_to_num(errors, nan=np.inf) < M.ACC_THRESHOLD_DEG
+                gt_bins = {k: M.azimuth_bins(gt_truth["azimuth"], k) for k in bins}
+                for k in bins:
+                    pred_bins = M.azimuth_bins(pose["azimuth"], k)
+                    flags = np.zeros(len(det), dtype=bool)
+                    flags[idx] = (pred_bins[idx] == gt_bins[k][match.gt[idx]]) & (pred_bins[idx] >= 0)
+                    correct[f"AVP_{k}"] = flags
+            per_class = {}
+            for cls in classes:
+                sel = det.cls == cls
+                entry = detmod.detection_curves(det.score[sel], tp[sel], gt.count(cls),
+                                                {k: v[sel] for k, v in correct.items()})
+                # scored objects of this class that a true positive took, and their errors
+                objs = scored_gt[scored_cls == cls]
+                taken = {int(g): float(e) for g, e in zip(match.gt[sel & tp], errors[sel & tp])}
+                detected = [taken[g] for g in objs if g >= 0 and g in taken]
+                entry["%Detected"] = float(len(detected) / len(objs)) if len(objs) else None
+                if pose is not None and detected:
+                    s = M.summarize_errors(detected)
+                    entry["%Correct"], entry["MedErr"] = s[M.ACC], s[M.MEDERR]
+                else:
+                    entry["%Correct"], entry["MedErr"] = None, None
+                entry["n_ground_truth"] = gt.count(cls)
+                entry["n_detections"] = int(sel.sum())
+                per_class[cls] = {k: (detmod.finite_or_none(v) if isinstance(v, float) else v) for k, v in entry.items()}
+            names = ["AP"] + list(correct) + ["%Detected", "%Correct", "MedErr"]
+            mean = {}
+            for name in names:
+                vals = [per_class[c][name] for c in classes if per_class[c][name] is not None]
+                mean[name] = float(np.mean(vals)) if vals else None
+            trials.append({"per_class": per_class, "mean": mean})
+        names = list(trials[0]["mean"])
+        agg = M.aggregate_trials(trials, metrics=names) if classes else {"per_class": {}, "mean": {}}
+        for cls, entry in agg["per_class"].items():
+            entry.pop("n", None)
+            for count in ("n_ground_truth", "n_detections"):
+                entry[count] = trials[0]["per_class"][cls][count]
+        out[convention] = {"trials": trials, "per_class": agg["per_class"], "mean": agg["mean"], "metrics": names}
+    return out
+
+
+def evaluate_detections(manifest: dict, paths: dict, objects: dict, runner, log: Callable[[str], None],
+                        predictors=(), scored_rows: np.ndarray | None = None) -> DetectionEvaluation:
+    """Score the detected boxes of ``paths["detections"]`` (``manifest["detections"]`` spec).
+
+    Poses: predicted by ``predictors`` (a run's, on the boxes cut from the source images) when
+    given, else the detections file's own, else none (AP only). ``scored_rows``: the objects of
+    the ground-truth-box evaluation (``%Detected`` counts them); default the split's fine,
+    unoccluded, untruncated, not difficult objects.
+    """
+    spec = manifest["detections"]
+    split = manifest["split"]
+    if scored_rows is None:
+        scored_rows = np.flatnonzero((objects["split"] == split) & objects["has_viewpoint"] & ~objects["truncated"]
+                                     & ~objects["occluded"] & ~objects["difficult"])
+    image_ids = None
+    if spec["format"] != "csv":
+        listed = paths.get("image_list")
+        if listed is None:
+            raise InputError(f"the {spec['format']} format needs the image list (val.txt)",
+                             hint="set detections.image_list or --image-list")
+        image_ids = detmod.read_image_list(listed)
+    det = detmod.read_detections(paths["detections"], spec["format"], image_ids)
+    in_split = np.flatnonzero(objects["split"] == split)
+    stems = np.asarray([Path(p).stem for p in objects["image"][in_split]], dtype=object)
+    gt = detmod.ground_truth(stems, objects["class"][in_split], objects["bbox"][in_split],
+                             objects["difficult"][in_split], in_split, prefer=objects["has_viewpoint"][in_split])
+    match = detmod.match_detections(det, gt, spec["iou"])
+    poses = _detection_poses(manifest, paths, runner, list(predictors), det, match, gt, objects)
+    if poses is None:
+        log("detections carry no poses and no RUN predicts them: AP only")
+    section = {"format": spec["format"], "path": str(paths["detections"]), "iou": spec["iou"],
+               "detections": len(det), "true_positives": int(match.true_positive.sum()),
+               "ground_truth": {c: gt.count(c) for c in CLASSES if c in det.classes},
+               "per_convention": _score_detections(manifest, det, match, gt, objects, poses, scored_rows,
+                                                   conventions_of(manifest["convention"]))}
+    return DetectionEvaluation(section, det, match, gt, poses)
+
+
+# --------------------------------------------------------------------------- writing
+
+def write_predictions(path: Path, name: str, split: str, rows, classes, truth, trials,
+                      detection: DetectionEvaluation | None) -> None:
+    """``predictions.h5`` (schema in ``stages/evaluate.py``)."""
+    with h5py.File(path, "w") as fh:
+        fh.attrs["name"] = name
+        fh.attrs["split"] = split
+        fh.attrs["trials"] = len(trials)
+        fh.create_dataset("object", data=np.asarray(rows, dtype=np.int64))
+        write_strings(fh, "class", [str(c) for c in classes])
+        for key in ("azimuth", "elevation", "theta"):
+            fh.create_dataset(f"true_{key}", data=np.asarray(truth[key], dtype=np.float64))
+        for t, trial in enumerate(trials):
+            g = fh.create_group(f"trial-{t}")
+            for key in ("rotation", "rotation_paper", "azimuth", "elevation", "theta"):
+                g.create_dataset(key, data=np.asarray(trial[key], dtype=np.float64))
+            g.create_dataset("error", data=trial["error"])
+            g.create_dataset("error_paper", data=trial["error_paper"])
+            if trial.get("probabilities") is not None:
+                g.create_dataset("probabilities", data=trial["probabilities"], compression="gzip", compression_opts=1)
+        if detection is not None:
+            det, match, gt, poses = detection.detections, detection.match, detection.ground_truth, detection.poses
+            d = fh.create_group("detections")
+            write_strings(d, "image", [str(v) for v in det.image])
+            write_strings(d, "class", [str(v) for v in det.cls])
+            d.create_dataset("bbox", data=det.bbox)
+            d.create_dataset("score", data=det.score)
+            d.create_dataset("object", data=np.where(match.gt >= 0, gt.object[np.maximum(match.gt, 0)], -1))
+            d.create_dataset("iou", data=match.iou)
+            for t, pose in enumerate(poses or []):
+                g = fh.require_group(f"trial-{t}").create_group("detections")
+                for key in ("rotation", "azimuth", "elevation", "theta"):
+                    g.create_dataset(key, data=np.asarray(pose[key], dtype=np.float64))
+
+
+def json_safe(node):
+    if isinstance(node, dict):
+        return {str(k): json_safe(v) for k, v in node.items()}
+    if isinstance(node, (list, tuple)):
+        return [json_safe(v) for v in node]
+    if isinstance(node, (np.floating, float)):
+        return None if not math.isfinite(float(node)) else float(node)
+    if isinstance(node, np.integer):
+        return int(node)
+    if isinstance(node, np.bool_):
+        return bool(node)
+    return node
+
+
+
+
+# --------------------------------------------------------------------------- the pose sources
+
+def _score_trials(trials: list[dict], truth: dict, classes, conventions: list[str]) -> dict:
+    for trial in trials:
+        trial["error"] = _errors(trial, truth, "camera")
+        trial["error_paper"] = _errors(trial, truth, "paper")
+    return {c: _score([t["error" if c == "camera" else "error_paper"] for t in trials], classes)
+            for c in conventions}
+
+
+def evaluate_run(manifest: dict, paths: dict, load_predictor: Callable, log: Callable[[str], None]) -> PoseEvaluation:
+    """Predict the crops of ``manifest["split"]`` in ``paths["crops"]`` with every trial of the run
+    ``paths["run"]`` (its ``run.json``) and score them against the crops' own rotations.
+
+    ``load_predictor(trial_dir, device)`` gives each trial's predictor; classes some trial does
+    not know are left out (``skipped_classes``).
+    """
+    split = manifest["split"]
+    run_dir = Path(paths["run"]).parent
+    info = run_info(run_dir)
+    dirs = trial_dirs(run_dir)
+    if not dirs:
+        raise InputError("run has no trial-<i>/ folders", path=run_dir,
+                         hint=f"train it with `{C.producer_command('runs')}`")
+    predictors = [load_predictor(d, manifest["device"]) for d in dirs]
+    crops = read_crops(paths["crops"], split)
+    if not len(crops["rows"]):
+        raise InputError(f"no crops of split {split!r}", path=paths["crops"],
+                         hint="check --split and the crop protocol")
+    known = set(predictors[0].classes)
+    for p in predictors[1:]:
+        known &= set(p.classes)
+    keep = np.asarray([c in known for c in crops["class"]], dtype=bool)
+    skipped = sorted(set(crops["class"][~keep].tolist()))
+    if skipped:
+        log(f"the run does not predict {', '.join(skipped)}: left out")
+    if not keep.any():
+        raise InputError("the run predicts none of the classes of the crops", path=run_dir)
+    buffers = _predict_crops(predictors, paths["crops"], crops, keep, manifest["batch_size"])
+    rows, classes = crops["object"][keep], crops["class"][keep]
+    truth = {k: crops[k][keep] for k in POSE_KEYS}
+    trials = [dict(buf.data, probabilities=buf.probabilities) for buf in buffers]
+    metrics = _score_trials(trials, truth, classes, conventions_of(manifest["convention"]))
+    return PoseEvaluation("run", rows, classes, truth, trials, metrics, skipped, info, predictors)
+
+
+def _predict_crops(predictors, crops_path: Path, crops: dict, keep: np.ndarray,
+                   batch_size: int) -> list[TrialPredictions]:
+    n = int(keep.sum())
+    positions = np.flatnonzero(keep)
+    file_rows = crops["rows"][positions]
+    chunk = max(1, batch_size) * 4
+    with h5py.File(crops_path, "r") as fh, progress(total=n, desc="predicting", unit="crop") as bar:
+        images_ds = fh["images"]
+
+        def batches():
+            for start in range(0, n, chunk):
+                idx = np.arange(start, min(n, start + chunk))
+                images = images_ds[file_rows[idx]]  # rows are increasing: h5py fancy indexing
+                yield idx, images, [str(c) for c in crops["class"][positions[idx]]]
+                bar.update(len(idx))
+
+        return predict_all(predictors, batches(), batch_size, n)
+
+
+def evaluate_predictions(manifest: dict, paths: dict, objects: dict, log: Callable[[str], None]) -> PoseEvaluation:
+    """Score the predictions file ``paths["predictions"]`` against the annotations ``objects``
+    (:func:`read_objects`); predicted objects of other splits are left out and counted."""
+    split = manifest["split"]
+    path = paths["predictions"]
+    obj, file_trials = read_prediction_file(path, objects["count"])
+    in_split = objects["split"][obj] == split
+    if not in_split.any():
+        raise InputError(f"none of the predicted objects is in split {split!r}", path=path, hint="check --split")
+    if (~in_split).any():
+        log(f"{int((~in_split).sum())} predicted objects are not in split {split!r}: left out")
+    rows = obj[in_split]
+    classes = objects["class"][rows]
+    truth = gt_from_annotations(objects, rows)
+    missing = ~objects["has_viewpoint"][rows]
+    if missing.any():
+        raise InputError(f"object {int(rows[missing][0])} has no fine viewpoint to compare with", path=path)
+    trials = [{k: v[in_split] for k, v in t.items()} for t in file_trials]
+    metrics = _score_trials(trials, truth, classes, conventions_of(manifest["convention"]))
+    return PoseEvaluation("predictions", rows, classes, truth, trials, metrics)
+
+
+def metrics_record(name: str, manifest: dict, pose: PoseEvaluation | None,
+                   detection: DetectionEvaluation | None) -> dict:
+    """The ``metrics.json`` document (JSON-safe: :func:`json_safe` before writing)."""
+    if pose is None and detection is None:
+        raise InputError("nothing to evaluate", hint="give a RUN, --predictions FILE.h5 or --detections PATH")
+    n_trials = len(pose.trials) if pose is not None and pose.trials else len(detection.poses or [None])
+    return {"name": name, "run": manifest["run"] or None, "split": manifest["split"],
+            "source": pose.source if pose is not None else "detections", "trials": n_trials,
+            "conventions": conventions_of(manifest["convention"]),
+            "objects": int(len(pose.rows)) if pose is not None else 0,
+            "skipped_classes": pose.skipped_classes if pose is not None else [],
+            "run_info": pose.run_info if pose is not None else None,
+            "metrics": pose.metrics if pose is not None else {},
+            "detection": detection.section if detection is not None else None}

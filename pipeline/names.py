@@ -1,0 +1,44 @@
+"""The names every layer shares: models, representations, conventions, crop modes, backbones, sources.
+
+One torch-free module with no posepipe imports, so that stages (their CLI choices and checks),
+models/, training/, evaluation/ and report/ can all import it without pulling torch, OpenCV or
+each other. It lives at the package root (``posepipe.names``) rather than in ``core/`` because
+``core/`` is the machinery (registry, executor, manifests) and these are the vocabulary of the
+domain; nothing here may import anything from posepipe. To add a name (a backbone, a model),
+extend its tuple here; every ``choices=`` and ``Check`` reads it from here.
+"""
+
+from __future__ import annotations
+
+# The paper's 17 models (``posepipe train MODEL``); "+" = one Delta network per bin.
+MODELS = ("re", "rg", "c", "ms", "ms+", "mg", "mg+", "mr", "mr+", "mp", "mp+", "mx", "mx+", "mxp", "mxp+",
+          "mle", "mle+")
+# Models whose losses use the exponential / logarithm maps: no quaternion variant.
+AXIS_ANGLE_ONLY = ("mr", "mr+", "mle", "mle+")
+# Models with no pose dictionary (pure regression).
+DICTIONARY_FREE = ("re", "rg")
+
+# Pose representations of the regression / Delta outputs.
+REPRS = ("axis-angle", "quaternion")
+# Every (model, repr) pair trained (run names are ``<model>-<repr>``, e.g. ``mg+-axis-angle``).
+MODEL_VARIANTS = tuple((m, r) for m in MODELS for r in REPRS if r == "axis-angle" or m not in AXIS_ANGLE_ONLY)
+
+# Rotation conventions (see the ``Convention:`` lines of posepipe.geometry.so3):
+# camera = Rz(-theta) Rx(90 + elevation) Rz(-azimuth), paper = Rz(theta) Rx(elevation) Rz(azimuth).
+CONVENTIONS = ("camera", "paper")
+CONVENTION_CHOICES = CONVENTIONS + ("both",)  # what evaluate / report score or show
+
+# Crop modes (posepipe.geometry.crops): plain cuts of a box, and the perspective crop.
+PLAIN_CROP_MODES = ("stretch", "pad")
+CROP_MODES = PLAIN_CROP_MODES + ("perspective",)
+
+# Image backbones of the pose networks (posepipe.models.backbones).
+BACKBONES = ("resnet50", "resnet18", "vgg13_bn", "small")
+DEVICES = ("auto", "cpu", "cuda")
+
+# Training image sources (``train.source``): Render-for-CNN renders, real crops (+ jitter).
+TRAIN_SOURCES = ("rendered", "real")
+# Image sources of a PASCAL3D+ release.
+PASCAL3D_SOURCES = ("imagenet", "pascal")
+# What ``posepipe evaluate`` scores (``metrics.json`` ``source``).
+EVALUATION_SOURCES = ("run", "predictions", "detections")

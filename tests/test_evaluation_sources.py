@@ -1,0 +1,90 @@
+"""posepipe.evaluation.sources without the stage executor, and the batched prediction helpers."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from posepipe.evaluation import sources as S
+from posepipe.training.predict import TrialPredictions, predict_all
+
+
+def camera_rotation(az, el, th):
+    """Independent oracle of Rz(-th) Rx(90 + el) Rz(-az) (intrinsic ZXZ in scipy)."""
+    return Rotation.from_euler("ZXZ", np.stack([-np.asarray(th), 90 + np.asarray(el), -np.asarray(az)], -1),
+                               degrees=True).as_matrix()
+
+
+def objects_table(n, rng):
+    az, el, th = rng.uniform(0, 360, n), rng.uniform(-20, 40, n), rng.uniform(-15, 15, n)
+    return {"class": np.array(["car", "bus"] * (n // 2), dtype=object),
+            "split": np.array(["test"] * (n - 1) + ["train"], dtype=object),
+            "azimuth": az, "elevation": el, "theta": th, "rotation": camera_rotation(az, el, th),
+            "has_viewpoint": np.ones(n, bool), "count": n}
+
+
+def test_evaluate_predictions_returns_a_record_with_the_known_errors(tmp_path):
+    rng = np.random.default_rng(3)
+    n = 6
+    objects = objects_table(n, rng)
+    errors = np.array([4.0, 8.0, 35.0, 1.0, 50.0, 9.0])
+    axes = rng.normal(size=(n, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    predicted = objects["rotation"] @ Rotation.from_rotvec(axes * np.deg2rad(errors)[:, None]).as_matrix()
+    path = tmp_path / "p.h5"
+    with h5py.File(path, "w") as fh:
+        fh["object"] = np.arange(n)
+        fh["rotation"] = predicted
+    logged = []
+    pose = S.evaluate_predictions({"split": "test", "convention": "both"}, {"predictions": path}, objects,
+                                  logged.append)
+    assert isinstance(pose, S.PoseEvaluation) and pose.source == "predictions"
+    np.testing.assert_array_equal(pose.rows, np.arange(5))  # the train object is left out ...
+    assert logged == ["1 predicted objects are not in split 'test': left out"]  # ... and counted
+    np.testing.assert_allclose(pose.trials[0]["error"], errors[:5], atol=1e-6)
+    # paper errors through an independent oracle: the angles back from scipy's ZXZ Euler angles
+    ang = Rotation.from_matrix(predicted[:5]).as_euler("ZXZ", degrees=True)  # (-th, 90 + el, -az)
+    paper_pred = Rotation.from_euler("ZXZ", np.stack([-ang[:, 0], ang[:, 1] - 90, -ang[:, 2]], -1), degrees=True)
+    paper_true = Rotation.from_euler("ZXZ", np.stack([objects["theta"], objects["elevation"], objects["azimuth"]],
+                                                     -1)[:5], degrees=True)
+    np.testing.assert_allclose(pose.trials[0]["error_paper"], np.rad2deg((paper_pred.inv() * paper_true).magnitude()),
+                               atol=1e-6)
+    car = pose.metrics["camera"]["per_class"]["car"]  # rows 0, 2, 4: 4, 35, 50 degrees
+    assert car["MedErr"]["mean"] == pytest.approx(35.0, abs=1e-6)
+    assert car["Acc_pi/6"]["mean"] == pytest.approx(1 / 3)
+    record = S.metrics_record("p", {"run": "", "split": "test", "convention": "both"}, pose, None)
+    assert record["source"] == "predictions" and record["objects"] == 5 and record["trials"] == 1
+    assert record["conventions"] == ["camera", "paper"] and record["detection"] is None
+
+
+class Constant:
+    """A predictor giving one rotation per class, in the paper convention, with probabilities."""
+
+    image_size = 4
+    convention = "paper"
+    classes = ["car", "bus"]
+
+    def __init__(self):
+        self.sizes = []
+
+    def predict(self, images, classes, batch_size=64):
+        self.sizes.append(images.shape[1:3])
+        rot = np.stack([np.eye(3) if c == "car" else Rotation.from_euler("z", 90, degrees=True).as_matrix()
+                        for c in classes])
+        return {"rotation": rot, "probabilities": np.full((len(images), 2), 0.5)}
+
+
+def test_predict_all_fills_the_rows_it_is_given_and_leaves_nan_elsewhere():
+    predictor = Constant()
+    images = np.zeros((2, 9, 9, 3), np.uint8)
+    batches = [(np.array([0, 3]), images, ["car", "bus"])]
+    (out,) = predict_all([predictor], batches, batch_size=8, n=5)
+    assert isinstance(out, TrialPredictions)
+    assert predictor.sizes == [(4, 4)]  # resized to the predictor's size
+    np.testing.assert_allclose(out.data["rotation_paper"][0], np.eye(3), atol=1e-12)
+    assert np.isnan(out.data["rotation"][[1, 2, 4]]).all() and np.isnan(out.probabilities[[1, 2, 4]]).all()
+    assert out.probabilities.dtype == np.float32 and np.allclose(out.probabilities[[0, 3]], 0.5)
+    # paper identity = azimuth, elevation, theta 0 = camera Rz(0) Rx(90) Rz(0)
+    np.testing.assert_allclose(out.data["rotation"][0], camera_rotation(0.0, 0.0, 0.0), atol=1e-9)
