@@ -42,7 +42,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--repeats", type=int, default=10)
     args = parser.parse_args()
-    car = procedural_model("car", 0).cad
+    car = procedural_model("car", 0)
 
     vp = Viewpoint(40.0, 10.0, 0.0, 2.2, 1.0, 3000.0 / 6.0, 320.5, 240.5)
     objs = scene(car, vp)

@@ -143,3 +143,19 @@ def test_real_shared_meshes_load_as_the_class_fallback():
     assert "left_front_wheel" in m.keypoints
     models = load_cad_class(PASCAL, "motorbike")
     assert [m.name for m in models] == ["motorbike01", "motorbike02", "motorbike03", "motorbike05"]
+
+
+def test_one_cad_model_class_serves_release_and_procedural_models(tmp_path):
+    from posepipe.synth.procedural_cad import PARTS, procedural_model
+
+    model = procedural_model("car", 0)
+    assert type(model) is CadModel
+    assert model.face_part.dtype == np.int64 and model.face_part.shape == (len(model.faces),)
+    assert set(np.unique(model.face_part)) <= set(range(len(PARTS))) and len(np.unique(model.face_part)) > 1
+    (tmp_path / "CAD").mkdir()
+    write_cad_class(tmp_path / "CAD" / "car.mat", "car", [model])
+    loaded = load_cad_class(tmp_path, "car")[0]
+    assert loaded.face_part is None  # the release format has no parts
+    np.testing.assert_allclose(loaded.vertices, model.vertices)
+    with pytest.raises(ValueError, match="face_part has 1 entries for 2 faces"):
+        CadModel(np.eye(3), [[0, 1, 2], [2, 1, 0]], face_part=[0])

@@ -109,7 +109,7 @@ def _check_official_camera(model, vp: Viewpoint, width, height):
 def test_procedural_model_at_a_pascal3d_viewpoint_matches_the_official_projection():
     from posepipe.synth.procedural_cad import procedural_model
 
-    m = procedural_model("car", 0).cad
+    m = procedural_model("car", 0)
     _check_official_camera(m, Viewpoint(130.0, 12.0, -8.0, 14.0, 1.0, 3000.0, 160.5, 120.5), 320, 240)
 
 

@@ -55,7 +55,7 @@ def test_models_are_content_md5s_and_the_heldout_model_is_never_rendered(rendere
     _, root = rendered
     car = root / RENDERFORCNN_DIR / SYNSETS["car"]
     md5s = {p.name for p in car.iterdir()}
-    known = [model_md5(procedural_model("car", i).cad) for i in range(6)]
+    known = [model_md5(procedural_model("car", i)) for i in range(6)]
     assert md5s <= set(known[:5]) and known[5] not in md5s
 
 

@@ -31,17 +31,25 @@ from posepipe.core.errors import InputError
 class CadModel:
     """One CAD model. ``vertices`` (V, 3) float64; ``faces`` (F, 3) int64, 0-based;
     ``keypoints`` maps a keypoint name to its (3,) float64 point (only present keypoints).
-    ``name`` says where it came from (e.g. ``"car01"``), for messages only."""
+    ``name`` says where it came from (e.g. ``"car01"``), for messages only.
+    ``face_part`` (F,) int64: the part of each face (an index into
+    :data:`posepipe.synth.procedural_cad.PARTS`), only for the procedural models (the synthetic
+    images colour parts apart); None for models read from a release."""
 
     vertices: np.ndarray
     faces: np.ndarray
     keypoints: dict[str, np.ndarray] = field(default_factory=dict)
     name: str = ""
+    face_part: np.ndarray | None = None
 
     def __post_init__(self):
         self.vertices = np.ascontiguousarray(self.vertices, dtype=np.float64).reshape(-1, 3)
         self.faces = np.ascontiguousarray(self.faces, dtype=np.int64).reshape(-1, 3)
         self.keypoints = {str(k): np.asarray(v, dtype=np.float64).reshape(3) for k, v in self.keypoints.items()}
+        if self.face_part is not None:
+            self.face_part = np.ascontiguousarray(self.face_part, dtype=np.int64).reshape(-1)
+            if len(self.face_part) != len(self.faces):
+                raise ValueError(f"face_part has {len(self.face_part)} entries for {len(self.faces)} faces")
 
 
 def _check_model(model: CadModel, path: Path, what: str) -> CadModel:

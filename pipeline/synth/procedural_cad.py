@@ -11,12 +11,12 @@ dataset seed. Every model:
 - has a distinct front and back (e.g. headlights in front, a backrest behind), so its
   orientation is identifiable;
 - carries named keypoints with the release's names for the class, on or near the surface;
-- labels every face with a part (:data:`PARTS`) so the renderer can colour parts apart.
+- labels every face with a part (:data:`PARTS`, ``CadModel.face_part``) so the renderer can colour
+  parts apart.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
@@ -30,14 +30,6 @@ from posepipe.pascal3d.layout import CLASSES
 BODY, TRIM, FRONT, DARK, GLASS, REAR = range(6)
 PARTS = ("body", "trim", "front", "dark", "glass", "rear")
 DEFAULT_MODELS_PER_CLASS = 6
-
-
-@dataclass
-class ProceduralModel:
-    """A :class:`~posepipe.pascal3d.cad.CadModel` and the part id (index into :data:`PARTS`) of each face."""
-
-    cad: CadModel
-    face_part: np.ndarray = field(default=None)
 
 
 class _Builder:
@@ -74,7 +66,7 @@ class _Builder:
     def hull(self, points, part=BODY, mirror=False):
         self.mesh(trimesh.convex.convex_hull(np.asarray(points, dtype=np.float64)), part, mirror)
 
-    def finish(self, keypoints: dict[str, list[float]], name: str) -> ProceduralModel:
+    def finish(self, keypoints: dict[str, list[float]], name: str) -> CadModel:
         v = np.concatenate(self.vertices)
         f = np.concatenate(self.faces)
         parts = np.concatenate(self.parts)
@@ -82,7 +74,7 @@ class _Builder:
         shift = -(lo + hi) / 2.0
         shift[0] = 0.0  # already symmetric in x
         kp = {k: np.asarray(p, dtype=np.float64) + shift for k, p in keypoints.items()}
-        return ProceduralModel(CadModel(v + shift, f, kp, name=name), parts)
+        return CadModel(v + shift, f, kp, name=name, face_part=parts)
 
 
 def _symmetric(v: np.ndarray, tol: float = 1e-9) -> bool:
@@ -455,7 +447,7 @@ BUILDERS = {"aeroplane": _aeroplane, "bicycle": _bicycle, "boat": _boat, "bottle
 
 
 @lru_cache(maxsize=256)
-def procedural_model(cls: str, index: int) -> ProceduralModel:
+def procedural_model(cls: str, index: int) -> CadModel:
     """Model ``index`` (0-based) of class ``cls``; the same for every call and every seed."""
     from posepipe.pascal3d.layout import check_class
 
@@ -466,6 +458,6 @@ def procedural_model(cls: str, index: int) -> ProceduralModel:
     return builder.finish(keypoints, name=f"{cls}{index + 1:02d}")
 
 
-def procedural_models(cls: str, count: int = DEFAULT_MODELS_PER_CLASS) -> list[ProceduralModel]:
+def procedural_models(cls: str, count: int = DEFAULT_MODELS_PER_CLASS) -> list[CadModel]:
     """The first ``count`` procedural models of ``cls`` (``cad_index`` 1..count)."""
     return [procedural_model(cls, i) for i in range(count)]

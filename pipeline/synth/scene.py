@@ -67,7 +67,7 @@ def class_models(cad_root: str, cls: str, count: int) -> tuple[tuple[CadModel, n
     worker processes load each class once.
     """
     if not cad_root:
-        return tuple((m.cad, m.face_part) for m in (procedural_model(cls, i) for i in range(count)))
+        return tuple((m, m.face_part) for m in (procedural_model(cls, i) for i in range(count)))
     models = load_cad_class(Path(cad_root), cls)
     return tuple((m, np.zeros(len(m.faces), dtype=np.int64)) for m in models)
 
