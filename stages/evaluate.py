@@ -4,7 +4,7 @@ Reference (inputs, outputs and every stored field): ``docs/evaluate.md``, sectio
 "Reference: `posepipe evaluate`".
 
 Convention: camera and paper (posepipe.geometry), degrees; a predictor's output is in its
-    run's convention and converted through the angles (:func:`posepipe.evaluation.metrics.rotations_in_both`).
+    run's convention and converted through the angles (:func:`posepipe.geometry.so3.rotations_in_both`).
 """
 
 from __future__ import annotations

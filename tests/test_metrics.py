@@ -8,6 +8,7 @@ from hypothesis import given, settings, strategies as st
 from scipy.spatial.transform import Rotation
 
 from posepipe.evaluation import metrics as M
+from posepipe.geometry import so3
 from posepipe.core.errors import InputError
 
 
@@ -64,20 +65,20 @@ def test_azimuth_bins_centred_on_zero():
 def test_conversions_round_trip_and_error_in_both_conventions(az, el, th, shift):
     """A rotation given in either convention yields the same angles and both rotations; an azimuth
     shift is a pure rotation about the object's z axis, so its camera error equals the shift."""
-    truth = M.angles_to_both(az, el, th)
+    truth = so3.angles_to_both(az, el, th)
     for convention, key in (("camera", "rotation"), ("paper", "rotation_paper")):
-        back = M.rotations_in_both(truth[key][None], convention)
+        back = so3.rotations_in_both(truth[key][None], convention)
         # the paper form loses the sign of the elevation, and az vs theta at elevation 0 (gimbal lock)
         if convention == "camera" or el >= 0.5:
             np.testing.assert_allclose(back["rotation"][0], truth["rotation"], atol=1e-8)
             np.testing.assert_allclose(back["rotation_paper"][0], truth["rotation_paper"], atol=1e-8)
-    moved = M.angles_to_both(az + shift, el, th)
+    moved = so3.angles_to_both(az + shift, el, th)
     assert M.rotation_errors_deg(moved["rotation"], truth["rotation"]) == pytest.approx(shift, abs=1e-6)
     assert M.rotation_errors_deg(moved["rotation_paper"], truth["rotation_paper"]) == pytest.approx(shift, abs=1e-6)
 
 
 def test_paper_and_camera_errors_differ_as_the_readme_says():
     # ../shared/paper/README.md: (30, 5, 0) against (0, 5, 30): 2.6 degrees in the paper's form, 44 in the camera's
-    a, b = M.angles_to_both(30, 5, 0), M.angles_to_both(0, 5, 30)
+    a, b = so3.angles_to_both(30, 5, 0), so3.angles_to_both(0, 5, 30)
     assert M.rotation_errors_deg(a["rotation_paper"], b["rotation_paper"]) == pytest.approx(2.6, abs=0.05)
     assert M.rotation_errors_deg(a["rotation"], b["rotation"]) == pytest.approx(44.0, abs=0.5)

@@ -21,7 +21,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from posepipe.core.errors import InputError
-from posepipe.geometry.so3 import rotmat_geodesic_distance, rotmat_to_viewpoint, viewpoint_to_rotmat
+from posepipe.geometry.so3 import rotmat_geodesic_distance
 from posepipe.pascal3d.layout import CLASSES
 
 ACC_THRESHOLD_DEG = 30.0
@@ -44,32 +44,6 @@ def azimuth_errors_deg(predicted_azimuth, true_azimuth) -> np.ndarray:
     """Absolute azimuth difference on the circle, degrees in [0, 180]."""
     d = np.mod(np.asarray(predicted_azimuth, float) - np.asarray(true_azimuth, float), 360.0)
     return np.minimum(d, 360.0 - d)
-
-
-def rotations_in_both(rotation, convention: str) -> dict[str, np.ndarray]:
-    """A predicted rotation in one convention to the angles and the rotation in both.
-
-    Returns ``{"rotation": camera (N,3,3), "rotation_paper": (N,3,3), "azimuth", "elevation",
-    "theta"}``. Convention: degrees; ``convention`` names the input's convention. From the
-    paper's form the angles are those with elevation in [0, 180] (the paper's rotation does not
-    tell the sign of the elevation: (az + 180, -el, theta + 180) is the same paper rotation),
-    so a paper-convention model cannot express negative elevations in the camera convention.
-    """
-    rotation = np.asarray(rotation, dtype=np.float64)
-    az, el, th = rotmat_to_viewpoint(rotation, convention)
-    if convention == "camera":
-        camera, paper = rotation, viewpoint_to_rotmat(az, el, th, "paper")
-    else:
-        camera, paper = viewpoint_to_rotmat(az, el, th, "camera"), rotation
-    return {"rotation": camera, "rotation_paper": paper, "azimuth": az, "elevation": el, "theta": th}
-
-
-def angles_to_both(azimuth, elevation, theta) -> dict[str, np.ndarray]:
-    """Angles (degrees) to the rotations of both conventions, same keys as :func:`rotations_in_both`."""
-    az, el, th = (np.asarray(v, dtype=np.float64) for v in (azimuth, elevation, theta))
-    return {"rotation": viewpoint_to_rotmat(az, el, th, "camera"),
-            "rotation_paper": viewpoint_to_rotmat(az, el, th, "paper"),
-            "azimuth": np.mod(az, 360.0), "elevation": el, "theta": th}
 
 
 def summarize_errors(errors) -> dict:

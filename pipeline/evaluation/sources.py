@@ -12,7 +12,7 @@ Nothing here knows the CLI or the stage executor: paths come in as a plain dict.
 
 Convention: ``camera`` rotations ``Rz(-theta) Rx(90 + elevation) Rz(-azimuth)``, ``paper``
     rotations ``Rz(theta) Rx(elevation) Rz(azimuth)`` (degrees); a predictor's output is in its
-    run's convention and converted through the angles (:func:`posepipe.evaluation.metrics.rotations_in_both`).
+    run's convention and converted through the angles (:func:`posepipe.geometry.so3.rotations_in_both`).
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ import numpy as np
 from posepipe.core.errors import InputError
 from posepipe.core.progress import progress
 from posepipe.evaluation import metrics as M
+from posepipe.geometry import so3
 from posepipe.io import contracts as C
 from posepipe.io.h5 import read_strings, recorded_root, write_strings
 from posepipe.io.runs import run_info, trial_dirs
@@ -99,7 +100,7 @@ def read_objects(path: Path) -> dict:
 def gt_from_annotations(objects: dict, rows: np.ndarray) -> dict:
     if "azimuth" not in objects:
         raise InputError("annotations.h5 objects lack the angles azimuth, elevation, theta")
-    both = M.angles_to_both(objects["azimuth"][rows], objects["elevation"][rows], objects["theta"][rows])
+    both = so3.angles_to_both(objects["azimuth"][rows], objects["elevation"][rows], objects["theta"][rows])
     if "rotation" in objects:
         both["rotation"] = objects["rotation"][rows]
     return both
@@ -117,9 +118,9 @@ def read_crops(path: Path, split: str) -> dict:
             if name in fh:
                 out[name] = fh[name][()][rows].astype(np.float64)
     if "rotation_paper" not in out:
-        out["rotation_paper"] = M.rotations_in_both(out["rotation"], "camera")["rotation_paper"]
+        out["rotation_paper"] = so3.rotations_in_both(out["rotation"], "camera")["rotation_paper"]
     if "azimuth" not in out:
-        az, el, th = (M.rotations_in_both(out["rotation"], "camera")[k] for k in ("azimuth", "elevation", "theta"))
+        az, el, th = (so3.rotations_in_both(out["rotation"], "camera")[k] for k in ("azimuth", "elevation", "theta"))
         out.update(azimuth=az, elevation=el, theta=th)
     return out
 
@@ -142,12 +143,12 @@ def _read_prediction_group(group, path: Path, where: str, n: int) -> dict:
         rot = _rotation_checked(group["rotation"][()], path, where)
         if len(rot) != n:
             raise InputError(f"{where}rotation has {len(rot)} rows but object has {n}", path=path)
-        return M.rotations_in_both(rot, "camera")
+        return so3.rotations_in_both(rot, "camera")
     if all(k in group for k in ("azimuth", "elevation", "theta")):
         angles = [np.asarray(group[k][()], dtype=np.float64).ravel() for k in ("azimuth", "elevation", "theta")]
         if any(len(a) != n for a in angles):
             raise InputError(f"{where}azimuth, elevation, theta must each have {n} rows", path=path)
-        return M.angles_to_both(*angles)
+        return so3.angles_to_both(*angles)
     raise InputError(f"{where}needs a dataset 'rotation' (N x 3 x 3, camera convention) or 'azimuth', "
                      "'elevation', 'theta' (degrees)", path=path)
 
@@ -231,7 +232,7 @@ def _detection_poses(manifest, paths, runner, predictors, det, match, gt, object
                    for images, positions in zip(crops, members))
         return [dict(b.data) for b in predict_all(predictors, batches, manifest["batch_size"], m)]
     if det.has_pose:
-        return [M.angles_to_both(det.azimuth, det.elevation, det.theta)]
+        return [so3.angles_to_both(det.azimuth, det.elevation, det.theta)]
     return None
 
 

@@ -109,20 +109,20 @@ def resize_to(images: np.ndarray, size: int) -> np.ndarray:
 def predict_both(predictor, images: np.ndarray, classes: list[str], batch_size: int) -> dict:
     """Predict ``images`` and give the rotations in both conventions.
 
-    Returns :func:`posepipe.evaluation.metrics.rotations_in_both` of the predictor's rotations
+    Returns :func:`posepipe.geometry.so3.rotations_in_both` of the predictor's rotations
     (``rotation`` camera, ``rotation_paper``, ``azimuth``, ``elevation``, ``theta`` degrees)
     plus ``probabilities`` (N, K) float32 or None.
 
     Convention: the predictor's output is in ``predictor.convention`` (camera or paper) and
         converted through the angles.
     """
-    from posepipe.evaluation import metrics as M
+    from posepipe.geometry.so3 import rotations_in_both
 
     out = predictor.predict(resize_to(images, int(predictor.image_size)), classes, batch_size=batch_size)
     rotation = np.asarray(out["rotation"], dtype=np.float64)
     if rotation.shape != (len(images), 3, 3):
         raise InputError(f"predictor returned rotations of shape {rotation.shape} for {len(images)} images")
-    result = M.rotations_in_both(rotation, predictor.convention)
+    result = rotations_in_both(rotation, predictor.convention)
     probs = out.get("probabilities")
     result["probabilities"] = None if probs is None else np.asarray(probs, dtype=np.float32)
     return result
