@@ -18,9 +18,10 @@ With ``clip_boxes`` (default) the box is first clipped to the image (``bbox_clip
 
 Output ``crops.h5``, one row per crop, in ``annotations.h5`` row order:
 
-- ``images`` (N, S, S, 3) uint8 RGB, one image a chunk, gzip level ``compression`` (default 1;
-  compressed in the workers and written with ``write_direct_chunk``: the same bytes as h5py's
-  own filter; 0 stores them uncompressed, see :mod:`posepipe.io.image_stacks`);
+- ``images`` (N, S, S, 3) uint8 RGB, one image a chunk, lossless ``codec`` (default ``lz4``;
+  ``zstd``, ``gzip`` (level 1) or ``none``), compressed in the workers and written with
+  ``write_direct_chunk`` (see :mod:`posepipe.io.image_stacks`; ``lz4`` and ``zstd`` read with
+  ``hdf5plugin`` imported, which :mod:`posepipe.io.h5` does);
 - ``object`` (int64, row of ``annotations.h5``), ``class``, ``split`` (strings);
 - ``azimuth``, ``elevation``, ``theta`` (float64 degrees), ``rotation`` (``camera`` convention,
   ``Rz(-theta) Rx(90 + elevation) Rz(-azimuth)``), ``rotation_paper`` (``Rz(theta) Rx(elevation)
@@ -49,7 +50,7 @@ import numpy as np
 from posepipe.core.errors import InputError
 from posepipe.geometry.so3 import (rotmat_to_quat, rotmat_to_rotvec, rotmat_to_viewpoint, viewpoint_to_rotmat)
 from posepipe.io.h5 import read_strings, recorded_root, stored_root, write_strings
-from posepipe.io.image_stacks import create_image_stack, encode_chunk
+from posepipe.io.image_stacks import CODECS, create_image_stack, encode_chunk, write_chunk
 from posepipe.pascal3d.layout import CLASSES
 from posepipe.core.stage import Check, Option, Stage
 
@@ -109,7 +110,7 @@ def crop_image_objects(item: tuple) -> list[tuple]:
     """Decode one image and cut its objects. Module-level: runs in worker processes.
 
     ``item = (image_path, expected_size, quarter_turns, (width, height), settings, jobs)`` with
-    ``jobs = [(row, bbox_1based, focal_pixels), ...]``. Returns ``[(row, gzip chunk bytes,
+    ``jobs = [(row, bbox_1based, focal_pixels), ...]``. Returns ``[(row, encoded chunk bytes,
     homography, turn), ...]``.
     """
     import cv2
@@ -118,7 +119,7 @@ def crop_image_objects(item: tuple) -> list[tuple]:
     from posepipe.io.images import read_image_rgb
 
     cv2.setNumThreads(1)  # one image per worker process; threads inside would oversubscribe
-    path, expected, turns, (width, height), (size, mode, border, fill, level), jobs = item
+    path, expected, turns, (width, height), (size, mode, border, fill, codec), jobs = item
     image = read_image_rgb(path, expected_size=expected, quarter_turns=turns)
     if image.shape[:2] != (height, width):
         raise InputError(f"image is {image.shape[1]} x {image.shape[0]} pixels, annotations.h5 says "
@@ -130,7 +131,7 @@ def crop_image_objects(item: tuple) -> list[tuple]:
         crop = warp_to_crop(image, homography, size, border, fill)
         if mode == "pad":
             letterbox(crop, box, size, fill)
-        out.append((row, encode_chunk(crop, level), homography, turn))
+        out.append((row, encode_chunk(crop, codec), homography, turn))
     return out
 
 
@@ -157,8 +158,8 @@ def run(manifest: dict, inputs) -> dict:
     annotations = inputs.paths["annotations"]
     root = dataset_root(manifest, inputs.workdir)
     size, mode = int(manifest["size"]), manifest["mode"]
-    level = int(manifest["compression"])
-    settings = (size, mode, manifest["border"], int(manifest["fill"]), level)
+    codec = manifest["codec"]
+    settings = (size, mode, manifest["border"], int(manifest["fill"]), codec)
     try:
         fh = h5py.File(annotations, "r")
     except OSError as exc:
@@ -201,10 +202,10 @@ def run(manifest: dict, inputs) -> dict:
     homography = np.zeros((n, 3, 3))
     turn = np.zeros((n, 3, 3))
     with h5py.File(inputs.output, "w", track_order=True) as out:
-        images = create_image_stack(out, "images", n, size, level)
+        images = create_image_stack(out, "images", n, size, codec)
         for results in inputs.runner.map(crop_image_objects, items, desc="cropping", unit="image"):
             for k, chunk, h, r in results:
-                images.id.write_direct_chunk((k, 0, 0, 0), chunk)
+                write_chunk(images, k, chunk)
                 homography[k], turn[k] = h, r
         out.create_dataset("object", data=rows.astype(np.int64))
         write_strings(out, "class", list(classes))
@@ -235,7 +236,7 @@ def _comma_list(text: str) -> list[str]:
 
 STAGE = Stage(
     name="crop",
-    version=1,
+    version=2,
     summary="Cut the ground-truth boxes of the selected objects into crops.h5.",
     run=run,
     output="crops.h5",
@@ -246,6 +247,8 @@ STAGE = Stage(
         Option(("--size",), "size", "Crop side in pixels (default 224).", metavar="PIXELS"),
         Option(("--mode",), "mode", "stretch (the paper: box scaled per axis), pad (aspect ratio kept) or "
                "perspective (camera turned toward the box, label turned with it).", choices=MODES),
+        Option(("--codec",), "codec", "Lossless codec of the stored images: lz4 (default), zstd, gzip or none.",
+               choices=CODECS),
         Option(("--root",), "root", "Dataset folder (default: the root recorded in annotations.h5).",
                metavar="DIR"),
         Option(("--splits",), "select.splits", "Comma-separated splits to crop (train,val,test,none).",
@@ -258,7 +261,7 @@ STAGE = Stage(
         "mode": Check(choices=MODES),
         "border": Check(choices=("constant", "replicate")),
         "fill": Check(min=0, max=255),
-        "compression": Check(min=0, max=9),
+        "codec": Check(choices=CODECS),
         "focal_pixels": Check(min=1e-6),
         "select.splits": Check(types=(list,), choices=SPLIT_CHOICES),
         "select.classes": Check(types=(list,), choices=CLASSES),

@@ -20,9 +20,10 @@ in grid order: azimuth, elevation, tilt, with the flip right after its unflipped
   ``class``, ``azimuth``, ``elevation``, ``theta`` (targets, after the flip), ``rotation``,
   ``rotation_paper``, ``rotvec``, ``rotvec_paper``, ``quat``, ``quat_paper``;
 - added here beyond the contract: ``split`` (the crop's split);
-- with ``--materialize``: ``patches`` (N, size, size, 3) uint8, one gzip-1 chunk a patch;
+- with ``--materialize``: ``patches`` (N, size, size, 3) uint8, one chunk a patch, lossless ``codec``
+  (default ``lz4``; ``zstd``, ``gzip`` level 1, ``none``; see :mod:`posepipe.io.image_stacks`);
 - attributes: ``size``, ``grid_azimuth``, ``grid_elevation``, ``grid_theta`` (degrees),
-  ``flip``, ``visible``, ``materialized``, ``compression``, ``samples``, ``objects``,
+  ``flip``, ``visible``, ``materialized``, ``compression`` (the codec), ``samples``, ``objects``,
   ``skipped`` (JSON {reason: samples}), ``skipped_without_viewpoint`` (crops);
   with ``--validate``: ``validation`` (JSON: overall, by_class, by_offset figures) and
   ``validation_keypoint_median_px``, ``validation_keypoint_p95_px``,
@@ -46,7 +47,8 @@ from posepipe.jitter.selection import select_crops
 from posepipe.jitter.preview import preview_grid
 from posepipe.jitter.writer import JitterWriter
 from posepipe.jitter.validate import format_table, summarise, validate_item
-from posepipe.jitter.worker import COMPRESSIONS, JitterParams, jitter_item
+from posepipe.io.image_stacks import CODECS
+from posepipe.jitter.worker import JitterParams, jitter_item
 from posepipe.core.stage import Check, Option, Stage
 
 OUTPUT = "jitter.h5"
@@ -93,7 +95,7 @@ def params_of(manifest: dict, annotations: Path, materialize: bool | None = None
                         size=int(manifest["size"]), visible=manifest["visible"],
                         nearest_fraction=float(manifest["nearest_fraction"]), guard=guard,
                         materialize=bool(manifest["materialize"] if materialize is None else materialize),
-                        compression=manifest["compression"], single_thread=jobs > 1)
+                        codec=manifest["codec"], single_thread=jobs > 1)
 
 
 def _skipped_text(skipped: dict[str, int], without_viewpoint: int) -> str:
@@ -118,7 +120,7 @@ def run(manifest: dict, inputs) -> dict:
     skipped: dict[str, int] = {}
     jittered = []  # items with at least one sample, for the validation
     with h5py.File(inputs.output, "w") as fh:
-        writer = JitterWriter(fh, params.size, params.materialize, params.compression)
+        writer = JitterWriter(fh, params.size, params.materialize, params.codec)
         for result in inputs.runner.map(jitter_item, [(params, item) for item in items], desc="jitter",
                                         unit="object"):
             writer.add(result)
@@ -132,7 +134,7 @@ def run(manifest: dict, inputs) -> dict:
         attrs = {"size": params.size, "grid_azimuth": np.array(manifest["grid"]["azimuth"], dtype=np.float64),
                  "grid_elevation": np.array(manifest["grid"]["elevation"], dtype=np.float64),
                  "grid_theta": np.array(manifest["grid"]["theta"], dtype=np.float64), "flip": params.flip,
-                 "visible": params.visible, "materialized": params.materialize, "compression": params.compression,
+                 "visible": params.visible, "materialized": params.materialize, "compression": params.codec,
                  "samples": writer.count, "objects": len(jittered),
                  "skipped": json.dumps({r: skipped.get(r, 0) for r in SKIP_REASONS}, sort_keys=True),
                  "skipped_without_viewpoint": selection.without_viewpoint}
@@ -196,8 +198,7 @@ def preview(value, manifest: dict, workdir, log=print) -> Path:
     if not selection.items:
         raise InputError(f"object {obj} has no 3D viewpoint, so it cannot be jittered", path=paths["annotations"])
     params = params_of(manifest, paths["annotations"], materialize=True)
-    params = JitterParams(**{**params.__dict__, "compression": "none"})
-    result = jitter_item((params, selection.items[0]))
+    result = jitter_item((params, selection.items[0]), encode=False)
     grid = preview_grid(result, crop_image, params.offsets, params.flip, tile=min(params.size, 128))
     out = workdir / "previews" / f"jitter-object{obj}.png"
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -215,7 +216,7 @@ def _some(values, limit: int = 8) -> str:
 
 STAGE = Stage(
     name="jitter",
-    version=1,
+    version=2,
     summary="3D pose jittering through CAD-point homographies into jitter.h5.",
     run=run,
     output=OUTPUT,
@@ -232,6 +233,8 @@ STAGE = Stage(
         Option(("--flip/--no-flip",), "flip", "Also emit the mirrored version of every sample."),
         Option(("--materialize",), "materialize", "Also store the patches (not only their homographies).",
                is_flag=True),
+        Option(("--codec",), "codec", "Lossless codec of materialised patches: lz4 (default), zstd, gzip or none.",
+               choices=CODECS),
         Option(("--validate",), "validate", "Measure keypoint error and silhouette IoU against true re-renders.",
                is_flag=True),
         Option(("--visible",), "visible", "Visible CAD points: rendered (depth test) or nearest (the paper's 25 %).",
@@ -249,7 +252,7 @@ STAGE = Stage(
         "size": Check(min=8, max=4096),
         "visible": Check(choices=VISIBLE_MODES),
         "nearest_fraction": Check(min=0.001, max=1.0),
-        "compression": Check(choices=COMPRESSIONS),
+        "codec": Check(choices=CODECS),
         "guard.paper_factor": Check(min=1.0),
         "guard.min_conditioning": Check(min=0.0, max=1.0),
         "guard.max_area_change": Check(min=1.0),

@@ -94,8 +94,7 @@ def test_same_bytes_for_one_and_two_jobs_and_rerun_does_nothing(work, tmp_path):
     b = execute_stage("crop", work, values={"size": 32}, force=True, runner=Runner(jobs=2, show_progress=False))
     assert hashlib.sha256(b.output.read_bytes()).hexdigest() == first  # the file, not only its datasets
     with h5py.File(a.output, "r") as fh:
-        chunk = fh["images"].id.read_direct_chunk((0, 0, 0, 0))[1]
-    assert len(chunk) < 32 * 32 * 3 + 100  # compressed (gzip 1)
+        assert fh["images"].attrs["codec"] == "lz4" and "32004" in fh["images"]._filters  # the default codec
 
 
 def test_changed_image_reruns(work):
@@ -136,13 +135,17 @@ def test_empty_selection_and_missing_annotations(work, tmp_path):
         execute_stage("crop", tmp_path / "elsewhere")
 
 
-def test_uncompressed_chunks_hold_the_same_pixels(work):
-    a = _read(execute_stage("crop", work, values={"size": 32}).output)
-    out = execute_stage("crop", work, values={"size": 32, "compression": 0}).output
+@pytest.mark.parametrize("codec", ["zstd", "gzip", "none"])
+def test_every_codec_holds_the_same_pixels(work, codec):
+    a = _read(execute_stage("crop", work, values={"size": 32}).output)  # the default, lz4
+    out = execute_stage("crop", work, values={"size": 32, "codec": codec}).output
     b = _read(out)
     assert np.array_equal(a["images"], b["images"])
     with h5py.File(out, "r") as fh:
-        assert fh["images"].compression is None and fh["images"].chunks == (1, 32, 32, 3)
+        ds = fh["images"]
+        assert ds.chunks == (1, 32, 32, 3) and ds.attrs["codec"] == codec
+        assert (ds.compression == "gzip") == (codec == "gzip")
+        assert (len(ds._filters) == 0) == (codec == "none")
 
 
 def test_exif_rotated_image_follows_the_record(tmp_path):

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Sequence
 
 import h5py
+import hdf5plugin  # noqa: F401  (registers the LZ4/Zstd filters of image stacks for every reader)
 import numpy as np
 
 from posepipe.core.errors import InputError

@@ -1,29 +1,116 @@
-"""Image stacks written chunk by chunk from worker processes (``crops.h5``, ``rendered.h5``).
+"""Image stacks compressed in the worker processes and stored as finished chunks.
 
-Compression is the costliest step of cropping (gzip of a 224 x 224 x 3 crop takes longer than
-decoding its JPEG), so the workers compress each crop themselves and the writing process only
-stores the finished chunk with ``write_direct_chunk``. With the default level 1 the bytes are
-exactly those h5py's own gzip filter writes (zlib level 1, no shuffle), so readers see an
-ordinary gzip-1 dataset, one image a chunk (the contract of ``docs/contracts.md``). Level 0
-stores chunks uncompressed (faster, larger; readers need nothing different).
+Used for ``crops.h5`` ``images``, ``jitter.h5`` ``patches`` and ``rendered.h5`` ``images``:
+uint8 ``(N, S, S, 3)``, one image a chunk (training, ``--preview`` and ``evaluate`` read one
+image at a time, so a chunk is exactly what a reader asks for). Compression is the costliest
+step of writing such a stack, so the workers encode each image themselves
+(:func:`encode_chunk`) and the writing process only stores the bytes with
+``write_direct_chunk``: compression runs on every core, and no image is copied in the writer.
+
+Codecs (:data:`CODECS`), all lossless; the bytes a worker makes are the bytes the HDF5 filter
+stores, so a file reads back with the ordinary filter pipeline:
+
+- ``lz4`` (the default): LZ4 block compression in the framing of the HDF5 LZ4 filter (id
+  32004, ``hdf5plugin.LZ4``): an 8-byte big-endian original size, a 4-byte big-endian block
+  size, then per block a 4-byte big-endian compressed size and the LZ4 block (the raw bytes
+  when LZ4 does not make the block smaller). One block per image.
+- ``zstd``: one Zstandard frame at level 1, content size in the header (HDF5 filter id 32015,
+  ``hdf5plugin.Zstd``).
+- ``gzip``: a zlib stream at level 1, no shuffle: exactly what HDF5's own deflate filter
+  stores, readable by any HDF5 reader without plugins (the previous default).
+- ``none``: the raw bytes, no filter.
+
+Reading ``lz4`` or ``zstd`` stacks needs the filters registered: importing ``hdf5plugin``
+does it, and :mod:`posepipe.io.h5` (which every reader of these files imports) imports it.
+Figures (speed and bytes per 224 px patch of each codec) are in docs/contracts.md.
 """
 
 from __future__ import annotations
 
+import struct
 import zlib
 
 import h5py
+import hdf5plugin
+import lz4.block
 import numpy as np
+import zstandard
+
+CODECS = ("lz4", "zstd", "gzip", "none")
+DEFAULT_CODEC = "lz4"
+LEVEL = 1  # gzip and zstd level: the contract's gzip-1, and zstd's fastest standard level
+
+LZ4_FILTER = 32004
+ZSTD_FILTER = 32015
+_ZSTD = {}  # one compressor per process (zstandard compressors are not thread-safe)
 
 
-def encode_chunk(image: np.ndarray, level: int) -> bytes:
-    """The stored bytes of one ``(S, S, 3)`` uint8 chunk: zlib at ``level``, or raw at 0."""
+def codec_name(codec) -> str:
+    """The codec name of ``codec``: one of :data:`CODECS`, or a legacy gzip level (int:
+    0 means ``none``, 1-9 ``gzip`` -- only level 1 is still written as such)."""
+    if isinstance(codec, (int, np.integer)) and not isinstance(codec, bool):
+        return "none" if int(codec) == 0 else "gzip"
+    if codec not in CODECS:
+        raise ValueError(f"unknown image codec {codec!r} (one of {', '.join(CODECS)})")
+    return codec
+
+
+def _gzip_level(codec) -> int:
+    return int(codec) if isinstance(codec, (int, np.integer)) and int(codec) > 0 else LEVEL
+
+
+def _lz4_chunk(data: bytes) -> bytes:
+    block = lz4.block.compress(data, mode="default", store_size=False)
+    if len(block) >= len(data):  # the filter stores a block LZ4 cannot shrink as it is
+        block = data
+    return struct.pack(">QII", len(data), len(data), len(block)) + block
+
+
+def encode_chunk(image: np.ndarray, codec=DEFAULT_CODEC) -> bytes:
+    """The stored bytes of one uint8 image chunk under ``codec`` (see the module docstring).
+
+    ``codec`` is a name of :data:`CODECS` or, as before, a gzip level (0: uncompressed).
+    Deterministic: the same image and codec give the same bytes in any process.
+    """
     data = np.ascontiguousarray(image, dtype=np.uint8).tobytes()
-    return zlib.compress(data, int(level)) if level > 0 else data
+    name = codec_name(codec)
+    if name == "lz4":
+        return _lz4_chunk(data)
+    if name == "zstd":
+        compressor = _ZSTD.get(LEVEL)
+        if compressor is None:
+            compressor = _ZSTD[LEVEL] = zstandard.ZstdCompressor(level=LEVEL, write_content_size=True,
+                                                                 write_checksum=False)
+        return compressor.compress(data)
+    if name == "gzip":
+        return zlib.compress(data, _gzip_level(codec))
+    return data
 
 
-def create_image_stack(group: h5py.Group, name: str, count: int, size: int, level: int) -> h5py.Dataset:
-    """An uint8 ``(count, size, size, 3)`` dataset, one image a chunk, gzip ``level`` (0: none)."""
-    kwargs = dict(compression="gzip", compression_opts=int(level)) if level > 0 else {}
-    return group.create_dataset(name, shape=(count, size, size, 3), dtype=np.uint8, chunks=(1, size, size, 3),
-                                shuffle=False, **kwargs)
+def dataset_filter(codec=DEFAULT_CODEC) -> dict:
+    """The ``create_dataset`` keyword arguments of the HDF5 filter that stores ``codec`` chunks."""
+    name = codec_name(codec)
+    if name == "lz4":
+        return dict(hdf5plugin.LZ4(nbytes=0))
+    if name == "zstd":
+        return dict(hdf5plugin.Zstd(clevel=LEVEL))
+    if name == "gzip":
+        return dict(compression="gzip", compression_opts=_gzip_level(codec))
+    return {}
+
+
+def create_image_stack(group: h5py.Group, name: str, count: int, size: int, codec=DEFAULT_CODEC,
+                       resizable: bool = False) -> h5py.Dataset:
+    """An uint8 ``(count, size, size, 3)`` dataset, one image a chunk, filtered for ``codec``
+    (a name of :data:`CODECS`, or a legacy gzip level); ``resizable`` makes the first axis
+    unlimited (rows appended as they come). The codec name is stored in its ``codec`` attr."""
+    maxshape = (None, size, size, 3) if resizable else None
+    ds = group.create_dataset(name, shape=(count, size, size, 3), maxshape=maxshape, dtype=np.uint8,
+                              chunks=(1, size, size, 3), shuffle=False, **dataset_filter(codec))
+    ds.attrs["codec"] = codec_name(codec)
+    return ds
+
+
+def write_chunk(dataset: h5py.Dataset, row: int, chunk: bytes) -> None:
+    """Store one encoded image (from :func:`encode_chunk`) as row ``row`` of ``dataset``."""
+    dataset.id.write_direct_chunk((int(row), 0, 0, 0), chunk, filter_mask=0)

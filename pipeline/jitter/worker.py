@@ -11,7 +11,6 @@ Convention: as :mod:`posepipe.jitter.homographies` (degrees, official camera, 0-
 from __future__ import annotations
 
 import os
-import zlib
 from dataclasses import dataclass, field
 from functools import lru_cache
 
@@ -24,8 +23,7 @@ from posepipe.core.errors import InputError
 from posepipe.jitter.dataset import read_source_image, sample_patch
 from posepipe.jitter.homographies import CropFrame, Guard, SampleSet, flip_matrix, jitter_object, visible_cad_points
 
-COMPRESSIONS = ("gzip", "none")
-GZIP_LEVEL = 1  # the contract's image compression (gzip level 1)
+from posepipe.io.image_stacks import DEFAULT_CODEC, encode_chunk
 
 
 @dataclass(frozen=True)
@@ -50,7 +48,7 @@ class JitterParams:
     nearest_fraction: float
     guard: Guard
     materialize: bool = False
-    compression: str = "gzip"
+    codec: str = DEFAULT_CODEC  # one of posepipe.io.image_stacks.CODECS
     single_thread: bool = False
 
 
@@ -77,7 +75,7 @@ class WorkItem:
 class ItemResult:
     item: WorkItem
     samples: SampleSet
-    patches: list = field(default_factory=list)  # compressed chunks (bytes) or uint8 arrays
+    patches: list = field(default_factory=list)  # encoded chunks (bytes), or uint8 arrays with encode=False
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -148,18 +146,13 @@ def samples_of(params: JitterParams, item: WorkItem) -> SampleSet:
                          params.size, params.guard)
 
 
-def encode_patch(patch: np.ndarray, compression: str):
-    """A patch as stored: a gzip-1 chunk (zlib stream, what HDF5's deflate filter stores), or raw."""
-    if compression == "gzip":
-        return zlib.compress(np.ascontiguousarray(patch).tobytes(), GZIP_LEVEL)
-    return patch
-
-
-def jitter_item(job: tuple[JitterParams, WorkItem]) -> ItemResult:
+def jitter_item(job: tuple[JitterParams, WorkItem], encode: bool = True) -> ItemResult:
     """Work function of the stage (module level, picklable): samples, and patches when materialising.
 
-    Patches are compressed here, in the worker, so that compression runs in parallel; the
-    writer stores the chunks as they are.
+    Patches are encoded here, in the worker, with ``params.codec``
+    (:func:`posepipe.io.image_stacks.encode_chunk`), so that compression runs in parallel and
+    only the compressed bytes travel back; the writer stores the chunks as they are. With
+    ``encode=False`` the patches stay uint8 arrays (``--preview``).
     """
     params, item = job
     if params.single_thread:
@@ -169,7 +162,9 @@ def jitter_item(job: tuple[JitterParams, WorkItem]) -> ItemResult:
     if params.materialize and len(samples):
         image = read_source_image(item.image_path, item.expected_size, item.quarter_turns)
         check_image_size(image, item)
-        patches = [encode_patch(p, params.compression) for p in make_patches(image, samples, params.size)]
+        patches = make_patches(image, samples, params.size)
+        if encode:
+            patches = [encode_chunk(p, params.codec) for p in patches]
     return ItemResult(item=item, samples=samples, patches=patches)
 
 

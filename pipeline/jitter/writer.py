@@ -1,9 +1,11 @@
 """Writing ``jitter.h5`` incrementally: per-sample columns and, materialised, the patches.
 
 Rows are appended one object at a time as the workers' results arrive (in item order), so
-memory is bounded by a few objects' samples. Patches arrive already compressed by the
-workers (a zlib stream, which is what HDF5's deflate filter stores) and are written as raw
-chunks: compression runs in parallel and the file reads back with any HDF5 gzip reader.
+memory is bounded by a few objects' samples. Patches arrive already encoded by the workers
+(the bytes the HDF5 filter of the dataset's codec stores, see :mod:`posepipe.io.image_stacks`)
+and are written as finished chunks: compression runs in parallel, the writer copies nothing,
+and the file reads back through the ordinary filter (``lz4``/``zstd`` with ``hdf5plugin``
+imported).
 
 Not :class:`posepipe.io.h5.RowWriter`: it stores every column with 2-D rows (here the
 (3, 3) homographies and rotations) one row a chunk, gzip-compressed, which is meant for
@@ -16,7 +18,8 @@ import h5py
 import numpy as np
 
 from posepipe.io.h5 import STR
-from posepipe.jitter.worker import GZIP_LEVEL, ItemResult
+from posepipe.io.image_stacks import DEFAULT_CODEC, create_image_stack, write_chunk
+from posepipe.jitter.worker import ItemResult
 
 ROW_CHUNK = 4096
 
@@ -44,21 +47,18 @@ COLUMNS = {
 class JitterWriter:
     """Append each object's samples (and patches) to an open ``jitter.h5``."""
 
-    def __init__(self, fh: h5py.File, size: int, materialize: bool, compression: str = "gzip"):
+    def __init__(self, fh: h5py.File, size: int, materialize: bool, codec: str = DEFAULT_CODEC):
         self.fh = fh
         self.size = int(size)
         self.count = 0
-        self.compression = compression
+        self.codec = codec
         self.datasets = {
             name: fh.create_dataset(name, shape=(0,) + shape, maxshape=(None,) + shape, dtype=dtype,
                                     chunks=(ROW_CHUNK,) + shape)
             for name, (dtype, shape) in COLUMNS.items()}
         self.patches = None
         if materialize:
-            s = self.size
-            kwargs = dict(compression="gzip", compression_opts=GZIP_LEVEL) if compression == "gzip" else {}
-            self.patches = fh.create_dataset("patches", shape=(0, s, s, 3), maxshape=(None, s, s, 3), dtype=np.uint8,
-                                             chunks=(1, s, s, 3), shuffle=False, **kwargs)
+            self.patches = create_image_stack(fh, "patches", 0, self.size, codec, resizable=True)
 
     def add(self, result: ItemResult) -> None:
         samples, item = result.samples, result.item
@@ -75,9 +75,6 @@ class JitterWriter:
             ds[start:start + n] = values[name]
         if self.patches is not None:
             self.patches.resize(start + n, axis=0)
-            for k, patch in enumerate(result.patches):
-                if self.compression == "gzip":
-                    self.patches.id.write_direct_chunk((start + k, 0, 0, 0), patch, filter_mask=0)
-                else:
-                    self.patches[start + k] = patch
+            for k, chunk in enumerate(result.patches):
+                write_chunk(self.patches, start + k, chunk)
         self.count += n
