@@ -236,3 +236,14 @@ def test_jitter_source_stored_patches_and_errors(work, materialised):
         warp_patch(image, np.eye(2), 4)
     with pytest.raises(InputError, match="uint8"):
         warp_patch(image.astype(np.float32), np.eye(3), 4)
+
+
+@pytest.mark.parametrize("codec", ["zstd", "gzip", "none"])
+def test_every_codec_stores_the_same_patches(work, materialised, codec, tmp_path):
+    stored = _read(materialised.output)[0]["patches"]  # the default codec, lz4
+    out = execute_stage("jitter", work, {**SMALL, "materialize": True, "codec": codec}, runner=ONE).output
+    data, attrs = _read(out)
+    assert np.array_equal(data["patches"], stored) and attrs["compression"] == codec
+    with h5py.File(out, "r") as fh:
+        assert fh["patches"].attrs["codec"] == codec and fh["patches"].chunks == (1, 64, 64, 3)
+    execute_stage("jitter", work, {**SMALL, "materialize": True}, runner=ONE)  # back to the default
