@@ -1,6 +1,6 @@
 """Speed of materialised jitter against the paper's way of making the same patches.
 
-    .venv/bin/python bench/jitter.py [--objects 48] [--jobs 2] [--size 224]
+    .venv/bin/python bench/jitter.py [--objects 48] [--jobs 2] [--size 224] [--repeat 3]
 
 Both methods run on the same objects (synthetic 500 x 375 JPEG photos of a rendered CAD model,
 the paper's 90-sample grid), through the same runner (``--jobs`` loky workers, OpenCV single
@@ -14,14 +14,21 @@ threaded in each), and return the patches to the parent process:
   mask warped into the bounding frame of the warped image, the mask's extent cut out, resized
   to 224 x 224, and mirrored for the flip.
 
-Then the whole stage (``execute_stage``), lazy and ``--materialize`` (gzip-1 patches in
-jitter.h5), for the end-to-end rates. Rates are patches per second of wall time.
+- ``naive + PNG``: the same, and each patch written to its own PNG file (``cv2.imwrite``,
+  OpenCV's default PNG settings), as the paper's code stores its patches.
+
+Then the whole stage (``execute_stage``: stage start to renamed output), lazy and
+``--materialize`` with every image codec (bytes on disk per patch beside each), for the
+end-to-end rates, and their ratio to ``naive + PNG`` in the same run. Rates are patches per
+second of wall time; only the ratios mean anything on a machine shared with other work.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
+import shutil
 import sys
 import tempfile
 import time
@@ -29,6 +36,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import cv2
+import h5py
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -38,6 +46,7 @@ from posepipe.testing.jitter_fixture import FixtureObject, write_fixture  # noqa
 from posepipe.jitter.homographies import Guard, project_zero_based  # noqa: E402
 from posepipe.jitter.grid import grid_offsets  # noqa: E402
 from posepipe.jitter.selection import select_crops  # noqa: E402
+from posepipe.io.image_stacks import CODECS  # noqa: E402
 from posepipe.jitter.worker import JitterParams, jitter_item, load_cad  # noqa: E402
 from posepipe.core.parallel import Runner  # noqa: E402
 
@@ -45,8 +54,9 @@ PAPER_GRID = grid_offsets([-1, 0, 1], [-1, 0, 1], [-4, -2, 0, 2, 4])
 
 
 def naive_object(job) -> int:
-    """The paper's augmentation of one object; returns the number of patches (kept in memory)."""
-    annotations, item, size = job
+    """The paper's augmentation of one object; returns the number of patches (kept in memory,
+    or written one PNG file a patch into ``png_dir`` when it is given)."""
+    annotations, item, size, png_dir = job
     cv2.setNumThreads(1)
     from posepipe.jitter.dataset import read_source_image
 
@@ -87,18 +97,15 @@ def naive_object(job) -> int:
             continue
         patch = cv2.resize(warped[ys[0]:ys[-1] + 1, xs[0]:xs[-1] + 1], (size, size), interpolation=cv2.INTER_LINEAR)
         patches += [patch, np.ascontiguousarray(patch[:, ::-1])]
+    if png_dir:
+        for k, patch in enumerate(patches):
+            cv2.imwrite(os.path.join(png_dir, f"{item.crop:06d}_{k:03d}.png"), cv2.cvtColor(patch, cv2.COLOR_RGB2BGR))
     return len(patches)
 
 
 def ours_object(job) -> int:
-    result = jitter_item(job)
+    result = jitter_item(job, encode=False)
     return len(result.patches)
-
-
-def timed(runner: Runner, fn, jobs) -> tuple[int, float]:
-    start = time.perf_counter()
-    count = sum(runner.map(fn, jobs, desc=""))
-    return count, time.perf_counter() - start
 
 
 def main() -> None:
@@ -106,6 +113,7 @@ def main() -> None:
     parser.add_argument("--objects", type=int, default=48)
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--size", type=int, default=224)
+    parser.add_argument("--repeat", type=int, default=3, help="interleaved rounds; the best of each is reported")
     args = parser.parse_args()
 
     rng = np.random.default_rng(0)
@@ -120,33 +128,70 @@ def main() -> None:
         annotations = str(work / "annotations.h5")
         params = JitterParams(annotations=annotations, offsets=PAPER_GRID, flip=True, size=args.size,
                               visible="rendered", nearest_fraction=0.25, guard=Guard(), materialize=True,
-                              compression="none", single_thread=args.jobs > 1)
+                              single_thread=args.jobs > 1)
         runner = Runner(jobs=args.jobs, show_progress=False)
         list(runner.map(ours_object, [(params, selection.items[0])]))  # start the worker pool
-        list(runner.map(naive_object, [(annotations, selection.items[0], args.size)]))
+        list(runner.map(naive_object, [(annotations, selection.items[0], args.size, None)]))
 
-        ours_n, ours_s = timed(runner, ours_object, [(params, item) for item in selection.items])
         nearest = replace(params, visible="nearest")
-        near_n, near_s = timed(runner, ours_object, [(nearest, item) for item in selection.items])
-        naive_n, naive_s = timed(runner, naive_object, [(annotations, item, args.size) for item in selection.items])
-        print(f"{args.objects} objects, {args.size} x {args.size} patches, {args.jobs} workers")
-        print(f"posepipe (visible = rendered): {ours_n} patches in {ours_s:.2f} s = {ours_n / ours_s:,.0f} patches/s")
-        print(f"posepipe (visible = nearest):  {near_n} patches in {near_s:.2f} s = {near_n / near_s:,.0f} patches/s")
-        print(f"naive (paper's code):          {naive_n} patches in {naive_s:.2f} s = {naive_n / naive_s:,.0f} "
-              "patches/s")
-        print(f"ratio posepipe / naive: {(ours_n / ours_s) / (naive_n / naive_s):.1f}x (rendered), "
-              f"{(near_n / near_s) / (naive_n / naive_s):.1f}x (nearest)")
+        png_root = work / "png"
+        png_bytes = []
 
-        values = {"size": args.size}
-        for label, extra in (("lazy (homographies only)", {}), ("--materialize (gzip-1 patches)",
-                                                                 {"materialize": True})):
-            start = time.perf_counter()
-            result = execute_stage("jitter", work, {**values, **extra}, force=True, runner=runner)
-            seconds = time.perf_counter() - start
-            n = ours_n
-            print(f"stage {label}: {n} samples in {seconds:.2f} s = {n / seconds:,.0f} samples/s, "
-                  f"{result.output.stat().st_size / 2**20:.1f} MiB")
+        def naive_png():
+            folder = png_root / str(len(png_bytes))
+            folder.mkdir(parents=True)
+            n = sum(runner.map(naive_object, [(annotations, item, args.size, str(folder))
+                                              for item in selection.items], desc=""))
+            png_bytes.append(sum(f.stat().st_size for f in folder.iterdir()))
+            shutil.rmtree(folder)
+            return n, None
 
+        def stage(extra):
+            def run():
+                result = execute_stage("jitter", work, {"size": args.size, **extra}, force=True, runner=runner)
+                with h5py.File(result.output, "r") as fh:
+                    n = int(fh.attrs["samples"])
+                return n, result.output.stat().st_size
+            return run
+
+        def warps(p):
+            return lambda: (sum(runner.map(ours_object, [(p, item) for item in selection.items], desc="")), None)
+
+        measures = {
+            "posepipe warps (visible = rendered)": warps(params),
+            "posepipe warps (visible = nearest)": warps(nearest),
+            "naive (paper's code)": lambda: (sum(runner.map(naive_object, [(annotations, item, args.size, None)
+                                                                          for item in selection.items], desc="")),
+                                             None),
+            "naive + PNG files": naive_png,
+            "stage, lazy (homographies only)": stage({}),
+        }
+        measures.update({f"stage --materialize, codec {c}": stage({"materialize": True, "codec": c}) for c in CODECS})
+        best: dict[str, tuple] = {}
+        load_start = os.getloadavg()[0]
+        for _ in range(args.repeat):  # rounds: every measurement once a round, the best of each kept
+            for label, fn in measures.items():
+                start = time.perf_counter()
+                n, size = fn()
+                seconds = time.perf_counter() - start
+                if label not in best or seconds < best[label][1]:
+                    best[label] = (n, seconds, size)
+        print(f"{args.objects} objects, {args.size} x {args.size} patches, {args.jobs} workers, best of "
+              f"{args.repeat} interleaved rounds; load average {load_start:.1f} at the start, "
+              f"{os.getloadavg()[0]:.1f} at the end")
+        png_n, png_s, _ = best["naive + PNG files"]
+        naive_n, naive_s, _ = best["naive (paper's code)"]
+        png_rate = png_n / png_s
+        for label, (n, seconds, size) in best.items():
+            line = f"{label:38s} {n:6d} in {seconds:6.2f} s = {n / seconds:6,.0f}/s  {(n / seconds) / png_rate:5.1f}x naive+PNG"
+            if label.startswith("posepipe warps"):
+                line += f", {(n / seconds) / (naive_n / naive_s):4.1f}x naive"
+            if size is not None:
+                line += f"; {size / 2**20:6.1f} MiB, {size / n / 1024:5.1f} KiB a sample"
+            if label == "naive + PNG files":
+                line += f"; {png_bytes[-1] / png_n / 1024:5.1f} KiB a patch"
+            print(line)
+        print(f"raw patch: {args.size * args.size * 3 / 1024:.1f} KiB")
 
 if __name__ == "__main__":
     main()

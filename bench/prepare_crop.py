@@ -1,15 +1,16 @@
-"""Speed of ``prepare pascal3d`` and ``crop`` on a synthetic release (issue 4 targets).
+"""Speed of ``prepare pascal3d`` and ``crop`` on a synthetic release (issues 4 and 14).
 
 Targets: ``prepare pascal3d`` on a 1,200-image synthetic release in under 15 s; ``crop`` at
-500 crops per second or better on 2 cores.
+224 px at 1,500 crops per second end to end on 2 cores or, where JPEG decoding bounds it,
+at 1.5x or more of a plain single-process loop over the same objects (decode, crop, resize,
+nothing stored) in the same run.
 
-    .venv/bin/python bench/prepare_crop.py [--workdir DIR] [--per-class 100] [--jobs 2]
+    .venv/bin/python bench/prepare_crop.py [--workdir DIR] [--per-class 100] [--jobs 2] [--repeat 3]
 
 The release is written once by ``posepipe synth pascal3d`` into ``DIR/data/pascal3d`` (kept
-between runs: it takes a while); each measurement is a forced rerun of the stage. The crop
-figure is compared, in the same run, with a baseline: the same crops cut by a plain sequential
-loop (``cv2.imread`` + ``crop_image`` + ``h5py`` writing with its own gzip filter), so the ratio
-says what the parallel runner and the worker-side compression buy.
+between runs: it takes a while); each measurement is a forced rerun of the stage, with each
+image codec (bytes a crop on disk beside each). The crop stage and the baseline loop run in
+interleaved rounds, the best of each kept, so that other load on the machine hits both alike.
 """
 
 from __future__ import annotations
@@ -28,25 +29,26 @@ os.environ.setdefault("POSEPIPE_PROGRESS", "0")
 
 from posepipe.core.executor import execute_stage  # noqa: E402
 from posepipe.core.parallel import Runner  # noqa: E402
+from posepipe.io.image_stacks import CODECS  # noqa: E402
 
 
 def baseline_crops(work: Path, size: int) -> tuple[int, float]:
-    """Sequential: decode each selected object's image, crop, write with h5py's gzip filter."""
+    """A plain single-process loop: decode each selected object's image, crop and resize it,
+    store nothing (the images as ``crops.h5`` has them: its ``object`` rows)."""
     from posepipe.geometry.crops import crop_image
-    from posepipe.io.h5 import create_images, read_strings
+    from posepipe.io.h5 import read_strings
     from posepipe.io.images import read_image_rgb
 
     with h5py.File(work / "crops.h5", "r") as fh:
         rows = fh["object"][()]
     with h5py.File(work / "annotations.h5", "r") as fh:
         root = Path(fh.attrs["root"])
+        root = root if root.is_absolute() else work / root
         images = read_strings(fh["objects/image"])
         boxes = fh["objects/bbox_clipped"][()]
     start = time.perf_counter()
-    with tempfile.TemporaryDirectory() as tmp, h5py.File(Path(tmp) / "baseline.h5", "w") as out:
-        ds = create_images(out, "images", len(rows), size)
-        for k, row in enumerate(rows):
-            ds[k] = crop_image(read_image_rgb(root / images[row]), boxes[row], size, "stretch")
+    for row in rows:
+        crop_image(read_image_rgb(root / images[row]), boxes[row], size, "stretch")
     return len(rows), time.perf_counter() - start
 
 
@@ -56,7 +58,7 @@ def main(argv=None) -> int:
     parser.add_argument("--per-class", type=int, default=100, help="synthetic images per class (x 12 classes)")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--size", type=int, default=224)
-    parser.add_argument("--repeat", type=int, default=2, help="timed runs of each stage; the best is reported")
+    parser.add_argument("--repeat", type=int, default=3, help="timed runs of each measurement; the best is reported")
     args = parser.parse_args(argv)
     work = Path(args.workdir)
     runner = Runner(jobs=args.jobs, show_progress=False)
@@ -77,31 +79,35 @@ def main(argv=None) -> int:
     print(f"prepare pascal3d: {images} images, {objects} objects: best {min(prepare):.2f} s "
           f"(runs {', '.join(f'{t:.2f}' for t in prepare)}; target < 15 s)")
 
-    def timed_crop(level: int, jobs_runner) -> tuple[int, float, float]:
-        """(crops, best wall seconds, CPU seconds of this process in that run)."""
-        best, cpu = float("inf"), 0.0
-        for _ in range(args.repeat):
-            start, start_cpu = time.perf_counter(), time.process_time()
-            out = execute_stage("crop", work, values={"size": args.size, "compression": level}, force=True,
-                                runner=jobs_runner)
-            wall = time.perf_counter() - start
-            if wall < best:
-                best, cpu = wall, time.process_time() - start_cpu
-        with h5py.File(out.output, "r") as fh:
-            return fh["images"].shape[0], best, cpu
+    import cv2
 
-    for level in (1, 0):
-        n, best, _ = timed_crop(level, runner)
-        print(f"crop ({args.size} px, stretch, gzip level {level}, --jobs {args.jobs}): {n} crops, best "
-              f"{best:.2f} s wall = {n / best:.0f} crops/s (target >= 500)")
-        # in-process (jobs 1): CPU time per crop, unaffected by other load on the machine
-        n, best, cpu = timed_crop(level, Runner(jobs=1, show_progress=False))
-        print(f"    --jobs 1: {best:.2f} s wall, {cpu:.2f} s CPU = {1000 * cpu / n:.2f} ms CPU per crop; "
-              f"2 idle cores would give about {2 * n / cpu:.0f} crops/s")
-    n_base, t_base = baseline_crops(work, args.size)
-    n, best, _ = timed_crop(1, runner)
-    print(f"baseline (sequential loop, h5py gzip 1): {n_base} crops in {t_base:.2f} s = {n_base / t_base:.0f} "
-          f"crops/s; crop stage (gzip 1, --jobs {args.jobs}) / baseline = {(n / best) / (n_base / t_base):.2f}")
+    cv2.setNumThreads(1)  # the baseline is one single-threaded process, as each crop worker is
+    execute_stage("crop", work, values={"size": args.size}, runner=runner)  # crops.h5 for the baseline
+    best: dict[str, tuple] = {}
+    load_start = os.getloadavg()[0]
+    for _ in range(args.repeat):  # interleaved rounds, the best of each kept
+        for codec in CODECS:
+            start = time.perf_counter()
+            out = execute_stage("crop", work, values={"size": args.size, "codec": codec}, force=True,
+                                runner=runner)
+            wall = time.perf_counter() - start
+            with h5py.File(out.output, "r") as fh:
+                n, stored = fh["images"].shape[0], fh["images"].id.get_storage_size()
+            if codec not in best or wall < best[codec][1]:
+                best[codec] = (n, wall, stored)
+        n_base, t_base = baseline_crops(work, args.size)
+        if "baseline" not in best or t_base < best["baseline"][1]:
+            best["baseline"] = (n_base, t_base, None)
+    n_base, t_base, _ = best.pop("baseline")
+    base_rate = n_base / t_base
+    print(f"crop, {args.size} px stretch, --jobs {args.jobs}, best of {args.repeat} interleaved rounds "
+          f"(load average {load_start:.1f} at the start, {os.getloadavg()[0]:.1f} at the end):")
+    print(f"  baseline loop (decode, crop, resize, nothing stored, 1 process): {n_base} crops in {t_base:.2f} s "
+          f"= {base_rate:.0f} crops/s")
+    for codec, (n, wall, stored) in best.items():
+        print(f"  codec {codec:5s}: {n} crops in {wall:.2f} s = {n / wall:5.0f} crops/s = "
+              f"{(n / wall) / base_rate:.2f}x the baseline; images {stored / n / 1024:.1f} KiB a crop "
+              f"(raw {args.size * args.size * 3 / 1024:.1f})")
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"load average during the run: {load:.1f} (wall figures above are shared with that load)")
     print(f"cores: {os.cpu_count()}, numpy {np.__version__}")

@@ -128,6 +128,7 @@ def run(manifest: dict, inputs) -> dict:
                 skipped[reason] = skipped.get(reason, 0) + n
             if len(result):
                 jittered.append(result.item)
+        writer.flush()
         if writer.count == 0:
             raise InputError(f"no sample could be made ({_skipped_text(skipped, selection.without_viewpoint)})",
                              path=inputs.paths["crops"], hint="see docs/jitter.md: guards and visible points")

@@ -62,7 +62,7 @@ def _gzip_level(codec) -> int:
 def _lz4_chunk(data: bytes) -> bytes:
     block = lz4.block.compress(data, mode="default", store_size=False)
     if len(block) >= len(data):  # the filter stores a block LZ4 cannot shrink as it is
-        block = data
+        block = data.tobytes()
     return struct.pack(">QII", len(data), len(data), len(block)) + block
 
 
@@ -72,7 +72,7 @@ def encode_chunk(image: np.ndarray, codec=DEFAULT_CODEC) -> bytes:
     ``codec`` is a name of :data:`CODECS` or, as before, a gzip level (0: uncompressed).
     Deterministic: the same image and codec give the same bytes in any process.
     """
-    data = np.ascontiguousarray(image, dtype=np.uint8).tobytes()
+    data = memoryview(np.ascontiguousarray(image, dtype=np.uint8)).cast("B")  # no copy
     name = codec_name(codec)
     if name == "lz4":
         return _lz4_chunk(data)
@@ -84,7 +84,7 @@ def encode_chunk(image: np.ndarray, codec=DEFAULT_CODEC) -> bytes:
         return compressor.compress(data)
     if name == "gzip":
         return zlib.compress(data, _gzip_level(codec))
-    return data
+    return data.tobytes()
 
 
 def dataset_filter(codec=DEFAULT_CODEC) -> dict:

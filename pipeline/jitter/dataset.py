@@ -61,7 +61,7 @@ def sample_patch(image, homography, flip: bool, size: int) -> np.ndarray:
     if not flip:
         return warp_patch(image, homography, size)
     unflipped = flip_matrix(size) @ np.asarray(homography, dtype=np.float64)
-    return np.ascontiguousarray(warp_patch(image, unflipped, size)[:, ::-1])
+    return cv2.flip(warp_patch(image, unflipped, size), 1)  # the mirror, as [:, ::-1] but contiguous and fast
 
 
 def read_source_image(path, expected_size=None, quarter_turns: int = 0) -> np.ndarray:

@@ -177,7 +177,7 @@ def make_patches(image: np.ndarray, samples: SampleSet, size: int) -> list[np.nd
     for k, (homography, flipped) in enumerate(zip(samples.homography, samples.flip)):
         if flipped and k > 0 and not samples.flip[k - 1] and np.array_equal(mirror @ homography,
                                                                              samples.homography[k - 1]):
-            patches.append(np.ascontiguousarray(patches[-1][:, ::-1]))
+            patches.append(cv2.flip(patches[-1], 1))  # the mirror; much faster than a strided numpy copy
         else:
             patches.append(sample_patch(image, homography, bool(flipped), size))
     return patches

@@ -45,17 +45,25 @@ COLUMNS = {
 
 
 class JitterWriter:
-    """Append each object's samples (and patches) to an open ``jitter.h5``."""
+    """Append each object's samples (and patches) to an open ``jitter.h5``.
+
+    Patches are stored as they arrive (each an encoded chunk, no copy); the small per-sample
+    columns are gathered and written :data:`ROW_CHUNK` rows at a time, one HDF5 write per
+    column and chunk instead of one per object. Call :meth:`flush` (or :meth:`close`) after the
+    last :meth:`add`: it writes the gathered rows and sets the final number of rows.
+    """
 
     def __init__(self, fh: h5py.File, size: int, materialize: bool, codec: str = DEFAULT_CODEC):
         self.fh = fh
         self.size = int(size)
-        self.count = 0
+        self.count = 0  # rows added
+        self.written = 0  # rows of the columns already in the file
         self.codec = codec
         self.datasets = {
             name: fh.create_dataset(name, shape=(0,) + shape, maxshape=(None,) + shape, dtype=dtype,
                                     chunks=(ROW_CHUNK,) + shape)
             for name, (dtype, shape) in COLUMNS.items()}
+        self.pending: dict[str, list] = {name: [] for name in COLUMNS}
         self.patches = None
         if materialize:
             self.patches = create_image_stack(fh, "patches", 0, self.size, codec, resizable=True)
@@ -69,12 +77,29 @@ class JitterWriter:
                   "offset": samples.offset, "flip": samples.flip, "class": np.array([item.cls] * n, dtype=object),
                   "split": np.array([item.split] * n, dtype=object)}
         values.update({name: samples.targets[name] for name in COLUMNS if name in samples.targets})
+        for name in COLUMNS:
+            self.pending[name].append(values[name])
         start = self.count
-        for name, ds in self.datasets.items():
-            ds.resize(start + n, axis=0)
-            ds[start:start + n] = values[name]
         if self.patches is not None:
-            self.patches.resize(start + n, axis=0)
+            if len(result.patches) != n:
+                raise ValueError(f"object {item.object}: {len(result.patches)} patches for {n} samples")
+            if self.patches.shape[0] < start + n:  # grow in steps; flush() sets the final size
+                self.patches.resize(max(start + n, self.patches.shape[0] + ROW_CHUNK), axis=0)
             for k, chunk in enumerate(result.patches):
                 write_chunk(self.patches, start + k, chunk)
         self.count += n
+        if self.count - self.written >= ROW_CHUNK:
+            self.flush()
+
+    def flush(self) -> None:
+        """Write the gathered column rows; every dataset then has exactly :attr:`count` rows."""
+        if self.count > self.written:
+            for name, ds in self.datasets.items():
+                ds.resize(self.count, axis=0)
+                ds[self.written:self.count] = np.concatenate(self.pending[name])
+                self.pending[name] = []
+            self.written = self.count
+        if self.patches is not None and self.patches.shape[0] != self.count:
+            self.patches.resize(self.count, axis=0)
+
+    close = flush
