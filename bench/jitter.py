@@ -193,5 +193,46 @@ def main() -> None:
             print(line)
         print(f"raw patch: {args.size * args.size * 3 / 1024:.1f} KiB")
 
+        # CPU seconds in one process (--jobs 1): what each way costs, whatever else runs on the machine
+        one = Runner(jobs=1, show_progress=False)
+        cpu: dict[str, tuple] = {}
+        folder = png_root / "cpu"
+        folder.mkdir(parents=True, exist_ok=True)
+        for _ in range(args.repeat):
+            for label in ["naive + PNG files"] + [f"codec {c}" for c in CODECS]:
+                start = time.process_time()
+                if label.startswith("naive"):
+                    n = sum(one.map(naive_object, [(annotations, item, args.size, str(folder))
+                                                   for item in selection.items], desc=""))
+                else:
+                    execute_stage("jitter", work, {"size": args.size, "materialize": True, "codec": label[6:]},
+                                  force=True, runner=one)
+                    n = best["stage, lazy (homographies only)"][0]
+                seconds = time.process_time() - start
+                if label not in cpu or seconds < cpu[label][1]:
+                    cpu[label] = (n, seconds)
+        png_cpu = cpu["naive + PNG files"][1] / cpu["naive + PNG files"][0]
+        print("CPU time in one process (--jobs 1, best of the rounds), and the rate 2 idle cores would give:")
+        for label, (n, seconds) in cpu.items():
+            per = seconds / n
+            print(f"  {label:18s} {1000 * per:6.3f} ms CPU a patch, about {2 / per:6,.0f}/s on 2 cores, "
+                  f"{png_cpu / per:5.1f}x naive + PNG")
+
+        # reading: random single patches, as the training loader and --preview read them
+        order = np.random.default_rng(1).permutation(best["stage, lazy (homographies only)"][0])[:500]
+        print("reading 500 random patches one at a time (h5py, the filter pipeline):")
+        for codec in CODECS:
+            out = execute_stage("jitter", work, {"size": args.size, "materialize": True, "codec": codec},
+                                force=True, runner=runner).output
+            times = []
+            for _ in range(args.repeat):
+                with h5py.File(out, "r") as fh:
+                    ds = fh["patches"]
+                    start = time.perf_counter()
+                    for i in order:
+                        ds[int(i)]
+                    times.append(time.perf_counter() - start)
+            print(f"  codec {codec:5s}: {1000 * min(times) / len(order):.3f} ms a patch")
+
 if __name__ == "__main__":
     main()

@@ -108,6 +108,26 @@ def main(argv=None) -> int:
         print(f"  codec {codec:5s}: {n} crops in {wall:.2f} s = {n / wall:5.0f} crops/s = "
               f"{(n / wall) / base_rate:.2f}x the baseline; images {stored / n / 1024:.1f} KiB a crop "
               f"(raw {args.size * args.size * 3 / 1024:.1f})")
+    # CPU seconds in one process (--jobs 1): the cost of each, whatever else runs on the machine
+    one = Runner(jobs=1, show_progress=False)
+    cpu: dict[str, tuple] = {}
+    for _ in range(args.repeat):
+        for codec in CODECS + ("baseline",):
+            start = time.process_time()
+            if codec == "baseline":
+                n, _ = baseline_crops(work, args.size)
+            else:
+                execute_stage("crop", work, values={"size": args.size, "codec": codec}, force=True, runner=one)
+                n = n_base
+            seconds = time.process_time() - start
+            if codec not in cpu or seconds < cpu[codec][1]:
+                cpu[codec] = (n, seconds)
+    base_cpu = cpu["baseline"][1] / cpu["baseline"][0]
+    print("CPU time in one process (--jobs 1, best of the rounds); 2 / CPU is the rate 2 idle cores would give:")
+    for codec, (n, seconds) in cpu.items():
+        per = seconds / n
+        print(f"  {codec:8s}: {1000 * per:.2f} ms CPU a crop, about {2 / per:5.0f} crops/s on 2 cores, "
+              f"{(2 / per) * base_cpu:.2f}x the single-process baseline")
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"load average during the run: {load:.1f} (wall figures above are shared with that load)")
     print(f"cores: {os.cpu_count()}, numpy {np.__version__}")
