@@ -19,7 +19,7 @@ from posepipe.core.errors import InputError
 from posepipe.geometry.so3 import (rotmat_to_quat, rotmat_to_rotvec, rotmat_to_viewpoint, viewpoint_to_rotmat)
 from posepipe.io import contracts as C
 from posepipe.io.h5 import read_strings, recorded_root, stored_root, write_strings
-from posepipe.io.image_stacks import create_image_stack, encode_chunk
+from posepipe.io.image_stacks import CODECS, create_image_stack, encode_chunk, write_chunk
 from posepipe.pascal3d.layout import CLASSES
 from posepipe.core.stage import Check, Option, Stage
 from posepipe.core.tables import text_table
@@ -80,7 +80,7 @@ def crop_image_objects(item: tuple) -> list[tuple]:
     """Decode one image and cut its objects. Module-level: runs in worker processes.
 
     ``item = (image_path, expected_size, quarter_turns, (width, height), settings, jobs)`` with
-    ``jobs = [(row, bbox_1based, focal_pixels), ...]``. Returns ``[(row, gzip chunk bytes,
+    ``jobs = [(row, bbox_1based, focal_pixels), ...]``. Returns ``[(row, encoded chunk bytes,
     homography, turn), ...]``.
     """
     import cv2
@@ -89,7 +89,7 @@ def crop_image_objects(item: tuple) -> list[tuple]:
     from posepipe.io.images import read_image_rgb
 
     cv2.setNumThreads(1)  # one image per worker process; threads inside would oversubscribe
-    path, expected, turns, (width, height), (size, mode, border, fill, level), jobs = item
+    path, expected, turns, (width, height), (size, mode, border, fill, codec), jobs = item
     image = read_image_rgb(path, expected_size=expected, quarter_turns=turns)
     if image.shape[:2] != (height, width):
         raise InputError(f"image is {image.shape[1]} x {image.shape[0]} pixels, annotations.h5 says "
@@ -101,7 +101,7 @@ def crop_image_objects(item: tuple) -> list[tuple]:
         crop = warp_to_crop(image, homography, size, border, fill)
         if mode == "pad":
             letterbox(crop, box, size, fill)
-        out.append((row, encode_chunk(crop, level), homography, turn))
+        out.append((row, encode_chunk(crop, codec), homography, turn))
     return out
 
 
@@ -128,8 +128,8 @@ def run(manifest: dict, inputs) -> dict:
     annotations = inputs.paths["annotations"]
     root = dataset_root(manifest, inputs.workdir)
     size, mode = int(manifest["size"]), manifest["mode"]
-    level = int(manifest["compression"])
-    settings = (size, mode, manifest["border"], int(manifest["fill"]), level)
+    codec = manifest["codec"]
+    settings = (size, mode, manifest["border"], int(manifest["fill"]), codec)
     with C.open_input(annotations, "annotations", require=("objects/",)) as fh:
         o = fh["objects"]
         rows = select_rows(o, manifest["select"])
@@ -165,10 +165,10 @@ def run(manifest: dict, inputs) -> dict:
     homography = np.zeros((n, 3, 3))
     turn = np.zeros((n, 3, 3))
     with h5py.File(inputs.output, "w", track_order=True) as out:
-        images = create_image_stack(out, "images", n, size, level)
+        images = create_image_stack(out, "images", n, size, codec)
         for results in inputs.runner.map(crop_image_objects, items, desc="cropping", unit="image"):
             for k, chunk, h, r in results:
-                images.id.write_direct_chunk((k, 0, 0, 0), chunk)
+                write_chunk(images, k, chunk)
                 homography[k], turn[k] = h, r
         out.create_dataset("object", data=rows.astype(np.int64))
         write_strings(out, "class", list(classes))
@@ -199,7 +199,7 @@ def _comma_list(text: str) -> list[str]:
 
 STAGE = Stage(
     name="crop",
-    version=1,
+    version=2,
     summary="Cut the ground-truth boxes of the selected objects into crops.h5.",
     run=run,
     output="crops.h5",
@@ -210,6 +210,8 @@ STAGE = Stage(
         Option(("--size",), "size", "Crop side in pixels (default 224).", metavar="PIXELS"),
         Option(("--mode",), "mode", "stretch (the paper: box scaled per axis), pad (aspect ratio kept) or "
                "perspective (camera turned toward the box, label turned with it).", choices=MODES),
+        Option(("--codec",), "codec", "Lossless codec of the stored images: lz4 (default), zstd, gzip or none.",
+               choices=CODECS),
         Option(("--root",), "root", "Dataset folder (default: the root recorded in annotations.h5).",
                metavar="DIR"),
         Option(("--splits",), "select.splits", "Comma-separated splits to crop (train,val,test,none).",
@@ -222,7 +224,7 @@ STAGE = Stage(
         "mode": Check(choices=MODES),
         "border": Check(choices=("constant", "replicate")),
         "fill": Check(min=0, max=255),
-        "compression": Check(min=0, max=9),
+        "codec": Check(choices=CODECS),
         "focal_pixels": Check(min=1e-6),
         "select.splits": Check(types=(list,), choices=SPLIT_CHOICES),
         "select.classes": Check(types=(list,), choices=CLASSES),
