@@ -1,0 +1,242 @@
+"""torch Datasets over crops.h5, rendered.h5 and jitter.h5 (see :mod:`posepipe.datasets`).
+
+Convention: camera or paper (posepipe.geometry); axis-angle in radians, quaternion order.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from posepipe.core.errors import InputError
+from posepipe.io.h5 import read_strings
+
+TARGETS = ("rotation", "axis-angle", "quaternion")
+CONVENTIONS = ("camera", "paper")
+_DIM = {"rotation": (3, 3), "axis-angle": (3,), "quaternion": (4,)}
+
+
+def target_column(target: str, convention: str) -> str:
+    """The column of a target: ``rotation``, ``rotvec`` or ``quat``, ``_paper`` for the paper convention."""
+    if target not in TARGETS:
+        raise InputError(f"unknown target {target!r}", hint=f"one of {', '.join(TARGETS)}")
+    if convention not in CONVENTIONS:
+        raise InputError(f"unknown convention {convention!r}", hint="camera or paper")
+    base = {"rotation": "rotation", "axis-angle": "rotvec", "quaternion": "quat"}[target]
+    return base + ("_paper" if convention == "paper" else "")
+
+
+def _open(path: Path, what: str) -> h5py.File:
+    try:
+        return h5py.File(path, "r")
+    except FileNotFoundError:
+        raise InputError(f"{what} not found", path=path) from None
+    except OSError as exc:
+        raise InputError(f"not a readable HDF5 file ({exc})", path=path) from None
+
+
+def _column(fh: h5py.File, name: str, path: Path, n: int | None, shape: tuple, dtype=np.float32) -> np.ndarray:
+    if name not in fh:
+        raise InputError(f"has no {name!r} column", path=path)
+    values = np.asarray(fh[name][()], dtype=dtype)
+    if values.shape[1:] != shape or (n is not None and len(values) != n):
+        raise InputError(f"column {name!r} has shape {values.shape}, expected ({n if n is not None else 'N'}, "
+                         f"{', '.join(map(str, shape))})", path=path)
+    return values
+
+
+class DictionaryLabels:
+    """Labels of one data file from ``dictionary.h5`` (``/{class}`` or ``/shared``, subgroup
+    ``rendered`` | ``crops`` | ``jitter``: ``index``, ``labels``, ``soft_labels``); soft labels are
+    read a row at a time, in each process."""
+
+    def __init__(self, path, subgroup: str, rows: int, classes: list[str]):
+        self.path = Path(path)
+        self.subgroup = subgroup
+        self.labels = np.full(rows, -1, dtype=np.int64)
+        self._soft_group = np.full(rows, -1, dtype=np.int32)
+        self._soft_row = np.full(rows, -1, dtype=np.int64)
+        self.groups: list[str] = []
+        self._pid, self._fh = None, None
+        with _open(self.path, "dictionary.h5") as fh:
+            names = ["shared"] if "shared" in fh else [c for c in dict.fromkeys(classes) if c in fh]
+            if not names:
+                raise InputError("has no dictionary of any class of the data", path=self.path,
+                                 hint="run `posepipe dictionary` over the same data")
+            ks = {int(fh[n]["centers"].shape[0]) for n in names if "centers" in fh[n]}
+            self.k = ks.pop() if len(ks) == 1 else 0
+            if not self.k:
+                raise InputError("dictionaries without 'centers' or of different K", path=self.path)
+            for name in names:
+                sub = fh[name].get(subgroup)
+                if sub is None:
+                    continue
+                index = np.asarray(sub["index"][()], dtype=np.int64)
+                if index.size and (index.min() < 0 or index.max() >= rows):
+                    raise InputError(f"{name}/{subgroup}/index points outside the data file's {rows} rows",
+                                     path=self.path, hint="rebuild the dictionary after the data changed")
+                self.labels[index] = np.asarray(sub["labels"][()], dtype=np.int64)
+                if "soft_labels" in sub:
+                    self._soft_group[index] = len(self.groups)
+                    self._soft_row[index] = np.arange(len(index))
+                self.groups.append(name)
+
+    def __getstate__(self):
+        return {**self.__dict__, "_pid": None, "_fh": None}
+
+    def soft_label(self, row: int) -> np.ndarray:
+        g = self._soft_group[row]
+        if g < 0:
+            return np.zeros(self.k, dtype=np.float32)
+        if self._pid != os.getpid():
+            self._fh, self._pid = h5py.File(self.path, "r"), os.getpid()
+        return np.asarray(self._fh[self.groups[g]][self.subgroup]["soft_labels"][self._soft_row[row]],
+                          dtype=np.float32)
+
+
+class _PoseDataset:
+    """Common part: per-row columns in memory, images read per item (subclasses give ``_pixels``)."""
+
+    kind = ""
+    subgroup = ""
+
+    def __init__(self, path, *, target: str = "axis-angle", convention: str = "camera", dictionary=None,
+                 transform=None, image_size: int | None = None, classes=None, split: str | None = None):
+        self.path = Path(path)
+        self.target, self.convention = target, convention
+        self.transform = transform
+        self.image_size = None if image_size is None else int(image_size)
+        column = target_column(target, convention)
+        self._pid, self._fh = None, None
+        with _open(self.path, self.kind) as fh:
+            self._validate(fh)
+            if "class" not in fh:
+                raise InputError("has no 'class' column", path=self.path)
+            names = read_strings(fh["class"])
+            n = len(names)
+            self.targets = _column(fh, column, self.path, n, _DIM[target])
+            rot = target_column("rotation", convention)
+            self.rotations = self.targets if target == "rotation" else _column(fh, rot, self.path, n, (3, 3))
+            self.splits = np.asarray(read_strings(fh["split"]) if "split" in fh else ["train"] * n, dtype=object)
+            self.objects = (np.asarray(fh["object"][()], dtype=np.int64) if "object" in fh
+                            else np.full(n, -1, dtype=np.int64))
+        from posepipe.pascal3d.layout import CLASSES
+
+        present = set(names)
+        self.classes = list(classes) if classes is not None else [c for c in CLASSES if c in present]
+        index_of = {c: i for i, c in enumerate(self.classes)}
+        self.class_names = np.asarray(names, dtype=object)
+        self.categories = np.array([index_of.get(c, -1) for c in names], dtype=np.int64)
+        self.dictionary = None
+        if dictionary is not None:
+            self.dictionary = DictionaryLabels(dictionary, self.subgroup, n, self.classes)
+        self.split = split
+        self._keep = None  # items -> file rows when a split is chosen
+        if split is not None:
+            self._keep = np.flatnonzero(self.splits == split)
+            if not len(self._keep):
+                raise InputError(f"has no rows of split {split!r}", path=self.path,
+                                 hint=f"splits: {', '.join(sorted(set(self.splits)))}")
+
+    # -- subclass hooks
+    def _validate(self, fh: h5py.File) -> None:
+        pass
+
+    def _pixels(self, row: int) -> np.ndarray:
+        raise NotImplementedError
+
+    # -- process-local file handle
+    def __getstate__(self):
+        return {**self.__dict__, "_pid": None, "_fh": None}
+
+    def _file(self) -> h5py.File:
+        if self._pid != os.getpid():  # first use in this process (or a forked worker)
+            self._fh, self._pid = h5py.File(self.path, "r"), os.getpid()
+        return self._fh
+
+    def __len__(self) -> int:
+        return len(self.targets) if self._keep is None else len(self._keep)
+
+    def image(self, row: int) -> np.ndarray:
+        """The pixels of row ``row``: uint8 (S, S, 3) RGB, resized to ``image_size`` when set."""
+        pixels = np.asarray(self._pixels(row), dtype=np.uint8)
+        if self.image_size is not None and pixels.shape[0] != self.image_size:
+            from posepipe.models.network import resize_images
+
+            pixels = resize_images(pixels[None], self.image_size)[0]
+        return pixels
+
+    def __getitem__(self, i):
+        """Item ``i`` (the file's row ``i``, or the ``i``-th row of ``split``)."""
+        import torch
+
+        i = int(i)
+        if i < 0:
+            i += len(self)
+        if not 0 <= i < len(self):
+            raise IndexError(f"item {i} out of range 0..{len(self) - 1}")
+        row = i if self._keep is None else int(self._keep[i])
+        image = torch.from_numpy(np.ascontiguousarray(self.image(row).transpose(2, 0, 1)))
+        if self.transform is not None:
+            image = self.transform(image)
+        item = {"image": image, "target": torch.from_numpy(self.targets[row]),
+                "rotation": torch.from_numpy(self.rotations[row]),
+                "category": int(self.categories[row]), "class": str(self.class_names[row]),
+                "object": int(self.objects[row]), "split": str(self.splits[row]), "index": row}
+        if self.dictionary is not None:
+            item["label"] = int(self.dictionary.labels[row])
+            item["soft_label"] = torch.from_numpy(self.dictionary.soft_label(row))
+        return item
+
+    def rows(self, split: str | None = None, labelled: bool = False) -> np.ndarray:
+        """File rows of the known classes (and of ``split``; labelled by the dictionary with ``labelled``)."""
+        keep = self.categories >= 0
+        if split is not None:
+            keep &= self.splits == split
+        if labelled and self.dictionary is not None:
+            keep &= self.dictionary.labels >= 0
+        return np.flatnonzero(keep)
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}({str(self.path)!r}, {len(self)} rows, target={self.target!r}, "
+                f"convention={self.convention!r})")
+
+
+class _ImagesDataset(_PoseDataset):
+    def _validate(self, fh):
+        if "images" not in fh or fh["images"].ndim != 4 or fh["images"].shape[-1] != 3:
+            raise InputError("has no (N, S, S, 3) 'images' dataset", path=self.path)
+
+    def _pixels(self, row):
+        return self._file()["images"][row]
+
+
+class CropsDataset(_ImagesDataset):
+    """``crops.h5``: ground-truth crops of every split (``split="test"`` keeps one)."""
+
+    kind, subgroup = "crops.h5", "crops"
+
+
+class RenderedDataset(_ImagesDataset):
+    """``rendered.h5``: Render-for-CNN images (split ``train``, object -1)."""
+
+    kind, subgroup = "rendered.h5", "rendered"
+
+
+class JitterDataset(_PoseDataset):
+    """``jitter.h5``: jittered training samples; pixels from :class:`posepipe.jitter.dataset.JitterSource`
+    (stored ``patches``, or one warp of the source photo named by ``annotations.h5``)."""
+
+    kind, subgroup = "jitter.h5", "jitter"
+
+    def __init__(self, path, annotations=None, **kwargs):
+        from posepipe.jitter.dataset import JitterSource
+
+        self.source = JitterSource(path, annotations, columns=())  # validates the file, pickles without handles
+        super().__init__(path, **kwargs)
+
+    def _pixels(self, row):
+        return self.source.patch(row)
