@@ -18,7 +18,10 @@ model differing only in representation, K, alpha, gamma, backbone or training da
 tables; the quantization floor; the jitter validation. Then the paper's own tables (real
 Pascal3D+, labelled so). Figures: per-category bars with error bars over trials, the
 cumulative distribution of errors per model, training loss curves, the jitter preview, and
-predicted against true azimuth on polar axes.
+predicted against true azimuth on polar axes. With ``gallery`` (and ``crops.h5`` /
+``annotations.h5`` as inputs): the error gallery per class, errors against occlusion,
+truncation, size and azimuth, and the share of near-180-degree errors per class and run
+(:mod:`posepipe.report.gallery`).
 
 Convention: MedErr in degrees, Acc_pi/6 and detection metrics as fractions; the paper's
     numbers are in its rotation form, convention paper (posepipe.geometry); ours in the
@@ -42,6 +45,7 @@ from posepipe.report.tables import (PAPER_SOURCE, Evaluation, ablation_groups, a
                                     detection_table, load_evaluation, nested_table, paper_results, paper_table,
                                     quantization_table, side_by_side)
 from posepipe.core.stage import Argument, Check, Option, Stage
+from posepipe.pascal3d.layout import CLASSES, SHORT_NAMES
 
 CONVENTIONS = ("camera", "paper", "both")
 
@@ -73,6 +77,10 @@ def _inputs(manifest, workdir: Path) -> dict[str, Path]:
             paths[name.split(".")[0]] = workdir / name
     if "jitter" in paths and manifest["jitter_preview"] > 0 and (workdir / "annotations.h5").exists():
         paths["annotations"] = workdir / "annotations.h5"
+    if manifest["gallery"]:  # the error gallery's crops, CAD models, cameras and object attributes
+        for name in ("crops.h5", "annotations.h5"):
+            if (workdir / name).exists():
+                paths[name.split(".")[0]] = workdir / name
     return paths
 
 
@@ -195,6 +203,49 @@ def _jitter_preview(inputs, count: int, dpi: int) -> bytes | None:
     return F.image_grid(images, titles, f"Jitter preview: object {int(objects[0])}", dpi)
 
 
+def _error_sections(evaluations: list[Evaluation], inputs, dpi: int, blocks: list, figure) -> None:
+    """Where the errors come from (camera convention, trial 0): the gallery of the best
+    evaluation, errors against object attributes, near-180-degree shares (posepipe.report.gallery)."""
+    from posepipe.report import gallery as G
+    from posepipe.report.tables import Table
+
+    scored = [e for e in evaluations if e.block("camera")]
+    means = [((e.block("camera").get("mean") or {}).get(MEDERR) or {}).get("mean") for e in scored]
+    ranked = [e for m, e in sorted(((m, e) for m, e in zip(means, scored) if m is not None),
+                                   key=lambda t: (t[0], t[1].name))]
+    if not ranked:
+        return
+    annotations = inputs.paths.get("annotations")
+    blocks.append(Heading("Where the errors come from"))
+    best = ranked[0]
+    if "crops" in inputs.paths:
+        cases = G.gallery_cases(best.folder, inputs.paths["crops"], annotations)
+        if cases:
+            blocks.append(Text(f"Error gallery of the best evaluation by mean MedErr (camera convention), "
+                               f"{best.label}: the worst and the median test object of each class, the CAD "
+                               "model's silhouette outline at the true pose (green) and the predicted pose (red); "
+                               "angles az/el/theta in degrees."))
+        for cls in dict.fromkeys(c.cls for c in cases):
+            figure(f"gallery-{cls}.png", f"Error gallery, {cls} ({best.label})",
+                   G.gallery_figure(cases, cls, dpi))
+    predictions = [(e, p) for e in ranked if (p := G._predictions(e.folder)) is not None]
+    if annotations is not None and predictions:
+        series = [(e.label, p["error"], G.attributes(annotations, p["object"]), p["true_azimuth"])
+                  for e, p in predictions]
+        figure("errors-by-attribute.png", "Median error (camera convention, trial 0) by occlusion, truncation, "
+                                          "object size and true azimuth", G.attribute_figure(series, dpi))
+    shares = [(e.label, G.near_180_shares(p["error"], p["class"])) for e, p in predictions]
+    shares = [(label, s) for label, s in shares if s]
+    if shares:
+        classes = [c for c in CLASSES if any(c in s for _, s in shares)]
+        table = Table(f"Share of near-180-degree errors (> {G.NEAR_180_DEG:.0f} degrees, camera convention, "
+                      "trial 0) per class", ["run"] + [SHORT_NAMES[c] for c in classes] + ["mean"])
+        for label, s in shares:
+            table.add([label] + [f"{s[c]:.2f}" if c in s else "" for c in classes] + [f"{s['mean']:.3f}"])
+        blocks.append(table)
+        figure("near-180.png", "Share of near-180-degree errors per class and run", G.near_180_figure(shares, dpi))
+
+
 # --------------------------------------------------------------------------- building
 
 def _numbers(evaluations: list[Evaluation]) -> dict:
@@ -269,6 +320,8 @@ def run(manifest: dict, inputs) -> dict:
     if polar:
         blocks.append(Heading("Azimuth"))
         figure("azimuth-polar.png", "Predicted against true azimuth (trial 0)", F.azimuth_polar(polar, dpi))
+    if manifest["gallery"]:
+        _error_sections(evaluations, inputs, dpi, blocks, figure)
     histories = []
     for name, path in inputs.paths.items():
         if name.startswith("history-"):
@@ -320,7 +373,7 @@ def run(manifest: dict, inputs) -> dict:
 
 STAGE = Stage(
     name="report",
-    version=1,
+    version=2,
     summary="Tables and figures of every evaluated run, beside the paper's numbers (report.md, index.html).",
     run=run,
     output="report",
@@ -334,6 +387,7 @@ STAGE = Stage(
         Option(("--convention",), "convention", "Conventions whose tables are shown.", choices=CONVENTIONS),
         Option(("--paper/--no-paper",), "paper", "Show the paper's published numbers."),
         Option(("--title",), "title", "Title of the report.", metavar="TEXT"),
+        Option(("--gallery/--no-gallery",), "gallery", "Show the error gallery and the error breakdowns."),
     ),
     checks={"convention": Check(choices=CONVENTIONS), "dpi": Check(min=20, max=600),
             "jitter_preview": Check(min=0, max=90), "runs": Check(types=(list,))},

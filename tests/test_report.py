@@ -113,7 +113,8 @@ def test_report_sorting_bold_ablation_and_paper(evaluated):
     jitter = table_rows(md, "Jitter validation")
     assert jitter["overall"][1:] == ["10", "0.250", "0.970"]
     figures = sorted(p.name for p in (evaluated / "report/figures").iterdir())
-    for name in ("bars-mederr-camera.png", "cdf-paper.png", "loss.png", "azimuth-polar.png", "jitter-preview.png"):
+    for name in ("bars-mederr-camera.png", "cdf-paper.png", "loss.png", "azimuth-polar.png", "jitter-preview.png",
+                 "gallery-car.png", "gallery-bus.png", "errors-by-attribute.png", "near-180.png"):
         assert name in figures
 
 

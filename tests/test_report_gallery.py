@@ -1,0 +1,85 @@
+"""The report's error gallery: the CAD outline lands on the rendered object's silhouette edge at
+the true pose, not at a wrong one; worst and median picks; near-180 shares."""
+
+from __future__ import annotations
+
+import cv2
+import h5py
+import numpy as np
+
+from posepipe.geometry.camera import Viewpoint
+from posepipe.geometry.render import SceneObject, render
+from posepipe.io.h5 import write_strings
+from posepipe.jitter.dataset import warp_patch
+from posepipe.report import gallery as G
+from posepipe.testing import jitter_fixture as J
+
+OBJECTS = [J.FixtureObject(azimuth=a, elevation=e, split="test") for a, e in ((30, 10), (120, 20), (250, 5))]
+
+
+def _write_predictions(folder, rotations, errors):
+    folder.mkdir(parents=True)
+    with h5py.File(folder / "predictions.h5", "w") as fh:
+        fh["object"] = np.arange(len(OBJECTS))
+        write_strings(fh, "class", [o.cls for o in OBJECTS])
+        for name in ("azimuth", "elevation", "theta"):
+            fh[f"true_{name}"] = np.array([getattr(o, name) for o in OBJECTS], float)
+        t = fh.create_group("trial-0")
+        t["rotation"] = rotations
+        t["error"] = np.asarray(errors, float)
+        for name in ("azimuth", "elevation", "theta"):
+            t[name] = np.zeros(len(OBJECTS))
+
+
+def _coverage_in_crop(obj, crops_path, row, mesh):
+    """The object's silhouette rendered in its source image and warped into the crop (the oracle)."""
+    vp = Viewpoint(obj.azimuth, obj.elevation, obj.theta, obj.distance, 1.0, 3000.0, obj.px, obj.py)
+    cover = render([SceneObject(mesh[0], mesh[1], vp.rotmat(), vp.translation())], 320, 240, vp.focal_pixels,
+                   (vp.px - 1, vp.py - 1)).coverage
+    with h5py.File(crops_path, "r") as fh:
+        h = fh["homography"][row]
+        size = fh["images"].shape[1]
+    scale = G.PANEL / size
+    h = np.diag([scale, scale, 1.0]) @ h
+    mask = warp_patch(np.repeat((cover > 0).astype(np.uint8)[..., None] * 255, 3, axis=2), h, G.PANEL)[..., 0] > 0
+    mask = mask.astype(np.uint8)
+    kernel = np.ones((9, 9), np.uint8)  # +-4 panel pixels: 1.3 crop pixels
+    inner = cv2.erode(mask, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0)  # the crop's border is an edge
+    return (cv2.dilate(mask, kernel) > 0) & ~(inner > 0)  # a band along the silhouette's edge
+
+
+def _drawn(case, crops_path, row):
+    with h5py.File(crops_path, "r") as fh:
+        crop = fh["images"][row]
+    plain = cv2.resize(crop, (G.PANEL, G.PANEL), interpolation=cv2.INTER_NEAREST)
+    return np.abs(case.image.astype(int) - plain.astype(int)).sum(axis=2) > 30
+
+
+def test_outline_follows_the_rendered_silhouette_at_the_true_pose_only(tmp_path):
+    paths = J.write_fixture(tmp_path, objects=OBJECTS)
+    with h5py.File(paths["crops"], "r") as fh:
+        true = fh["rotation"][()]
+    mesh = J.car_mesh()
+    # predictions equal to the truth: every drawn pixel (both outlines) is on the silhouette's edge
+    _write_predictions(tmp_path / "right", true, [1.0, 2.0, 3.0])
+    right = G.gallery_cases(tmp_path / "right", paths["crops"], paths["annotations"])
+    # a prediction turned by 90 degrees about the camera axis: the red outline leaves the edge
+    turn = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    _write_predictions(tmp_path / "wrong", turn @ true, [1.0, 2.0, 3.0])
+    wrong = G.gallery_cases(tmp_path / "wrong", paths["crops"], paths["annotations"])
+    assert [c.kind for c in right] == ["worst", "median"]
+    assert [c.object for c in right] == [2, 1]  # errors 3 (worst) and 2 (median)
+    for a, b in zip(right, wrong):
+        edge = _coverage_in_crop(OBJECTS[a.object], paths["crops"], a.object, mesh)
+        on = _drawn(a, paths["crops"], a.object)
+        off = _drawn(b, paths["crops"], b.object) & ~on  # what only the turned (red) outline drew
+        assert on.sum() > 200 and off.sum() > 200
+        assert edge[on].mean() > 0.95, edge[on].mean()
+        assert edge[off].mean() < 0.6, edge[off].mean()
+
+
+def test_near_180_share_counts_errors_over_150_degrees():
+    errors = np.array([10.0, 170.0, 151.0, 149.0, 179.0, np.nan])
+    classes = np.array(["car", "car", "car", "car", "bus", "bus"], object)
+    shares = G.near_180_shares(errors, classes)
+    assert shares == {"bus": 1.0, "car": 0.5, "mean": 0.75}
