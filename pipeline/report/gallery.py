@@ -168,7 +168,7 @@ def gallery_cases(folder: Path, crops: Path, annotations: Path | None) -> list[C
             if not idx:
                 continue
             order = sorted(idx, key=lambda i: (pred["error"][i], int(pred["object"][i])))
-            picks = [("worst", order[-1]), ("median", order[(len(order) - 1) // 2])]
+            picks = [("worst", order[-1]), ("median", order[(len(order) - 1) // 2])][:min(2, len(order))]
             for kind, i in picks:
                 obj = int(pred["object"][i])
                 row = crop_row[obj]
@@ -250,9 +250,8 @@ def attribute_figure(series: list[tuple[str, np.ndarray, dict, np.ndarray]], dpi
             axes[2].plot(*_binned_median(size, errors, edges), marker="o", label=label)
         axes[3].plot(*_binned_median(np.mod(azimuth, 360.0), errors, np.linspace(0, 360, 13)), marker="o",
                      label=label)
-    for ax, name in zip(axes[:2], ("occlusion", "truncation")):
-        ax.set_xticks([0, 1], [f"not {name[:-3]}ed" if name == "occlusion" else "not truncated",
-                               "occluded" if name == "occlusion" else "truncated"])
+    for ax, name, flag in zip(axes[:2], ("occlusion", "truncation"), ("occluded", "truncated")):
+        ax.set_xticks([0, 1], [f"not {flag}", flag])
         ax.set_title(f"by {name}", fontsize=9)
     axes[2].set_xlabel("box diagonal (pixels), quintiles")
     axes[2].set_title("by object size", fontsize=9)
