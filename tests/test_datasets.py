@@ -162,3 +162,23 @@ def test_readme_example_trains_on_a_work_directory(workdir, monkeypatch):
     exec(compile(code, "README.md", "exec"), namespace)
     losses = namespace["losses"]
     assert len(losses) >= 2 and all(np.isfinite(losses))
+
+
+def test_lazy_jitter_items_are_the_jitter_stages_patches(tmp_path):
+    """A lazy jitter.h5 (no stored patches): the dataset's images are JitterSource's warps."""
+    from posepipe.core.executor import execute_stage
+    from posepipe.core.parallel import Runner
+    from posepipe.jitter.dataset import JitterSource
+    from posepipe.testing import jitter_fixture
+
+    jitter_fixture.write_fixture(tmp_path, [jitter_fixture.FixtureObject()], crop_size=32)
+    execute_stage("jitter", tmp_path, {"size": 32}, runner=Runner(jobs=1, show_progress=False))
+    source = JitterSource(tmp_path / "jitter.h5", tmp_path / "annotations.h5")
+    assert not source.stored
+    wd = open_workdir(tmp_path)
+    assert len(wd.jitter) == len(source) > 1
+    for i in (0, len(source) - 1):
+        patch, row = source[i]
+        item = wd.jitter[i]
+        assert np.array_equal(item["image"].permute(1, 2, 0).numpy(), patch)
+        np.testing.assert_allclose(item["target"].numpy(), row["rotvec"], atol=1e-6)
