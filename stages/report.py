@@ -321,7 +321,10 @@ def run(manifest: dict, inputs) -> dict:
         blocks.append(Heading("Azimuth"))
         figure("azimuth-polar.png", "Predicted against true azimuth (trial 0)", F.azimuth_polar(polar, dpi))
     if manifest["gallery"]:
-        _error_sections(evaluations, inputs, dpi, blocks, figure)
+        try:
+            _error_sections(evaluations, inputs, dpi, blocks, figure)
+        except (PosepipeError, OSError, KeyError, ValueError, IndexError) as exc:  # a damaged crops/annotations file
+            inputs.log(f"error gallery left out: {exc}")
     histories = []
     for name, path in inputs.paths.items():
         if name.startswith("history-"):
