@@ -24,6 +24,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("posepipe.synth", "posepipe.jitter", "posepipe.dictionary"),
     ("posepipe.models",),
     ("posepipe.training",),
+    ("posepipe.datasets",),  # the public Python API over the prepared files (reuses the training batches)
     ("posepipe.evaluation",),
     ("posepipe.report",),
     ("posepipe.stages",),

@@ -12,6 +12,7 @@ import h5py
 import numpy as np
 
 from posepipe.core.errors import InputError
+from posepipe.io import contracts as C
 from posepipe.io.h5 import read_strings
 
 TARGETS = ("rotation", "axis-angle", "quaternion")
@@ -65,7 +66,7 @@ class DictionaryLabels:
             names = ["shared"] if "shared" in fh else [c for c in dict.fromkeys(classes) if c in fh]
             if not names:
                 raise InputError("has no dictionary of any class of the data", path=self.path,
-                                 hint="run `posepipe dictionary` over the same data")
+                                 hint=C.rerun_hint("dictionary", suffix=" over the same data"))
             ks = {int(fh[n]["centers"].shape[0]) for n in names if "centers" in fh[n]}
             self.k = ks.pop() if len(ks) == 1 else 0
             if not self.k:

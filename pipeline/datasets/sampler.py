@@ -10,7 +10,6 @@ rendered then the real dataset, so rendered row ``i`` is index ``i`` and real ro
 
 from __future__ import annotations
 
-import numpy as np
 
 from posepipe.core.errors import InputError
 from posepipe.training import data as training_data

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from posepipe.core.errors import InputError
+from posepipe.io import contracts as C
 from posepipe.datasets.h5sets import CropsDataset, JitterDataset, RenderedDataset, target_column
 
 
@@ -25,7 +26,7 @@ class Workdir:
     def split(self, name: str = "test") -> CropsDataset:
         """The crops of one split, as a dataset with the same target, convention and dictionary."""
         if self.crops is None:
-            raise InputError("has no crops.h5", path=self.path, hint="run `posepipe crop`")
+            raise InputError("has no crops.h5", path=self.path, hint=C.first_hint("crops"))
         c = self.crops
         return CropsDataset(c.path, target=c.target, convention=c.convention, transform=c.transform,
                             image_size=c.image_size, classes=c.classes, split=name,
@@ -42,21 +43,13 @@ class Workdir:
         for name, d in (("rendered.h5", rendered), ("jitter.h5", real)):
             if d is None and (sources == "both" or (name == "rendered.h5") == (sources == "rendered")):
                 raise InputError(f"has no {name}", path=self.path,
-                                 hint="run `posepipe prepare renderforcnn`" if name == "rendered.h5"
-                                 else "run `posepipe jitter`")
+                                 hint=C.first_hint("rendered" if name == "rendered.h5" else "jitter"))
         return BalancedBatchSampler(rendered, real, r=r, **kwargs)
 
 
 def _validate(path: Path, kind: str) -> None:
-    """The file's schema, by posepipe.io.contracts when that module exists."""
-    try:
-        from posepipe.io.contracts import open_input  # noqa: F401  (added by another part of posepipe)
-    except ImportError:
-        return
-    try:
-        open_input(path, kind).close()
-    except TypeError:  # a different signature: the datasets' own checks below still apply
-        return
+    """The file opens as the contract ``kind`` of :mod:`posepipe.io.contracts` (one error line if not)."""
+    C.open_input(path, kind).close()
 
 
 def open_workdir(path, *, target: str = "axis-angle", convention: str = "camera", dictionary=None,
@@ -70,19 +63,19 @@ def open_workdir(path, *, target: str = "axis-angle", convention: str = "camera"
     """
     path = Path(path)
     if not path.is_dir():
-        raise InputError("work directory not found", path=path, hint="run `posepipe demo` or give --workdir")
+        raise InputError("work directory not found", path=path, hint="give the work directory of a `posepipe demo` or `posepipe run`")
     target_column(target, convention)
     files = {name: path / f"{name}.h5" for name in ("crops", "rendered", "jitter", "annotations")}
     present = {k: v for k, v in files.items() if v.exists()}
     if not any(k in present for k in ("crops", "rendered", "jitter")):
-        raise InputError("has no crops.h5, rendered.h5 or jitter.h5", path=path, hint="run `posepipe run`")
+        raise InputError("has no crops.h5, rendered.h5 or jitter.h5", path=path, hint="the work directory of a `posepipe demo` or `posepipe run` has them")
     dict_path = None
     if dictionary is not None:
         dict_path = Path(dictionary)
         if not dict_path.is_absolute() and not dict_path.exists():
             dict_path = path / dict_path
         if not dict_path.exists():
-            raise InputError("pose dictionary not found", path=dict_path, hint="run `posepipe dictionary`")
+            raise InputError("pose dictionary not found", path=dict_path, hint=C.first_hint("dictionary"))
         present["dictionary"] = dict_path
     for kind in ("crops", "rendered", "jitter"):
         if kind in present:
