@@ -108,10 +108,10 @@ def _inputs(manifest, workdir: Path) -> dict[str, Path]:
     det = manifest["detections"]
     if det["path"]:
         paths["detections"] = Path(det["path"])
-        if det["format"] != "csv":
-            listed = _image_list_path(manifest, paths["annotations"])
-            if listed is not None:
-                paths["image_list"] = listed
+        listed = _image_list_path(manifest, paths["annotations"])
+        # the MAT formats need it; a CSV uses it (when there) to rank equal scores as the toolkit
+        if listed is not None and (det["format"] != "csv" or det["image_list"] or listed.is_file()):
+            paths["image_list"] = listed
         if not manifest["run"] and not manifest["predictions"] and (workdir / C.CROPS).exists():
             paths["crops"] = workdir / C.CROPS
     evaluation_name(manifest)  # nothing to evaluate: say so now

@@ -86,6 +86,28 @@ def test_ranking_over_images_keeps_file_order_on_ties():
     assert out["AP"] == pytest.approx(2 / 3)
 
 
+def test_equal_scores_across_images_rank_in_image_list_order():
+    """The toolkit collects detections image by image in val.txt order, then sorts stably."""
+    truth = gt([("b", "car", 1, 1, 10, 10), ("c", "car", 1, 1, 10, 10)])
+    # file order: a FP in image a, then a TP in b with the same score, then a TP in c
+    d = dets([("a", "car", 1, 1, 10, 10, 0.5), ("b", "car", 1, 1, 10, 10, 0.5), ("c", "car", 1, 1, 10, 10, 0.4)])
+    tp = D.match_detections(d, truth).true_positive
+    assert tp.tolist() == [False, True, True]
+    # list b, a, c: TP, FP, TP -> precision 1, 1/2, 2/3 at recall 1/2, 1/2, 1 -> AP = 1/2 + 1/2 * 2/3
+    rank = D.image_ranks(d.image, ["b", "a", "c"])
+    assert rank.tolist() == [1, 0, 2]
+    assert D.detection_curves(d.score, tp, 2, image_rank=rank)["AP"] == pytest.approx(5 / 6)
+    # list a, b, c (or no list: sorted ids): FP first -> AP 2/3, whatever the file order
+    assert D.detection_curves(d.score, tp, 2, image_rank=D.image_ranks(d.image, ["a", "b", "c"]))["AP"] == \
+        pytest.approx(2 / 3)
+    flipped = dets([("b", "car", 1, 1, 10, 10, 0.5), ("a", "car", 1, 1, 10, 10, 0.5), ("c", "car", 1, 1, 10, 10, 0.4)])
+    tp2 = D.match_detections(flipped, truth).true_positive
+    assert D.detection_curves(flipped.score, tp2, 2, image_rank=D.image_ranks(flipped.image))["AP"] == \
+        pytest.approx(2 / 3)
+    # within one image, equal scores keep file order; images missing from the list rank after it
+    assert D.image_ranks(["z", "b", "y"], ["b"]).tolist() == [2, 0, 1]
+
+
 def test_arp_avp_count_only_true_positives_with_right_pose():
     truth = gt([("a", "car", 1, 1, 10, 10), ("b", "car", 1, 1, 10, 10)])
     d = dets([("a", "car", 1, 1, 10, 10, 0.9), ("b", "car", 1, 1, 10, 10, 0.8), ("c", "car", 1, 1, 10, 10, 0.7)])

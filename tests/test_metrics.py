@@ -52,10 +52,10 @@ def test_trials_mean_and_sample_std():
 
 
 def test_azimuth_bins_centred_on_zero():
-    # 8 bins of 45 degrees: bin 0 is [-22.5, 22.5)
-    az = np.array([0.0, 22.4, 22.5, 337.5, 337.4, 359.9, -10.0, 90.0, 360.0, np.nan])
-    np.testing.assert_array_equal(M.azimuth_bins(az, 8), [0, 0, 1, 0, 7, 0, 0, 2, 0, -1])
-    np.testing.assert_array_equal(M.azimuth_bins([44.9, 45.0, 135.0, 315.0], 4), [0, 1, 2, 0])
+    # 8 bins of 45 degrees: bin 0 is [0, 22.5) and (337.5, 360); 337.5 itself is in bin 7 (toolkit)
+    az = np.array([0.0, 22.4, 22.5, 337.5, 337.6, 337.4, 359.9, -10.0, 90.0, 360.0, np.nan])
+    np.testing.assert_array_equal(M.azimuth_bins(az, 8), [0, 0, 1, 7, 0, 7, 0, 0, 2, 0, -1])
+    np.testing.assert_array_equal(M.azimuth_bins([44.9, 45.0, 135.0, 315.0, 315.5], 4), [0, 1, 2, 3, 0])
     with pytest.raises(InputError):
         M.azimuth_bins([0.0], 0)
 
@@ -82,3 +82,55 @@ def test_paper_and_camera_errors_differ_as_the_readme_says():
     a, b = so3.angles_to_both(30, 5, 0), so3.angles_to_both(0, 5, 30)
     assert M.rotation_errors_deg(a["rotation_paper"], b["rotation_paper"]) == pytest.approx(2.6, abs=0.05)
     assert M.rotation_errors_deg(a["rotation"], b["rotation"]) == pytest.approx(44.0, abs=0.5)
+
+
+def _find_interval(azimuth, k):
+    """Line-by-line port of the toolkit's find_interval with its interval vector (0-based result)."""
+    w = 360.0 / k
+    a = [0.0] + [w / 2 + j * w for j in range(k)]
+    i = 0
+    for i in range(1, len(a) + 1):
+        if azimuth < a[i - 1]:
+            break
+    ind = i - 1
+    if azimuth > a[-1]:
+        ind = 1
+    return ind - 1
+
+
+@pytest.mark.parametrize("k", [4, 8, 16, 24])
+def test_azimuth_bins_on_every_edge_follow_the_toolkit(k):
+    w = 360.0 / k
+    edges = [w / 2 + j * w for j in range(k)]
+    # hand-worked: edge j opens bin j+1, except the last edge 360 - w/2, which closes bin K-1
+    expected = [j + 1 for j in range(k - 1)] + [k - 1]
+    np.testing.assert_array_equal(M.azimuth_bins(edges, k), expected)
+    assert M.azimuth_bins([360.0 - w / 2 + 1e-9], k).tolist() == [0]
+    assert M.azimuth_bins([0.0], k).tolist() == [0]
+    # and every multiple of 7.5 degrees (all coarse azimuths are multiples of 15) as the port says
+    grid = np.arange(0.0, 360.0, 7.5)
+    assert M.azimuth_bins(grid, k).tolist() == [_find_interval(a, k) for a in grid]
+
+
+@pytest.mark.parametrize("k", [4, 8, 16, 24])
+def test_avp_with_ground_truth_and_detections_on_bin_edges(k):
+    """Ground truth exactly on every edge; a detection on the same edge, and one a degree below
+    it. Toolkit: edge j < K-1 opens bin j+1 (the one below is wrong), the last edge closes bin K-1
+    (the one below is right)."""
+    from posepipe.pascal3d import detections as D
+    w = 360.0 / k
+    edges = np.array([w / 2 + j * w for j in range(k)])
+    gt_bins = M.azimuth_bins(edges, k)
+    same = M.azimuth_bins(edges, k) == gt_bins
+    below = M.azimuth_bins(edges - 1.0, k) == gt_bins
+    assert same.all()
+    assert below.tolist() == [False] * (k - 1) + [True]
+    # AVP over k true positives (one ground truth each, in edge order, scores falling) with the
+    # predictions a degree below the edges: only the last (lowest-scored) one has the right view,
+    # so the right-pose precision is 1/k at the last rank (made monotone: 1/k everywhere) -> 1/k
+    # (with 315 in bin 0 it would be 0 for every K)
+    tp = np.ones(k, dtype=bool)
+    scores = np.linspace(1.0, 0.5, k)
+    out = D.detection_curves(scores, tp, k, {"AVP": below})
+    assert out["AVP"] == pytest.approx(1.0 / k)
+    assert D.detection_curves(scores, tp, k, {"AVP": same})["AVP"] == pytest.approx(1.0)

@@ -120,18 +120,24 @@ def aggregate_trials(trials: Sequence[dict], metrics: Sequence[str] = METRICS) -
 
 
 def azimuth_bins(azimuth, k: int) -> np.ndarray:
-    """Index of the azimuth bin, K bins of width 360/K centred on 0, 360/K, 2*360/K, ...
+    """Index of the azimuth bin, K bins of width 360/K centred on 0, 360/K, 2*360/K, ...,
+    exactly as the toolkit's ``find_interval`` (VDPM ``compute_recall_precision_accuracy.m``).
 
-    Convention: degrees (any real value, taken mod 360); bin i covers
-    ``[i*w - w/2, i*w + w/2)`` with ``w = 360/K``, so bin 0 straddles 0. (The toolkit's
-    ``find_interval`` puts an azimuth of exactly ``360 - w/2`` into bin K-1 instead of 0; a
-    measure-zero difference.) NaN azimuths give -1.
+    Convention: degrees (any real value, taken mod 360); ``w = 360/K``. The toolkit's edges are
+    ``[0, w/2, w/2 + w, ..., 360 - w/2]``: bin i (0-based) covers ``[i*w - w/2, i*w + w/2)``,
+    bin 0 straddles 0 (``[0, w/2)`` and only azimuths *strictly above* ``360 - w/2``), and the
+    last bin K-1 is closed, ``[360 - 3w/2, 360 - w/2]``: an azimuth of exactly ``360 - w/2``
+    (315 for K = 4, a multiple of 15 that real coarse records hold) is in bin K-1, not 0.
+    The edges are computed as the toolkit's colon range, ``w/2 + j*w``. NaN azimuths give -1.
     """
     if int(k) < 1:
         raise InputError(f"number of azimuth bins must be at least 1, got {k}")
-    a = np.asarray(azimuth, dtype=np.float64)
-    width = 360.0 / int(k)
-    shifted = np.mod(np.nan_to_num(a, nan=0.0) + width / 2.0, 360.0)
-    bins = np.floor(shifted / width).astype(np.int64)
-    bins = np.where(bins >= k, 0, bins)  # rounding at 360 - eps
-    return np.where(np.isnan(a), -1, bins)
+    k = int(k)
+    a = np.mod(np.nan_to_num(np.asarray(azimuth, dtype=np.float64), nan=0.0), 360.0)
+    width = 360.0 / k
+    edges = np.concatenate([[0.0], width / 2.0 + np.arange(k) * width])  # K + 1 edges
+    # find_interval: 1-based index of the first edge above a, minus 1 (K if none is above)
+    ind = np.minimum(np.searchsorted(edges, a, side="right"), k)
+    ind = np.where(a > edges[-1], 1, ind)
+    bins = (ind - 1).astype(np.int64)
+    return np.where(np.isnan(np.asarray(azimuth, dtype=np.float64)), -1, bins)

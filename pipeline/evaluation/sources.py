@@ -236,7 +236,7 @@ def _detection_poses(manifest, paths, runner, predictors, det, match, gt, object
     return None
 
 
-def _score_detections(manifest, det, match, gt, objects, poses, scored_rows, conventions) -> dict:
+def _score_detections(manifest, det, match, gt, objects, poses, scored_rows, conventions, det_rank=None) -> dict:
     bins = [int(k) for k in manifest["detections"]["avp_bins"]]
     gt_truth = gt_from_annotations(objects, gt.object)
     gt_fine = objects["has_viewpoint"][gt.object]
@@ -271,7 +271,8 @@ def _score_detections(manifest, det, match, gt, objects, poses, scored_rows, con
             for cls in classes:
                 sel = det.cls == cls
                 entry = detmod.detection_curves(det.score[sel], tp[sel], gt.count(cls),
-                                                {k: v[sel] for k, v in correct.items()})
+                                                {k: v[sel] for k, v in correct.items()},
+                                                image_rank=None if det_rank is None else det_rank[sel])
                 # scored objects of this class that a true positive took, and their errors
                 objs = scored_gt[scored_cls == cls]
                 taken = {int(g): float(e) for g, e in zip(match.gt[sel & tp], errors[sel & tp])}
@@ -316,13 +317,14 @@ def evaluate_detections(manifest: dict, paths: dict, objects: dict, runner, log:
         scored_rows = np.flatnonzero((objects["split"] == split) & objects["has_viewpoint"] & ~objects["truncated"]
                                      & ~objects["occluded"] & ~objects["difficult"])
     image_ids = None
-    if spec["format"] != "csv":
-        listed = paths.get("image_list")
-        if listed is None:
-            raise InputError(f"the {spec['format']} format needs the image list (val.txt)",
-                             hint="set detections.image_list or --image-list")
+    listed = paths.get("image_list")
+    if spec["format"] != "csv" and listed is None:
+        raise InputError(f"the {spec['format']} format needs the image list (val.txt)",
+                         hint="set detections.image_list or --image-list")
+    if listed is not None:  # also ranks equal scores across images, as the toolkit does
         image_ids = detmod.read_image_list(listed)
     det = detmod.read_detections(paths["detections"], spec["format"], image_ids)
+    det_rank = detmod.image_ranks(det.image, image_ids)
     in_split = np.flatnonzero(objects["split"] == split)
     stems = np.asarray([Path(p).stem for p in objects["image"][in_split]], dtype=object)
     gt = detmod.ground_truth(stems, objects["class"][in_split], objects["bbox"][in_split],
@@ -335,7 +337,7 @@ def evaluate_detections(manifest: dict, paths: dict, objects: dict, runner, log:
                "detections": len(det), "true_positives": int(match.true_positive.sum()),
                "ground_truth": {c: gt.count(c) for c in CLASSES if c in det.classes},
                "per_convention": _score_detections(manifest, det, match, gt, objects, poses, scored_rows,
-                                                   conventions_of(manifest["convention"]))}
+                                                   conventions_of(manifest["convention"]), det_rank)}
     return DetectionEvaluation(section, det, match, gt, poses)
 
 

@@ -22,7 +22,8 @@ per class over all test images, ground truth marked difficult is removed before 
 else (a detection on it is a false positive and it is not counted in recall); in each image
 the detections, in descending score order, take the ground-truth box of highest IoU (the
 first on ties); IoU >= 0.5 with a box not yet taken is a true positive, anything else a false
-positive; detections are then ranked by score over all images (ties keep file order) and
+positive; detections are then ranked by score over all images (ties in the order of the image list,
+VOC ``val.txt``, then file order: :func:`image_ranks`) and
 AP is the all-points area under the precision-recall curve with precision made monotone
 from the right (``VOCap``). The pose variants (ARP, AVP) use the same recall but count a
 detection in the "precision" only when it is a true positive with a correct pose.
@@ -415,19 +416,27 @@ def voc_ap(recall, precision) -> float:
     return float(np.sum((mrec[steps] - mrec[steps - 1]) * mpre[steps]))
 
 
-def detection_curves(scores, true_positive, n_ground_truth: int, correct: dict[str, np.ndarray] | None = None) -> dict:
+def detection_curves(scores, true_positive, n_ground_truth: int, correct: dict[str, np.ndarray] | None = None,
+                     image_rank=None) -> dict:
     """AP, and the pose-aware AP of each criterion in ``correct``, for one class.
 
     ``scores`` (M,) and ``true_positive`` (M,) in file order; ``correct[name]`` (M,) bool: the
-    detection's pose is right (only read where it is a true positive). Returns
-    ``{"AP": float, name: float, ...}`` (None when the class has no ground truth).
+    detection's pose is right (only read where it is a true positive). ``image_rank`` (M,) int:
+    the position of each detection's image in the image list (:func:`image_ranks`); equal
+    scores then rank as the toolkit ranks them (it collects detections image by image in the
+    list's order and sorts them stably): by image rank, then file order. Without it, equal
+    scores keep file order. Returns ``{"AP": float, name: float, ...}`` (None when the class
+    has no ground truth).
     """
     correct = correct or {}
     if n_ground_truth <= 0:
         return {"AP": None, **{name: None for name in correct}}
     scores = np.asarray(scores, dtype=np.float64)
     tp = np.asarray(true_positive, dtype=bool)
-    order = np.argsort(-scores, kind="stable")
+    if image_rank is None:
+        order = np.argsort(-scores, kind="stable")
+    else:
+        order = np.lexsort((np.arange(scores.size), np.asarray(image_rank, dtype=np.int64), -scores))
     tp_sorted = tp[order]
     ranks = np.arange(1, tp.size + 1, dtype=np.float64)
     cum_tp = np.cumsum(tp_sorted)
@@ -437,6 +446,20 @@ def detection_curves(scores, true_positive, n_ground_truth: int, correct: dict[s
         good = tp_sorted & np.asarray(flags, dtype=bool)[order]
         out[name] = voc_ap(recall, np.cumsum(good) / ranks if tp.size else np.zeros(0))
     return out
+
+
+def image_ranks(images, image_ids: Sequence[str] | None = None) -> np.ndarray:
+    """Position of each of ``images`` in the image list ``image_ids`` (the toolkit's
+    ``val.txt`` order, which decides the ranking of equal scores across images).
+
+    Without a list, the sorted image ids (VOC image sets are sorted). Images missing from the
+    list rank after it, in sorted order.
+    """
+    images = [str(i) for i in np.asarray(images, dtype=object).tolist()]
+    position = {name: j for j, name in enumerate(image_ids or [])}
+    extra = sorted(set(images) - set(position))
+    position.update({name: len(position) + j for j, name in enumerate(extra)})
+    return np.asarray([position[name] for name in images], dtype=np.int64)
 
 
 def finite_or_none(x) -> float | None:
