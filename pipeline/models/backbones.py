@@ -4,7 +4,9 @@
 without its last layer: 4096-d) and ``small`` (a 4-block CNN with GroupNorm, 128-d, for CPU
 work and tests). Weights: ``pretrained`` is the name of a torchvision weights enum member
 (``IMAGENET1K_V1``, ``IMAGENET1K_V2``, ``DEFAULT``; loading them needs torchvision's cache or
-the network), ``weights`` a state_dict file (of the feature network, or of the full torchvision
+the network), ``auto`` (the train manifest's default, :func:`resolve_pretrained`: the paper's
+ImageNet ``IMAGENET1K_V1`` for the torchvision backbones unless a ``weights`` file is given,
+none for ``small``) or ``none`` / empty (random initialisation, on purpose), ``weights`` a state_dict file (of the feature network, or of the full torchvision
 model: its last layer's keys are dropped). Images: uint8 RGB, resized to ``image_size`` and
 normalised with the ImageNet mean and standard deviation (what torchvision's weights expect;
 the small CNN uses the same).
@@ -53,22 +55,79 @@ def small_cnn(width: int = 32) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+PAPER_PRETRAINED = "IMAGENET1K_V1"  # the paper fine-tunes the PyTorch model zoo's ImageNet ResNet-50
+NO_WEIGHTS = ("", "none")
+
+
+def resolve_pretrained(name: str, pretrained: str, weights: str | Path = "") -> str:
+    """The torchvision weights to load ('' for none): ``auto`` is ``IMAGENET1K_V1`` for the
+    torchvision backbones without a ``weights`` file, none for ``small`` or with one."""
+    if pretrained == "auto":
+        return "" if name == "small" or weights else PAPER_PRETRAINED
+    return "" if pretrained in NO_WEIGHTS else pretrained
+
+
+def _weights_enum(name: str, pretrained: str):
+    import torchvision
+
+    try:
+        enum = torchvision.models.get_model_weights(name)
+        return enum.DEFAULT if pretrained == "DEFAULT" else enum[pretrained]
+    except KeyError:
+        names = ", ".join(["DEFAULT"] + [w.name for w in torchvision.models.get_model_weights(name)])
+        raise InputError(f"unknown torchvision weights {pretrained!r} for {name}", hint=f"one of {names}") from None
+
+
+def pretrained_cache_path(name: str, pretrained: str) -> Path:
+    """Where torch's hub cache holds (or would hold) these torchvision weights
+    (``$TORCH_HOME/hub/checkpoints/<file of the URL>``, as ``torch.hub.load_state_dict_from_url``)."""
+    import torch.hub
+
+    url = _weights_enum(name, pretrained).url
+    return Path(torch.hub.get_dir()) / "checkpoints" / Path(url.split("?")[0]).name
+
+
+def ensure_pretrained(name: str, pretrained: str, weights: str | Path = "") -> Path | None:
+    """Make sure the weights that :func:`build_backbone` will load are in torch's cache
+    (downloading them if they are not); call it before any work. One :class:`InputError` line
+    otherwise: which weights, where torch looked, and the two ways on. None: nothing to load."""
+    if name not in BACKBONES:
+        raise InputError(f"unknown backbone {name!r}", hint=f"one of {', '.join(BACKBONES)}")
+    chosen = resolve_pretrained(name, pretrained, weights)
+    if not chosen:
+        return None
+    if name == "small":
+        raise InputError("the small CNN has no torchvision weights", hint="use --weights FILE or --pretrained none")
+    import torch.hub
+
+    path = pretrained_cache_path(name, chosen)
+    if path.is_file():
+        return path
+    url = _weights_enum(name, chosen).url
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        torch.hub.download_url_to_file(url, str(path), progress=False)
+    except Exception as exc:  # urllib's URLError/HTTPError are OSErrors; others on a broken proxy
+        reason = str(getattr(exc, "reason", "") or exc).strip().splitlines()[0][:120] if str(exc) else type(exc).__name__
+        raise InputError(f"ImageNet weights {name}.{chosen} are not in torch's cache ({path}) and could not be "
+                         f"downloaded ({reason})",
+                         hint="pass a saved state_dict with --weights FILE, or --pretrained none to train from "
+                              "scratch on purpose") from None
+    return path
+
+
 def _torchvision_model(name: str, pretrained: str):
     import torchvision
 
-    weights = None
-    if pretrained:
-        try:
-            enum = torchvision.models.get_model_weights(name)
-            weights = enum.DEFAULT if pretrained == "DEFAULT" else enum[pretrained]
-        except KeyError:
-            names = ", ".join(["DEFAULT"] + [w.name for w in torchvision.models.get_model_weights(name)])
-            raise InputError(f"unknown torchvision weights {pretrained!r} for {name}", hint=f"one of {names}") from None
+    weights = _weights_enum(name, pretrained) if pretrained else None
+    if weights is not None:
+        ensure_pretrained(name, pretrained)
     try:
         return torchvision.models.get_model(name, weights=weights)
-    except (OSError, RuntimeError, ValueError) as exc:  # urllib errors are OSError subclasses
-        raise InputError(f"cannot load torchvision weights {name}.{pretrained}: {exc}",
-                         hint="without network access, pass a saved state_dict with --weights FILE") from None
+    except (OSError, RuntimeError, ValueError) as exc:  # a damaged cache file
+        raise InputError(f"cannot load torchvision weights {name}.{pretrained} from "
+                         f"{pretrained_cache_path(name, pretrained)}: {str(exc).splitlines()[0][:160]}",
+                         hint="pass a saved state_dict with --weights FILE, or --pretrained none") from None
 
 
 def build_backbone(name: str, pretrained: str = "", weights: str | Path = "", freeze: bool = False,
@@ -76,6 +135,7 @@ def build_backbone(name: str, pretrained: str = "", weights: str | Path = "", fr
     """The feature network and its spec (feature size, input size, normalisation)."""
     if name not in BACKBONES:
         raise InputError(f"unknown backbone {name!r}", hint=f"one of {', '.join(BACKBONES)}")
+    pretrained = resolve_pretrained(name, pretrained, weights)
     if name == "small":
         if pretrained:
             raise InputError("the small CNN has no torchvision weights", hint="use --weights FILE or no --pretrained")
