@@ -35,9 +35,10 @@ CHECKS = {
     "network.bin_delta_width": Check(min=0),
     "loss.k": Check(min=0),
     "loss.alpha": Check(min=0),
-    "loss.gamma": Check(min=0),
+    "loss.gamma": Check(types=(float, int, str), min=0),  # a number, or "dictionary" (the paper's rule)
     "loss.warmup_model": Check(choices=("",) + MODELS),
     "loss.warmup_epochs": Check(min=0),
+    "loss.warmup_alpha": Check(min=0),
     "optim.lr": Check(min=0),
     "optim.lr_decay": Check(min=0),
 }
@@ -141,6 +142,10 @@ def check_manifest(manifest: dict) -> None:
         raise InputError(f"loss.warmup_model {warm!r} must be ms or ms+ (the same network)", path="manifest")
     if warm and (warm.endswith("+") != model.endswith("+")):
         raise InputError(f"warm-up model {warm} and model {model} have different Delta networks", path="manifest")
+    gamma = manifest["loss"]["gamma"]
+    if isinstance(gamma, str) and gamma != "dictionary":
+        raise InputError(f"loss.gamma must be a number or \"dictionary\" (the dictionary's rule gamma), got {gamma!r}",
+                         path="manifest")
     widths = manifest["network"]["head_widths"]
     if not all(isinstance(w, int) and not isinstance(w, bool) and w > 0 for w in widths):
         raise InputError(f"network.head_widths must be positive integers, got {widths!r}", path="manifest")
@@ -156,6 +161,10 @@ def check_manifest(manifest: dict) -> None:
 
 def run(manifest: dict, inputs) -> dict:
     check_manifest(manifest)
+    from posepipe.models.backbones import ensure_pretrained
+
+    net = manifest["network"]
+    ensure_pretrained(net["backbone"], net["pretrained"], net["weights"])  # before any work
     from posepipe.training.run import train_all
 
     return train_all(manifest, inputs)
@@ -206,7 +215,8 @@ STAGE = Stage(
                metavar="N"),
         Option(("--seed",), "seed", "Base seed of the trials.", metavar="N"),
         Option(("--backbone",), "network.backbone", "Feature network.", choices=BACKBONES),
-        Option(("--pretrained",), "network.pretrained", "torchvision weights (IMAGENET1K_V1, DEFAULT, ...).",
+        Option(("--pretrained",), "network.pretrained", "torchvision weights: auto (ImageNet IMAGENET1K_V1 for "
+               "the torchvision backbones), none (from scratch), IMAGENET1K_V2, DEFAULT, ...",
                metavar="NAME"),
         Option(("--weights",), "network.weights", "state_dict file of the feature network.", metavar="FILE"),
         Option(("--freeze/--no-freeze",), "network.freeze", "Keep the feature network fixed."),

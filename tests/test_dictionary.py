@@ -26,7 +26,7 @@ from posepipe.io.h5 import read_strings, write_strings
 from posepipe.core.parallel import Runner
 
 CLASSES = ("boat", "car", "chair")
-FAST = {"k": 6, "n_init": 1}
+FAST = {"k": 6, "n_init": 1, "per_class": True}  # per-class groups: the tests read each class's
 
 
 def write_pose_file(path: Path, n: int, seed: int, classes=CLASSES, extra: dict | None = None) -> None:
@@ -188,7 +188,7 @@ def test_classes_key_restricts_the_dictionaries(workdir):
 # --------------------------------------------------------------------------- sweep
 
 def test_sweep_writes_the_floor_table(workdir):
-    result = execute_stage("dictionary", workdir, {"k": [4, 16], "n_init": 1})
+    result = execute_stage("dictionary", workdir, {"k": [4, 16], "n_init": 1, "per_class": True})
     assert result.output == workdir / "dictionary-sweep.h5" and not (workdir / "dictionary.h5").exists()
     assert "euclidean K-Means" in result.summary and "geodesic K-Means" in result.summary
     with h5py.File(result.output, "r") as fh:

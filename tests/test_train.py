@@ -37,17 +37,20 @@ def workdir(tmp_path):
 
 @pytest.mark.parametrize("model", MODELS)
 def test_every_model_trains_and_writes_its_run(workdir, model):
-    result = execute_stage("train", workdir, values=values(model))
+    # the fixture's dictionary has gamma 10, not the rule gamma mx / mx+ take by default
+    result = execute_stage("train", workdir, values=values(model, **({"loss__gamma": 10.0} if model in ("mx", "mx+")
+                                                                     else {})))
     run = Path(result.output)
     assert run == workdir / "runs" / f"{model}-axis-angle"
     info = json.loads((run / "run.json").read_text())
     assert info["model"] == model and info["convention"] == "camera" and info["classes"] == ["aeroplane", "car"]
     assert info["image_size"] == 16 and info["backbone"] == "small"
     history = json.loads((run / "trial-0" / "history.json").read_text())["epochs"]
-    warm = model in ("mg", "mg+", "mr", "mr+")
-    assert [e["model"] for e in history] == ([model.replace("g", "s").replace("r", "s")] if warm else []) + [model]
+    warm = {"mg": "ms", "mg+": "ms+", "mr": "ms", "mr+": "ms+", "mx": "ms", "mx+": "ms+", "mxp": "ms", "mxp+": "ms+"}
+    assert [e["model"] for e in history] == ([warm[model]] if model in warm else []) + [model]
     assert all(np.isfinite(e["loss"]) for e in history)
-    assert [e["lr"] for e in history] == pytest.approx([1e-4] * len(history))  # each phase restarts at lr
+    # one Adam, one schedule across warm-up and the model's epochs (the released code)
+    assert [e["lr"] for e in history] == pytest.approx([1e-4 * 0.1 ** i for i in range(len(history))])
     for name in ("model.pt", "manifest.json", f"checkpoint-epoch{len(history)}.pt"):
         assert (run / "trial-0" / name).is_file()
 

@@ -86,8 +86,30 @@ def _read_targets(fh: h5py.File, column: str, path: str, dim: int) -> np.ndarray
     return values
 
 
+RULE_GAMMA = "dictionary"  # loss.gamma: the dictionary's own gamma, which must be the paper's rule
+
+
+def check_rule_gamma(group, centers: np.ndarray, repr: str, path, name: str) -> float:
+    """``loss.gamma = "dictionary"``: the gamma stored with ``group`` must be the paper's rule
+    ``0.5 / min_{i != j} d(z_i, z_j)^2`` of its own centres (``posepipe dictionary`` with
+    ``gamma = 0``), recomputed here with the group's metric. Returns it."""
+    from posepipe.dictionary.kmeans import default_gamma
+
+    if "gamma" not in group.attrs:
+        raise InputError(f"dictionary {name!r} stores no gamma", path=path,
+                         hint=f"run `{C.producer_command('dictionary')} --gamma 0`")
+    stored = float(group.attrs["gamma"])
+    metric = str(group.attrs.get("metric", "euclidean"))
+    rule = default_gamma(np.asarray(group["centers"][()], dtype=np.float64), repr, metric)
+    if not math.isclose(stored, rule, rel_tol=1e-6):
+        raise InputError(f"dictionary {name!r} has soft labels of gamma {stored:g}, not the paper's rule "
+                         f"0.5 / min distance^2 = {rule:g} of its key poses (loss.gamma = \"dictionary\")", path=path,
+                         hint=f"run `{C.producer_command('dictionary')} --gamma 0`, or set loss.gamma to {stored:g}")
+    return stored
+
+
 def load_dictionary(path: str, classes: list[str], repr: str, convention: str, dim: int, k: int,
-                    lengths: dict[int, int], need_soft: bool, gamma: float | None) -> Dictionary:
+                    lengths: dict[int, int], need_soft: bool, gamma: float | str | None) -> Dictionary:
     subgroup = {RENDERED: "rendered", REAL: "jitter"}
     with C.open_input(path, "dictionary", what="the pose dictionary") as fh:
         shared = "shared" in fh
@@ -110,13 +132,17 @@ def load_dictionary(path: str, classes: list[str], repr: str, convention: str, d
             if conv is not None and str(conv) != convention:
                 raise InputError(f"dictionary {name!r} is in the {conv!r} convention, the run uses {convention!r}",
                                  path=path, hint="use the same convention for dictionary and train")
-            if need_soft and gamma is not None and "gamma" in g.attrs and \
+            if need_soft and gamma == RULE_GAMMA:
+                check_rule_gamma(g, c, repr, path, name)
+            elif need_soft and gamma is not None and "gamma" in g.attrs and \
                     not math.isclose(float(g.attrs["gamma"]), gamma, rel_tol=1e-6):
                 raise InputError(f"dictionary {name!r} has soft labels of gamma {float(g.attrs['gamma'])}, the model "
                                  f"uses gamma {gamma}", path=path, hint=f"run `{C.producer_command('dictionary')} --gamma {gamma}`")
             centers.append(c)
             if name not in group_names:
                 group_names.append(name)
+        if gamma == RULE_GAMMA:  # the rule's value, as stored (the first group's where per class)
+            gamma = float(fh[group_names[0]].attrs["gamma"]) if need_soft else None
         d = Dictionary(np.stack(centers), k, gamma, group_names=group_names)
         for source, n in lengths.items():
             labels = np.full(n, -1, dtype=np.int64)

@@ -2,8 +2,12 @@
 
 Phases: ``loss.warmup_epochs`` epochs of ``loss.warmup_model`` (``mg``, ``mg+``, ``mr``,
 ``mr+`` start from one epoch of ``ms`` / ``ms+``, as the paper does), then ``epochs`` epochs
-of the model's own loss. Each phase starts a fresh Adam at ``optim.lr``; the learning rate is
-multiplied by ``optim.lr_decay`` after every epoch of the phase.
+of the model's own loss. The warm-up uses its own model's alpha (``loss.warmup_alpha``: M_S and
+M_S+ have alpha = 1), not the model's (:func:`phase_loss`). By default one Adam and one schedule
+run across the phases (the released code): the learning rate is ``optim.lr`` times
+``optim.lr_decay`` per epoch counted from the first epoch of the trial; ``optim.restart_per_phase``
+= true starts a fresh Adam at ``optim.lr`` at every phase, decayed per epoch of the phase
+(:func:`phase_schedule`).
 
 Determinism: the network is initialised from a torch seed derived from (seed, trial); before
 every step the global torch RNG is seeded from (seed, trial, epoch, step) (dropout of
@@ -143,6 +147,25 @@ def phases(manifest: dict) -> list[Phase]:
     return out
 
 
+def phase_loss(manifest: dict, phase: Phase) -> dict:
+    """The loss settings of ``phase``: the model's own ``loss.alpha``, or for a warm-up phase the
+    warm-up model's (``loss.warmup_alpha``; 1 for M_S / M_S+, the paper's)."""
+    loss = manifest["loss"]
+    warm = phase.model != manifest["model"]
+    return {"alpha": float(loss.get("warmup_alpha", loss["alpha"]) if warm else loss["alpha"])}
+
+
+def phase_schedule(manifest: dict, plan: list[Phase], epoch: int) -> tuple[bool, float]:
+    """``(fresh_optimiser, lr)`` of ``epoch``: one Adam and one per-epoch decay across all phases
+    (default, the released code), or with ``optim.restart_per_phase`` a fresh Adam at ``optim.lr``
+    at each phase start, decayed per epoch of the phase."""
+    o = manifest["optim"]
+    phase = phase_of(plan, epoch)
+    restart = bool(o.get("restart_per_phase", False))
+    first = phase.start if restart else 0
+    return epoch == first, o["lr"] * o["lr_decay"] ** (epoch - first)
+
+
 def phase_of(plan: list[Phase], epoch: int) -> Phase:
     for p in plan:
         if p.start <= epoch < p.start + p.epochs:
@@ -254,11 +277,11 @@ def train_trial(manifest: dict, config: dict, data: TrainingData, trial: int, fo
     done_steps = 0
     for epoch in range(start, total):
         phase = phase_of(plan, epoch)
-        if optimizer is None or epoch == phase.start:
+        fresh, lr = phase_schedule(manifest, plan, epoch)
+        if optimizer is None or fresh:
             optimizer = make_optimizer(model, manifest)
-            if state is not None and epoch == start and epoch != phase.start and state.get("optimizer"):
+            if state is not None and epoch == start and not fresh and state.get("optimizer"):
                 optimizer.load_state_dict(state["optimizer"])
-        lr = manifest["optim"]["lr"] * manifest["optim"]["lr_decay"] ** (epoch - phase.start)
         for group in optimizer.param_groups:
             group["lr"] = lr
         batches = epoch_batches(data, r, steps, seed, trial, epoch, categories)
@@ -280,7 +303,7 @@ def train_trial(manifest: dict, config: dict, data: TrainingData, trial: int, fo
                 losses = per_sample_loss(phase.model, manifest["repr"], outputs, batch["target"].to(device),
                                          batch["label"].to(device), batch["soft_label"].to(device),
                                          centers[category] if centers.shape[1] else None,
-                                         alpha=manifest["loss"]["alpha"])
+                                         **phase_loss(manifest, phase))
                 loss = losses.sum() * (info.world / global_batch)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
