@@ -65,6 +65,12 @@ def model_loss(model: str, cfg: dict) -> dict:
     return loss
 
 
+def _dictionary_gamma(loss: dict) -> float:
+    """The dictionary stage's gamma for a model's loss: 0 (the paper's rule) for gamma = "dictionary"."""
+    gamma = loss.get("gamma", 0.0)
+    return 0.0 if gamma == "dictionary" else float(gamma)
+
+
 def dictionary_file(repr_: str, k: int, gamma: float) -> str:
     tag = "aa" if repr_ == "axis-angle" else "quat"
     return f"dictionary-{tag}-k{k}" + (f"-g{gamma:g}" if gamma else "") + ".h5"
@@ -127,7 +133,7 @@ def main() -> int:
     for r in plan:
         loss = model_loss(r["model"], cfg)
         if loss.get("k", 0):
-            gamma = float(loss.get("gamma", 0.0)) if r["model"].startswith("mx") else 0.0
+            gamma = _dictionary_gamma(loss) if r["model"].startswith("mx") else 0.0
             dictionaries[(r["repr"], int(loss["k"]), gamma)] = None
     for (repr_, k, gamma) in sorted(dictionaries):
         out = dictionary_file(repr_, k, gamma)
@@ -143,7 +149,7 @@ def main() -> int:
                   "data.steps_per_epoch": t["steps_per_epoch"], "data.workers": t["workers"],
                   "optim.lr": t["lr"], "optim.lr_decay": t["lr_decay"], "trials": t["trials"], "device": "cpu"}
         if loss.get("k", 0):
-            gamma = float(loss.get("gamma", 0.0)) if r["model"].startswith("mx") else 0.0
+            gamma = _dictionary_gamma(loss) if r["model"].startswith("mx") else 0.0
             values["data.dictionary"] = dictionary_file(r["repr"], int(loss["k"]), gamma)
             values["loss.k"] = int(loss["k"])
         step(log, "train", workdir, values, runner)

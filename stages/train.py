@@ -190,6 +190,22 @@ def resume_action(value, manifest: dict, workdir: Path, log) -> Path:
     return result.output
 
 
+def show_manifest_action(value, manifest: dict, workdir: Path, log) -> Path:
+    """``--show-manifest``: print the effective manifest (train.toml, the model's file, --manifest,
+    flags) as JSON and the weights ``pretrained = auto`` resolves to, without training; the last
+    line is the run folder it would write."""
+    from posepipe.models.backbones import resolve_pretrained
+
+    check_manifest(manifest)
+    net = manifest["network"]
+    log(json.dumps(manifest, indent=2, sort_keys=True))
+    chosen = resolve_pretrained(net["backbone"], net["pretrained"], net["weights"])
+    log(f"feature network: {net['backbone']}, "
+        + (f"torchvision weights {chosen}" if chosen else
+           f"weights from {net['weights']}" if net["weights"] else "random initialisation"))
+    return Path(workdir) / output(manifest)
+
+
 STAGE = Stage(
     name="train",
     version=1,
@@ -233,6 +249,8 @@ STAGE = Stage(
         Option(("--k",), "loss.k", "Number of key poses (must match the dictionary).", metavar="K"),
         Option(("--alpha",), "loss.alpha", "Weight of the regression term.", metavar="A"),
         Option(("--lr",), "optim.lr", "Adam learning rate.", metavar="LR"),
+        Option(("--show-manifest",), "show_manifest", "Print the effective manifest (and the weights it loads) "
+               "without training.", is_flag=True, action=show_manifest_action),
         Option(("--resume",), "resume", "Continue an interrupted run from its checkpoints.", is_flag=True,
                action=resume_action),
     ),
@@ -244,6 +262,7 @@ posepipe train mg+ --dictionary dictionary-k16.h5   # the + models use K = 16
 posepipe train mg+ --weights resnet50.pth   # feature network from a saved state_dict
 posepipe train mxp --sources rendered       # data ablation: rendered images only
 posepipe train mg+ --resume                 # after an interruption (kill -9 included)
+posepipe train mx --show-manifest           # the settings a run would use, without training
 torchrun --nproc-per-node 2 -m posepipe.cli.train_distributed mg+ --workdir W   # several processes
 """,
 )

@@ -116,3 +116,19 @@ def test_training_history_follows_one_schedule(workdir):
                                                            "name": "restart"}).output)
     history = json.loads((restart / "trial-0" / "history.json").read_text())["epochs"]
     assert [e["lr"] for e in history] == pytest.approx([1e-4, 1e-4, 1e-5])
+
+
+def test_show_manifest_prints_the_effective_manifest_without_training(tmp_path):
+    from click.testing import CliRunner
+
+    from posepipe.cli.app import main
+
+    result = CliRunner().invoke(main, ["train", "mx+", "--workdir", str(tmp_path), "--show-manifest", "--lr", "3e-4"])
+    assert result.exit_code == 0, result.output
+    text = result.output
+    shown = json.loads(text[text.index("{"):text.rindex("}") + 1])
+    assert shown["model"] == "mx+" and shown["optim"]["lr"] == 3e-4 and shown["loss"]["gamma"] == "dictionary"
+    assert shown["loss"]["k"] == 16 and shown["loss"]["alpha"] == 10.0 and shown["network"]["pretrained"] == "auto"
+    assert "torchvision weights IMAGENET1K_V1" in text
+    assert text.strip().splitlines()[-1].endswith("runs/mx+-axis-angle")
+    assert not (tmp_path / "runs").exists()
