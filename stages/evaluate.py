@@ -153,25 +153,43 @@ def _fmt(stat: dict | None, digits: int) -> str:
     return fmt_stat(stat, digits, separator="+-")  # plain ASCII in the terminal summary
 
 
+CONVENTION_NOTE = {"camera": "camera (truth)", "paper": "paper (vs paper)"}
+
+
 def _summary(result: dict) -> str:
+    """One table per source with the conventions side by side (a row per metric and convention)."""
     lines = []
-    for convention, block in result["metrics"].items():
-        classes = list(block["per_class"])
-        lines.append(f"{result['name']} ({result['split']}, {convention} convention, {result['trials']} trial(s), "
+    blocks = result["metrics"]
+    if blocks:
+        first = next(iter(blocks.values()))
+        classes = list(first["per_class"])
+        lines.append(f"{result['name']} ({result['split']}, {' and '.join(blocks)} convention"
+                     f"{'s side by side' if len(blocks) > 1 else ''}, {result['trials']} trial(s), "
                      f"{result['objects']} objects)")
-        header = ["metric"] + classes + ["mean"]
-        rows = [[M.MEDERR] + [_fmt(block["per_class"][c][M.MEDERR], 1) for c in classes] + [_fmt(block["mean"][M.MEDERR], 2)],
-                [M.ACC] + [_fmt(block["per_class"][c][M.ACC], 2) for c in classes] + [_fmt(block["mean"][M.ACC], 3)]]
+        header = ["metric", "convention"] + classes + ["mean"]
+        rows = []
+        for metric, digits, mean_digits in ((M.MEDERR, 1, 2), (M.ACC, 2, 3)):
+            for convention, block in blocks.items():
+                rows.append([metric, CONVENTION_NOTE.get(convention, convention)]
+                            + [_fmt(block["per_class"][c][metric], digits) for c in classes]
+                            + [_fmt(block["mean"][metric], mean_digits)])
         lines += text_table(header, rows)
     det = result.get("detection")
     if det:
-        for convention, block in det["per_convention"].items():
-            classes = list(block["per_class"])
-            lines.append(f"detections ({det['format']}, {det['detections']} boxes, {convention} convention)")
-            header = ["metric"] + classes + ["mean"]
-            rows = [[name] + [_fmt(block["per_class"][c][name], 3) for c in classes] + [_fmt(block["mean"][name], 3)]
-                    for name in block["metrics"]]
-            lines += text_table(header, rows)
+        per = det["per_convention"]
+        first = next(iter(per.values()))
+        classes = list(first["per_class"])
+        lines.append(f"detections ({det['format']}, {det['detections']} boxes, {' and '.join(per)} convention"
+                     f"{'s side by side' if len(per) > 1 else ''})")
+        header = ["metric", "convention"] + classes + ["mean"]
+        rows = []
+        for name in first["metrics"]:
+            for convention, block in per.items():
+                if name in block["metrics"]:
+                    rows.append([name, CONVENTION_NOTE.get(convention, convention)]
+                                + [_fmt(block["per_class"][c][name], 3) for c in classes]
+                                + [_fmt(block["mean"][name], 3)])
+        lines += text_table(header, rows)
     return "\n".join(lines)
 
 
@@ -240,7 +258,7 @@ STAGE = Stage(
     },
     examples="""
 posepipe evaluate mg+-axis-angle            # the run folder runs/mg+-axis-angle of `posepipe train mg+`
-posepipe evaluate mg+-axis-angle --convention both
+posepipe evaluate mg+-axis-angle --convention camera   # the truth only
 posepipe evaluate --predictions other_method.h5 --name other
 posepipe evaluate mg+-axis-angle --detections ../shared/pascal3d/detections --detections-format r4cnn
 posepipe evaluate --detections dets_with_poses.csv --detections-format csv

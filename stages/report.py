@@ -24,7 +24,7 @@ from posepipe.io import contracts as C
 from posepipe.io.runs import trial_dirs
 from posepipe.report.tables import (PAPER_SOURCE, Evaluation, ablation_groups, ablation_table, category_table,
                                     detection_table, load_evaluation, nested_table, paper_results, paper_table,
-                                    quantization_table, side_by_side)
+                                    quantization_table, side_by_side_conventions, conventions_table)
 from posepipe.core.stage import Argument, Check, Option, Stage
 from posepipe.names import CONVENTION_CHOICES as CONVENTIONS
 
@@ -214,17 +214,23 @@ def run(manifest: dict, inputs) -> dict:
                        + ", ".join(e.label for e in evaluations)
                        + ". Our numbers are measured on this work directory's data; the paper's numbers "
                          "(where shown) were measured on the real Pascal3D+ test set."))
+    if present:
+        blocks.append(Heading("Ground-truth boxes, both conventions side by side"))
+        for metric in METRICS:
+            table = conventions_table(evaluations, metric)
+            if table:
+                blocks.append(table)
+        if manifest["paper"]:
+            for metric in METRICS:
+                table = side_by_side_conventions(evaluations, metric)
+                if table:
+                    blocks.append(table)
     for convention in present:
         blocks.append(Heading(f"Ground-truth boxes, {convention} convention"))
         for metric in METRICS:
             table = category_table(evaluations, convention, metric)
             if table:
                 blocks.append(table)
-        if manifest["paper"]:
-            for metric in METRICS:
-                table = side_by_side(evaluations, convention, metric)
-                if table:
-                    blocks.append(table)
         series = [(e.label, e.block(convention)) for e in evaluations if e.block(convention)]
         figure(f"bars-mederr-{convention}.png", f"MedErr per category ({convention} convention), std over trials",
                F.category_bars(series, MEDERR, convention, dpi))

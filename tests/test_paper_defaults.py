@@ -132,3 +132,32 @@ def test_show_manifest_prints_the_effective_manifest_without_training(tmp_path):
     assert "torchvision weights IMAGENET1K_V1" in text
     assert text.strip().splitlines()[-1].endswith("runs/mx+-axis-angle")
     assert not (tmp_path / "runs").exists()
+
+
+def test_evaluate_and_report_show_both_conventions_by_default(tmp_path, monkeypatch):
+    from test_evaluate import FakePredictor, make_workdir
+    from test_report import table_rows
+
+    from posepipe.stages import evaluate as evaluate_stage
+
+    monkeypatch.setattr(evaluate_stage, "PREDICTOR_LOADER", FakePredictor)
+    workdir = make_workdir(tmp_path, trials=1)
+    result = execute_stage("evaluate", workdir, {"run": "fake"})  # no --convention
+    metrics = json.loads((Path(result.output) / "metrics.json").read_text())
+    assert list(metrics["metrics"]) == ["camera", "paper"]
+    # the terminal summary: one table, each metric in both conventions, next to each other
+    lines = result.summary.splitlines()
+    assert "camera and paper conventions side by side" in lines[0]
+    rows = [line for line in lines if line.lstrip("| ").startswith(("MedErr", "Acc"))]
+    assert [("camera" in r, "paper" in r) for r in rows[:2]] == [(True, False), (False, True)]
+    execute_stage("report", workdir)
+    md = (workdir / "report" / "report.md").read_text()
+    both = table_rows(md, "MedErr, mean over categories: camera and paper's conventions side by side")
+    mean = {c: metrics["metrics"][c]["mean"]["MedErr"]["mean"] for c in ("camera", "paper")}
+    assert both["fake (M_G+)"][2:4] == [f"{mean['camera']:.2f}", f"{mean['paper']:.2f}"]
+    assert mean["camera"] != mean["paper"]
+    # the paper's numbers stand beside our paper-convention row, never a camera row alone
+    start = md.index("**MedErr: measured here in both conventions")
+    side = md[start:md.index("\n**", start + 10)]
+    assert "camera convention (the truth)" in side and "paper's convention (comparable" in side
+    assert "MedErr: measured here (camera" not in md

@@ -99,12 +99,12 @@ def test_report_numbers_equal_metrics_json(evaluated):
 
 def test_report_sorting_bold_ablation_and_paper(evaluated):
     md = (evaluated / "report/report.md").read_text()
-    lines = [l for l in md.splitlines() if l.startswith("| fake")]
+    lines = [l for l in md[md.index("**MedErr per category (camera"):].splitlines() if l.startswith("| fake")]
     # the better run (fake) comes first in the MedErr table and its mean is bold
     assert lines[0].startswith("| fake (M_G+)") and "**" in lines[0].split("|")[-2]
     ablation = table_rows(md, "Ablation of repr for M_G+: MedErr (camera")
     assert set(ablation) == {"axis-angle", "quaternion"}
-    side = table_rows(md, "MedErr: measured here (camera")
+    side = table_rows(md, "MedErr: measured here in both conventions")
     paper = next(r for r in paper_results() if r["model"] == "M_G+" and r["metric"] == "MedErr")
     assert side["M_G+"][2:] == [f"{paper[SHORT_NAMES[c]]:.1f}" for c in CLASSES] + [f"{paper['mean']:.2f}"]
     assert "real Pascal3D+" in md

@@ -175,6 +175,69 @@ def side_by_side(evaluations: list[Evaluation], convention: str, metric: str) ->
     return table
 
 
+CONVENTION_LABEL = {"camera": "camera convention (the truth)",
+                    "paper": "paper's convention (comparable with the paper)"}
+
+
+def conventions_table(evaluations: list[Evaluation], metric: str) -> Table | None:
+    """The mean ``metric`` of every evaluation in the camera convention (the truth) and the
+    paper's convention side by side, and the paper's published mean (paper's convention) where
+    the run is one of the paper's models: a camera-convention number never stands alone beside
+    the paper's column."""
+    rows = [e for e in evaluations if e.block("camera") or e.block("paper")]
+    if not rows:
+        return None
+    table = Table(title=f"{metric}, mean over categories: camera and paper's conventions side by side "
+                        "(mean ± std over trials)",
+                  header=["model", "trials", CONVENTION_LABEL["camera"], CONVENTION_LABEL["paper"],
+                          "paper's published (real Pascal3D+, paper's convention)"],
+                  note="Compare the paper's column with the paper's-convention column only.")
+    for e in rows:
+        cells = [e.label, str(e.metrics.get("trials", ""))]
+        for convention in ("camera", "paper"):
+            block = e.block(convention)
+            cells.append(fmt_stat((block.get("mean") or {}).get(metric), MEAN_DIGITS[metric]) if block
+                         else "not evaluated")
+        label = (e.metrics.get("run_info") or {}).get("label")
+        row = paper_row(label, metric) if label else None
+        cells.append(fmt_value(row["mean"], MEAN_DIGITS[metric]) if row else "-")
+        table.add(cells)
+    return table
+
+
+def side_by_side_conventions(evaluations: list[Evaluation], metric: str) -> Table | None:
+    """Per category: each run that is one of the paper's models in both conventions (where
+    evaluated), then the paper's published row (paper's convention)."""
+    pairs = []
+    for e in evaluations:
+        label = (e.metrics.get("run_info") or {}).get("label")
+        row = paper_row(label, metric) if label and (e.block("camera") or e.block("paper")) else None
+        if row is not None:
+            pairs.append((e, row))
+    if not pairs:
+        return None
+    keys = [SHORT_NAMES[c] for c in CLASSES] + ["mean"]
+    table = Table(title=f"{metric}: measured here in both conventions beside the paper (measured on real "
+                        "Pascal3D+, paper's convention)",
+                  header=["model", "source"] + keys,
+                  note="The paper's rows are comparable with the paper's-convention rows only.")
+    digits = [DIGITS[metric]] * len(CLASSES) + [MEAN_DIGITS[metric]]
+    for label in dict.fromkeys(row["model"] for _, row in pairs):
+        group = [(e, r) for e, r in pairs if r["model"] == label]
+        for e, _ in group:
+            for convention in ("camera", "paper"):
+                block = e.block(convention)
+                if not block:
+                    continue
+                per_class = block.get("per_class") or {}
+                ours = [fmt_stat((per_class.get(c) or {}).get(metric), DIGITS[metric]) for c in CLASSES]
+                ours.append(fmt_stat((block.get("mean") or {}).get(metric), MEAN_DIGITS[metric]))
+                table.add([e.label, f"here, {CONVENTION_LABEL[convention]}"] + ours)
+        row = group[0][1]
+        table.add([row["model"], f"paper ({row['table']})"] + [fmt_value(row[k], d) for k, d in zip(keys, digits)])
+    return table
+
+
 # --------------------------------------------------------------------------- ablations
 
 def ablation_groups(evaluations: list[Evaluation]) -> list[tuple[str, list[Evaluation]]]:
