@@ -35,9 +35,10 @@ CHECKS = {
     "network.bin_delta_width": Check(min=0),
     "loss.k": Check(min=0),
     "loss.alpha": Check(min=0),
-    "loss.gamma": Check(min=0),
+    "loss.gamma": Check(types=(float, int, str), min=0),  # a number, or "dictionary" (the paper's rule)
     "loss.warmup_model": Check(choices=("",) + MODELS),
     "loss.warmup_epochs": Check(min=0),
+    "loss.warmup_alpha": Check(min=0),
     "optim.lr": Check(min=0),
     "optim.lr_decay": Check(min=0),
 }
@@ -141,6 +142,10 @@ def check_manifest(manifest: dict) -> None:
         raise InputError(f"loss.warmup_model {warm!r} must be ms or ms+ (the same network)", path="manifest")
     if warm and (warm.endswith("+") != model.endswith("+")):
         raise InputError(f"warm-up model {warm} and model {model} have different Delta networks", path="manifest")
+    gamma = manifest["loss"]["gamma"]
+    if isinstance(gamma, str) and gamma != "dictionary":
+        raise InputError(f"loss.gamma must be a number or \"dictionary\" (the dictionary's rule gamma), got {gamma!r}",
+                         path="manifest")
     widths = manifest["network"]["head_widths"]
     if not all(isinstance(w, int) and not isinstance(w, bool) and w > 0 for w in widths):
         raise InputError(f"network.head_widths must be positive integers, got {widths!r}", path="manifest")
@@ -156,6 +161,10 @@ def check_manifest(manifest: dict) -> None:
 
 def run(manifest: dict, inputs) -> dict:
     check_manifest(manifest)
+    from posepipe.models.backbones import ensure_pretrained
+
+    net = manifest["network"]
+    ensure_pretrained(net["backbone"], net["pretrained"], net["weights"])  # before any work
     from posepipe.training.run import train_all
 
     return train_all(manifest, inputs)
@@ -179,6 +188,22 @@ def resume_action(value, manifest: dict, workdir: Path, log) -> Path:
     if result.summary:
         log(result.summary.rstrip())
     return result.output
+
+
+def show_manifest_action(value, manifest: dict, workdir: Path, log) -> Path:
+    """``--show-manifest``: print the effective manifest (train.toml, the model's file, --manifest,
+    flags) as JSON and the weights ``pretrained = auto`` resolves to, without training; the last
+    line is the run folder it would write."""
+    from posepipe.models.backbones import resolve_pretrained
+
+    check_manifest(manifest)
+    net = manifest["network"]
+    log(json.dumps(manifest, indent=2, sort_keys=True))
+    chosen = resolve_pretrained(net["backbone"], net["pretrained"], net["weights"])
+    log(f"feature network: {net['backbone']}, "
+        + (f"torchvision weights {chosen}" if chosen else
+           f"weights from {net['weights']}" if net["weights"] else "random initialisation"))
+    return Path(workdir) / output(manifest)
 
 
 STAGE = Stage(
@@ -206,7 +231,8 @@ STAGE = Stage(
                metavar="N"),
         Option(("--seed",), "seed", "Base seed of the trials.", metavar="N"),
         Option(("--backbone",), "network.backbone", "Feature network.", choices=BACKBONES),
-        Option(("--pretrained",), "network.pretrained", "torchvision weights (IMAGENET1K_V1, DEFAULT, ...).",
+        Option(("--pretrained",), "network.pretrained", "torchvision weights: auto (ImageNet IMAGENET1K_V1 for "
+               "the torchvision backbones), none (from scratch), IMAGENET1K_V2, DEFAULT, ...",
                metavar="NAME"),
         Option(("--weights",), "network.weights", "state_dict file of the feature network.", metavar="FILE"),
         Option(("--freeze/--no-freeze",), "network.freeze", "Keep the feature network fixed."),
@@ -223,6 +249,8 @@ STAGE = Stage(
         Option(("--k",), "loss.k", "Number of key poses (must match the dictionary).", metavar="K"),
         Option(("--alpha",), "loss.alpha", "Weight of the regression term.", metavar="A"),
         Option(("--lr",), "optim.lr", "Adam learning rate.", metavar="LR"),
+        Option(("--show-manifest",), "show_manifest", "Print the effective manifest (and the weights it loads) "
+               "without training.", is_flag=True, action=show_manifest_action),
         Option(("--resume",), "resume", "Continue an interrupted run from its checkpoints.", is_flag=True,
                action=resume_action),
     ),
@@ -234,6 +262,7 @@ posepipe train mg+ --dictionary dictionary-k16.h5   # the + models use K = 16
 posepipe train mg+ --weights resnet50.pth   # feature network from a saved state_dict
 posepipe train mxp --sources rendered       # data ablation: rendered images only
 posepipe train mg+ --resume                 # after an interruption (kill -9 included)
+posepipe train mx --show-manifest           # the settings a run would use, without training
 torchrun --nproc-per-node 2 -m posepipe.cli.train_distributed mg+ --workdir W   # several processes
 """,
 )
