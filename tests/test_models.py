@@ -144,3 +144,31 @@ def test_bad_weights_and_unknown_pretrained_name_are_input_errors(tmp_path):
         build_backbone("resnet50", pretrained="NO_SUCH_WEIGHTS")
     with pytest.raises(InputError, match="unknown backbone"):
         build_backbone("resnet7")
+
+
+@pytest.mark.parametrize("size", [32, 48, 64])
+def test_small_flat_flattens_the_last_feature_map(size):
+    net, spec = build_backbone("small_flat", image_size=size)
+    assert spec.feature_dim == 512 and spec.image_size == size
+    linear = [m for m in net.modules() if isinstance(m, nn.Linear)]
+    assert len(linear) == 1 and linear[0].in_features == 128 * (size // 16) ** 2
+    assert not any(isinstance(m, nn.AdaptiveAvgPool2d) for m in net.modules())
+    torch.manual_seed(0)
+    x = torch.randn(2, 3, size, size)
+    assert net(x).shape == (2, 512)
+    # a feature depends on where a part is: moving the content changes it (a global average would
+    # keep a circularly shifted map's mean nearly the same; the flattened map does not)
+    shifted = torch.roll(x, shifts=size // 2, dims=3)
+    assert not torch.allclose(net(x), net(shifted), atol=1e-3)
+
+
+def test_resnet18_s2_has_a_3x3_stride_2_stem_and_no_maxpool():
+    net, spec = build_backbone("resnet18_s2")
+    assert spec.feature_dim == 512 and spec.image_size == 64
+    assert net.conv1.kernel_size == (3, 3) and net.conv1.stride == (2, 2)
+    assert isinstance(net.maxpool, nn.Identity)
+    stem = net.relu(net.bn1(net.conv1(torch.zeros(1, 3, 64, 64))))
+    assert stem.shape[-2:] == (32, 32)  # the ImageNet stem (7x7 s2 + max-pool) would give 16 x 16
+    assert net(torch.randn(2, 3, 64, 64)).shape == (2, 512)
+    with pytest.raises(InputError, match="no torchvision weights"):
+        build_backbone("resnet18_s2", pretrained="DEFAULT")

@@ -1,8 +1,11 @@
 """Feature networks shared by all categories: torchvision models without their last layer.
 
 ``resnet50`` (the paper's, 2048-d), ``resnet18`` (512-d), ``vgg13_bn`` (the classifier
-without its last layer: 4096-d) and ``small`` (a 4-block CNN with GroupNorm, 128-d, for CPU
-work and tests). Weights: ``pretrained`` is the name of a torchvision weights enum member
+without its last layer: 4096-d), ``small`` (a 4-block CNN with GroupNorm, 128-d, for tests),
+and two CPU networks for small inputs (48-96 px) trained from scratch: ``small_flat`` (the
+small CNN with its last feature map flattened into Linear(128 * (S/16)^2, 512) + ReLU instead
+of a global average, 512-d: on 2 CPU cores it learns ~4x faster per step than ``small``) and
+``resnet18_s2`` (torchvision's ResNet-18 with a 3x3 stride-2 stem and no max-pool, 512-d). Weights: ``pretrained`` is the name of a torchvision weights enum member
 (``IMAGENET1K_V1``, ``IMAGENET1K_V2``, ``DEFAULT``; loading them needs torchvision's cache or
 the network), ``weights`` a state_dict file (of the feature network, or of the full torchvision
 model: its last layer's keys are dropped). Images: uint8 RGB, resized to ``image_size`` and
@@ -20,13 +23,18 @@ from torch import nn
 
 from posepipe.core.errors import InputError
 
-BACKBONES = ("resnet50", "resnet18", "vgg13_bn", "small")
+BACKBONES = ("resnet50", "resnet18", "vgg13_bn", "small", "small_flat", "resnet18_s2")
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-DEFAULT_IMAGE_SIZE = {"resnet50": 224, "resnet18": 224, "vgg13_bn": 224, "small": 64}
-FEATURE_DIM = {"resnet50": 2048, "resnet18": 512, "vgg13_bn": 4096, "small": 128}
+DEFAULT_IMAGE_SIZE = {"resnet50": 224, "resnet18": 224, "vgg13_bn": 224, "small": 64, "small_flat": 48,
+                      "resnet18_s2": 64}
+FEATURE_DIM = {"resnet50": 2048, "resnet18": 512, "vgg13_bn": 4096, "small": 128, "small_flat": 512,
+               "resnet18_s2": 512}
 # keys of the removed last layer in a full torchvision state_dict
-_LAST_LAYER = {"resnet50": ("fc.",), "resnet18": ("fc.",), "vgg13_bn": ("classifier.6.",), "small": ()}
+_LAST_LAYER = {"resnet50": ("fc.",), "resnet18": ("fc.",), "vgg13_bn": ("classifier.6.",), "small": (),
+               "small_flat": (), "resnet18_s2": ("fc.",)}
+# networks whose speed is bound by GroupNorm / small convolutions: bf16 autocast does not pay on CPU
+GROUPNORM_BOUND = ("small", "small_flat")
 
 
 @dataclass(frozen=True)
@@ -53,6 +61,32 @@ def small_cnn(width: int = 32) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def small_flat_cnn(image_size: int, width: int = 32, features: int = 512) -> nn.Sequential:
+    """The small CNN's four blocks, then its last feature map (4*width, S/16, S/16) flattened
+    into ``Linear(4 * width * (S // 16) ** 2, features)`` + ReLU: the position of a part in the
+    image stays in the feature (a global average discards it)."""
+    if image_size < 16:
+        raise InputError(f"small_flat needs inputs of at least 16 px, got {image_size}")
+    blocks = list(small_cnn(width))[:-2]  # without the global average and its Flatten
+    side = image_size
+    for _ in range(4):
+        side //= 2  # MaxPool2d(2) floors
+    return nn.Sequential(*blocks, nn.Flatten(), nn.Linear(4 * width * side * side, features), nn.ReLU(inplace=True))
+
+
+def resnet18_s2() -> nn.Module:
+    """torchvision's ResNet-18 (random init) with ``conv1`` 3x3 stride 2 and no max-pool: a
+    48-96 px input keeps 4x the spatial resolution of the ImageNet stem (7x7 s2 + pool)."""
+    import torchvision
+
+    net = torchvision.models.resnet18(weights=None)
+    net.conv1 = nn.Conv2d(3, 64, 3, stride=2, padding=1, bias=False)
+    nn.init.kaiming_normal_(net.conv1.weight, mode="fan_out", nonlinearity="relu")  # as torchvision does
+    net.maxpool = nn.Identity()
+    net.fc = nn.Identity()
+    return net
+
+
 def _torchvision_model(name: str, pretrained: str):
     import torchvision
 
@@ -76,10 +110,14 @@ def build_backbone(name: str, pretrained: str = "", weights: str | Path = "", fr
     """The feature network and its spec (feature size, input size, normalisation)."""
     if name not in BACKBONES:
         raise InputError(f"unknown backbone {name!r}", hint=f"one of {', '.join(BACKBONES)}")
+    if pretrained and name in ("small", "small_flat", "resnet18_s2"):
+        raise InputError(f"the {name} network has no torchvision weights", hint="use --weights FILE or no --pretrained")
     if name == "small":
-        if pretrained:
-            raise InputError("the small CNN has no torchvision weights", hint="use --weights FILE or no --pretrained")
         net: nn.Module = small_cnn()
+    elif name == "small_flat":
+        net = small_flat_cnn(image_size or DEFAULT_IMAGE_SIZE[name])
+    elif name == "resnet18_s2":
+        net = resnet18_s2()
     else:
         net = _torchvision_model(name, pretrained)
         if name.startswith("resnet"):
