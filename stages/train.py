@@ -43,7 +43,8 @@ MODELS = ("re", "rg", "c", "ms", "ms+", "mg", "mg+", "mr", "mr+", "mp", "mp+", "
           "mle", "mle+")
 REPRS = ("axis-angle", "quaternion")
 CONVENTIONS = ("camera", "paper")
-BACKBONES = ("resnet50", "resnet18", "vgg13_bn", "small")
+BACKBONES = ("resnet50", "resnet18", "vgg13_bn", "small", "small_flat", "resnet18_s2")  # models/backbones.py
+PRECISIONS = ("auto", "fp32", "bf16")
 DEVICES = ("auto", "cpu", "cuda")
 AXIS_ANGLE_ONLY = ("mr", "mr+", "mle", "mle+")
 DICTIONARY_FREE = ("re", "rg")
@@ -55,6 +56,12 @@ CHECKS = {
     "device": Check(choices=DEVICES),
     "trials": Check(min=1),
     "threads": Check(min=1),
+    "precision": Check(choices=PRECISIONS),
+    "data.preload": Check(types=(str, bool), choices=("auto", True, False)),
+    "data.preload_max_mb": Check(min=0),
+    "optim.name": Check(choices=("adam", "adamw")),
+    "optim.schedule": Check(choices=("epoch", "cosine")),
+    "optim.warmup_steps": Check(min=0),
     "epochs": Check(min=1),
     "data.sources": Check(choices=("both", "rendered", "real")),
     "data.per_category": Check(min=1),
@@ -236,6 +243,8 @@ STAGE = Stage(
         Option(("--device",), "device", "Where to train.", choices=DEVICES),
         Option(("--threads",), "threads", "torch CPU threads (part of the result: same threads, same bytes).",
                metavar="N"),
+        Option(("--precision",), "precision", "fp32, bf16 (autocast, fp32 master weights) or auto "
+               "(bf16 where native and useful).", choices=PRECISIONS),
         Option(("--seed",), "seed", "Base seed of the trials.", metavar="N"),
         Option(("--backbone",), "network.backbone", "Feature network.", choices=BACKBONES),
         Option(("--pretrained",), "network.pretrained", "torchvision weights (IMAGENET1K_V1, DEFAULT, ...).",
@@ -254,7 +263,9 @@ STAGE = Stage(
                "dictionary-k16.h5 for the + models).", metavar="FILE"),
         Option(("--k",), "loss.k", "Number of key poses (must match the dictionary).", metavar="K"),
         Option(("--alpha",), "loss.alpha", "Weight of the regression term.", metavar="A"),
-        Option(("--lr",), "optim.lr", "Adam learning rate.", metavar="LR"),
+        Option(("--lr",), "optim.lr", "Learning rate (the cosine schedule's peak).", metavar="LR"),
+        Option(("--schedule",), "optim.schedule", "epoch (x lr_decay every epoch) or cosine (per step, warm-up).",
+               choices=("epoch", "cosine")),
         Option(("--resume",), "resume", "Continue an interrupted run from its checkpoints.", is_flag=True,
                action=resume_action),
     ),

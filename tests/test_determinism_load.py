@@ -81,3 +81,35 @@ def test_train_uses_the_manifests_thread_count_and_restores_the_callers(threads,
     train_run.train_all({"threads": threads}, inputs=None)
     assert seen == [threads]
     assert torch.get_num_threads() == before
+
+
+def test_train_in_bf16_writes_the_same_bytes_in_fresh_processes_with_and_without_cpu_load(workdir, tmp_path):
+    """The bf16 guarantee: with the same threads, bf16 autocast training is as repeatable as fp32
+    (same bytes in fresh processes, idle or loaded); it differs from the fp32 model."""
+    import json
+
+    import torch
+
+    from posepipe.training.loop import bf16_native
+
+    if not bf16_native(torch.device("cpu")):
+        pytest.skip("this CPU has no native bfloat16 (AMX / AVX512-BF16)")
+    for upstream, values in CHAIN[: NAMES.index("train")]:
+        execute_stage(upstream, workdir, values=values, runner=rh.quiet_runner())
+    values = {**TRAIN, "precision": "bf16", "name": "bf16"}
+    output = rh.stage_output("train", workdir, values)
+    args = rh.cli_args("train", values) + ["--jobs", "1", "--force"]
+    idle = rh.posepipe(args, workdir, tmp_path)
+    assert idle.returncode == 0, idle.output
+    expected = rh.output_digests(output)
+    history = json.loads((output / "trial-0" / "history.json").read_text())["epochs"]
+    assert [e["precision"] for e in history] == ["bf16", "bf16"] and history[0]["channels_last"]
+    rh.remove(output)
+    with cpu_load():
+        loaded = rh.posepipe(args, workdir, tmp_path)
+    assert loaded.returncode == 0, loaded.output
+    got = rh.output_digests(output)
+    assert got == expected, sorted(k for k in expected if got.get(k) != expected[k])
+    fp32 = execute_stage("train", workdir, values={**TRAIN, "precision": "fp32", "name": "fp32"},
+                         runner=rh.quiet_runner()).output
+    assert (fp32 / "trial-0" / "model.pt").read_bytes() != (output / "trial-0" / "model.pt").read_bytes()

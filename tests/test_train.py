@@ -197,3 +197,99 @@ def test_cli_trains_and_resume_refuses_without_checkpoint(workdir):
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 0, result.output
     assert result.output.strip().splitlines()[-1].endswith("runs/rg-axis-angle")
+
+
+# --------------------------------------------------------------------------- CPU recipe: schedule, data, precision
+
+def test_cosine_schedule_matches_torchs_linear_warmup_and_cosine_annealing():
+    from posepipe.training.loop import Phase, learning_rate
+
+    manifest = {"optim": {"lr": 2e-3, "lr_decay": 0.1, "schedule": "cosine", "warmup_steps": 5}}
+    phase, steps, epochs = Phase("mg+", 1, 3), 10, 3
+    ours = [learning_rate(manifest, phase, e, s, steps) for e in range(1, 1 + epochs) for s in range(steps)]
+    # oracle: torch's LinearLR for the warm-up, then CosineAnnealingLR over the remaining steps
+    p = torch.nn.Parameter(torch.zeros(1))
+    opt = torch.optim.SGD([p], lr=2e-3)
+    warm = torch.optim.lr_scheduler.LinearLR(opt, start_factor=1 / 6, end_factor=5 / 6, total_iters=4)
+    cos = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=epochs * steps - 5, eta_min=0.0)
+    sched = torch.optim.lr_scheduler.SequentialLR(opt, [warm, cos], milestones=[5])
+    theirs = []
+    for _ in range(epochs * steps):
+        theirs.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    assert ours == pytest.approx(theirs, rel=1e-9, abs=1e-12)
+    assert ours[5] == pytest.approx(2e-3) and ours[-1] < 2e-3 * 0.01
+    epoch = {"optim": {**manifest["optim"], "schedule": "epoch"}}
+    assert [learning_rate(epoch, phase, e, 3, steps) for e in (1, 2, 3)] == pytest.approx([2e-3, 2e-4, 2e-5])
+
+
+def test_cosine_run_records_per_step_lr_and_training_error(workdir):
+    v = values("mg+", epochs=2, data__steps_per_epoch=4, optim__schedule="cosine", optim__warmup_steps=2,
+               optim__name="adamw", optim__lr=1e-3, loss__warmup_epochs=0)
+    run = Path(execute_stage("train", workdir, values=v).output)
+    history = json.loads((run / "trial-0" / "history.json").read_text())["epochs"]
+    assert [e["model"] for e in history] == ["mg+", "mg+"]
+    assert [e["lr"] for e in history] == pytest.approx([1e-3 / 3, 1e-3 * 0.5 * (1 + np.cos(np.pi * 2 / 6))])
+    errors = [x for e in history for x in e["step_train_errors_deg"]]
+    assert len(errors) == 8 and all(0 <= x <= 180 for x in errors)
+    assert history[0]["precision"] == "fp32" and history[0]["channels_last"] is False  # small: auto -> fp32
+
+
+def test_preloaded_and_streamed_batches_train_the_same_model(tmp_path):
+    models = []
+    for preload, workers in ((True, 0), (False, 0), (False, 2)):
+        work = tmp_path / f"{preload}-{workers}"
+        write_fixture(work)
+        v = values("mxp", data__preload=preload, data__workers=workers)  # soft labels too
+        models.append((Path(execute_stage("train", work, values=v).output) / "trial-0" / "model.pt").read_bytes())
+    assert models[0] == models[1] == models[2]
+
+
+def test_memory_data_batches_equal_the_dataset_items(workdir):
+    from posepipe.training.data import MemoryData, TrainDataset, load_training_data
+
+    manifest = {"repr": "axis-angle", "convention": "camera", "data": {"sources": "both", "classes": []},
+                "loss": {"gamma": 10.0}}
+    paths = {n: workdir / f"{n}.h5" for n in ("rendered", "jitter", "dictionary")}
+    data = load_training_data(manifest, paths, 4, True, True, 16)
+    memory, dataset = MemoryData(data), TrainDataset(data)
+    items = [(0, 3), (1, 5), (1, 0), (0, 11)]
+    batch = memory.batch(items)
+    for i, item in enumerate(items):
+        one = dataset[item]
+        for key in ("image", "category", "target", "label", "soft_label"):
+            assert np.array_equal(batch[key][i].numpy(), one[key]), key
+
+
+def test_precision_auto_picks_bf16_only_where_native_and_useful(monkeypatch):
+    from posepipe.training import loop
+
+    cpu = torch.device("cpu")
+    monkeypatch.setattr(loop, "bf16_native", lambda device: True)
+    assert loop.resolve_precision("auto", cpu, "resnet18_s2") == "bf16"
+    assert loop.resolve_precision("auto", cpu, "small_flat") == "fp32"
+    assert loop.resolve_precision("fp32", cpu, "resnet18_s2") == "fp32"
+    monkeypatch.setattr(loop, "bf16_native", lambda device: False)
+    assert loop.resolve_precision("auto", cpu, "resnet18_s2") == "fp32"
+    with pytest.raises(InputError, match="no native bfloat16"):
+        loop.resolve_precision("bf16", cpu, "resnet18_s2")
+
+
+def test_bf16_training_has_finite_gradients_at_identity_and_half_turn_targets(workdir):
+    from posepipe.training.loop import bf16_native
+
+    if not bf16_native(torch.device("cpu")):
+        pytest.skip("no native bfloat16 on this CPU")
+    with h5py.File(workdir / "jitter.h5", "a") as fh:  # targets exactly at 0 and at pi
+        rv = fh["rotvec"][()]
+        rv[::2] = 0.0
+        rv[1::2] = [np.pi, 0.0, 0.0]
+        fh["rotvec"][...] = rv
+    for model in ("mg+", "mr", "rg"):
+        v = values(model, precision="bf16", data__sources="real", name="bf16", optim__lr=1e-3, loss__warmup_epochs=0)
+        run = Path(execute_stage("train", workdir, values=v).output)
+        state = torch.load(run / "trial-0" / "model.pt", weights_only=False)["state_dict"]
+        assert all(torch.isfinite(t).all() for t in state.values() if t.is_floating_point()), model
+        history = json.loads((run / "trial-0" / "history.json").read_text())["epochs"]
+        assert all(np.isfinite(e["loss"]) for e in history) and history[-1]["precision"] == "bf16"

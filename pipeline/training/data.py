@@ -321,3 +321,98 @@ class TrainDataset:
                 self._files["dictionary"][group][sub]["soft_labels"][d.dictionary.soft_row[source][row]],
                 dtype=np.float32)
         return item
+
+
+# --------------------------------------------------------------------------- in-memory batches
+
+def preload_bytes(data: TrainingData) -> int:
+    """Bytes of every used training image at the network's size (uint8)."""
+    rows = sum(int((data.row_class[s] >= 0).sum()) for s in data.sources)
+    return rows * data.image_size * data.image_size * 3
+
+
+class MemoryData:
+    """Every training image of the used rows in one uint8 tensor (N, S, S, 3) at the network's
+    size, with its category, target, label and soft label: a batch is an index gather, no
+    DataLoader, no worker processes, no per-sample file reads.
+
+    Images are the bytes :class:`TrainDataset` yields for the same (source, row) (rendered and
+    materialised patches are read whole and resized with the same function; patches that are
+    not materialised are warped once here through the same reader), so a run gives the same
+    model with or without preloading.
+    """
+
+    def __init__(self, data: TrainingData, log=print):
+        import torch
+
+        from posepipe.models.network import resize_images
+
+        self.position: dict[int, np.ndarray] = {}  # per source: data row -> index in the tensors (-1: unused)
+        images, category, target, label, soft = [], [], [], [], []
+        k = data.dictionary.k if data.dictionary is not None else 0
+        reader = TrainDataset(data)
+        total = 0
+        for source in data.sources:
+            cats = data.row_class[source]
+            used = np.flatnonzero(cats >= 0)
+            position = np.full(len(cats), -1, dtype=np.int64)
+            position[used] = np.arange(len(used)) + total
+            self.position[source] = position
+            stored = source == RENDERED or data.materialized
+            if stored:
+                name, dataset = (data.paths["rendered"], "images") if source == RENDERED else \
+                    (data.paths["jitter"], "patches")
+                with h5py.File(name, "r") as fh:
+                    block = np.asarray(fh[dataset][()], dtype=np.uint8)[used]
+                block = np.concatenate([resize_images(block[i:i + 1024], data.image_size)
+                                        for i in range(0, len(block), 1024)]) if len(block) else \
+                    np.zeros((0, data.image_size, data.image_size, 3), np.uint8)
+            else:
+                log(f"warping {len(used)} jitter patches once into memory (jitter.h5 has no stored patches; "
+                    f"`posepipe jitter --materialize` stores them)")
+                reader._open()
+                block = np.empty((len(used), data.image_size, data.image_size, 3), dtype=np.uint8)
+                for i, row in enumerate(used):
+                    block[i] = reader._image(source, int(row))
+            images.append(block)
+            category.append(cats[used])
+            target.append(data.targets[source][used])
+            label.append(data.dictionary.labels[source][used] if data.dictionary is not None
+                         else np.full(len(used), -1, dtype=np.int64))
+            if data.soft_labels and data.dictionary is not None:
+                soft.append(_soft_labels(data, source, used))
+            total += len(used)
+        self.images = torch.from_numpy(np.concatenate(images))
+        self.category = torch.from_numpy(np.concatenate(category).astype(np.int64))
+        self.target = torch.from_numpy(np.concatenate(target).astype(np.float32))
+        self.label = torch.from_numpy(np.concatenate(label).astype(np.int64))
+        self.soft = torch.from_numpy(np.concatenate(soft)) if soft else None
+        self.k = k
+
+    def index(self, items: list[tuple[int, int]]):
+        import torch
+
+        return torch.from_numpy(np.array([self.position[s][r] for s, r in items], dtype=np.int64))
+
+    def batch(self, items: list[tuple[int, int]]) -> dict:
+        """The batch of (source, row) items as tensors (the keys of :class:`TrainDataset` items)."""
+        import torch
+
+        idx = self.index(items)
+        soft = self.soft[idx] if self.soft is not None else torch.zeros(len(idx), self.k)
+        return {"image": self.images[idx], "category": self.category[idx], "target": self.target[idx],
+                "label": self.label[idx], "soft_label": soft}
+
+
+def _soft_labels(data: TrainingData, source: int, rows: np.ndarray) -> np.ndarray:
+    d = data.dictionary
+    sub = "rendered" if source == RENDERED else "jitter"
+    out = np.zeros((len(rows), d.k), dtype=np.float32)
+    groups = d.soft_group[source][rows]
+    with h5py.File(data.paths["dictionary"], "r") as fh:
+        for gi, name in enumerate(d.group_names):
+            mask = groups == gi
+            if mask.any():
+                table = np.asarray(fh[name][sub]["soft_labels"][()], dtype=np.float32)
+                out[mask] = table[d.soft_row[source][rows[mask]]]
+    return out

@@ -1,14 +1,36 @@
-"""The training loop of one trial: phases, Adam with per-epoch decay, checkpoints, resume.
+"""The training loop of one trial: phases, Adam / AdamW, learning-rate schedules, precision,
+checkpoints, resume.
 
 Phases: ``loss.warmup_epochs`` epochs of ``loss.warmup_model`` (``mg``, ``mg+``, ``mr``,
 ``mr+`` start from one epoch of ``ms`` / ``ms+``, as the paper does), then ``epochs`` epochs
-of the model's own loss. Each phase starts a fresh Adam at ``optim.lr``; the learning rate is
-multiplied by ``optim.lr_decay`` after every epoch of the phase.
+of the model's own loss. Each phase starts a fresh optimiser (``optim.name``: ``adam``, the
+paper's, or ``adamw``; multi-tensor ``foreach`` steps) at ``optim.lr``. Schedule
+(``optim.schedule``): ``epoch`` multiplies the learning rate by ``optim.lr_decay`` after every
+epoch of the phase (the paper's); ``cosine`` is set per step: linear warm-up over
+``optim.warmup_steps`` steps, then a cosine from ``optim.lr`` to 0 over the phase's remaining
+steps (a step budget: ``epochs x steps_per_epoch``).
+
+Precision (``precision``: ``auto``, ``fp32``, ``bf16``; :func:`resolve_precision`): ``bf16``
+runs the network's forward under ``torch.autocast(dtype=bfloat16)`` with channels_last
+images and weights; master weights, optimiser state, losses, geodesic distances and log / exp
+maps stay float32 (the head's outputs are cast to float32 before the loss). ``auto`` picks
+bf16 where the device computes it natively (CUDA with bf16; a CPU with AMX or AVX512-BF16) and
+the network gains from it (not the GroupNorm-bound small CNNs), fp32 elsewhere; the choice is
+recorded in ``history.json`` (``precision``, ``channels_last``).
+
+Data: with ``data.preload`` (``auto``: when the used images take at most
+``data.preload_max_mb``) every training image is read once into memory
+(:class:`posepipe.training.data.MemoryData`) and a batch is an index gather in the training
+process; otherwise a DataLoader with ``data.workers`` processes streams them. Both give the
+same batches, so the same model bytes.
 
 Determinism: the network is initialised from a torch seed derived from (seed, trial); before
 every step the global torch RNG is seeded from (seed, trial, epoch, step) (dropout of
 ``vgg13_bn``); batches depend on (seed, trial, epoch) only (:mod:`posepipe.training.data`). So a
 run resumed from the checkpoint of epoch j redoes exactly the epochs an uninterrupted run does.
+On CPU, with the same ``threads``, fresh processes write the same bytes in fp32 and in bf16
+(autocast's CPU kernels are deterministic for a fixed thread count; tested in
+tests/test_determinism_load.py and tests/test_train.py); fp32 and bf16 runs differ from each other.
 
 Checkpoints: ``<trial scratch>/checkpoint-epoch<j>.pt`` after epoch j (1-based), written to a
 temporary file, fsynced and renamed, so a kill -9 leaves only whole checkpoints. A finished
@@ -26,8 +48,10 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import os
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -38,7 +62,8 @@ from posepipe.models.heads import GroupedBatchNorm1d
 from posepipe.models.losses import per_sample_loss
 from posepipe.models.network import PoseNetwork
 from posepipe.core.progress import progress
-from posepipe.training.data import TrainDataset, TrainingData, epoch_batches, rank_categories, steps_per_epoch
+from posepipe.training.data import (MemoryData, TrainDataset, TrainingData, epoch_batches, preload_bytes,
+                                    rank_categories, steps_per_epoch)
 
 MODEL_FORMAT = "posepipe-train-model"
 
@@ -78,6 +103,54 @@ def resolve_device(name: str) -> torch.device:
         local = int(os.environ.get("LOCAL_RANK", "0"))
         return torch.device("cuda", local % torch.cuda.device_count())
     return torch.device("cpu")
+
+
+PRECISIONS = ("auto", "fp32", "bf16")
+
+
+def bf16_native(device: torch.device) -> bool:
+    """Whether ``device`` computes bfloat16 matrix products natively (CUDA with bf16; a CPU with
+    AMX tiles or AVX512-BF16)."""
+    if device.type == "cuda":
+        return bool(torch.cuda.is_bf16_supported())
+    if device.type == "cpu":
+        cpu = getattr(torch, "cpu", None)
+        checks = [getattr(cpu, name, None) for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported")]
+        return any(bool(check()) for check in checks if check is not None)
+    return False
+
+
+def resolve_precision(name: str, device: torch.device, backbone: str) -> str:
+    """``fp32`` or ``bf16`` for the manifest's ``precision``: ``auto`` is bf16 when the device
+    computes it natively and the network is not GroupNorm-bound (``small``, ``small_flat``:
+    measured no faster in bf16 on CPU), else fp32; ``bf16`` on a device without native bf16 is
+    an InputError (it would be emulated, slower than fp32)."""
+    from posepipe.core.errors import InputError
+    from posepipe.models.backbones import GROUPNORM_BOUND
+
+    if name == "fp32":
+        return "fp32"
+    native = bf16_native(device)
+    if name == "bf16":
+        if not native:
+            raise InputError(f"precision bf16 but this {device.type} has no native bfloat16 "
+                             "(CPU: AMX or AVX512-BF16; CUDA: compute capability 8.0+)", path="manifest",
+                             hint="use --precision auto or fp32")
+        return "bf16"
+    return "bf16" if native and backbone not in GROUPNORM_BOUND else "fp32"
+
+
+def learning_rate(manifest: dict, phase: "Phase", epoch: int, step: int, steps: int) -> float:
+    """The learning rate of ``step`` (0-based) of global ``epoch`` (0-based) in ``phase``."""
+    o = manifest["optim"]
+    if o["schedule"] == "epoch":
+        return o["lr"] * o["lr_decay"] ** (epoch - phase.start)
+    t = (epoch - phase.start) * steps + step
+    total = phase.epochs * steps
+    warm = min(o["warmup_steps"], total - 1)
+    if t < warm:
+        return o["lr"] * (t + 1) / (warm + 1)
+    return o["lr"] * 0.5 * (1.0 + math.cos(math.pi * (t - warm) / max(total - warm, 1)))
 
 
 # --------------------------------------------------------------------------- files
@@ -162,11 +235,37 @@ def build_network(manifest: dict, config: dict, data: TrainingData, trial_seed: 
     return model
 
 
-def make_optimizer(model: torch.nn.Module, manifest: dict) -> torch.optim.Adam:
+def make_optimizer(model: torch.nn.Module, manifest: dict) -> torch.optim.Optimizer:
+    """Adam (``weight_decay`` added to the gradient, the paper's) or AdamW (decoupled decay),
+    with multi-tensor ``foreach`` steps: the per-tensor loop costs ~20% of a CPU step."""
     o = manifest["optim"]
     params = [p for p in model.parameters() if p.requires_grad]
-    return torch.optim.Adam(params, lr=o["lr"], betas=(o["beta1"], o["beta2"]), eps=o["eps"],
-                            weight_decay=o["weight_decay"])
+    cls = torch.optim.AdamW if o["name"] == "adamw" else torch.optim.Adam
+    return cls(params, lr=o["lr"], betas=(o["beta1"], o["beta2"]), eps=o["eps"], weight_decay=o["weight_decay"],
+               foreach=True)
+
+
+def use_preload(manifest: dict, data: TrainingData) -> bool:
+    value = manifest["data"]["preload"]
+    if value == "auto":
+        return preload_bytes(data) <= manifest["data"]["preload_max_mb"] * (1 << 20)
+    return bool(value)
+
+
+def train_error_deg(model_name: str, repr: str, outputs: dict, target: torch.Tensor,
+                    centers: torch.Tensor | None) -> float:
+    """Median geodesic error (degrees) of the batch's predictions against its targets (the
+    training-split error of one step, before the step's update)."""
+    from scipy.spatial.transform import Rotation
+
+    from posepipe.models.losses import predict_rotmat, to_rotmat
+
+    with torch.no_grad():
+        out64 = {key: v.detach().double() for key, v in outputs.items()}
+        pred = predict_rotmat(model_name, repr, out64, None if centers is None else centers.double())
+        true = to_rotmat(repr, target.double())
+        rel = torch.linalg.matmul(pred.transpose(-1, -2), true).cpu().numpy()
+    return float(np.degrees(np.median(Rotation.from_matrix(rel).magnitude())))
 
 
 def merge_buffers(model: torch.nn.Module, info: DistInfo) -> None:
@@ -224,6 +323,11 @@ def train_trial(manifest: dict, config: dict, data: TrainingData, trial: int, fo
     seed = manifest["seed"]
     trial_seed = derive_seed(seed, trial)
     model = build_network(manifest, config, data, trial_seed).to(device)
+    precision = resolve_precision(manifest["precision"], device, config["backbone"])
+    channels_last = precision == "bf16"
+    memory_format = torch.channels_last if channels_last else torch.contiguous_format
+    if channels_last:
+        model = model.to(memory_format=torch.channels_last)
     r = manifest["data"]["per_category"]
     steps = steps_per_epoch(data, r, manifest["data"]["steps_per_epoch"])
     categories = rank_categories(len(data.classes), info.rank, info.world)
@@ -247,7 +351,11 @@ def train_trial(manifest: dict, config: dict, data: TrainingData, trial: int, fo
 
         train_model = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
                                               forward_sync_buffers=False)
+    autocast = (lambda: torch.autocast(device.type, dtype=torch.bfloat16)) if precision == "bf16" else nullcontext
     optimizer = None
+    memory = None
+    if use_preload(manifest, data):
+        memory = MemoryData(data, log=log if info.main else (lambda line: None))
     dataset = TrainDataset(data)
     workers = manifest["data"]["workers"]
     centers = model.centers
@@ -258,29 +366,39 @@ def train_trial(manifest: dict, config: dict, data: TrainingData, trial: int, fo
             optimizer = make_optimizer(model, manifest)
             if state is not None and epoch == start and epoch != phase.start and state.get("optimizer"):
                 optimizer.load_state_dict(state["optimizer"])
-        lr = manifest["optim"]["lr"] * manifest["optim"]["lr_decay"] ** (epoch - phase.start)
-        for group in optimizer.param_groups:
-            group["lr"] = lr
+        lr = learning_rate(manifest, phase, epoch, 0, steps)
         batches = epoch_batches(data, r, steps, seed, trial, epoch, categories)
-        loader = torch.utils.data.DataLoader(dataset, batch_sampler=batches, num_workers=workers,
-                                             collate_fn=_collate, pin_memory=device.type == "cuda",
-                                             persistent_workers=False, prefetch_factor=4 if workers else None)
+        if memory is not None:
+            loader = (memory.batch(items) for items in batches)
+        else:
+            loader = torch.utils.data.DataLoader(dataset, batch_sampler=batches, num_workers=workers,
+                                                 collate_fn=_collate, pin_memory=device.type == "cuda",
+                                                 persistent_workers=False, prefetch_factor=4 if workers else None)
         model.train()
         bar = progress(total=steps, desc=f"trial {trial} epoch {epoch + 1}/{total} ({phase.model})", unit="step",
                        disable=not info.main)
-        step_losses = []
+        step_losses, step_errors = [], []
         tic = time.monotonic()
         samples = 0
         with bar:
             for step, batch in enumerate(loader):
                 torch.manual_seed(derive_seed(seed, trial, epoch, step))
+                step_lr = learning_rate(manifest, phase, epoch, step, steps)
+                for group in optimizer.param_groups:
+                    group["lr"] = step_lr
                 images = model.normalise(batch["image"].to(device, non_blocking=True))
+                images = images.contiguous(memory_format=memory_format)
                 category = batch["category"].to(device)
-                outputs = train_model(images, category)
-                losses = per_sample_loss(phase.model, manifest["repr"], outputs, batch["target"].to(device),
+                target = batch["target"].to(device)
+                with autocast():
+                    outputs = train_model(images, category)
+                # losses, geodesic distances and log / exp maps in float32 whatever the precision
+                outputs = {key: v.float() for key, v in outputs.items()}
+                sample_centers = centers[category] if centers.shape[1] else None
+                losses = per_sample_loss(phase.model, manifest["repr"], outputs, target,
                                          batch["label"].to(device), batch["soft_label"].to(device),
-                                         centers[category] if centers.shape[1] else None,
-                                         alpha=manifest["loss"]["alpha"])
+                                         sample_centers, alpha=manifest["loss"]["alpha"])
+                step_errors.append(train_error_deg(phase.model, manifest["repr"], outputs, target, sample_centers))
                 loss = losses.sum() * (info.world / global_batch)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
@@ -301,7 +419,9 @@ def train_trial(manifest: dict, config: dict, data: TrainingData, trial: int, fo
         merge_buffers(model, info)
         seconds = time.monotonic() - tic
         history.append({"epoch": epoch + 1, "model": phase.model, "lr": lr, "steps": steps,
-                        "samples": samples, "loss": float(np.mean(step_losses)), "step_losses": step_losses})
+                        "samples": samples, "loss": float(np.mean(step_losses)), "step_losses": step_losses,
+                        "step_train_errors_deg": step_errors, "precision": precision,
+                        "channels_last": channels_last})
         if info.main:
             log(f"trial {trial} epoch {epoch + 1}/{total} ({phase.model}): loss {history[-1]['loss']:.4f}, "
                 f"{samples / max(seconds, 1e-9):.1f} samples/s")
