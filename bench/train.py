@@ -1,99 +1,123 @@
-"""Training speed on this machine's CPU: samples per second of one training step, and the
-jitter data loader's rate against what the step consumes.
+"""Training speed: posepipe's training loop against the bare step of the same network.
 
-    .venv/bin/python bench/train.py [--quick]
+    .venv/bin/python bench/train.py [--quick] [--threads N]
 
-Step: model mg+ (K = 16, one Delta network per bin), 12 categories, a balanced batch of
-12 x (3 + 3) = 72 images (ResNet-50: 12 x (1 + 1) = 24, it is slow on CPU), Adam step included.
-Loader: ``posepipe.training.data.TrainDataset`` over a fixture ``jitter.h5`` through
-``posepipe.jitter.dataset.JitterSource`` (stored patches; warping from source photos is measured
-by the jitter stage's own bench) plus resizing to the network size, with 0 and 2 DataLoader
-workers. The ratio loader / step must stay above 1 (the loader is not the bottleneck).
+For each configuration the same mg+ network (K = 16, one Delta network per bin, per-category
+heads and GroupedBatchNorm), the same 12-category balanced batches (r = 3: 72 images a step)
+and the same precision are trained twice, alternately, in this process:
+
+- ``loop``: posepipe's ``train_trial`` on a fixture work directory (rendered.h5, jitter.h5 with
+  stored patches, dictionary.h5; ``data.preload`` on, so images are gathered from memory) -
+  the rate it logs over its steps (data, normalisation, per-step learning rate, training
+  error, progress bar and the optimiser step included; checkpoint writing excluded);
+- ``bare``: forward + mg+ loss + backward + AdamW (foreach) step of the same network on the
+  same batches already in memory as normalised tensors.
+
+It prints samples/s of both and the ratio loop / bare (issue 15's target: >= 0.8). Run it on an
+idle machine: the ratio is robust to steady load, not to load that changes between runs.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-import torch
+os.environ.setdefault("POSEPIPE_PROGRESS", "0")
 
-from posepipe.models.losses import per_sample_loss
-from posepipe.models.network import PoseNetwork
-from posepipe.training.data import RENDERED, REAL, TrainDataset, load_training_data
-from posepipe.testing.train_fixtures import write_fixture
-from posepipe.pascal3d.layout import CLASSES
+import torch  # noqa: E402
+
+from posepipe.core.registry import load  # noqa: E402
+from posepipe.models.losses import per_sample_loss  # noqa: E402
+from posepipe.pascal3d.layout import CLASSES  # noqa: E402
+from posepipe.testing.train_fixtures import write_fixture  # noqa: E402
+from posepipe.training.data import MemoryData, epoch_batches  # noqa: E402
+from posepipe.training.loop import (build_network, derive_seed, make_optimizer, resolve_precision,  # noqa: E402
+                                    train_trial)
+from posepipe.training.run import prepare  # noqa: E402
 
 
-def step_rate(backbone: str, size: int, per_category: int, steps: int) -> float:
-    config = {"model": "mg+", "repr": "axis-angle", "convention": "camera", "family": "bin-delta", "per_bin": True,
-              "classes": list(CLASSES), "k": 16, "backbone": backbone, "image_size": size, "head_widths": [],
-              "bin_delta_width": 0}
-    torch.manual_seed(0)
-    net = PoseNetwork(config).train()
-    opt = torch.optim.Adam(net.parameters(), lr=1e-4)
-    n = len(CLASSES) * 2 * per_category
-    images = torch.randint(0, 256, (n, size, size, 3), dtype=torch.uint8)
-    category = torch.arange(len(CLASSES)).repeat_interleave(2 * per_category)
-    target = torch.randn(n, 3) * 0.5
-    label = torch.randint(0, 16, (n,))
-    centers = torch.randn(len(CLASSES), 16, 3)
-    net.centers.copy_(centers)
+def manifest_for(backbone: str, size: int, precision: str, steps: int) -> dict:
+    stage = load("train")
+    m = stage.defaults({"model": "mg+"})
+    m["network"].update({"backbone": backbone, "image_size": size})
+    m["data"].update({"steps_per_epoch": steps, "per_category": 3, "workers": 0, "preload": True})
+    m["loss"].update({"k": 16, "warmup_epochs": 0})
+    m["optim"].update({"name": "adamw", "lr": 2e-3, "weight_decay": 0.05, "schedule": "cosine", "warmup_steps": 2})
+    m.update({"epochs": 1, "device": "cpu", "precision": precision})
+    return m
 
-    def one():
-        out = net(net.normalise(images), category)
-        loss = per_sample_loss("mg+", "axis-angle", out, target, label, None, net.centers[category], 10.0).mean()
-        opt.zero_grad()
+
+def loop_rate(manifest: dict, workdir: Path, data, config, run: int) -> float:
+    lines = []
+    train_trial(manifest, config, data, run, workdir / f"loop-{run}", torch.device("cpu"), log=lines.append)
+    line = [x for x in lines if "samples/s" in x][-1]
+    return float(line.rsplit(",", 1)[1].split()[0])
+
+
+def bare_rate(manifest: dict, data, config, memory: MemoryData) -> float:
+    device = torch.device("cpu")
+    precision = resolve_precision(manifest["precision"], device, config["backbone"])
+    model = build_network(manifest, config, data, derive_seed(0, 99))
+    fmt = torch.channels_last if precision == "bf16" else torch.contiguous_format
+    model = model.to(memory_format=fmt).train()
+    opt = make_optimizer(model, manifest)
+    steps = manifest["data"]["steps_per_epoch"]
+    batches = [memory.batch(items) for items in epoch_batches(data, 3, steps, 0, 0, 0, list(range(len(data.classes))))]
+    inputs = [(model.normalise(b["image"]).contiguous(memory_format=fmt), b) for b in batches]
+
+    def step(x, b):
+        if precision == "bf16":
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                out = model(x, b["category"])
+        else:
+            out = model(x, b["category"])
+        out = {k: v.float() for k, v in out.items()}
+        loss = per_sample_loss("mg+", "axis-angle", out, b["target"], b["label"], None,
+                               model.centers[b["category"]], alpha=10.0).mean()
+        opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
 
-    one()  # warm-up (allocations)
-    tic = time.perf_counter()
-    for _ in range(steps):
-        one()
-    return steps * n / (time.perf_counter() - tic)
-
-
-def loader_rate(size: int, workers: int, batches: int, folder: Path) -> float:
-    write_fixture(folder, classes=("car",), rendered_per_class=8, real_per_class=400, size=224, k=4)
-    manifest = {"repr": "axis-angle", "convention": "camera", "data": {"sources": "real", "classes": []},
-                "loss": {"gamma": 10.0}}
-    data = load_training_data(manifest, {"jitter": folder / "jitter.h5"}, 0, False, False, size)
-    dataset = TrainDataset(data)
-    rng = np.random.default_rng(0)
-    batch = 72
-    sampler = [[(REAL, int(r)) for r in rng.integers(0, 400, batch)] for _ in range(batches)]
-    from posepipe.training.loop import _collate
-
-    loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, num_workers=workers, collate_fn=_collate)
-    tic = time.perf_counter()
-    count = 0
-    for b in loader:
-        count += len(b["image"])
-    return count / (time.perf_counter() - tic)
+    tic = time.monotonic()  # the first step (allocations) counts, as in the loop's rate
+    for x, b in inputs:
+        step(x, b)
+    return len(inputs) * len(inputs[0][0]) / (time.monotonic() - tic)
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--quick", action="store_true", help="fewer steps")
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="fewer steps and configurations")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads (the manifest's threads)")
+    parser.add_argument("--repeats", type=int, default=2, help="alternating loop / bare measurements")
     args = parser.parse_args(argv)
-    steps = 2 if args.quick else 5
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, CUDA available: {torch.cuda.is_available()}")
-    rows = []
-    for backbone, size, r, s in (("small", 64, 3, steps), ("small", 112, 3, steps), ("resnet50", 224, 1, 1)):
-        rate = step_rate(backbone, size, r, s)
-        rows.append((backbone, size, rate))
-        print(f"train step  {backbone:>8} {size:>3} px: {rate:8.1f} samples/s", flush=True)
+    torch.set_num_threads(args.threads)
+    steps = 6 if args.quick else 20
+    configs = [("small_flat", 48, "fp32"), ("small", 48, "fp32")]
+    if not args.quick:
+        configs += [("resnet18_s2", 64, "auto"), ("resnet18_s2", 64, "fp32")]
+    print(f"torch {torch.__version__}, {args.threads} threads, {steps} steps of 12 x (3 + 3) = 72 images, "
+          f"best of {args.repeats}")
+    print(f"{'backbone':>12} {'px':>3} {'precision':>9} {'loop':>9} {'bare':>9} {'loop/bare':>9}")
     with tempfile.TemporaryDirectory() as tmp:
-        for workers in (0, 2):
-            for backbone, size, step in rows:
-                rate = loader_rate(size, workers, 4 if args.quick else 10, Path(tmp) / f"w{workers}-{size}")
-                print(f"loader {workers} workers {size:>3} px: {rate:8.1f} samples/s = {rate / step:6.1f} x the "
-                      f"{backbone} step", flush=True)
+        for backbone, size, precision in configs:
+            work = Path(tmp) / f"{backbone}-{size}-{precision}"
+            write_fixture(work, classes=tuple(CLASSES), rendered_per_class=60, real_per_class=60, size=size, k=16)
+            manifest = manifest_for(backbone, size, precision, steps)
+            paths = {name: work / f"{name}.h5" for name in ("rendered", "jitter", "dictionary")}
+            data, config = prepare(manifest, paths, log=lambda line: None)
+            memory = MemoryData(data, log=lambda line: None)
+            picked = resolve_precision(precision, torch.device("cpu"), backbone)
+            loops, bares = [], []
+            for run in range(args.repeats):
+                loops.append(loop_rate(manifest, work, data, config, run))
+                bares.append(bare_rate(manifest, data, config, memory))
+            loop, bare = max(loops), max(bares)
+            label = precision if precision == picked else f"{precision}>{picked}"
+            print(f"{backbone:>12} {size:>3} {label:>9} {loop:9.1f} {bare:9.1f} {loop / bare:9.2f}", flush=True)
     return 0
 
 

@@ -20,7 +20,7 @@ Output ``runs/<model>-<repr>[-<name>]/`` (a folder):
   plus ``trial`` and ``seed``;
 - ``trial-<i>/manifest.json``: the effective manifest plus ``trial`` and ``trial_seed``.
 Timings are not in these files (same seed, same bytes); they are printed. The torch CPU thread
-count is the manifest's ``threads`` (default 2, whatever the machine's cores or load), so fresh
+count is the manifest's ``threads`` (default 1, whatever the machine's cores or load), so fresh
 processes with the same manifest write the same bytes.
 
 Resume: checkpoints are written into the executor's scratch folder of this cache key, which

@@ -30,19 +30,27 @@ def demo_plan(s: dict) -> list[tuple[str, dict]]:
     """The stages to run, in order, each with its manifest values (dotted keys)."""
     classes = list(s["classes"])
     plan: list[tuple[str, dict]] = [
-        ("synth-pascal3d", {"per_class": s["pascal_per_class"], "classes": classes, "seed": s["seed"]}),
+        ("synth-pascal3d", {"per_class": s["pascal_per_class"], "classes": classes, "seed": s["seed"],
+                            "pascal_fraction": s["pascal_fraction"], "pascal_val_fraction": s["pascal_val_fraction"],
+                            "pascal_heldout_only": s["heldout_only"]}),
         ("synth-renderforcnn", {"per_class": s["rendered_per_class"], "classes": classes, "seed": s["seed"]}),
         ("prepare-pascal3d", {}),
         ("prepare-renderforcnn", {"size": s["size"]}),
         ("crop", {"size": s["size"]}),
-        ("jitter", {"size": s["size"]}),
+        ("jitter", {"size": s["size"], "materialize": True, "grid.theta": list(s["jitter_theta"])}),
         ("dictionary", {"k": s["k"], "reduce_k": True}),
     ]
     runs = []
     for model in s["models"]:
+        # the CPU recipe (docs/train.md): AdamW, warm-up + cosine over a step budget, no ms(+) warm-up
+        # phase, images preloaded in memory (no DataLoader workers)
         values = {"model": model, "network.backbone": s["backbone"], "network.image_size": s["size"],
                   "epochs": s["epochs"], "trials": s["trials"], "seed": s["seed"],
-                  "data.steps_per_epoch": s["steps_per_epoch"], "device": "cpu"}
+                  "data.steps_per_epoch": s["steps_per_epoch"], "data.per_category": s["per_category"],
+                  "data.workers": 0, "data.preload": True, "device": "cpu", "precision": s["precision"],
+                  "threads": s["threads"], "optim.name": "adamw", "optim.lr": s["lr"],
+                  "optim.schedule": "cosine", "optim.warmup_steps": s["warmup_steps"],
+                  "optim.weight_decay": s["weight_decay"], "loss.warmup_epochs": 0}
         if model not in ("re", "rg"):
             values["loss.k"] = s["k"]
         plan.append(("train", values))
