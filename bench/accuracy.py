@@ -1,6 +1,6 @@
 """Does the paper's story hold on synthetic data? Train and evaluate every model, 3 trials each.
 
-    .venv/bin/python bench/accuracy.py --workdir bench-accuracy-work        # about 50-60 min on 2 cores
+    .venv/bin/python bench/accuracy.py --workdir bench-accuracy-work        # target <= 90 min on 2 cores
     .venv/bin/python bench/accuracy.py --workdir /tmp/acc --smoke           # a 3-minute dry run
     .venv/bin/python bench/accuracy.py --workdir bench-accuracy-work --long # re, rg, c, mg, mg+ trained 8x longer
 
@@ -8,10 +8,13 @@ The data: ``synth pascal3d`` with CAD model 6 of every class held out of the tra
 and the test part showing only that model (``pascal_heldout_only``), so every test image shows
 a CAD model that no training image (real or rendered) uses; ``synth renderforcnn`` from the
 same five training models. Every model of the paper (and the quaternion variants of re, rg, mg,
-mg+) is trained with the paper's per-model K, alpha and gamma on the small CNN from scratch,
-plus the data ablation of mg+ (rendered only, real only). The configuration below is what fits
-in an hour on 2 CPU cores; it is not the paper's (ResNet-50, pretrained, many epochs), so compare
-models with each other, not with the paper's numbers.
+mg+) is trained with the paper's per-model K, alpha and gamma from scratch with the CPU recipe
+of docs/train.md (``small_flat`` at 48 px, AdamW, warm-up + cosine over a step budget, no
+ms(+) warm-up phase, images preloaded, 1 thread), plus the data ablation of mg+ (rendered only,
+real only). The headline models (re, rg, c, mg, mg+) get 3 trials, the others 1. The Pascal
+part is large (~150 test objects a class) so the mean-of-medians' standard error is ~1 deg. It
+is not the paper's configuration (ResNet-50, pretrained, many epochs): compare models with each
+other, not with the paper's numbers. Nothing is selected on the test split.
 
 Writes the posepipe report of all runs (``<workdir>/report/``) and ``bench/results/accuracy.md``
 (the summary table and the answers to the questions of issue 9), and prints the summary.
@@ -37,23 +40,26 @@ ONE_DELTA = ["ms", "mg", "mr", "mp", "mx", "mxp", "mle"]
 MODELS = ["re", "rg", "c"] + [m for b in ONE_DELTA for m in (b, b + "+")]
 QUATERNION = ["re", "rg", "mg", "mg+"]
 
+HEADLINE = ("re", "rg", "c", "mg", "mg+")
+# the CPU recipe (docs/train.md); "trials" for the headline models, "other_trials" for the rest
+RECIPE = {"backbone": "small_flat", "epochs": 1, "steps_per_epoch": 300, "per_category": 6, "lr": 2e-3,
+          "warmup_steps": 30, "weight_decay": 0.05, "threads": 1, "trials": 3, "other_trials": 1}
 CONFIG = {
-    "data": {"per_class": 100, "rendered_per_class": 400, "size": 48, "heldout_cad": [6], "seed": 0},
-    "train": {"backbone": "small", "epochs": 3, "steps_per_epoch": 40, "lr": 1e-3, "lr_decay": 0.3,
-              "trials": 3, "workers": 2},
+    "data": {"per_class": 250, "pascal_fraction": 0.6, "pascal_val_fraction": 0.8, "rendered_per_class": 400,
+             "size": 48, "heldout_cad": [6], "seed": 0},
+    "train": RECIPE,
 }
 # A longer schedule for the headline models only (1 trial): how far training alone takes them.
 LONG = {
     "data": CONFIG["data"],
-    "train": {"backbone": "small", "epochs": 4, "steps_per_epoch": 250, "lr": 1e-3, "lr_decay": 0.5,
-              "trials": 1, "workers": 2},
-    "models": ["re", "rg", "c", "mg", "mg+"],
+    "train": {**RECIPE, "steps_per_epoch": 1200, "trials": 1},
+    "models": list(HEADLINE),
     "name": "long",
 }
 SMOKE = {
-    "data": {"per_class": 12, "rendered_per_class": 40, "size": 32, "heldout_cad": [6], "seed": 0},
-    "train": {"backbone": "small", "epochs": 1, "steps_per_epoch": 3, "lr": 1e-3, "lr_decay": 0.3,
-              "trials": 1, "workers": 0},
+    "data": {"per_class": 12, "pascal_fraction": 0.4, "pascal_val_fraction": 0.5, "rendered_per_class": 40,
+             "size": 32, "heldout_cad": [6], "seed": 0},
+    "train": {**RECIPE, "steps_per_epoch": 3, "warmup_steps": 1, "per_category": 3, "trials": 1},
     "k_cap": 8,  # the smoke data has too few rendered poses for the paper's K
 }
 
@@ -114,13 +120,15 @@ def main() -> int:
 
     d = cfg["data"]
     step(log, "synth-pascal3d", workdir, {"classes": CLASSES, "per_class": d["per_class"], "seed": d["seed"],
-                                          "heldout_cad": d["heldout_cad"], "pascal_heldout_only": True}, runner)
+                                          "heldout_cad": d["heldout_cad"], "pascal_heldout_only": True,
+                                          "pascal_fraction": d["pascal_fraction"],
+                                          "pascal_val_fraction": d["pascal_val_fraction"]}, runner)
     step(log, "synth-renderforcnn", workdir, {"classes": CLASSES, "per_class": d["rendered_per_class"],
                                               "seed": d["seed"], "heldout_cad": d["heldout_cad"]}, runner)
     step(log, "prepare-pascal3d", workdir, {}, runner)
     step(log, "prepare-renderforcnn", workdir, {"size": d["size"]}, runner)
     step(log, "crop", workdir, {"size": d["size"]}, runner)
-    step(log, "jitter", workdir, {"size": d["size"]}, runner)
+    step(log, "jitter", workdir, {"size": d["size"], "materialize": True}, runner)
 
     plan = runs(args.smoke, cfg)
     dictionaries = {}
@@ -138,10 +146,14 @@ def main() -> int:
     trained = []
     for r in plan:
         loss = model_loss(r["model"], cfg)
+        headline = r["model"] in HEADLINE and r["repr"] == "axis-angle" and r["sources"] == "both"
         values = {"model": r["model"], "repr": r["repr"], "name": r["name"], "data.sources": r["sources"],
                   "network.backbone": t["backbone"], "network.image_size": d["size"], "epochs": t["epochs"],
-                  "data.steps_per_epoch": t["steps_per_epoch"], "data.workers": t["workers"],
-                  "optim.lr": t["lr"], "optim.lr_decay": t["lr_decay"], "trials": t["trials"], "device": "cpu"}
+                  "data.steps_per_epoch": t["steps_per_epoch"], "data.per_category": t["per_category"],
+                  "data.workers": 0, "data.preload": True, "threads": t["threads"], "optim.name": "adamw",
+                  "optim.lr": t["lr"], "optim.schedule": "cosine", "optim.warmup_steps": t["warmup_steps"],
+                  "optim.weight_decay": t["weight_decay"], "loss.warmup_epochs": 0,
+                  "trials": t["trials"] if headline else t.get("other_trials", t["trials"]), "device": "cpu"}
         if loss.get("k", 0):
             gamma = float(loss.get("gamma", 0.0)) if r["model"].startswith("mx") else 0.0
             values["data.dictionary"] = dictionary_file(r["repr"], int(loss["k"]), gamma)
@@ -173,7 +185,7 @@ def mean_std(metrics: dict, metric: str) -> tuple[float, float]:
 
 
 def summarise(workdir: Path, plan: list[dict], cfg: dict, seconds: float) -> str:
-    rows, values = [], {}
+    rows, values, spread = [], {}, {}
     for r in plan:
         name = run_name(r)
         try:
@@ -184,6 +196,7 @@ def summarise(workdir: Path, plan: list[dict], cfg: dict, seconds: float) -> str
             rows.append(f"| {name} | (no metrics: {exc}) | |")
             continue
         values[name] = (med, acc)
+        spread[name] = med_sd
         rows.append(f"| {name} | {med:.1f} ± {med_sd:.1f} | {acc:.3f} ± {acc_sd:.3f} |")
 
     suffix = f"-{cfg['name']}" if cfg.get("name") else ""
@@ -199,15 +212,29 @@ def summarise(workdir: Path, plan: list[dict], cfg: dict, seconds: float) -> str
     best = min(values, key=lambda n: values[n][0]) if values else ""
     one = [get(f"{b}-axis-angle") for b in ONE_DELTA]
     plus = [get(f"{b}+-axis-angle") for b in ONE_DELTA]
+    def order(a: str, b: str) -> str:
+        """a's MedErr below b's? mean +- std over trials of each, and whether the gap > 2 std."""
+        if a not in values or b not in values:
+            return ""
+        gap, sd = values[b][0] - values[a][0], (spread[a] ** 2 + spread[b] ** 2) ** 0.5
+        verdict = "yes" if gap > 0 else "no"
+        sig = "> 2 std" if sd > 0 and abs(gap) > 2 * sd else "within 2 std" if sd > 0 else "1 trial"
+        return (f"- {a} better than {b}: {verdict} ({values[a][0]:.1f} ± {spread[a]:.1f} vs "
+                f"{values[b][0]:.1f} ± {spread[b]:.1f} deg; gap {gap:+.1f}, {sig})")
+
+    orderings = [order(f"{a}-axis-angle{suffix}", f"{b}-axis-angle{suffix}")
+                 for a, b in (("rg", "re"), ("mg", "rg"), ("mg", "c"), ("mg+", "mg"), ("mg+", "rg"), ("mg+", "c"))]
     lines = [
         "# Accuracy on synthetic Pascal3D+ (bench/accuracy.py)",
         "",
         f"Configuration: classes {', '.join(CLASSES)}; synth pascal3d {cfg['data']['per_class']} images a class "
         f"(test images show only CAD model {cfg['data']['heldout_cad']}, which no training image uses), "
         f"synth renderforcnn {cfg['data']['rendered_per_class']} a class, crops / patches of "
-        f"{cfg['data']['size']} px, the paper's jitter grid; small CNN from scratch, "
-        f"{cfg['train']['epochs']} epochs x {cfg['train']['steps_per_epoch']} steps, Adam lr "
-        f"{cfg['train']['lr']:g} x {cfg['train']['lr_decay']:g} per epoch, {cfg['train']['trials']} trials, the "
+        f"{cfg['data']['size']} px, the paper's jitter grid; {cfg['train']['backbone']} from scratch, "
+        f"{cfg['train']['epochs'] * cfg['train']['steps_per_epoch']} steps of r = {cfg['train']['per_category']}, "
+        f"AdamW lr {cfg['train']['lr']:g} (wd {cfg['train']['weight_decay']:g}), {cfg['train']['warmup_steps']} "
+        f"warm-up steps + cosine, {cfg['train']['trials']} trials (headline models; others "
+        f"{cfg['train'].get('other_trials', cfg['train']['trials'])}), the "
         f"paper's K / alpha / gamma per model. Test split, ground-truth boxes, camera convention; mean over "
         f"classes of the per-class value, mean ± std over trials. Wall time {seconds / 60:.0f} min on this "
         "machine's 2 cores.",
@@ -215,6 +242,10 @@ def summarise(workdir: Path, plan: list[dict], cfg: dict, seconds: float) -> str
         "| run | MedErr (deg) | Acc_pi/6 |",
         "|---|---:|---:|",
         *rows,
+        "",
+        "## The paper's orderings (MedErr, mean ± std over trials)",
+        "",
+        *[o for o in orderings if o],
         "",
         "## What the numbers say",
         "",
