@@ -33,7 +33,8 @@ PLAIN_CROP_MODES = ("stretch", "pad")
 CROP_MODES = PLAIN_CROP_MODES + ("perspective",)
 
 # Image backbones of the pose networks (posepipe.models.backbones).
-BACKBONES = ("resnet50", "resnet18", "vgg13_bn", "small")
+BACKBONES = ("resnet50", "resnet18", "vgg13_bn", "small", "small_flat", "resnet18_s2")
+PRECISIONS = ("auto", "fp32", "bf16")
 DEVICES = ("auto", "cpu", "cuda")
 
 # Training image sources (``train.source``): Render-for-CNN renders, real crops (+ jitter).

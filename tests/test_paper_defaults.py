@@ -1,4 +1,4 @@
-"""The paper's defaults (issue 16): one shared dictionary, the paper's gamma rule for M_X / M_X+,
+"""The paper's defaults: one shared dictionary, the paper's gamma rule for M_X / M_X+,
 warm-up with M_S+'s own alpha, one Adam and one schedule across warm-up and the model's epochs."""
 
 from __future__ import annotations

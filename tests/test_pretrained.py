@@ -1,4 +1,4 @@
-"""ImageNet weights by default for the torchvision backbones (issue 16, item 1): loaded from
+"""ImageNet weights by default for the torchvision backbones: loaded from
 torch's hub cache where a state_dict lies, one clear line where neither cache nor network has them."""
 
 from __future__ import annotations
