@@ -1,0 +1,146 @@
+"""What reaches the loss during a real `train` run: balanced batches, and each sample's image,
+category, target, label, soft label and key poses equal to the rows of the files it came from.
+
+The oracle is the files themselves, read here with h5py: every target vector of the fixture is
+unique, so a batch row's target names its (source, row); the expected label / soft label are
+the dictionary's ``labels`` / ``soft_labels`` at the position of that row in ``index``, the
+expected key poses its class's ``centers``, the expected image the file's image (matched by
+nearest neighbour after per-channel standardisation, which the network's normalisation
+cannot change). The loss and the network's forward are wrapped, not replaced, so the run is the
+product's own (paper, docs/train.md: "per category r rendered + r real ... 2 r from the one
+source").
+"""
+
+from collections import Counter
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from posepipe.core.executor import execute_stage
+from posepipe.testing.train_fixtures import write_fixture
+
+CLASSES = ("aeroplane", "car", "chair")
+SMALL = {"network.backbone": "small", "network.image_size": 16, "network.head_widths": [16, 8],
+         "network.bin_delta_width": 8, "epochs": 1, "data.workers": 0, "device": "cpu", "loss.k": 4}
+SUB = {"rendered": "rendered", "real": "jitter"}
+IMAGES = {"rendered": "images", "real": "patches"}
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def capture(monkeypatch):
+    """Record the arguments of every loss call and the inputs of every network forward."""
+    import posepipe.models.losses as losses
+    import posepipe.training.loop as loop
+    from posepipe.models.network import PoseNetwork
+
+    calls, forwards = [], []
+    original = losses.per_sample_loss
+
+    def recording_loss(model, repr, outputs, target, label=None, soft_label=None, centers=None, **kw):
+        calls.append({"model": model, "target": target.detach().cpu().double().numpy(),
+                      "label": None if label is None else label.cpu().numpy(),
+                      "soft": None if soft_label is None else soft_label.cpu().double().numpy(),
+                      "centers": None if centers is None else centers.detach().cpu().double().numpy()})
+        return original(model, repr, outputs, target, label, soft_label, centers, **kw)
+
+    monkeypatch.setattr(losses, "per_sample_loss", recording_loss)
+    monkeypatch.setattr(loop, "per_sample_loss", recording_loss, raising=False)
+    forward = PoseNetwork.forward
+
+    def recording_forward(self, images, category, *a, **kw):
+        forwards.append((images.detach().cpu().double().numpy(), category.cpu().numpy()))
+        return forward(self, images, category, *a, **kw)
+
+    monkeypatch.setattr(PoseNetwork, "forward", recording_forward)
+    return calls, forwards
+
+
+def read_files(workdir, column="rotvec"):
+    """Per source: class, target, image (resized to 16 px) of every row; the dictionary rows."""
+    rows = {}
+    for source, name in (("rendered", "rendered.h5"), ("real", "jitter.h5")):
+        with h5py.File(workdir / name, "r") as fh:
+            cls = [c.decode() if isinstance(c, bytes) else str(c) for c in fh["class"][()]]
+            images = fh[IMAGES[source]][()]
+            rows[source] = {"class": np.array(cls), "target": fh[column][()],
+                            "image": np.stack([cv2.resize(im, (16, 16), interpolation=cv2.INTER_AREA)
+                                               for im in images]).astype(np.float64)}
+    with h5py.File(workdir / "dictionary.h5", "r") as fh:
+        dictionary = {c: {"centers": fh[c]["centers"][()],
+                          **{s: {key: fh[c][SUB[s]][key][()] for key in ("index", "labels", "soft_labels")}
+                             for s in SUB}} for c in CLASSES}
+    return rows, dictionary
+
+
+def standardise(images):
+    """(N, S, S, 3) or (N, 3, S, S) -> per-image, per-channel z-scores, channels last, flattened."""
+    if images.shape[1] == 3:
+        images = images.transpose(0, 2, 3, 1)
+    m = images.mean(axis=(1, 2), keepdims=True)
+    s = images.std(axis=(1, 2), keepdims=True) + 1e-9
+    return ((images - m) / s).reshape(len(images), -1)
+
+
+def identify(rows, target):
+    """(source, row) of each target vector: the unique file row with that target."""
+    found = []
+    for t in target:
+        hits = [(s, int(i)) for s in rows for i in np.flatnonzero(np.abs(rows[s]["target"] - t).max(1) < 1e-5)]
+        assert len(hits) == 1, f"target {t} matches {hits}"
+        found.append(hits[0])
+    return found
+
+
+def train_and_capture(tmp_path, monkeypatch, model, **extra):
+    write_fixture(tmp_path, classes=CLASSES)
+    calls, forwards = capture(monkeypatch)
+    execute_stage("train", tmp_path, values={"model": model, **SMALL, **extra})
+    return calls, forwards, *read_files(tmp_path)
+
+
+@pytest.mark.parametrize("sources,per_source", [("both", {"rendered": 4, "real": 4}),
+                                                ("rendered", {"rendered": 8}), ("real", {"real": 8})])
+def test_each_batch_holds_r_rendered_and_r_real_per_category(tmp_path, monkeypatch, sources, per_source):
+    calls, _, rows, _ = train_and_capture(tmp_path, monkeypatch, "mg", **{"data.sources": sources,
+                                                                          "data.steps_per_epoch": 2,
+                                                                          "loss.warmup_epochs": 0})
+    assert len(calls) == 2
+    for call in calls:
+        items = identify(rows, call["target"])
+        counts = Counter((rows[s]["class"][i], s) for s, i in items)
+        assert counts == {(c, s): n for c in CLASSES for s, n in per_source.items()}
+
+
+def test_an_epoch_draws_every_real_sample_once(tmp_path, monkeypatch):
+    """docs/train.md: epoch length is enough steps to draw the largest category's real samples once."""
+    calls, _, rows, _ = train_and_capture(tmp_path, monkeypatch, "c", **{"data.steps_per_epoch": 0})
+    real = [item for call in calls for item in identify(rows, call["target"]) if item[0] == "real"]
+    assert len(calls) == 2  # 8 real samples per class, r = 4
+    assert sorted(i for _, i in real) == list(range(len(rows["real"]["class"])))
+
+
+@pytest.mark.parametrize("model", ["mxp", "mg+"])
+def test_each_sample_reaches_the_loss_with_its_own_dictionary_rows(tmp_path, monkeypatch, model):
+    """Label, soft label (mxp), key poses, network category and image of every batch row."""
+    calls, forwards, rows, dictionary = train_and_capture(tmp_path, monkeypatch, model,
+                                                          **{"data.steps_per_epoch": 2, "loss.warmup_epochs": 0})
+    assert len(calls) == 2 and len(forwards) == 2
+    images = {s: standardise(rows[s]["image"]) for s in rows}
+    for call, (batch_images, category) in zip(calls, forwards):
+        assert call["model"] == model
+        seen = standardise(batch_images)
+        for n, (s, i) in enumerate(identify(rows, call["target"])):
+            cls = rows[s]["class"][i]
+            d = dictionary[cls]
+            at = int(np.flatnonzero(d[s]["index"] == i)[0])
+            assert call["label"][n] == d[s]["labels"][at], (s, i)
+            np.testing.assert_allclose(call["centers"][n], d["centers"], atol=1e-6, err_msg=f"{s} {i}")
+            if model == "mxp":
+                np.testing.assert_allclose(call["soft"][n], d[s]["soft_labels"][at], atol=1e-6)
+            assert CLASSES[category[n]] == cls
+            nearest = np.argmin(((images[s] - seen[n]) ** 2).sum(1))
+            assert nearest == i, (s, i, nearest)
