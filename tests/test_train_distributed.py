@@ -27,6 +27,13 @@ SETS = {"network.backbone": "small", "network.image_size": 16, "network.head_wid
 LR, STEPS = 1e-4, 6
 
 
+def agreeing_fraction(a: dict, b: dict, atol: float = LR / 100) -> float:
+    """Share of the floating parameters' elements of two state dicts within ``atol`` (lr / 100)."""
+    keys = [k for k in b if b[k].is_floating_point() and "running" not in k]
+    close = sum(int((a[k] - b[k]).abs().le(atol).sum()) for k in keys)
+    return close / sum(b[k].numel() for k in keys)
+
+
 @pytest.mark.skipif(shutil.which("torchrun", path=str(Path(sys.executable).parent)) is None and
                     shutil.which("torchrun") is None, reason="torchrun not installed")
 def test_two_gloo_processes_match_one_process(tmp_path):
@@ -59,6 +66,12 @@ def test_two_gloo_processes_match_one_process(tmp_path):
     assert s1.keys() == s2.keys()
     for key in s1:
         torch.testing.assert_close(s2[key], s1[key], atol=2 * LR * STEPS, rtol=0, msg=key)
+    # The bound above alone also passes a run that differs (it did pass an untrained one). Most
+    # parameters agree to float rounding; a run 3 steps shorter (the single run's epoch-1
+    # checkpoint) moves nearly every parameter by about lr per step.
+    s_short = torch.load(single / "trial-0/checkpoint-epoch1.pt", weights_only=False)["model"]
+    assert agreeing_fraction(s2, s1) > 0.99
+    assert agreeing_fraction(s_short, s1) < 0.5
     # per-category BatchNorm statistics: each from the rank that trained the category
     bn = "head.bin_net.norms.0.running_mean"
     torch.testing.assert_close(s2[bn], s1[bn], atol=1e-3, rtol=1e-3)

@@ -1,0 +1,170 @@
+"""Scripted mutations of the training half: does the suite notice a broken data-to-loss path?
+
+Each mutation replaces one exact snippet of a product file (the snippet must occur exactly
+once) in a throwaway copy of the package (``posepipe`` = pipeline/ + stages/ + manifests/),
+then runs the tests named for it against that copy (``PYTHONPATH`` first, so the copy shadows
+the editable install; the script checks that it does). A mutant is *killed* when the tests
+fail, *survived* when they pass.
+
+    .venv/bin/python bench/mutations.py              # every mutation
+    .venv/bin/python bench/mutations.py -k label     # the ones whose name contains "label"
+
+Prints one line per mutant and ``killed K / N``; ``--json FILE`` writes the results.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA, LOSSES, PREDICT, LOOP = ("pipeline/training/data.py", "pipeline/models/losses.py",
+                               "pipeline/training/predict.py", "pipeline/training/loop.py")
+# the test most likely to fail first (pytest -x stops there)
+BATCH_TESTS = ["tests/test_train_batches.py::test_each_sample_reaches_the_loss_with_its_own_dictionary_rows",
+               "tests/test_train_batches.py::test_each_batch_holds_r_rendered_and_r_real_per_category",
+               "tests/test_train_batches.py::test_an_epoch_draws_every_real_sample_once"]
+LOSS_TESTS = ["tests/test_losses_worked.py", "tests/test_losses.py"]
+PREDICT_TESTS = ["tests/test_predict.py", "tests/test_losses_worked.py", "tests/test_losses.py"]
+
+# name, file, old snippet, new snippet, tests
+MUTATIONS = [
+    # ---- dataset -> sampler -> batch -> targets (the issue's mutations first)
+    ("batch: one source, category 0", DATA, "for row in streams[(c, s)][step * n:(step + 1) * n]]",
+     "for row in streams[(categories[0], data.sources[0])][step * n:(step + 1) * n]]", BATCH_TESTS),
+    ("hard labels shifted one bin", DATA, "labels[index] = lab", "labels[index] = (lab + 1) % k", BATCH_TESTS),
+    ("soft labels reversed", DATA, '["soft_labels"][d.dictionary.soft_row[source][row]],',
+     '["soft_labels"][d.dictionary.soft_row[source][row]][::-1],', BATCH_TESTS),
+    ("other category's key poses (loop)", LOOP, "centers[category] if centers.shape[1]",
+     "centers[(category + 1) % centers.shape[0]] if centers.shape[1]", BATCH_TESTS),
+    ("other category's key poses (loaded)", DATA, "d = Dictionary(np.stack(centers),",
+     "d = Dictionary(np.roll(np.stack(centers), 1, axis=0),", BATCH_TESTS),
+    ("r per source also for one source", DATA, "return r if len(sources) == 2 else 2 * r", "return r", BATCH_TESTS),
+    ("2 r per source for both", DATA, "return r if len(sources) == 2 else 2 * r", "return 2 * r", BATCH_TESTS),
+    ("soft label of another row", DATA, "soft_row[index] = np.arange(len(index))",
+     "soft_row[index] = np.arange(len(index))[::-1]", BATCH_TESTS),
+    ("category of each sample = 0", DATA, '"category": np.int64(d.row_class[source][row]),',
+     '"category": np.int64(0),', BATCH_TESTS),
+    ("target of the next row", DATA, '"target": d.targets[source][row],',
+     '"target": d.targets[source][(row + 1) % len(d.targets[source])],', BATCH_TESTS),
+    ("image of the next row", DATA, 'image = self._files[RENDERED]["images"][row]',
+     'image = self._files[RENDERED]["images"][(row + 1) % len(self._files[RENDERED]["images"])]', BATCH_TESTS),
+    ("pools: half of each category", DATA, "pools[(ci, source)] = rows", "pools[(ci, source)] = rows[: max(1, len(rows) // 2)]",
+     BATCH_TESTS),
+    ("camera target for paper runs", DATA, '("_paper" if convention == "paper" else "")', '("")',
+     ["tests/test_train.py::test_missing_target_column_names_the_file"]),
+    ("same batches every epoch", DATA, "(seed, trial, epoch, c, s)", "(seed, trial, c, s)", BATCH_TESTS),
+    ("unlabelled rows kept", DATA, "cats = np.where(dictionary.labels[source] >= 0, cats, -1)", "cats = cats",
+     BATCH_TESTS),
+    # ---- losses
+    ("re: mean instead of sum", LOSSES, "return ((target - pose) ** 2).sum(-1)",
+     "return ((target - pose) ** 2).mean(-1)", LOSS_TESTS),
+    ("rg: squared geodesic", LOSSES, "return geodesic(repr, target, pose)",
+     "return geodesic(repr, target, pose) ** 2", LOSS_TESTS),
+    ("ms: residual of the argmax bin", LOSSES, "z_true = _pick(centers, label)\n        return alpha",
+     "z_true = _pick(centers, logits.argmax(-1))\n        return alpha", LOSS_TESTS),
+    ("ms: alpha on ce", LOSSES, "(((target - z_true) - _pick(delta, label)) ** 2).sum(-1) + ce",
+     "(((target - z_true) - _pick(delta, label)) ** 2).sum(-1) + alpha * ce", LOSS_TESTS),
+    ("mg: true bin instead of argmax", LOSSES,
+     "best = logits.argmax(-1)\n        geodesic_term = geodesic(", "best = label\n        geodesic_term = geodesic(",
+     LOSS_TESTS),
+    ("mg: no quaternion normalisation", LOSSES, "s = s / geo.safe_norm(s).clamp(min=1e-12)[..., None]", "s = s",
+     LOSS_TESTS),
+    ("mr: left composition", LOSSES,
+     "predicted = to_rotmat(repr, _pick(centers, best)) @ geo.rotvec_to_rotmat(_pick(delta, best))",
+     "predicted = geo.rotvec_to_rotmat(_pick(delta, best)) @ to_rotmat(repr, _pick(centers, best))", LOSS_TESTS),
+    ("mle: no transpose", LOSSES, "to_rotmat(repr, z_true).transpose(-1, -2)", "to_rotmat(repr, z_true)",
+     LOSS_TESTS),
+    ("mp: mean instead of softmax weights", LOSSES, "geodesic_term = (p * per_bin).sum(-1)",
+     "geodesic_term = per_bin.mean(-1)", LOSS_TESTS),
+    ("mx: ce instead of KL", LOSSES, "classification_term = _kl(soft_label, logits) if kind.uses_soft_labels else ce",
+     "classification_term = ce", LOSS_TESTS),
+    ("KL reversed", LOSSES, "return F.kl_div(F.log_softmax(logits, -1), soft, reduction=\"none\").sum(-1)",
+     "return (F.softmax(logits, -1) * (F.log_softmax(logits, -1) - torch.log(soft.clamp(min=1e-12)))).sum(-1)",
+     LOSS_TESTS),
+    ("alpha dropped", LOSSES, "return alpha * geodesic_term + classification_term",
+     "return geodesic_term + classification_term", LOSS_TESTS),
+    ("per-bin Delta: always bin 0", LOSSES, "return per_bin.gather(1, index[:, None, None]",
+     "return per_bin.gather(1, 0 * index[:, None, None]", LOSS_TESTS),
+    # ---- prediction rule
+    ("predict: argmin bin", LOSSES, "best = logits.argmax(-1)\n    z = _pick(centers, best)",
+     "best = logits.argmin(-1)\n    z = _pick(centers, best)", PREDICT_TESTS),
+    ("predict: Delta ignored", LOSSES, "return to_rotmat(repr, compose(repr, z, dy))", "return to_rotmat(repr, z)",
+     PREDICT_TESTS),
+    ("predict: mr left composition", LOSSES, "return to_rotmat(repr, z) @ geo.rotvec_to_rotmat(dy)",
+     "return geo.rotvec_to_rotmat(dy) @ to_rotmat(repr, z)", PREDICT_TESTS),
+    ("predictor: category 0's key poses", PREDICT, "centers = self.network.centers[cat] if self.k else None",
+     "centers = self.network.centers[cat * 0] if self.k else None", PREDICT_TESTS),
+    ("predictor: logits as probabilities", PREDICT, 'torch.softmax(outputs64["logits"], -1).cpu().numpy()',
+     'outputs64["logits"].cpu().numpy()', PREDICT_TESTS),
+    ("predictor: convention ignored", PREDICT, "result = rotations_in_both(rotation, predictor.convention)",
+     'result = rotations_in_both(rotation, "camera")', PREDICT_TESTS),
+]
+
+
+def package_copy(where: Path) -> Path:
+    pkg = where / "posepipe"
+    shutil.copytree(ROOT / "pipeline", pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copytree(ROOT / "stages", pkg / "stages", ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copytree(ROOT / "manifests", pkg / "manifests")
+    return pkg
+
+
+def product_path(pkg: Path, rel: str) -> Path:
+    return pkg / Path(rel).relative_to("pipeline")
+
+
+def run_mutant(name, rel, old, new, tests, timeout) -> dict:
+    with tempfile.TemporaryDirectory(prefix="posepipe-mutant-") as tmp:
+        pkg = package_copy(Path(tmp))
+        path = product_path(pkg, rel)
+        text = path.read_text()
+        if text.count(old) != 1:
+            return {"name": name, "file": rel, "result": "stale", "detail": f"snippet found {text.count(old)} times"}
+        path.write_text(text.replace(old, new))
+        env = {**os.environ, "PYTHONPATH": tmp + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               "PYTHONDONTWRITEBYTECODE": "1"}
+        check = subprocess.run([sys.executable, "-c", "import posepipe; print(posepipe.__file__)"], env=env,
+                               capture_output=True, text=True, cwd=ROOT)
+        if not check.stdout.strip().startswith(tmp):
+            raise SystemExit(f"the copy does not shadow the installed package: {check.stdout} {check.stderr}")
+        try:
+            done = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *tests],
+                                  env=env, capture_output=True, text=True, cwd=ROOT, timeout=timeout)
+            failed = done.returncode != 0
+            tail = [l for l in done.stdout.splitlines() if l.startswith("FAILED") or "passed" in l or "failed" in l]
+            detail = tail[0] if tail else done.stdout[-200:]
+        except subprocess.TimeoutExpired:
+            failed, detail = True, "timeout"
+    return {"name": name, "file": rel, "result": "killed" if failed else "survived", "detail": detail}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("-k", default="", help="only mutations whose name contains this")
+    parser.add_argument("--json", type=Path)
+    parser.add_argument("--timeout", type=float, default=600)
+    args = parser.parse_args(argv)
+    results = []
+    # fast (loss, prediction) mutants first
+    for name, rel, old, new, tests in sorted(MUTATIONS, key=lambda m: m[4] is BATCH_TESTS):
+        if args.k and args.k not in name:
+            continue
+        result = run_mutant(name, rel, old, new, tests, args.timeout)
+        results.append(result)
+        print(f"{result['result']:8s} {name:42s} {rel}: {result['detail']}", flush=True)
+    killed = sum(r["result"] == "killed" for r in results)
+    print(f"killed {killed} / {len(results)}")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
