@@ -2,7 +2,7 @@
 
 Tolerance: the ranks train disjoint categories of each batch and DDP sums their gradients in
 another order than one process does, so gradients agree to float32 rounding (~1e-7 relative).
-Adam turns the sign of a near-zero gradient into a full step of size lr, so a parameter may
+Adam turns the sign of a near-zero gradient into a full step of size lr, so a few parameters may
 differ by up to 2 * lr per step: we allow 2 * lr * steps on parameters and 1e-4 relative on
 the losses (measured: ~1e-6). ``ms`` has a continuous loss (no argmax), so rounding cannot
 flip a bin choice. At lr 1e-3 this tiny model is chaotic enough that even one process with 1
@@ -66,9 +66,10 @@ def test_two_gloo_processes_match_one_process(tmp_path):
     assert s1.keys() == s2.keys()
     for key in s1:
         torch.testing.assert_close(s2[key], s1[key], atol=2 * LR * STEPS, rtol=0, msg=key)
-    # The bound above alone also passes a run that differs (it did pass an untrained one). Most
-    # parameters agree to float rounding; a run 3 steps shorter (the single run's epoch-1
-    # checkpoint) moves nearly every parameter by about lr per step.
+    # The bound above alone also passes a run that differs (it passed an untrained one; the run
+    # 3 steps shorter below differs by at most 3e-5). Share of parameter elements within lr / 100
+    # (measured on this 2-core machine): 2 processes vs 1: 0.9986; the single run's epoch-1
+    # checkpoint (3 steps shorter) vs its end: 0.105. Thresholds 0.99 and 0.5.
     s_short = torch.load(single / "trial-0/checkpoint-epoch1.pt", weights_only=False)["model"]
     assert agreeing_fraction(s2, s1) > 0.99
     assert agreeing_fraction(s_short, s1) < 0.5
