@@ -26,7 +26,7 @@ def images_and_rotations(workdir: Path, name: str, column: str, rotation="rotati
         return fh[column][()], [c.decode() for c in fh["class"][()]], fh[rotation][()]
 
 
-def test_overfits_20_samples(tmp_path):
+def test_re_overfits_20_fixture_samples(tmp_path):
     write_fixture(tmp_path, classes=("car",), rendered_per_class=10, real_per_class=10, size=32)
     v = {**SMALL, "model": "re", "data.per_category": 10, "data.steps_per_epoch": 100, "optim.lr": 3e-3,
          "optim.lr_decay": 1.0}
@@ -85,7 +85,7 @@ def test_predictor_bad_input(tmp_path):
         load_predictor(tmp_path / "junk")
 
 
-def test_paper_convention_predicts_paper_rotations(tmp_path):
+def test_paper_convention_run_records_the_paper_convention(tmp_path):
     write_fixture(tmp_path, convention="paper")
     run = Path(execute_stage("train", tmp_path, values={**SMALL, "model": "mg", "convention": "paper"}).output)
     p = load_predictor(run / "trial-0")
