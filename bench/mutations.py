@@ -104,7 +104,7 @@ MUTATIONS = [
     ("predictor: logits as probabilities", PREDICT, 'torch.softmax(outputs64["logits"], -1).cpu().numpy()',
      'outputs64["logits"].cpu().numpy()', PREDICT_TESTS),
     ("predictor: convention ignored", PREDICT, "result = rotations_in_both(rotation, predictor.convention)",
-     'result = rotations_in_both(rotation, "camera")', PREDICT_TESTS),
+     'result = rotations_in_both(rotation, "camera")', ["tests/test_evaluate.py"]),
 ]
 
 
