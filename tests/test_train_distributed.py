@@ -2,7 +2,7 @@
 
 Tolerance: the ranks train disjoint categories of each batch and DDP sums their gradients in
 another order than one process does, so gradients agree to float32 rounding (~1e-7 relative).
-Adam turns the sign of a near-zero gradient into a full step of size lr, so a parameter may
+Adam turns the sign of a near-zero gradient into a full step of size lr, so a few parameters may
 differ by up to 2 * lr per step: we allow 2 * lr * steps on parameters and 1e-4 relative on
 the losses (measured: ~1e-6). ``ms`` has a continuous loss (no argmax), so rounding cannot
 flip a bin choice. At lr 1e-3 this tiny model is chaotic enough that even one process with 1
@@ -25,6 +25,13 @@ from posepipe.testing.train_fixtures import write_fixture
 SETS = {"network.backbone": "small", "network.image_size": 16, "network.head_widths": [32, 16], "epochs": 2,
         "data.steps_per_epoch": 3, "data.workers": 0, "device": "cpu", "loss.k": 4, "optim.lr": 1e-4}
 LR, STEPS = 1e-4, 6
+
+
+def agreeing_fraction(a: dict, b: dict, atol: float = LR / 100) -> float:
+    """Share of the floating parameters' elements of two state dicts within ``atol`` (lr / 100)."""
+    keys = [k for k in b if b[k].is_floating_point() and "running" not in k]
+    close = sum(int((a[k] - b[k]).abs().le(atol).sum()) for k in keys)
+    return close / sum(b[k].numel() for k in keys)
 
 
 @pytest.mark.skipif(shutil.which("torchrun", path=str(Path(sys.executable).parent)) is None and
@@ -59,6 +66,13 @@ def test_two_gloo_processes_match_one_process(tmp_path):
     assert s1.keys() == s2.keys()
     for key in s1:
         torch.testing.assert_close(s2[key], s1[key], atol=2 * LR * STEPS, rtol=0, msg=key)
+    # The bound above alone also passes a run that differs (it passed an untrained one; the run
+    # 3 steps shorter below differs by at most 3e-5). Share of parameter elements within lr / 100
+    # (measured on this 2-core machine): 2 processes vs 1: 0.9986; the single run's epoch-1
+    # checkpoint (3 steps shorter) vs its end: 0.105. Thresholds 0.99 and 0.5.
+    s_short = torch.load(single / "trial-0/checkpoint-epoch1.pt", weights_only=False)["model"]
+    assert agreeing_fraction(s2, s1) > 0.99
+    assert agreeing_fraction(s_short, s1) < 0.5
     # per-category BatchNorm statistics: each from the rank that trained the category
     bn = "head.bin_net.norms.0.running_mean"
     torch.testing.assert_close(s2[bn], s1[bn], atol=1e-3, rtol=1e-3)
