@@ -316,7 +316,8 @@ def _label(group: str) -> str:
 
 def _run(manifest: dict, inputs) -> dict:
     ks = requested_ks(manifest)
-    repr, metric = pdict.check_repr(manifest["repr"]), pdict.check_metric(manifest["metric"])
+    repr = pdict.check_repr(manifest["repr"])
+    pdict.check_metric(manifest["metric"])  # refuses an unknown metric before any work
     samples = read_all(manifest, inputs.paths)
     fits = list(fit_files(manifest))
     total = sum(len(samples[f].index) for f in fits)

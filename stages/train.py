@@ -7,7 +7,6 @@ Reference (inputs, outputs and every stored field): ``docs/train.md``, section
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
 from posepipe.core.errors import InputError
