@@ -38,7 +38,8 @@ def dictionary_workdir(tmp_path_factory):
 
 
 @pytest.mark.parametrize("model", ["mg+", "mp", "mxp"])
-def test_model_fits_20_samples_under_5_degrees_through_the_cli(dictionary_workdir, model):
+def test_model_fits_its_20_training_samples_under_5_degrees_through_the_cli(dictionary_workdir, model):
+    """mp and mxp: all 20 under 5 degrees; mg+: at least 19 of 20 (measured: 19 under 2.7, one at 5.8)."""
     values = {"model": model, "network.backbone": "small", "network.image_size": 32, "epochs": 1,
               "data.steps_per_epoch": STEPS, "data.workers": 0, "device": "cpu", "loss.k": 4,
               "data.sources": "rendered", "data.per_category": 10, "optim.lr": 3e-3, "seed": 0}
