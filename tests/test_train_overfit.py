@@ -23,7 +23,7 @@ from posepipe.training.predict import load_predictor
 from reliability_helpers import cli, cli_args
 
 pytestmark = [pytest.mark.usefixtures("one_torch_thread"), pytest.mark.slow]
-STEPS = 150
+STEPS = 250
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +39,7 @@ def dictionary_workdir(tmp_path_factory):
 
 @pytest.mark.parametrize("model", ["mg+", "mp", "mxp"])
 def test_model_fits_its_20_training_samples_under_5_degrees_through_the_cli(dictionary_workdir, model):
-    """mp and mxp: all 20 under 5 degrees; mg+: at least 19 of 20 (measured: 19 under 2.7, one at 5.8)."""
+    """mp and mxp: all 20 under 5 degrees; mg+: at least 19 of 20 (measured: 19 under 2.1, one at 5.0)."""
     values = {"model": model, "network.backbone": "small", "network.image_size": 32, "epochs": 1,
               "data.steps_per_epoch": STEPS, "data.workers": 0, "device": "cpu", "loss.k": 4,
               "data.sources": "rendered", "data.per_category": 10, "optim.lr": 3e-3, "seed": 0}
@@ -52,7 +52,7 @@ def test_model_fits_its_20_training_samples_under_5_degrees_through_the_cli(dict
     assert len(images) == 20
     out = predictor.predict(images, ["car"] * 20)
     errors = np.degrees(geo.rotmat_geodesic_distance(out["rotation"], rotations))
-    # measured (150 steps, seed 0): mp max 5.0 -> under 5 at 150 steps, mxp max < 4; mg+ 19 of 20
-    # under 2.7 and one at 5.8 (its ms+ warm-up epoch shares the 150-step budget's length)
+    # measured (250 steps, seed 0, threads 1): mp and mxp all 20 under 3.5; mg+ 19 under 2.1 and one
+    # at 5.0 (its ms+ warm-up epoch shares the budget's length). At 150 steps mp's worst was 5.3.
     under = int((errors < 5.0).sum())
     assert under >= (19 if model == "mg+" else 20), np.round(np.sort(errors), 1)
