@@ -26,14 +26,24 @@ def test_version_option_prints_the_package_version():
 
 
 def _build_wheel(out: Path) -> Path:
-    """`python -m build` where installed, else `pip wheel`; both offline, with this environment's setuptools."""
-    try:
-        import build  # noqa: F401
-        cmd = [sys.executable, "-m", "build", "--wheel", "--no-isolation", "--outdir", str(out), str(ROOT)]
-    except ImportError:
+    """`python -m build` where installed, else `pip wheel`; both offline, with this environment's
+    setuptools. Built from a copy of the source tree in a temporary folder, so the build writes
+    nothing into the checkout (setuptools leaves a `build/` folder there, which a later
+    `import build` from the checkout would take for the `build` package)."""
+    import importlib.util
+    import shutil
+
+    source = out.parent / "source"
+    shutil.copytree(ROOT, source, ignore=shutil.ignore_patterns(
+        ".git", ".venv*", "build", "dist", "*.egg-info", "__pycache__", ".pytest_cache", ".hypothesis",
+        "posepipe-work", "bench-accuracy-work", ".gl", ".whl"))
+    spec = importlib.util.find_spec("build")
+    if spec is not None and spec.origin is not None:  # the real package, not a namespace folder
+        cmd = [sys.executable, "-m", "build", "--wheel", "--no-isolation", "--outdir", str(out), str(source)]
+    else:
         cmd = [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--no-index", "-q",
-               "-w", str(out), str(ROOT)]
-    subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=600)
+               "-w", str(out), str(source)]
+    subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=600, cwd=out.parent)
     (wheel,) = out.glob("posepipe-*.whl")
     return wheel
 
