@@ -59,8 +59,13 @@ def test_fresh_processes_write_the_same_bytes_with_and_without_cpu_load(name, wo
         files = set(expected)
         assert {"trial-0/model.pt", "trial-0/history.json", "trial-0/checkpoint-epoch1.pt",
                 "trial-0/checkpoint-epoch2.pt"} <= files, files
-    rh.remove(output)
+    assert_same_bytes_under_load(args, output, expected, workdir, tmp_path)
 
+
+def assert_same_bytes_under_load(args, output, expected, workdir, tmp_path):
+    """Remove ``output``, rerun ``args`` in a fresh process with every core loaded, and compare
+    the SHA-256 of every output file with ``expected`` (the idle run's)."""
+    rh.remove(output)
     with cpu_load():
         loaded = rh.posepipe(args, workdir, tmp_path)
     assert loaded.returncode == 0, loaded.output
@@ -104,12 +109,7 @@ def test_train_in_bf16_writes_the_same_bytes_in_fresh_processes_with_and_without
     expected = rh.output_digests(output)
     history = json.loads((output / "trial-0" / "history.json").read_text())["epochs"]
     assert [e["precision"] for e in history] == ["bf16", "bf16"] and history[0]["channels_last"]
-    rh.remove(output)
-    with cpu_load():
-        loaded = rh.posepipe(args, workdir, tmp_path)
-    assert loaded.returncode == 0, loaded.output
-    got = rh.output_digests(output)
-    assert got == expected, sorted(k for k in expected if got.get(k) != expected[k])
+    assert_same_bytes_under_load(args, output, expected, workdir, tmp_path)
     fp32 = execute_stage("train", workdir, values={**TRAIN, "precision": "fp32", "name": "fp32"},
                          runner=rh.quiet_runner()).output
     assert (fp32 / "trial-0" / "model.pt").read_bytes() != (output / "trial-0" / "model.pt").read_bytes()
