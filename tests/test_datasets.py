@@ -16,6 +16,7 @@ from posepipe.core.errors import InputError
 from posepipe.datasets import BalancedBatchSampler, CropsDataset, JitterDataset, RenderedDataset, open_workdir
 from posepipe.io.h5 import create_images, write_strings
 from posepipe.testing import train_fixtures
+from posepipe.datasets import sampler as batches
 from posepipe.training import data as training_data
 
 README = Path(__file__).resolve().parent.parent / "README.md"
@@ -99,12 +100,12 @@ def test_sampler_gives_the_train_stage_batches(workdir):
     wd = open_workdir(workdir, dictionary="dictionary.h5")
     sampler = wd.balanced_sampler(r=3, seed=5, trial=1)
     expected_data = _training_data(workdir)
-    steps = training_data.steps_per_epoch(expected_data, 3, 0)
+    steps = batches.steps_per_epoch(expected_data, 3, 0)
     assert len(sampler) == steps == 2  # 6 real car samples, 3 a batch
     n_rendered = len(wd.rendered)
     for epoch in (0, 1):
         sampler.set_epoch(epoch)
-        expected = training_data.epoch_batches(expected_data, 3, steps, 5, 1, epoch, [0, 1])
+        expected = batches.epoch_batches(expected_data, 3, steps, 5, 1, epoch, [0, 1])
         got = list(sampler)
         assert got == [[row if s == 0 else n_rendered + row for s, row in b] for b in expected]
         for batch in got:  # r rendered then r real samples per class, in class order

@@ -22,9 +22,9 @@ LAYERS: list[tuple[str, ...]] = [
     ("posepipe.io", "posepipe.geometry"),
     ("posepipe.pascal3d",),
     ("posepipe.synth", "posepipe.jitter", "posepipe.dictionary"),
+    ("posepipe.datasets",),  # the prepared files as torch Datasets + the balanced batches: the public API and train's loader
     ("posepipe.models",),
     ("posepipe.training",),
-    ("posepipe.datasets",),  # the public Python API over the prepared files (reuses the training batches)
     ("posepipe.evaluation",),
     ("posepipe.report",),
     ("posepipe.stages",),

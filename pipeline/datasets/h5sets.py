@@ -1,5 +1,8 @@
 """torch Datasets over crops.h5, rendered.h5 and jitter.h5 (see :mod:`posepipe.datasets`).
 
+The train stage reads its samples through these classes too (:meth:`_PoseDataset.sample`,
+:meth:`_PoseDataset.images`, :meth:`DictionaryLabels.soft_labels`; ``posepipe.training.data``).
+
 Convention: camera or paper (posepipe.geometry); axis-angle in radians, quaternion order.
 """
 
@@ -14,6 +17,7 @@ import numpy as np
 from posepipe.core.errors import InputError
 from posepipe.io import contracts as C
 from posepipe.io.h5 import read_strings
+from posepipe.io.images import resize_images
 
 TARGETS = ("rotation", "axis-angle", "quaternion")
 CONVENTIONS = ("camera", "paper")
@@ -39,9 +43,18 @@ def _open(path: Path, what: str) -> h5py.File:
         raise InputError(f"not a readable HDF5 file ({exc})", path=path) from None
 
 
-def _column(fh: h5py.File, name: str, path: Path, n: int | None, shape: tuple, dtype=np.float32) -> np.ndarray:
+def file_classes(path, what: str) -> list[str]:
+    """The ``class`` column of a data file (``what``: its name in the error line)."""
+    with _open(Path(path), what) as fh:
+        if "class" not in fh:
+            raise InputError("has no 'class' column", path=path)
+        return read_strings(fh["class"])
+
+
+def _column(fh: h5py.File, name: str, path: Path, n: int | None, shape: tuple, dtype=np.float32,
+            note: str = "") -> np.ndarray:
     if name not in fh:
-        raise InputError(f"has no {name!r} column", path=path)
+        raise InputError(f"has no {name!r} column{note}", path=path)
     values = np.asarray(fh[name][()], dtype=dtype)
     if values.shape[1:] != shape or (n is not None and len(values) != n):
         raise InputError(f"column {name!r} has shape {values.shape}, expected ({n if n is not None else 'N'}, "
@@ -61,6 +74,7 @@ class DictionaryLabels:
         self._soft_group = np.full(rows, -1, dtype=np.int32)
         self._soft_row = np.full(rows, -1, dtype=np.int64)
         self.groups: list[str] = []
+        self.without_soft: list[str] = []  # "group/subgroup" that label rows but store no soft labels
         self._pid, self._fh = None, None
         with _open(self.path, "dictionary.h5") as fh:
             names = ["shared"] if "shared" in fh else [c for c in dict.fromkeys(classes) if c in fh]
@@ -79,10 +93,18 @@ class DictionaryLabels:
                 if index.size and (index.min() < 0 or index.max() >= rows):
                     raise InputError(f"{name}/{subgroup}/index points outside the data file's {rows} rows",
                                      path=self.path, hint="rebuild the dictionary after the data changed")
-                self.labels[index] = np.asarray(sub["labels"][()], dtype=np.int64)
+                labels = np.asarray(sub["labels"][()], dtype=np.int64)
+                if labels.shape != index.shape:
+                    raise InputError(f"{name}/{subgroup}/labels has {labels.shape} rows, index {index.shape}",
+                                     path=self.path, hint="rebuild the dictionary")
+                if labels.size and (labels.min() < 0 or labels.max() >= self.k):
+                    raise InputError(f"{name}/{subgroup}/labels outside 0..{self.k - 1}", path=self.path)
+                self.labels[index] = labels
                 if "soft_labels" in sub:
                     self._soft_group[index] = len(self.groups)
                     self._soft_row[index] = np.arange(len(index))
+                else:
+                    self.without_soft.append(f"{name}/{subgroup}")
                 self.groups.append(name)
 
     def __getstate__(self):
@@ -96,6 +118,21 @@ class DictionaryLabels:
             self._fh, self._pid = h5py.File(self.path, "r"), os.getpid()
         return np.asarray(self._fh[self.groups[g]][self.subgroup]["soft_labels"][self._soft_row[row]],
                           dtype=np.float32)
+
+    def soft_labels(self, rows) -> np.ndarray:
+        """The soft labels of many rows (n, K) float32, as :meth:`soft_label` gives them (each
+        group's table read once)."""
+        rows = np.asarray(rows, dtype=np.int64)
+        out = np.zeros((len(rows), self.k), dtype=np.float32)
+        groups = self._soft_group[rows]
+        if (groups >= 0).any():
+            with h5py.File(self.path, "r") as fh:
+                for gi, name in enumerate(self.groups):
+                    mask = groups == gi
+                    if mask.any():
+                        table = np.asarray(fh[name][self.subgroup]["soft_labels"][()], dtype=np.float32)
+                        out[mask] = table[self._soft_row[rows[mask]]]
+        return out
 
 
 class _PoseDataset:
@@ -118,7 +155,8 @@ class _PoseDataset:
                 raise InputError("has no 'class' column", path=self.path)
             names = read_strings(fh["class"])
             n = len(names)
-            self.targets = _column(fh, column, self.path, n, _DIM[target])
+            self.targets = _column(fh, column, self.path, n, _DIM[target],
+                                   note=" (the target of this representation and convention)")
             rot = target_column("rotation", convention)
             self.rotations = self.targets if target == "rotation" else _column(fh, rot, self.path, n, (3, 3))
             self.splits = np.asarray(read_strings(fh["split"]) if "split" in fh else ["train"] * n, dtype=object)
@@ -149,6 +187,10 @@ class _PoseDataset:
     def _pixels(self, row: int) -> np.ndarray:
         raise NotImplementedError
 
+    def _stored(self):
+        """The HDF5 dataset of stored pixels (N, S, S, 3), or None where pixels are made per row."""
+        return None
+
     # -- process-local file handle
     def __getstate__(self):
         return {**self.__dict__, "_pid": None, "_fh": None}
@@ -165,10 +207,45 @@ class _PoseDataset:
         """The pixels of row ``row``: uint8 (S, S, 3) RGB, resized to ``image_size`` when set."""
         pixels = np.asarray(self._pixels(row), dtype=np.uint8)
         if self.image_size is not None and pixels.shape[0] != self.image_size:
-            from posepipe.models.network import resize_images
-
             pixels = resize_images(pixels[None], self.image_size)[0]
         return pixels
+
+    def images(self, rows, block: int = 1024) -> np.ndarray:
+        """The pixels of many rows, uint8 (n, S, S, 3): the bytes :meth:`image` gives for each
+        (stored pixels read ``block`` file rows at a time, resized with the same function)."""
+        rows = np.asarray(rows, dtype=np.int64)
+        stored = self._stored()
+        if stored is None:
+            if not len(rows):
+                size = self.image_size or self._pixels(0).shape[0]
+                return np.zeros((0, size, size, 3), dtype=np.uint8)
+            return np.stack([self.image(int(row)) for row in rows])
+        size = self.image_size or int(stored.shape[1])
+        out = np.empty((len(rows), size, size, 3), dtype=np.uint8)
+        order = np.argsort(rows, kind="stable")
+        sorted_rows = rows[order]
+        for lo in range(0, int(sorted_rows[-1]) + 1 if len(rows) else 0, block):
+            at = np.flatnonzero((sorted_rows >= lo) & (sorted_rows < lo + block))
+            if not len(at):
+                continue
+            chunk = np.asarray(stored[lo:lo + block], dtype=np.uint8)[sorted_rows[at] - lo]
+            out[order[at]] = resize_images(chunk, size)
+        return out
+
+    def sample(self, row: int, soft_label: bool = True) -> dict:
+        """File row ``row`` as numpy arrays, before ``transform``: ``image`` uint8 (S, S, 3)
+        (:meth:`image`), ``category`` int64, ``target`` float32, ``label`` int64 (-1 where the
+        dictionary does not label the row, or without a dictionary), ``soft_label`` float32 (K,)
+        (zeros where unlabelled or with ``soft_label=False``; (0,) without a dictionary). Items
+        (``dataset[i]``) and the train stage's samples are made from it."""
+        d = self.dictionary
+        if d is None:
+            label, soft = np.int64(-1), np.zeros(0, dtype=np.float32)
+        else:
+            label = np.int64(d.labels[row])
+            soft = d.soft_label(row) if soft_label else np.zeros(d.k, dtype=np.float32)
+        return {"image": self.image(row), "category": np.int64(self.categories[row]), "target": self.targets[row],
+                "label": label, "soft_label": soft}
 
     def __getitem__(self, i):
         """Item ``i`` (the file's row ``i``, or the ``i``-th row of ``split``)."""
@@ -180,16 +257,17 @@ class _PoseDataset:
         if not 0 <= i < len(self):
             raise IndexError(f"item {i} out of range 0..{len(self) - 1}")
         row = i if self._keep is None else int(self._keep[i])
-        image = torch.from_numpy(np.ascontiguousarray(self.image(row).transpose(2, 0, 1)))
+        s = self.sample(row)
+        image = torch.from_numpy(np.ascontiguousarray(s["image"].transpose(2, 0, 1)))
         if self.transform is not None:
             image = self.transform(image)
-        item = {"image": image, "target": torch.from_numpy(self.targets[row]),
+        item = {"image": image, "target": torch.from_numpy(s["target"]),
                 "rotation": torch.from_numpy(self.rotations[row]),
-                "category": int(self.categories[row]), "class": str(self.class_names[row]),
+                "category": int(s["category"]), "class": str(self.class_names[row]),
                 "object": int(self.objects[row]), "split": str(self.splits[row]), "index": row}
         if self.dictionary is not None:
-            item["label"] = int(self.dictionary.labels[row])
-            item["soft_label"] = torch.from_numpy(self.dictionary.soft_label(row))
+            item["label"] = int(s["label"])
+            item["soft_label"] = torch.from_numpy(s["soft_label"])
         return item
 
     def rows(self, split: str | None = None, labelled: bool = False) -> np.ndarray:
@@ -213,6 +291,9 @@ class _ImagesDataset(_PoseDataset):
 
     def _pixels(self, row):
         return self._file()["images"][row]
+
+    def _stored(self):
+        return self._file()["images"]
 
 
 class CropsDataset(_ImagesDataset):
@@ -241,3 +322,6 @@ class JitterDataset(_PoseDataset):
 
     def _pixels(self, row):
         return self.source.patch(row)
+
+    def _stored(self):
+        return self._file()["patches"] if self.source.stored else None

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from posepipe.core.errors import InputError
 from posepipe.io import contracts as C
-from posepipe.datasets.h5sets import CropsDataset, JitterDataset, RenderedDataset, target_column
+from posepipe.datasets.h5sets import CropsDataset, JitterDataset, RenderedDataset, file_classes, target_column
 
 
 @dataclass
@@ -83,19 +83,10 @@ def open_workdir(path, *, target: str = "axis-angle", convention: str = "camera"
     common = dict(target=target, convention=convention, transform=transform, image_size=image_size,
                   dictionary=dict_path)
     if classes is None:
-        from posepipe.io.h5 import read_strings
         from posepipe.pascal3d.layout import CLASSES
 
-        import h5py
-
-        seen = []
-        for kind in ("rendered", "jitter"):  # the training sources decide the classes
-            if kind in present:
-                try:
-                    with h5py.File(present[kind], "r") as fh:
-                        seen.append(set(read_strings(fh["class"])) if "class" in fh else set())
-                except OSError as exc:
-                    raise InputError(f"not a readable HDF5 file ({exc})", path=present[kind]) from None
+        # the training sources decide the classes
+        seen = [set(file_classes(present[kind], f"{kind}.h5")) for kind in ("rendered", "jitter") if kind in present]
         if seen:
             classes = [c for c in CLASSES if all(c in s for s in seen)]
     common["classes"] = classes

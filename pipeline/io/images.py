@@ -135,3 +135,14 @@ def read_image_rgb(path: Path | str, expected_size: tuple[int, int] | None = Non
     if turns:
         image = np.rot90(image, k=-turns)
     return np.ascontiguousarray(image)
+
+
+def resize_images(images: np.ndarray, size: int) -> np.ndarray:
+    """uint8 (N, S, S, 3) -> (N, size, size, 3) with OpenCV (area when shrinking, linear else)."""
+    images = np.asarray(images)
+    if images.shape[1] == size and images.shape[2] == size:
+        return images
+    shrink = images.shape[1] > size
+    interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
+    return np.stack([cv2.resize(im, (size, size), interpolation=interp) for im in images])
+

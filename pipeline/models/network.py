@@ -3,7 +3,8 @@
 ``PoseNetwork(config)`` is built from a JSON-able config (stored in ``model.pt`` so a run can
 be loaded without its manifest); ``forward(images, category)`` takes float images already
 normalised (N, 3, S, S) and category indices (N,), and returns the head's dict.
-``prepare_images`` turns uint8 RGB (N, S, S, 3) into that input (resize + normalisation).
+``normalise`` turns uint8 RGB (N, S, S, 3) at the network's size into that input
+(:func:`posepipe.io.images.resize_images` resizes).
 
 Convention: ``centers`` buffer (C, K, d): the key poses z_k of each category, axis-angle or
     quaternion order (posepipe.geometry), in the run's target convention; zeros (C, 0, d)
@@ -12,7 +13,6 @@ Convention: ``centers`` buffer (C, K, d): the key poses z_k of each category, ax
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 from torch import nn
 
@@ -71,15 +71,3 @@ class PoseNetwork(nn.Module):
     def sample_centers(self, category: torch.Tensor) -> torch.Tensor:
         """(N, K, d) key poses of each sample's category."""
         return self.centers[category]
-
-
-def resize_images(images: np.ndarray, size: int) -> np.ndarray:
-    """uint8 (N, S, S, 3) -> (N, size, size, 3) with OpenCV (area when shrinking, linear else)."""
-    images = np.asarray(images)
-    if images.shape[1] == size and images.shape[2] == size:
-        return images
-    import cv2
-
-    shrink = images.shape[1] > size
-    interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
-    return np.stack([cv2.resize(im, (size, size), interpolation=interp) for im in images])

@@ -29,7 +29,7 @@ same batches, so the same model bytes.
 
 Determinism: the network is initialised from a torch seed derived from (seed, trial); before
 every step the global torch RNG is seeded from (seed, trial, epoch, step) (dropout of
-``vgg13_bn``); batches depend on (seed, trial, epoch) only (:mod:`posepipe.training.data`). So a
+``vgg13_bn``); batches depend on (seed, trial, epoch) only (:mod:`posepipe.datasets.sampler`). So a
 run resumed from the checkpoint of epoch j redoes exactly the epochs an uninterrupted run does.
 On CPU, with the same ``threads``, fresh processes write the same bytes in fp32 and in bf16
 (autocast's CPU kernels are deterministic for a fixed thread count; tested in
@@ -65,8 +65,8 @@ from posepipe.models.heads import GroupedBatchNorm1d
 from posepipe.models.losses import per_sample_loss
 from posepipe.models.network import PoseNetwork
 from posepipe.core.progress import progress
-from posepipe.training.data import (MemoryData, TrainDataset, TrainingData, epoch_batches, preload_bytes,
-                                    rank_categories, steps_per_epoch)
+from posepipe.datasets.sampler import epoch_batches, rank_categories, steps_per_epoch
+from posepipe.training.data import MemoryData, TrainDataset, TrainingData, preload_bytes
 
 MODEL_FORMAT = "posepipe-train-model"
 

@@ -36,7 +36,7 @@ class Predictor:
         import torch
 
         from posepipe.models.losses import predict_rotmat, model_kind
-        from posepipe.models.network import resize_images
+        from posepipe.io.images import resize_images
 
         images = np.asarray(images)
         if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
