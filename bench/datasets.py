@@ -6,8 +6,8 @@ Data: a fixture work directory (``posepipe.testing.train_fixtures``: rendered.h5
 materialised jitter.h5 with gzip-1 images, and dictionary.h5) of 3 classes at 64 px. Both
 loaders draw the same balanced batches (r = 8: 48 images a batch) of one epoch:
 
-- ``stage``: ``posepipe.training.data.TrainDataset`` + ``epoch_batches`` + the loop's collate
-  (what ``posepipe train`` runs);
+- ``stage``: ``posepipe.training.data.TrainDataset`` (the datasets' ``sample(row)``, numpy) +
+  ``epoch_batches`` + the loop's collate (what ``posepipe train`` runs when not preloading);
 - ``datasets``: ``open_workdir(...).balanced_sampler`` through a plain ``DataLoader`` with
   torch's default collate (what the README example runs), with dictionary labels.
 
@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from posepipe.datasets import open_workdir
+from posepipe.datasets.sampler import epoch_batches
 from posepipe.testing.train_fixtures import write_fixture
 from posepipe.training import data as training_data
 from posepipe.training.loop import _collate
@@ -59,7 +60,7 @@ def main() -> None:
         data = training_data.load_training_data(manifest, paths, k=8, needs_dictionary=True, soft_labels=True,
                                                 image_size=size)
         stage_set = training_data.TrainDataset(data)
-        batches = training_data.epoch_batches(data, r, steps, 0, 0, 0, list(range(len(CLASSES))))
+        batches = epoch_batches(data, r, steps, 0, 0, 0, list(range(len(CLASSES))))
         wd = open_workdir(work, dictionary="dictionary.h5")
         sampler = wd.balanced_sampler(r=r, steps=steps)
         torch.set_num_threads(1)

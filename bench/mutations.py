@@ -26,42 +26,55 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 DATA, LOSSES, PREDICT, LOOP = ("pipeline/training/data.py", "pipeline/models/losses.py",
                                "pipeline/training/predict.py", "pipeline/training/loop.py")
+SAMPLER, H5SETS = "pipeline/datasets/sampler.py", "pipeline/datasets/h5sets.py"  # the one loader (datasets + train)
 # the test most likely to fail first (pytest -x stops there)
 BATCH_TESTS = ["tests/test_train_batches.py::test_each_sample_reaches_the_loss_with_its_own_dictionary_rows",
                "tests/test_train_batches.py::test_each_batch_holds_r_rendered_and_r_real_per_category",
                "tests/test_train_batches.py::test_an_epoch_draws_every_real_sample_once"]
+# the batch tests run preloaded (data.preload = auto); a mutant of the streamed path only is seen as a
+# preloaded / streamed difference
+STREAM_TESTS = BATCH_TESTS + ["tests/test_train.py::test_preloaded_and_streamed_batches_train_the_same_model"]
+ONE_LOADER_TESTS = ["tests/test_train_batches.py::test_train_stage_batches_are_the_public_samplers_items"]
 LOSS_TESTS = ["tests/test_losses_worked.py", "tests/test_losses.py"]
 PREDICT_TESTS = ["tests/test_predict.py", "tests/test_losses_worked.py", "tests/test_losses.py"]
 
 # name, file, old snippet, new snippet, tests
 MUTATIONS = [
     # ---- dataset -> sampler -> batch -> targets (the mutations first)
-    ("batch: one source, category 0", DATA, "for row in streams[(c, s)][step * n:(step + 1) * n]]",
+    ("batch: one source, category 0", SAMPLER, "for row in streams[(c, s)][step * n:(step + 1) * n]]",
      "for row in streams[(categories[0], data.sources[0])][step * n:(step + 1) * n]]", BATCH_TESTS),
-    ("hard labels shifted one bin", DATA, "labels[index] = lab", "labels[index] = (lab + 1) % k", BATCH_TESTS),
-    ("soft labels reversed", DATA, '["soft_labels"][d.dictionary.soft_row[source][row]],',
-     '["soft_labels"][d.dictionary.soft_row[source][row]][::-1],', BATCH_TESTS),
+    ("hard labels shifted one bin", H5SETS, "self.labels[index] = labels", "self.labels[index] = (labels + 1) % self.k",
+     BATCH_TESTS),
+    ("soft labels reversed (streamed)", H5SETS, '["soft_labels"][self._soft_row[row]],',
+     '["soft_labels"][self._soft_row[row]][::-1],', STREAM_TESTS),
+    ("soft labels reversed (preloaded)", H5SETS, "out[mask] = table[self._soft_row[rows[mask]]]",
+     "out[mask] = table[self._soft_row[rows[mask]]][:, ::-1]", BATCH_TESTS),
     ("other category's key poses (loop)", LOOP, "centers[category] if centers.shape[1]",
      "centers[(category + 1) % centers.shape[0]] if centers.shape[1]", BATCH_TESTS),
-    ("other category's key poses (loaded)", DATA, "d = Dictionary(np.stack(centers),",
-     "d = Dictionary(np.roll(np.stack(centers), 1, axis=0),", BATCH_TESTS),
-    ("r per source also for one source", DATA, "return r if len(sources) == 2 else 2 * r", "return r", BATCH_TESTS),
-    ("2 r per source for both", DATA, "return r if len(sources) == 2 else 2 * r", "return 2 * r", BATCH_TESTS),
-    ("soft label of another row", DATA, "soft_row[index] = np.arange(len(index))",
-     "soft_row[index] = np.arange(len(index))[::-1]", BATCH_TESTS),
-    ("category of each sample = 0", DATA, '"category": np.int64(d.row_class[source][row]),',
-     '"category": np.int64(0),', BATCH_TESTS),
-    ("target of the next row", DATA, '"target": d.targets[source][row],',
-     '"target": d.targets[source][(row + 1) % len(d.targets[source])],', BATCH_TESTS),
-    ("image of the next row", DATA, 'image = self._files[RENDERED]["images"][row]',
-     'image = self._files[RENDERED]["images"][(row + 1) % len(self._files[RENDERED]["images"])]', BATCH_TESTS),
-    ("pools: half of each category", DATA, "pools[(ci, source)] = rows", "pools[(ci, source)] = rows[: max(1, len(rows) // 2)]",
-     BATCH_TESTS),
-    ("camera target for paper runs", DATA, '("_paper" if convention == "paper" else "")', '("")',
+    ("other category's key poses (loaded)", DATA, "Dictionary(np.stack(centers),",
+     "Dictionary(np.roll(np.stack(centers), 1, axis=0),", BATCH_TESTS),
+    ("r per source also for one source", SAMPLER, "return r if len(sources) == 2 else 2 * r", "return r", BATCH_TESTS),
+    ("2 r per source for both", SAMPLER, "return r if len(sources) == 2 else 2 * r", "return 2 * r", BATCH_TESTS),
+    ("soft label of another row", H5SETS, "self._soft_row[index] = np.arange(len(index))",
+     "self._soft_row[index] = np.arange(len(index))[::-1]", BATCH_TESTS),
+    ("category of each sample = 0 (streamed)", H5SETS, '"category": np.int64(self.categories[row]),',
+     '"category": np.int64(0),', STREAM_TESTS),
+    ("category of each sample = 0 (preloaded)", DATA, "category.append(d.categories[used])",
+     "category.append(0 * d.categories[used])", BATCH_TESTS),
+    ("target of the next row", H5SETS, 'note=" (the target of this representation and convention)")',
+     'note=" (the target of this representation and convention)")[(np.arange(n) + 1) % n]', BATCH_TESTS),
+    ("image of the next row (streamed)", H5SETS, 'return self._file()["images"][row]',
+     'return self._file()["images"][(row + 1) % len(self._file()["images"])]', STREAM_TESTS),
+    ("image of the next row (preloaded)", H5SETS, "out[order[at]] = resize_images(chunk, size)",
+     "out[order[at]] = resize_images(np.roll(chunk, 1, axis=0), size)", BATCH_TESTS),
+    ("pools: half of each category", SAMPLER, "pools[(ci, source)] = pool",
+     "pools[(ci, source)] = pool[: max(1, len(pool) // 2)]", BATCH_TESTS),
+    ("camera target for paper runs", H5SETS, '("_paper" if convention == "paper" else "")', '("")',
      ["tests/test_train.py::test_missing_target_column_names_the_file"]),
-    ("same batches every epoch", DATA, "(seed, trial, epoch, c, s)", "(seed, trial, c, s)", BATCH_TESTS),
-    ("unlabelled rows kept", DATA, "cats = np.where(dictionary.labels[source] >= 0, cats, -1)", "cats = cats",
-     BATCH_TESTS),
+    ("same batches every epoch", SAMPLER, "(seed, trial, epoch, c, s)", "(seed, trial, c, s)", BATCH_TESTS),
+    ("unlabelled rows kept", H5SETS, "keep &= self.dictionary.labels >= 0", "keep &= True", BATCH_TESTS),
+    ("train batches not the sampler's (seed + 1)", LOOP, "epoch_batches(data, r, steps, seed, trial, epoch, categories)",
+     "epoch_batches(data, r, steps, seed + 1, trial, epoch, categories)", ONE_LOADER_TESTS),
     # ---- losses
     ("re: mean instead of sum", LOSSES, "return ((target - pose) ** 2).sum(-1)",
      "return ((target - pose) ** 2).mean(-1)", LOSS_TESTS),
@@ -153,7 +166,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     results = []
     # fast (loss, prediction) mutants first
-    for name, rel, old, new, tests in sorted(MUTATIONS, key=lambda m: m[4] is BATCH_TESTS):
+    for name, rel, old, new, tests in sorted(MUTATIONS, key=lambda m: m[4] in (BATCH_TESTS, STREAM_TESTS)):
         if args.k and args.k not in name:
             continue
         result = run_mutant(name, rel, old, new, tests, args.timeout)

@@ -34,7 +34,8 @@ from posepipe.core.registry import load  # noqa: E402
 from posepipe.models.losses import per_sample_loss  # noqa: E402
 from posepipe.pascal3d.layout import CLASSES  # noqa: E402
 from posepipe.testing.train_fixtures import write_fixture  # noqa: E402
-from posepipe.training.data import MemoryData, epoch_batches  # noqa: E402
+from posepipe.datasets.sampler import epoch_batches  # noqa: E402
+from posepipe.training.data import MemoryData  # noqa: E402
 from posepipe.training.loop import (build_network, derive_seed, make_optimizer, resolve_precision,  # noqa: E402
                                     train_trial)
 from posepipe.training.run import prepare  # noqa: E402

@@ -144,3 +144,51 @@ def test_each_sample_reaches_the_loss_with_its_own_dictionary_rows(tmp_path, mon
             assert CLASSES[category[n]] == cls
             nearest = np.argmin(((images[s] - seen[n]) ** 2).sum(1))
             assert nearest == i, (s, i, nearest)
+
+
+@pytest.mark.parametrize("preload", [True, False])
+def test_train_stage_batches_are_the_public_samplers_items(tmp_path, monkeypatch, preload):
+    """One loader: the (source, row) batches of a real `train` run (warm-up epoch + own epoch,
+    preloaded or streamed) are `BalancedBatchSampler.batches` for the same seed, and the uint8
+    images, categories, targets, labels and soft labels reaching the network and the loss are
+    the public datasets' items of those rows."""
+    import posepipe.training.loop as loop
+    from posepipe.datasets import open_workdir
+    from posepipe.models.network import PoseNetwork
+
+    seed, r, steps = 7, 2, 3
+    write_fixture(tmp_path, classes=CLASSES)
+    calls, forwards = capture(monkeypatch)
+    drawn, images = [], []
+    epoch_batches = loop.epoch_batches
+
+    def recording_batches(*args, **kwargs):
+        drawn.append(epoch_batches(*args, **kwargs))
+        return drawn[-1]
+
+    normalise = PoseNetwork.normalise
+
+    def recording_normalise(self, x):
+        images.append(x.detach().cpu().numpy().copy())
+        return normalise(self, x)
+
+    monkeypatch.setattr(loop, "epoch_batches", recording_batches)
+    monkeypatch.setattr(PoseNetwork, "normalise", recording_normalise)
+    execute_stage("train", tmp_path, values={"model": "mxp", **SMALL, "seed": seed, "data.per_category": r,
+                                             "data.steps_per_epoch": steps, "data.preload": preload})
+    assert len(drawn) == 2 and len(calls) == len(images) == 2 * steps  # ms warm-up epoch, then mxp
+
+    wd = open_workdir(tmp_path, dictionary="dictionary.h5", image_size=16)
+    sampler = wd.balanced_sampler(r=r, steps=steps, seed=seed)
+    loader = torch.utils.data.DataLoader(sampler.dataset, batch_sampler=sampler, num_workers=0)
+    for epoch in (0, 1):
+        assert drawn[epoch] == sampler.batches(epoch)
+        sampler.set_epoch(epoch)
+        for step, batch in enumerate(loader):
+            n = epoch * steps + step
+            assert np.array_equal(images[n], batch["image"].permute(0, 2, 3, 1).numpy()), (epoch, step)
+            assert np.array_equal(calls[n]["target"], batch["target"].double().numpy())
+            assert np.array_equal(calls[n]["label"], batch["label"].numpy())
+            assert np.array_equal(calls[n]["soft"], batch["soft_label"].double().numpy())
+            assert np.array_equal(forwards[n][1], batch["category"].numpy())
+    assert drawn[0] != drawn[1]

@@ -34,15 +34,23 @@ Worker-safe: no dataset holds an open HDF5 handle across ``pickle`` or ``fork``;
 opens its own on first use. Only the small per-row columns (class, split, targets) are read
 into memory; images and soft labels are read a row at a time.
 
-:class:`BalancedBatchSampler` yields the train stage's batches (:func:`posepipe.training.data.epoch_batches`:
+:class:`BalancedBatchSampler` yields the train stage's batches (:func:`posepipe.datasets.sampler.epoch_batches`:
 for each class ``r`` rendered then ``r`` real samples, seeded per seed, trial, epoch, class
 and source) as lists of indices into ``sampler.dataset``, the concatenation of the rendered
 and the real dataset (rendered first).
+
+One loader: the train stage (``posepipe.training.data``) reads its samples through these
+classes (``dataset.sample(row)``: the item's arrays before ``transform``, images HWC;
+``dataset.images(rows)`` and ``DictionaryLabels.soft_labels(rows)`` when it preloads) and draws
+its batches with :mod:`posepipe.datasets.sampler`, so a training sample is this API's item of
+the same row (tests/test_train_batches.py). This package sits below ``posepipe.models`` and
+``posepipe.training`` in the layers and imports neither.
 """
 
-from posepipe.datasets.h5sets import (TARGETS, CropsDataset, JitterDataset, RenderedDataset, target_column)
+from posepipe.datasets.h5sets import (TARGETS, CropsDataset, DictionaryLabels, JitterDataset, RenderedDataset,
+                                      target_column)
 from posepipe.datasets.sampler import BalancedBatchSampler
 from posepipe.datasets.workdir import Workdir, open_workdir
 
-__all__ = ["TARGETS", "CropsDataset", "JitterDataset", "RenderedDataset", "BalancedBatchSampler", "Workdir",
+__all__ = ["TARGETS", "CropsDataset", "DictionaryLabels", "JitterDataset", "RenderedDataset", "BalancedBatchSampler", "Workdir",
            "open_workdir", "target_column"]
