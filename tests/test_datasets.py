@@ -183,3 +183,20 @@ def test_lazy_jitter_items_are_the_jitter_stages_patches(tmp_path):
         item = wd.jitter[i]
         assert np.array_equal(item["image"].permute(1, 2, 0).numpy(), patch)
         np.testing.assert_allclose(item["target"].numpy(), row["rotvec"], atol=1e-6)
+
+
+def test_bulk_images_and_soft_labels_are_the_items(workdir):
+    """``images(rows)`` and ``soft_labels(rows)`` (what the train stage preloads) give the bytes
+    of the single-row reads, for unsorted rows, repeats and rows across read blocks."""
+    rows = np.array([7, 0, 19, 7, 3, 12, 1, 4, 8])
+    for ds in (RenderedDataset(workdir / "rendered.h5", image_size=16, dictionary=workdir / "dictionary.h5"),
+               JitterDataset(workdir / "jitter.h5", image_size=16, dictionary=workdir / "dictionary.h5")):
+        rows = rows[rows < len(ds)]
+        bulk = ds.images(rows, block=4)
+        assert bulk.shape == (len(rows), 16, 16, 3) and bulk.dtype == np.uint8
+        for n, row in enumerate(rows):
+            assert np.array_equal(bulk[n], ds.image(int(row)))
+            assert np.array_equal(bulk[n], ds[int(row)]["image"].permute(1, 2, 0).numpy())
+        soft = ds.dictionary.soft_labels(rows)
+        assert np.array_equal(soft, np.stack([ds.dictionary.soft_label(int(row)) for row in rows]))
+        assert soft.shape == (len(rows), 4) and np.allclose(soft.sum(1), 1, atol=1e-5)

@@ -159,7 +159,8 @@ class _PoseDataset:
                                    note=" (the target of this representation and convention)")
             rot = target_column("rotation", convention)
             self.rotations = self.targets if target == "rotation" else _column(fh, rot, self.path, n, (3, 3))
-            self.splits = np.asarray(read_strings(fh["split"]) if "split" in fh else ["train"] * n, dtype=object)
+            # numpy strings, not objects: forked DataLoader workers share the pages (no refcounts)
+            self.splits = np.asarray(read_strings(fh["split"]) if "split" in fh else ["train"] * n, dtype=str)
             self.objects = (np.asarray(fh["object"][()], dtype=np.int64) if "object" in fh
                             else np.full(n, -1, dtype=np.int64))
         from posepipe.pascal3d.layout import CLASSES
@@ -167,7 +168,7 @@ class _PoseDataset:
         present = set(names)
         self.classes = list(classes) if classes is not None else [c for c in CLASSES if c in present]
         index_of = {c: i for i, c in enumerate(self.classes)}
-        self.class_names = np.asarray(names, dtype=object)
+        self.class_names = np.asarray(names, dtype=str)
         self.categories = np.array([index_of.get(c, -1) for c in names], dtype=np.int64)
         self.dictionary = None
         if dictionary is not None:
@@ -224,12 +225,14 @@ class _PoseDataset:
         out = np.empty((len(rows), size, size, 3), dtype=np.uint8)
         order = np.argsort(rows, kind="stable")
         sorted_rows = rows[order]
-        for lo in range(0, int(sorted_rows[-1]) + 1 if len(rows) else 0, block):
-            at = np.flatnonzero((sorted_rows >= lo) & (sorted_rows < lo + block))
-            if not len(at):
-                continue
-            chunk = np.asarray(stored[lo:lo + block], dtype=np.uint8)[sorted_rows[at] - lo]
-            out[order[at]] = resize_images(chunk, size)
+        start = 0
+        while start < len(rows):  # one read of each block of file rows that holds wanted rows
+            lo = int(sorted_rows[start]) // block * block
+            stop = int(np.searchsorted(sorted_rows, lo + block))
+            at = order[start:stop]
+            chunk = np.asarray(stored[lo:lo + block], dtype=np.uint8)[sorted_rows[start:stop] - lo]
+            out[at] = resize_images(chunk, size)
+            start = stop
         return out
 
     def sample(self, row: int, soft_label: bool = True) -> dict:
