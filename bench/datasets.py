@@ -1,4 +1,4 @@
-"""Loader speed of posepipe.datasets against the train stage's own loader, same data, same run.
+"""Speed of the posepipe.datasets items against the train stage's samples of the same datasets, same run.
 
     .venv/bin/python bench/datasets.py [--quick] [--workers 0,2]
 
