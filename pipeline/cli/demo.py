@@ -65,8 +65,11 @@ def run_demo(workdir: Path, quick: bool, runner: Runner, log, force: bool = Fals
              manifest_file: Path | None = None) -> Path:
     plan = demo_plan(demo_settings(quick, manifest_file))
     start = time.monotonic()
+    # the trainings read only the data stages' outputs: side by side, one a worker process (each
+    # with the manifest's torch threads, so the bytes are those of one after another)
     steps = [Step(name, values, label=name + (f" {values['model']}" if "model" in values else "")
-                  + (f" {values['run']}" if "run" in values else "")) for name, values in plan]
+                  + (f" {values['run']}" if "run" in values else ""), group="train" if name == "train" else "")
+             for name, values in plan]
     results = run_chain(steps, workdir, force=force, runner=runner, log=log, verbose=verbose, announce=True)
     last = results[-1].output if results else Path(workdir)
     log(f"demo finished in {time.monotonic() - start:.1f} s; the report: {Path(last) / 'index.html'}")

@@ -218,13 +218,36 @@ class Step:
 
     ``label`` is what the log shows (default: the stage name). ``after`` is a hook called with the
     step's :class:`StageResult` and the steps still to run, e.g. to hand the run that ``train``
-    made over to ``evaluate``.
+    made over to ``evaluate``. ``group``: a name shared by consecutive steps that read none of
+    each other's outputs (e.g. the demo's trainings of different models), which
+    :func:`run_chain` may run side by side.
     """
 
     stage: Stage | str
     values: dict = field(default_factory=dict)
     label: str = ""
     after: object = None  # callable(StageResult, list[Step]) -> None
+    group: str = ""  # consecutive steps of one group are independent: run side by side (see run_chain)
+
+
+def _execute_in_worker(job: tuple) -> StageResult:
+    """One step of a side-by-side group, in a worker process: silent (no log, no progress bars),
+    its own work sequential (``--jobs 1``: the group already fills the workers)."""
+    stage, workdir, values, force, verbose = job
+    os.environ["POSEPIPE_PROGRESS"] = "0"
+    return execute_stage(stage, workdir, values=values or None, force=force, runner=Runner(jobs=1),
+                         verbose=verbose)
+
+
+def side_by_side(runner: Runner | None, count: int) -> bool:
+    """Whether a group of ``count`` independent steps runs in ``runner``'s worker processes.
+
+    Only process backends (loky, dask) with more than one job and the default stage registry
+    (workers import it by name): threads would share torch's global seed and thread count, so
+    a group runs one step after another with ``threading`` and gives the same bytes either way.
+    """
+    return (runner is not None and runner.jobs > 1 and runner.backend in ("loky", "dask") and count > 1
+            and registry.current() is registry.DEFAULT)
 
 
 def run_chain(steps: list[Step], workdir: Path | str, force: bool = False, runner: Runner | None = None,
@@ -237,7 +260,18 @@ def run_chain(steps: list[Step], workdir: Path | str, force: bool = False, runne
     log = log or (lambda line: None)
     steps = list(steps)
     results: list[StageResult] = []
-    for i, step in enumerate(steps, 1):
+    i = 0
+    while i < len(steps):
+        group = [steps[i]]
+        while steps[i].group and i + len(group) < len(steps) and steps[i + len(group)].group == steps[i].group \
+                and group[-1].after is None:
+            group.append(steps[i + len(group)])
+        if side_by_side(runner, len(group)) and all(isinstance(step.stage, str) for step in group):
+            results += _run_group(group, i, len(steps), workdir, force, runner, log, verbose, announce)
+            i += len(group)
+            continue
+        step = steps[i]
+        i += 1
         name = step.stage if isinstance(step.stage, str) else step.stage.name
         label = step.label or name
         if announce:
@@ -251,3 +285,40 @@ def run_chain(steps: list[Step], workdir: Path | str, force: bool = False, runne
         if step.after is not None:
             step.after(result, steps[i:])
     return results
+
+
+def _run_group(group: list[Step], done: int, total: int, workdir, force: bool, runner: Runner, log,
+               verbose: bool, announce: bool) -> list[StageResult]:
+    """A group of independent steps: the up-to-date ones checked here, the others side by side in
+    ``runner``'s workers (one step a worker, at most ``runner.jobs`` at once), results in order."""
+    workdir = Path(workdir).absolute()
+    number = {id(step): done + k + 1 for k, step in enumerate(group)}
+    label = {id(step): step.label or (step.stage if isinstance(step.stage, str) else step.stage.name)
+             for step in group}
+    results: dict[int, StageResult] = {}
+    stale = []
+    for step in group:
+        if not force:
+            stage = _resolve(step.stage)
+            manifest = effective_manifest(stage, step.values or None)
+            _clean_temporaries(output_path(stage, manifest, workdir))
+            plan = plan_stage(stage, workdir, manifest=manifest)
+            if plan.up_to_date:
+                results[id(step)] = StageResult(stage.name, plan.output, True, [], manifest=plan.manifest)
+                log(f"[{number[id(step)]}/{total}] {label[id(step)]}: up to date")
+                continue
+        stale.append(step)
+    if announce and stale:
+        log(f"[{number[id(stale[0])]}-{number[id(stale[-1])]}/{total}] {', '.join(label[id(s)] for s in stale)}: "
+            f"{len(stale)} side by side, {min(runner.jobs, len(stale))} at a time ...")
+    start = time.monotonic()
+    jobs = [(step.stage if isinstance(step.stage, str) else step.stage.name, str(workdir), step.values, force,
+             verbose) for step in stale]
+    worker = Runner(jobs=min(runner.jobs, len(stale)), backend=runner.backend, scheduler=runner.scheduler,
+                    show_progress=runner.show_progress) if stale else None
+    for step, result in zip(stale, worker.map(_execute_in_worker, jobs, desc="side by side", unit="step",
+                                               batch_size=1) if stale else []):
+        results[id(step)] = result
+        log(f"[{number[id(step)]}/{total}] {label[id(step)]}: done in {result.seconds:.1f} s "
+            f"({time.monotonic() - start:.1f} s since the group started)")
+    return [results[id(step)] for step in group]
