@@ -125,6 +125,29 @@ def _history_points(path: Path) -> list[tuple[float, float]]:
     return [p for p in points if np.isfinite(p[1])]
 
 
+def _convergence(path: Path) -> dict | None:
+    """Training-batch error (step, median degrees of the step's batch) and the held-out monitor's
+    points (step, {split: MedErr}) of a train history, steps counted across epochs; None when the
+    history has neither."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+    epochs = data.get("epochs", []) if isinstance(data, dict) else []
+    train, held_out, done = [], {}, 0
+    for e in epochs if isinstance(epochs, list) else []:
+        if not isinstance(e, dict):
+            continue
+        errors = e.get("step_train_errors_deg") or []
+        train += [(done + j + 1, float(v)) for j, v in enumerate(errors) if v is not None]
+        for point in e.get("monitor") or []:
+            for split, value in point.items():
+                if split != "step":
+                    held_out.setdefault(split, []).append((int(point["step"]), float(value)))
+        done += int(e.get("steps", len(errors)))
+    return {"train": train, "held_out": held_out} if train or held_out else None
+
+
 def _json_attr(value):
     if isinstance(value, bytes):
         value = value.decode()
@@ -319,6 +342,13 @@ def run(manifest: dict, inputs) -> dict:
     if any(points for _, points in histories):
         blocks.append(Heading("Training"))
         figure("loss.png", "Training loss per run and trial", F.loss_curves(histories, dpi))
+    curves = [(name[len("history-"):], _convergence(path)) for name, path in inputs.paths.items()
+              if name.startswith("history-") and name.endswith("-trial-0")]
+    curves = [(label[:-len("-trial-0")], c) for label, c in curves if c]
+    if curves:
+        figure("convergence.png", "Convergence (trial 0): median error of each training batch (smoothed over 15 "
+               "steps) and, where the run monitored it, the held-out MedErr of val and test crops, against steps",
+               F.convergence_curves(curves, dpi))
     if "dictionary" in inputs.paths:
         table = quantization_table(_quantization_floors(inputs.paths["dictionary"]) or {})
         if table:

@@ -46,6 +46,9 @@ CHECKS = {
     "loss.warmup_alpha": Check(min=0),
     "optim.lr": Check(min=0),
     "optim.lr_decay": Check(min=0),
+    "monitor.every": Check(min=0),
+    "monitor.objects": Check(min=1),
+    "monitor.splits": Check(types=(list,)),
 }
 
 
@@ -92,6 +95,8 @@ def inputs(manifest: dict, workdir: Path) -> dict[str, Path]:
         paths["dictionary"] = _path(workdir, data["dictionary"])
     if manifest["network"]["weights"]:
         paths["weights"] = Path(manifest["network"]["weights"]).absolute()
+    if manifest["monitor"]["every"] > 0:
+        paths["crops"] = _path(workdir, manifest["monitor"]["crops"])
     return paths
 
 
@@ -160,6 +165,9 @@ def check_manifest(manifest: dict) -> None:
         if cls not in CLASSES:
             raise InputError(f"data.classes: unknown class {cls!r}", path="manifest",
                              hint=f"classes: {', '.join(CLASSES)}")
+    for split in manifest["monitor"]["splits"]:
+        if split not in ("train", "val", "test"):
+            raise InputError(f"monitor.splits: unknown split {split!r}", path="manifest", hint="train, val or test")
     if model not in DICTIONARY_FREE and manifest["loss"]["k"] < 2:
         raise InputError(f"model {model} needs loss.k >= 2 key poses", path="manifest")
 

@@ -50,8 +50,11 @@ def _evaluated(tmp_path):
         data["rotations"] = data["rotations"] @ Rotation.from_rotvec([0, 0, np.deg2rad(3.0)]).as_matrix()
         np.savez(quat / trial / "fake.npz", **data)
     (workdir / "runs/fake/trial-0/history.json").write_text(json.dumps(
-        {"trial": 0, "seed": 1, "epochs": [{"epoch": 1, "loss": 2.0, "step_losses": [3.0, 2.0, 1.5]},
-                                           {"epoch": 2, "loss": 1.0, "step_losses": [1.2, 1.0, 0.8]}]}))
+        {"trial": 0, "seed": 1, "epochs": [
+            {"epoch": 1, "loss": 2.0, "step_losses": [3.0, 2.0, 1.5], "steps": 3,
+             "step_train_errors_deg": [90.0, 60.0, 45.0], "monitor": [{"step": 0, "val": 100.0, "test": 101.0}]},
+            {"epoch": 2, "loss": 1.0, "step_losses": [1.2, 1.0, 0.8], "steps": 3,
+             "step_train_errors_deg": [30.0, 25.0, 20.0], "monitor": [{"step": 6, "val": 40.0, "test": 42.0}]}]}))
     for run in ("fake", "fake-quat"):
         execute_stage("evaluate", workdir, {"run": run, "convention": "both"})
     with h5py.File(workdir / "dictionary.h5", "w") as fh:
@@ -114,8 +117,16 @@ def test_report_sorting_bold_ablation_and_paper(evaluated):
     assert jitter["overall"][1:] == ["10", "0.250", "0.970"]
     figures = sorted(p.name for p in (evaluated / "report/figures").iterdir())
     for name in ("bars-mederr-camera.png", "cdf-paper.png", "loss.png", "azimuth-polar.png", "jitter-preview.png",
-                 "gallery-car.png", "gallery-bus.png", "errors-by-attribute.png", "near-180.png"):
+                 "gallery-car.png", "gallery-bus.png", "errors-by-attribute.png", "near-180.png", "convergence.png"):
         assert name in figures
+
+
+def test_convergence_points_count_steps_across_epochs(evaluated):
+    from posepipe.stages.report import _convergence
+
+    c = _convergence(evaluated / "runs/fake/trial-0/history.json")
+    assert c["train"] == [(1, 90.0), (2, 60.0), (3, 45.0), (4, 30.0), (5, 25.0), (6, 20.0)]
+    assert c["held_out"] == {"val": [(0, 100.0), (6, 40.0)], "test": [(0, 101.0), (6, 42.0)]}
 
 
 def test_html_is_self_contained(evaluated):

@@ -103,6 +103,39 @@ def loss_curves(series: list[tuple[str, list[tuple[float, float]]]], dpi: int = 
     return _png(fig, dpi)
 
 
+def convergence_curves(series: list[tuple[str, dict]], dpi: int = 100, smooth: int = 15) -> bytes | None:
+    """Error (degrees) against training steps, one panel per run: the training batches' median
+    error (running median over ``smooth`` steps) and the held-out splits' MedErr points."""
+    series = [(label, c) for label, c in series if c and (c["train"] or c["held_out"])]
+    if not series:
+        return None
+    plt = _pyplot()
+    cols = min(3, len(series))
+    rows = -(-len(series) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.9 * rows), squeeze=False, sharey=True,
+                             layout="constrained")
+    styles = {"val": ("tab:orange", "o"), "test": ("tab:red", "s"), "train": ("tab:green", "^")}
+    for ax, (label, c) in zip(axes.flat, series):
+        if c["train"]:
+            xy = np.asarray(c["train"], dtype=float)
+            k = max(1, min(smooth, len(xy)))
+            med = np.array([np.median(xy[max(0, i - k + 1):i + 1, 1]) for i in range(len(xy))])
+            ax.plot(xy[:, 0], med, color="tab:blue", lw=1.2, label="training batches")
+        for split, points in sorted(c["held_out"].items()):
+            xy = np.asarray(points, dtype=float)
+            colour, marker = styles.get(split, ("tab:gray", "d"))
+            ax.plot(xy[:, 0], xy[:, 1], color=colour, marker=marker, markersize=3, lw=1.0, label=f"{split} crops")
+        ax.set_title(label, fontsize="medium")
+        ax.set_xlabel("step")
+        ax.grid(alpha=0.3)
+    for ax in axes[:, 0]:
+        ax.set_ylabel("error (deg)")
+    for ax in list(axes.flat)[len(series):]:
+        ax.set_visible(False)
+    axes.flat[0].legend(fontsize="x-small")
+    return _png(fig, dpi)
+
+
 def image_grid(images: list[np.ndarray], titles: list[str], title: str, dpi: int = 100) -> bytes | None:
     """A grid of uint8 RGB images with small titles (the jitter preview)."""
     if not images:

@@ -123,3 +123,24 @@ def write_dictionary(path: Path, rows: dict, classes, k: int, gamma: float, conv
                 s.create_dataset("soft_labels", data=soft)
                 s.create_dataset("targets", data=cols[column][index])
     return path
+
+
+def write_crops(workdir: Path, classes=("aeroplane", "car"), per_split: dict | None = None, size: int = 32,
+                seed: int = 1) -> Path:
+    """Write a small ``crops.h5`` (``images``, ``class``, ``split``, ``object`` and the pose columns)
+    of axes images, ``per_split[split]`` crops a class and split (default val 6, test 5)."""
+    per_split = per_split or {"val": 6, "test": 5}
+    rng = np.random.default_rng(seed)
+    labels, splits = [], []
+    for split, n in per_split.items():
+        for cls in classes:
+            labels += [cls] * n
+            splits += [split] * n
+    cols = pose_columns(*random_viewpoints(rng, len(labels)))
+    images = np.stack([axes_image(r, size) for r in cols["rotation"]])
+    path = Path(workdir) / "crops.h5"
+    with h5py.File(path, "w") as fh:
+        _write_rows(fh, labels, cols, images, "images")
+        write_strings(fh, "split", splits)
+        fh.create_dataset("object", data=np.arange(len(labels)))
+    return path

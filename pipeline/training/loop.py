@@ -325,12 +325,17 @@ def _collate(items: list[dict]) -> dict:
 
 
 def train_trial(manifest: dict, config: dict, data: TrainingData, trial: int, folder: Path, device: torch.device,
-                log=print, info: DistInfo | None = None, stop_after_steps: int | None = None) -> list[dict]:
+                log=print, info: DistInfo | None = None, stop_after_steps: int | None = None,
+                monitor=None) -> list[dict]:
     """Train (or resume, or skip if finished) trial ``trial``; returns the epoch history.
 
     ``folder`` is the trial's scratch folder. ``stop_after_steps`` (tests) raises
-    KeyboardInterrupt after that many steps of this call, like an interruption.
+    KeyboardInterrupt after that many steps of this call, like an interruption. ``monitor``
+    (:class:`posepipe.training.monitor.Monitor`, main process only): held-out MedErr at the
+    steps of :func:`posepipe.training.monitor.monitor_steps`, in each epoch's ``monitor`` list.
     """
+    from posepipe.training.monitor import monitor_steps
+
     import torch.distributed as dist
 
     info = info or DistInfo()
@@ -385,6 +390,15 @@ def train_trial(manifest: dict, config: dict, data: TrainingData, trial: int, fo
     workers = manifest["data"]["workers"]
     centers = model.centers
     done_steps = 0
+    measure_at = monitor_steps(manifest["monitor"]["every"], steps, total) if monitor is not None else set()
+
+    def measure(global_step: int, into: list) -> None:
+        if global_step in measure_at:
+            errors = monitor.errors(model, phase.model, manifest["repr"], autocast, memory_format)
+            into.append({"step": global_step, **errors})
+            log(f"trial {trial} step {global_step}: held-out MedErr " +
+                ", ".join(f"{split} {value:.1f} deg" for split, value in errors.items()))
+
     for epoch in range(start, total):
         phase = phase_of(plan, epoch)
         span = schedule_span(manifest, plan, epoch)
@@ -403,7 +417,9 @@ def train_trial(manifest: dict, config: dict, data: TrainingData, trial: int, fo
         model.train()
         bar = progress(total=steps, desc=f"trial {trial} epoch {epoch + 1}/{total} ({phase.model})", unit="step",
                        disable=not info.main)
-        step_losses, step_errors = [], []
+        step_losses, step_errors, monitored = [], [], []
+        if epoch == 0:
+            measure(0, monitored)
         tic = time.monotonic()
         samples = 0
         with bar:
@@ -440,6 +456,7 @@ def train_trial(manifest: dict, config: dict, data: TrainingData, trial: int, fo
                                     f"{rate:.1f} samples/s", refresh=False)
                 bar.update(1)
                 done_steps += 1
+                measure(epoch * steps + step + 1, monitored)
                 if stop_after_steps is not None and done_steps >= stop_after_steps:
                     raise KeyboardInterrupt(f"stopped after {done_steps} steps (test)")
         merge_buffers(model, info)
@@ -448,6 +465,8 @@ def train_trial(manifest: dict, config: dict, data: TrainingData, trial: int, fo
                         "samples": samples, "loss": float(np.mean(step_losses)), "step_losses": step_losses,
                         "step_train_errors_deg": step_errors, "precision": precision,
                         "channels_last": channels_last})
+        if monitor is not None:
+            history[-1]["monitor"] = monitored
         if info.main:
             log(f"trial {trial} epoch {epoch + 1}/{total} ({phase.model}): loss {history[-1]['loss']:.4f}, "
                 f"{samples / max(seconds, 1e-9):.1f} samples/s")

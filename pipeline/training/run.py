@@ -69,11 +69,18 @@ def _train_all(manifest: dict, inputs, write: bool, stop_after_steps: int | None
         log(f"train {manifest['model']} ({manifest['repr']}, {manifest['convention']}): {len(data.classes)} "
             f"categories, backbone {config['backbone']} at {config['image_size']} px, device {device}"
             + (f", {info.world} processes" if info.world > 1 else ""))
+    monitor = None
+    if manifest["monitor"]["every"] > 0 and info.main:
+        from posepipe.training.monitor import Monitor
+
+        mon = manifest["monitor"]
+        monitor = Monitor(inputs.paths["crops"], data.classes, manifest["convention"], config["image_size"],
+                          mon["splits"], mon["objects"], manifest["seed"])
     histories = []
     for trial in range(manifest["trials"]):
         folder = Path(inputs.scratch) / f"trial-{trial}"
         histories.append(train_trial(manifest, config, data, trial, folder, device, log=log, info=info,
-                                     stop_after_steps=stop_after_steps))
+                                     stop_after_steps=stop_after_steps, monitor=monitor))
     if not (write and info.main):
         return {}
     out = Path(inputs.output)

@@ -1,0 +1,116 @@
+"""Held-out error during training: the model's MedErr on a fixed sample of ``crops.h5`` every N steps.
+
+The train stage's ``[monitor]`` table (``every`` steps, ``splits``, ``objects`` a split) makes
+each trial measure, at its step 0, every ``every`` steps and at its last step, the error of the
+current network on up to ``objects`` crops of each split (a seeded sample, the same for every
+measurement and model of a seed), and records it in ``history.json`` (``monitor``: a list of
+``{"step", "<split>": MedErr}``). The report draws these beside the training-batch error
+(``step_train_errors_deg``): the convergence figure.
+
+Convention: errors are geodesic distances in degrees between the predicted and the true rotation
+    in the run's convention, camera or paper (posepipe.geometry; ``crops.h5``'s ``rotation`` /
+    ``rotation_paper`` columns); MedErr is the mean over classes of the per-class median (the
+    evaluate stage's headline number).
+
+Only the val curve may choose anything (a step budget, a recipe); the test curve is shown, never
+used to select. The measurement changes nothing in training: the network is run in eval mode
+under ``torch.no_grad`` (BatchNorm statistics untouched, no random numbers drawn), so
+``model.pt`` is the same with and without monitoring.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from posepipe.core.errors import InputError
+from posepipe.io import contracts as C
+from posepipe.io.h5 import read_strings
+
+SPLITS = ("train", "val", "test")
+
+
+class Monitor:
+    """The sampled crops of each split, resized to the network's input, with their categories and
+    true rotations; :meth:`errors` measures a network on them."""
+
+    def __init__(self, path: Path | str, classes: list[str], convention: str, image_size: int,
+                 splits: list[str], objects: int, seed: int):
+        from posepipe.models.network import resize_images
+
+        self.path = Path(path)
+        self.splits = list(splits)
+        index_of = {c: i for i, c in enumerate(classes)}
+        self.samples: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        column = "rotation_paper" if convention == "paper" else "rotation"
+        with C.open_input(self.path, "crops", what="the crops to monitor") as fh:
+            for name in ("images", "class", "split", column):
+                if name not in fh:
+                    raise InputError(f"has no {name!r} column (monitor)", path=self.path)
+            names = read_strings(fh["class"])
+            split_of = np.asarray(read_strings(fh["split"]), dtype=object)
+            category = np.array([index_of.get(c, -1) for c in names], dtype=np.int64)
+            for k, split in enumerate(self.splits):
+                rows = np.flatnonzero((split_of == split) & (category >= 0))
+                if not len(rows):
+                    raise InputError(f"has no {split} crops of the trained classes (monitor.splits)", path=self.path,
+                                     hint="set monitor.splits to splits present, or monitor.every = 0")
+                if len(rows) > objects:
+                    rng = np.random.default_rng([int(seed), k])
+                    rows = np.sort(rng.choice(rows, size=objects, replace=False))
+                images = np.asarray(fh["images"][rows], dtype=np.uint8)  # rows sorted: one h5py fancy read
+                images = resize_images(images, image_size)
+                rotations = np.asarray(fh[column][rows], dtype=np.float64)
+                self.samples[split] = (images, category[rows], rotations)
+
+    def errors(self, model, model_name: str, repr: str, autocast, memory_format, batch_size: int = 256) -> dict:
+        """``{split: MedErr}`` (degrees) of ``model`` (a PoseNetwork) on the sampled crops."""
+        import torch
+
+        from posepipe.models.losses import predict_rotmat
+
+        was_training = model.training
+        model.eval()
+        device = next(model.parameters()).device
+        out = {}
+        try:
+            with torch.no_grad():
+                for split, (images, category, true) in self.samples.items():
+                    angles = np.empty(len(images))
+                    for start in range(0, len(images), batch_size):
+                        x = model.normalise(torch.from_numpy(images[start:start + batch_size]).to(device))
+                        x = x.contiguous(memory_format=memory_format)
+                        cat = torch.from_numpy(category[start:start + batch_size]).to(device)
+                        with autocast():
+                            outputs = model(x, cat)
+                        out64 = {key: v.double() for key, v in outputs.items()}
+                        centers = model.centers[cat].double() if model.centers.shape[1] else None
+                        pred = predict_rotmat(model_name, repr, out64, centers).cpu().numpy()
+                        angles[start:start + len(pred)] = rotation_angles_deg(pred, true[start:start + len(pred)])
+                    out[split] = class_mean_median(angles, category)
+        finally:
+            model.train(was_training)
+        return out
+
+
+def rotation_angles_deg(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
+    """Geodesic distance (degrees) between rotation matrices, row by row (scipy's rotation angle of
+    ``pred^T true``)."""
+    from scipy.spatial.transform import Rotation
+
+    rel = np.einsum("nji,njk->nik", pred, true)
+    return np.degrees(Rotation.from_matrix(rel).magnitude())
+
+
+def class_mean_median(angles: np.ndarray, category: np.ndarray) -> float:
+    """Mean over the categories present of the median of ``angles``."""
+    return float(np.mean([np.median(angles[category == c]) for c in np.unique(category)]))
+
+
+def monitor_steps(every: int, steps: int, epochs: int) -> set[int]:
+    """Global step counts (steps done, 0 = before the first) after which the monitor measures."""
+    total = steps * epochs
+    if every <= 0:
+        return set()
+    return set(range(0, total, every)) | {total}
