@@ -31,7 +31,7 @@ from pathlib import Path
 
 os.environ.setdefault("POSEPIPE_PROGRESS", "0")
 
-from posepipe.core.executor import execute_stage  # noqa: E402
+from posepipe.core.executor import Step, execute_stage, run_chain  # noqa: E402
 from posepipe.core.manifest import manifest_dir, read_toml  # noqa: E402
 from posepipe.core.parallel import Runner  # noqa: E402
 
@@ -43,7 +43,8 @@ QUATERNION = ["re", "rg", "mg", "mg+"]
 HEADLINE = ("re", "rg", "c", "mg", "mg+")
 # the CPU recipe (docs/train.md); "trials" for the headline models, "other_trials" for the rest
 RECIPE = {"backbone": "small_flat", "epochs": 1, "steps_per_epoch": 300, "per_category": 6, "lr": 2e-3,
-          "warmup_steps": 30, "weight_decay": 0.05, "threads": 1, "trials": 3, "other_trials": 1}
+          "warmup_steps": 30, "weight_decay": 0.05, "threads": 1, "trials": 3, "other_trials": 1,
+          "monitor_every": 50}
 CONFIG = {
     "data": {"per_class": 250, "pascal_fraction": 0.6, "pascal_val_fraction": 0.8, "rendered_per_class": 400,
              "size": 48, "heldout_cad": [6], "seed": 0},
@@ -149,7 +150,7 @@ def main() -> int:
              runner)
 
     t = cfg["train"]
-    trained = []
+    trained, trainings = [], []
     for r in plan:
         loss = model_loss(r["model"], cfg)
         headline = r["model"] in HEADLINE and r["repr"] == "axis-angle" and r["sources"] == "both"
@@ -164,9 +165,15 @@ def main() -> int:
             gamma = _dictionary_gamma(loss) if r["model"].startswith("mx") else 0.0
             values["data.dictionary"] = dictionary_file(r["repr"], int(loss["k"]), gamma)
             values["loss.k"] = int(loss["k"])
-        step(log, "train", workdir, values, runner)
-        step(log, "evaluate", workdir, {"run": run_name(r)}, runner)
+        values["monitor.every"] = t.get("monitor_every", 0)
+        trainings.append(Step("train", values, label=f"train {run_name(r)} ({values['trials']} trials)",
+                              group="train"))
         trained.append(run_name(r))
+    # every training reads only the data stages' outputs: side by side, one a worker (--jobs), the
+    # 3-trial runs first so the workers finish together; then the evaluations, one after another
+    trainings.sort(key=lambda st: -st.values["trials"])
+    run_chain(trainings + [Step("evaluate", {"run": name}, label=f"evaluate {name}") for name in trained],
+              workdir, runner=runner, log=log, announce=True)
     report = step(log, "report", workdir, {"runs": trained, "title": "posepipe accuracy benchmark (synthetic)"},
                   runner)
 
@@ -184,6 +191,18 @@ def metrics_of(workdir: Path, name: str) -> dict:
     return json.loads((workdir / "evaluations" / name / "test" / "metrics.json").read_text())
 
 
+def val_mederr(workdir: Path, name: str) -> str:
+    """The held-out monitor's last val MedErr (200 val crops), mean over the run's trials, or "-"."""
+    import numpy as np
+
+    values = []
+    for history in sorted((workdir / "runs" / name).glob("trial-*/history.json")):
+        points = [p for e in json.loads(history.read_text())["epochs"] for p in e.get("monitor", [])]
+        if points and "val" in points[-1]:
+            values.append(points[-1]["val"])
+    return f"{np.mean(values):.1f}" if values else "-"
+
+
 def mean_std(metrics: dict, metric: str) -> tuple[float, float]:
     """Mean over classes of the per-class value, mean and std over trials (camera convention)."""
     summary = metrics["metrics"]["camera"]["mean"][metric]
@@ -199,11 +218,11 @@ def summarise(workdir: Path, plan: list[dict], cfg: dict, seconds: float) -> str
             med, med_sd = mean_std(m, "MedErr")
             acc, acc_sd = mean_std(m, "Acc_pi/6")
         except (OSError, KeyError, ValueError) as exc:
-            rows.append(f"| {name} | (no metrics: {exc}) | |")
+            rows.append(f"| {name} | (no metrics: {exc}) | | |")
             continue
         values[name] = (med, acc)
         spread[name] = med_sd
-        rows.append(f"| {name} | {med:.1f} ± {med_sd:.1f} | {acc:.3f} ± {acc_sd:.3f} |")
+        rows.append(f"| {name} | {med:.1f} ± {med_sd:.1f} | {acc:.3f} ± {acc_sd:.3f} | {val_mederr(workdir, name)} |")
 
     suffix = f"-{cfg['name']}" if cfg.get("name") else ""
 
@@ -245,8 +264,8 @@ def summarise(workdir: Path, plan: list[dict], cfg: dict, seconds: float) -> str
         f"classes of the per-class value, mean ± std over trials. Wall time {seconds / 60:.0f} min on this "
         "machine's 2 cores.",
         "",
-        "| run | MedErr (deg) | Acc_pi/6 |",
-        "|---|---:|---:|",
+        "| run | MedErr (deg) | Acc_pi/6 | val MedErr (deg, monitor) |",
+        "|---|---:|---:|---:|",
         *rows,
         "",
         "## The paper's orderings (MedErr, mean ± std over trials)",
