@@ -61,6 +61,15 @@ def main(argv=None) -> int:
     parser.add_argument("--repeat", type=int, default=3, help="timed runs of each measurement; the best is reported")
     args = parser.parse_args(argv)
     work = Path(args.workdir)
+    from posepipe.core.lock import workdir_lock
+
+    # the stages run without the CLI, so without its lock: take it, so that two benchmarks on one
+    # work directory refuse instead of deleting each other's temporary outputs
+    with workdir_lock(work, command="bench/prepare_crop.py"):
+        return _main(args, work)
+
+
+def _main(args, work: Path) -> int:
     runner = Runner(jobs=args.jobs, show_progress=False)
 
     start = time.perf_counter()
