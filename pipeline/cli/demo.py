@@ -50,7 +50,8 @@ def demo_plan(s: dict) -> list[tuple[str, dict]]:
                   "data.workers": 0, "data.preload": True, "device": "cpu", "precision": s["precision"],
                   "threads": s["threads"], "optim.name": "adamw", "optim.lr": s["lr"],
                   "optim.schedule": "cosine", "optim.warmup_steps": s["warmup_steps"],
-                  "optim.weight_decay": s["weight_decay"], "loss.warmup_epochs": 0}
+                  "optim.weight_decay": s["weight_decay"], "loss.warmup_epochs": 0,
+                  "monitor.every": s["monitor_every"]}
         if model not in ("re", "rg"):
             values["loss.k"] = s["k"]
         plan.append(("train", values))
