@@ -25,8 +25,6 @@ from pathlib import Path
 import numpy as np
 
 from posepipe.core.errors import InputError
-from posepipe.io import contracts as C
-from posepipe.io.h5 import read_strings
 
 SPLITS = ("train", "val", "test")
 
@@ -37,32 +35,25 @@ class Monitor:
 
     def __init__(self, path: Path | str, classes: list[str], convention: str, image_size: int,
                  splits: list[str], objects: int, seed: int):
-        from posepipe.models.network import resize_images
+        from posepipe.datasets import CropsDataset
 
         self.path = Path(path)
         self.splits = list(splits)
-        index_of = {c: i for i, c in enumerate(classes)}
+        # the crops through the public dataset (one loader): rotations in the run's convention,
+        # categories in the run's class order (-1: a class the run does not know)
+        crops = CropsDataset(self.path, target="rotation", convention=convention, classes=list(classes),
+                             image_size=image_size)
         self.samples: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-        column = "rotation_paper" if convention == "paper" else "rotation"
-        with C.open_input(self.path, "crops", what="the crops to monitor") as fh:
-            for name in ("images", "class", "split", column):
-                if name not in fh:
-                    raise InputError(f"has no {name!r} column (monitor)", path=self.path)
-            names = read_strings(fh["class"])
-            split_of = np.asarray(read_strings(fh["split"]), dtype=object)
-            category = np.array([index_of.get(c, -1) for c in names], dtype=np.int64)
-            for k, split in enumerate(self.splits):
-                rows = np.flatnonzero((split_of == split) & (category >= 0))
-                if not len(rows):
-                    raise InputError(f"has no {split} crops of the trained classes (monitor.splits)", path=self.path,
-                                     hint="set monitor.splits to splits present, or monitor.every = 0")
-                if len(rows) > objects:
-                    rng = np.random.default_rng([int(seed), k])
-                    rows = np.sort(rng.choice(rows, size=objects, replace=False))
-                images = np.asarray(fh["images"][rows], dtype=np.uint8)  # rows sorted: one h5py fancy read
-                images = resize_images(images, image_size)
-                rotations = np.asarray(fh[column][rows], dtype=np.float64)
-                self.samples[split] = (images, category[rows], rotations)
+        for k, split in enumerate(self.splits):
+            rows = crops.rows(split=split)
+            if not len(rows):
+                raise InputError(f"has no {split} crops of the trained classes (monitor.splits)", path=self.path,
+                                 hint="set monitor.splits to splits present, or monitor.every = 0")
+            if len(rows) > objects:
+                rng = np.random.default_rng([int(seed), k])
+                rows = np.sort(rng.choice(rows, size=objects, replace=False))
+            self.samples[split] = (crops.images(rows), crops.categories[rows],
+                                   np.asarray(crops.targets[rows], dtype=np.float64))
 
     def errors(self, model, model_name: str, repr: str, autocast, memory_format, batch_size: int = 256) -> dict:
         """``{split: MedErr}`` (degrees) of ``model`` (a PoseNetwork) on the sampled crops."""
