@@ -1,5 +1,6 @@
 """Networks: batched per-category heads against a per-category oracle; backbones and --weights."""
 
+import numpy as np
 import pytest
 import torch
 from torch import nn
@@ -56,11 +57,36 @@ def test_grouped_mlp_equals_per_category_networks(training, groups_present):
     for g in category.unique().tolist():
         rows = category == g
         torch.testing.assert_close(got[rows], oracles[g](x[rows]))
-        if training:  # running statistics updated like BatchNorm1d's
-            torch.testing.assert_close(mlp.norms[0].running_mean[g], oracles[g][1].running_mean)
-            torch.testing.assert_close(mlp.norms[0].running_var[g], oracles[g][1].running_var)
-    if groups_present == "some" and training:
-        assert torch.equal(mlp.norms[0].running_mean[1], oracle_mlp(mlp, 1)[1].running_mean)
+
+
+@pytest.mark.parametrize("groups_present", ["all", "some"])
+def test_grouped_batchnorm_running_statistics_from_the_inputs(groups_present):
+    """Oracle in NumPy from the inputs: per category present, the first layer's outputs, their
+    mean and unbiased variance, ``0.9 * old + 0.1 * batch`` (BatchNorm1d's momentum 0.1, the
+    old values read before the forward); absent categories keep theirs."""
+    torch.manual_seed(0)
+    mlp = GroupedMLP(4, [6, 5, 4, 3]).double().train()
+    perturb(mlp)
+    category = torch.tensor([2, 0, 2, 3, 1, 0, 2, 3, 1] if groups_present == "all" else [2, 0, 2, 0, 2])
+    x = torch.randn(len(category), 6, dtype=torch.float64)
+    old_mean = mlp.norms[0].running_mean.numpy().copy()
+    old_var = mlp.norms[0].running_var.numpy().copy()
+    weight, bias = mlp.linears[0].weight.detach().numpy(), mlp.linears[0].bias.detach().numpy()
+    layout = GroupLayout(category, 4)
+    mlp(layout.pad(x), layout)
+    xs, cs = x.numpy(), category.numpy()
+    for g in range(4):
+        rows = xs[cs == g]
+        if len(rows) == 0:
+            want_mean, want_var = old_mean[g], old_var[g]
+        else:
+            h = rows @ weight[g] + bias[g]
+            want_mean = 0.9 * old_mean[g] + 0.1 * h.mean(0)
+            want_var = 0.9 * old_var[g] + 0.1 * h.var(0, ddof=1)
+        np.testing.assert_allclose(mlp.norms[0].running_mean[g].numpy(), want_mean, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(mlp.norms[0].running_var[g].numpy(), want_var, rtol=1e-12, atol=1e-12)
+    if groups_present == "some":
+        assert 1 not in cs and 3 not in cs
 
 
 def test_per_bin_delta_equals_one_network_per_bin():

@@ -17,7 +17,7 @@ import pytest
 from posepipe.core.errors import InputError
 from posepipe.core.executor import execute_stage
 from posepipe.pascal3d.layout import CLASSES, SHORT_NAMES
-from posepipe.report.tables import fmt_stat, paper_results
+from posepipe.report.tables import paper_results
 from test_evaluate import FakePredictor, make_workdir, metrics_of  # noqa: F401  (fixture helpers)
 
 from posepipe.stages import evaluate as evaluate_stage
@@ -80,6 +80,33 @@ def table_rows(markdown: str, title_start: str) -> dict[str, list[str]]:
     return rows
 
 
+def cell(stat, digits):
+    """The report's ``mean ± std`` cell, written out here (not the package's formatter)."""
+    if not stat or stat.get("mean") is None:
+        return "-"
+    mean = "%.*f" % (digits, stat["mean"])
+    return mean if stat.get("std") is None else mean + " \u00b1 " + "%.*f" % (digits, stat["std"])
+
+
+def test_category_table_cells_written_by_hand():
+    from posepipe.report.tables import Evaluation, category_table
+
+    per_class = {"aeroplane": {"MedErr": {"mean": 12.34, "std": 0.56}, "Acc_pi/6": {"mean": 0.8125, "std": 0.0}},
+                 "bus": {"MedErr": {"mean": 7.0, "std": None}}}
+    block = {"per_class": per_class, "mean": {"MedErr": {"mean": 9.6666, "std": 1.25}}}
+    a = Evaluation("a", Path("."), {"trials": 2, "metrics": {"camera": block}})
+    b = Evaluation("b", Path("."), {"trials": 1, "metrics": {"camera": {"per_class": {}, "mean": {}}}})
+    table = category_table([b, a], "camera", "MedErr")
+    assert table.header[:4] == ["model", "trials", "aero", "bike"] and table.header[-1] == "mean"
+    row = dict(zip(table.header, table.rows[0]))
+    assert table.rows[0][0] == "a" and row["trials"] == "2"
+    assert row["aero"] == "12.3 \u00b1 0.6" and row["bus"] == "7.0" and row["car"] == "-"
+    assert row["mean"] == "9.67 \u00b1 1.25"
+    assert table.rows[1][0] == "b" and table.rows[1][2:] == ["-"] * 13
+    acc = dict(zip(table.header, category_table([a], "camera", "Acc_pi/6").rows[0]))
+    assert acc["aero"] == "0.81 \u00b1 0.00" and acc["mean"] == "-"
+
+
 def test_report_numbers_equal_metrics_json(evaluated):
     out = evaluated / "report"
     md = (out / "report.md").read_text()
@@ -90,9 +117,9 @@ def test_report_numbers_equal_metrics_json(evaluated):
                 m = metrics_of(evaluated, run)["metrics"][convention]
                 row = rows[f"{run} (M_G+)"]
                 for i, cls in enumerate(CLASSES):
-                    expected = fmt_stat(m["per_class"].get(cls, {}).get(metric), digits)
+                    expected = cell(m["per_class"].get(cls, {}).get(metric), digits)
                     assert row[2 + i] == expected, (convention, metric, run, cls)
-                assert row[-1] == fmt_stat(m["mean"][metric], mean_digits)
+                assert row[-1] == cell(m["mean"][metric], mean_digits)
     numbers = json.loads((out / "numbers.json").read_text())
     assert numbers["fake"]["camera"]["per_class"] == metrics_of(evaluated)["metrics"]["camera"]["per_class"]
 

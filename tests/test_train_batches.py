@@ -144,3 +144,48 @@ def test_each_sample_reaches_the_loss_with_its_own_dictionary_rows(tmp_path, mon
             assert CLASSES[category[n]] == cls
             nearest = np.argmin(((images[s] - seen[n]) ** 2).sum(1))
             assert nearest == i, (s, i, nearest)
+
+
+def test_each_epoch_draws_other_batches_reproducibly(tmp_path, monkeypatch):
+    """The sampling seed holds the epoch: epoch 2's batches are not epoch 1's, and a second run
+    with the same seed draws the same batches epoch by epoch."""
+    runs = []
+    for name in ("a", "b"):
+        calls, _, rows, _ = train_and_capture(tmp_path / name, monkeypatch, "c",
+                                              **{"data.steps_per_epoch": 2, "epochs": 2})
+        assert len(calls) == 4
+        runs.append([identify(rows, call["target"]) for call in calls])
+        monkeypatch.undo()
+    first, second = runs
+    assert first == second  # reproducible, step by step
+    assert first[:2] != first[2:]  # epoch 2 differs from epoch 1 ...
+    for a, b in zip(first[:2], first[2:]):  # ... in the order of each (category, source) stream
+        assert a != b
+
+
+def test_rows_the_dictionary_leaves_unlabelled_never_reach_a_batch(tmp_path, monkeypatch):
+    """Rows missing from the dictionary's ``index`` (unlabelled) are not drawn by a dictionary
+    model, whichever source; the labelled ones still are."""
+    import h5py
+
+    write_fixture(tmp_path, classes=CLASSES)
+    dropped = {}
+    with h5py.File(tmp_path / "dictionary.h5", "r+") as fh:
+        for sub, source in (("rendered", "rendered"), ("jitter", "real")):
+            group = fh["car"][sub]
+            keep = slice(0, len(group["index"]) // 2)  # the second half of car's rows: unlabelled
+            dropped[source] = set(group["index"][()][keep.stop:].tolist())
+            for key in ("index", "labels", "soft_labels", "targets"):
+                value = group[key][()][keep]
+                del group[key]
+                group.create_dataset(key, data=value)
+    calls, forwards = capture(monkeypatch)
+    execute_stage("train", tmp_path, values={"model": "mg", **SMALL, "data.steps_per_epoch": 4,
+                                             "loss.warmup_epochs": 0})
+    rows, _ = read_files(tmp_path)
+    seen = {(s, i) for call in calls for s, i in identify(rows, call["target"])}
+    assert all(dropped.values())
+    assert not {(s, i) for s in dropped for i in dropped[s]} & seen
+    car_real = {i for s, i in seen if s == "real" and rows["real"]["class"][i] == "car"}
+    assert car_real == set(range(len(rows["real"]["class"]))) - dropped["real"] - \
+        {i for i, c in enumerate(rows["real"]["class"]) if c != "car"}

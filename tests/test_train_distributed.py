@@ -16,6 +16,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -87,3 +88,137 @@ def test_launcher_reads_the_train_commands_own_flags_and_sets():
     assert parse_sets(["epochs=3", "network.head_widths=32,16"]) == {"epochs": 3, "network.head_widths": [32, 16]}
     with pytest.raises(InputError, match="No such option '--bogus'"):
         train_values(["ms", "--bogus", "1"])
+
+
+# --------------------------------------------------------------------------- BatchNorm backbone
+# A backbone with BatchNorm (resnet18_s2, random weights) and the per-category BatchNorm of the
+# heads, trained by 2 ranks at lr 0: the parameters stay the initial ones, so every rank's
+# BatchNorm inputs can be recomputed here. The promise (pipeline/training/loop.py, merge_buffers):
+# at every epoch end, the backbone's running statistics are the average of the ranks' and each
+# category's head statistics those of the rank that trained it. Oracle: the ranks' batches
+# (epoch_batches with each rank's categories), images read from the files with h5py and resized
+# with OpenCV, BatchNorm inputs caught by forward pre-hooks, means, unbiased variances and the
+# momentum-0.1 running averages in NumPy (float64), merged in NumPy.
+BN_SETS = {"network.backbone": "resnet18_s2", "network.pretrained": "none", "network.image_size": 16,
+           "network.head_widths": [16, 8], "epochs": 2, "data.steps_per_epoch": 1, "data.workers": 0,
+           "device": "cpu", "loss.k": 4, "optim.lr": 0.0, "precision": "fp32"}
+
+
+def batchnorm_oracle(model, manifest, paths, world):
+    import cv2
+    import h5py
+
+    from posepipe.models.heads import GroupedBatchNorm1d
+    from posepipe.training.run import prepare
+    from posepipe.training.data import epoch_batches, rank_categories, steps_per_epoch
+
+    data, _ = prepare(manifest, paths, log=lambda line: None)
+    size = manifest["network"]["image_size"]
+    images, classes = {}, {}
+    for source, (name, key) in enumerate((("rendered", "images"), ("jitter", "patches"))):
+        with h5py.File(paths[name], "r") as fh:
+            images[source] = np.stack([cv2.resize(im, (size, size), interpolation=cv2.INTER_AREA)
+                                       for im in fh[key][()]])
+            names = [c.decode() if isinstance(c, bytes) else str(c) for c in fh["class"][()]]
+            classes[source] = np.array([data.classes.index(c) for c in names])
+    norms = {name: m for name, m in model.named_modules()
+             if isinstance(m, (torch.nn.BatchNorm2d, GroupedBatchNorm1d))}
+    grouped = {name for name, m in norms.items() if isinstance(m, GroupedBatchNorm1d)}
+    seen = {}
+
+    def hook(name):
+        def catch(module, args):
+            x = args[0].detach().double().numpy()
+            if name in grouped:  # (U, M, F) padded per category present; mask marks real rows
+                layout = args[1]
+                seen[name] = [(int(g), x[u][layout.mask[u].numpy()]) for u, g in enumerate(layout.present)]
+            else:  # (N, C, H, W): per channel over N, H, W
+                seen[name] = x.transpose(1, 0, 2, 3).reshape(x.shape[1], -1).T
+        return catch
+
+    handles = [m.register_forward_pre_hook(hook(name)) for name, m in norms.items()]
+    merged = {name: (np.zeros(tuple(m.running_mean.shape)), np.ones(tuple(m.running_var.shape)))
+              for name, m in norms.items()}
+    r, seed = manifest["data"]["per_category"], manifest["seed"]
+    steps = steps_per_epoch(data, r, manifest["data"]["steps_per_epoch"])
+    model.train()
+    try:
+        for epoch in range(manifest["epochs"]):
+            ranks = []
+            for rank in range(world):
+                stats = {name: (mean.copy(), var.copy()) for name, (mean, var) in merged.items()}
+                for items in epoch_batches(data, r, steps, seed, 0, epoch, rank_categories(len(data.classes), rank, world)):
+                    batch = np.stack([images[s][row] for s, row in items])
+                    category = torch.tensor([classes[s][row] for s, row in items])
+                    x = (torch.from_numpy(batch).permute(0, 3, 1, 2).float() / 255.0 - model.mean) / model.std
+                    with torch.no_grad():
+                        model(x, category)
+                    for name, (mean, var) in stats.items():
+                        parts = seen[name] if name in grouped else [(slice(None), seen[name])]
+                        for where, rows in parts:
+                            mean[where] = 0.9 * mean[where] + 0.1 * rows.mean(0)
+                            var[where] = 0.9 * var[where] + 0.1 * rows.var(0, ddof=1)
+                ranks.append(stats)
+            for name in merged:
+                if name in grouped:  # each category from its own rank
+                    mean, var = merged[name][0].copy(), merged[name][1].copy()
+                    for rank, stats in enumerate(ranks):
+                        own = rank_categories(len(data.classes), rank, world)
+                        mean[own], var[own] = stats[name][0][own], stats[name][1][own]
+                    merged[name] = (mean, var)
+                else:
+                    merged[name] = tuple(np.mean([stats[name][i] for stats in ranks], axis=0) for i in (0, 1))
+    finally:
+        for handle in handles:
+            handle.remove()
+    return merged
+
+
+def buffer_error(state: dict, oracle: dict) -> float:
+    """Largest absolute difference of a running mean or variance from the oracle's."""
+    return max(float(np.abs(state[f"{name}.running_{what}"].double().numpy() - oracle[name][i]).max())
+               for name in oracle for i, what in enumerate(("mean", "var")))
+
+
+@pytest.mark.skipif(shutil.which("torchrun", path=str(Path(sys.executable).parent)) is None and
+                    shutil.which("torchrun") is None, reason="torchrun not installed")
+def test_two_processes_merge_batchnorm_statistics_as_promised(tmp_path):
+    from posepipe.models.network import PoseNetwork
+
+    one, two = tmp_path / "one", tmp_path / "two"
+    for workdir in (one, two):
+        write_fixture(workdir, classes=("aeroplane", "car", "chair"), size=16)  # ranks: 2 categories and 1
+    torch_threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        single = Path(execute_stage("train", one, values={"model": "ms", **BN_SETS}).output)
+    finally:
+        torch.set_num_threads(torch_threads)
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+           "-m", "posepipe.cli.train_distributed", "ms", "--workdir", str(two)]
+    for key, value in BN_SETS.items():
+        cmd += ["--set", f"{key}={','.join(map(str, value)) if isinstance(value, list) else value}"]
+    env = {**os.environ, "POSEPIPE_PROGRESS": "0", "OMP_NUM_THREADS": "1"}
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)  # a hang guard only
+    assert done.returncode == 0, done.stderr[-3000:]
+    multi = two / "runs" / "ms-axis-angle"
+    run = json.loads((multi / "run.json").read_text())
+    paths = {name: two / f"{name}.h5" for name in ("rendered", "jitter", "dictionary")}
+    s1 = torch.load(single / "trial-0/model.pt", weights_only=False)["state_dict"]
+    s2 = torch.load(multi / "trial-0/model.pt", weights_only=False)["state_dict"]
+    saved = torch.load(multi / "trial-0/model.pt", weights_only=False)
+    model = PoseNetwork(saved["config"], pretrained="none")
+    model.load_state_dict(saved["state_dict"])
+    for key, value in s1.items():  # lr 0: both runs kept the initial parameters
+        if "running" not in key and value.is_floating_point():
+            torch.testing.assert_close(s2[key], value, atol=0, rtol=0, msg=key)
+    oracle = batchnorm_oracle(model, run["manifest"], paths, world=2)
+    assert any(".bn" in name for name in oracle) and any("head" in name for name in oracle)
+    # Largest difference of a running mean / variance from the oracle, measured on this 2-core
+    # machine: 2 processes 4e-6 (float32 rounding); the single-process run (BatchNorm over the whole
+    # batch: the run that differs) 0.11. Bounds 1e-4 and 1e-2. fp32: "auto" is bf16 autocast for
+    # this backbone on CPU, whose rounding (1e-3) would blur the margin.
+    two_error, one_error = buffer_error(s2, oracle), buffer_error(s1, oracle)
+    print(f"BatchNorm buffers vs oracle: 2 processes {two_error:.2g}, 1 process {one_error:.2g}")
+    assert two_error < 1e-4
+    assert one_error > 100 * 1e-4
