@@ -32,6 +32,10 @@ BATCH_TESTS = ["tests/test_train_batches.py::test_each_sample_reaches_the_loss_w
                "tests/test_train_batches.py::test_an_epoch_draws_every_real_sample_once"]
 LOSS_TESTS = ["tests/test_losses_worked.py", "tests/test_losses.py"]
 PREDICT_TESTS = ["tests/test_predict.py", "tests/test_losses_worked.py", "tests/test_losses.py"]
+HEADS = "pipeline/models/heads.py"
+EPOCH_TESTS = ["tests/test_train_batches.py::test_each_epoch_draws_other_batches_reproducibly"]
+UNLABELLED_TESTS = ["tests/test_train_batches.py::test_rows_the_dictionary_leaves_unlabelled_never_reach_a_batch"]
+BN_MERGE_TESTS = ["tests/test_train_distributed.py::test_two_processes_merge_batchnorm_statistics_as_promised"]
 
 # name, file, old snippet, new snippet, tests
 MUTATIONS = [
@@ -59,9 +63,9 @@ MUTATIONS = [
      BATCH_TESTS),
     ("camera target for paper runs", DATA, '("_paper" if convention == "paper" else "")', '("")',
      ["tests/test_train.py::test_missing_target_column_names_the_file"]),
-    ("same batches every epoch", DATA, "(seed, trial, epoch, c, s)", "(seed, trial, c, s)", BATCH_TESTS),
+    ("same batches every epoch", DATA, "(seed, trial, epoch, c, s)", "(seed, trial, c, s)", EPOCH_TESTS),
     ("unlabelled rows kept", DATA, "cats = np.where(dictionary.labels[source] >= 0, cats, -1)", "cats = cats",
-     BATCH_TESTS),
+     UNLABELLED_TESTS),
     # ---- losses
     ("re: mean instead of sum", LOSSES, "return ((target - pose) ** 2).sum(-1)",
      "return ((target - pose) ** 2).mean(-1)", LOSS_TESTS),
@@ -105,6 +109,23 @@ MUTATIONS = [
      'outputs64["logits"].cpu().numpy()', PREDICT_TESTS),
     ("predictor: convention ignored", PREDICT, "result = rotations_in_both(rotation, predictor.convention)",
      'result = rotations_in_both(rotation, "camera")', ["tests/test_evaluate.py"]),
+    ("predict: regression pose negated", LOSSES, 'return to_rotmat(repr, outputs["pose"])',
+     'return to_rotmat(repr, -outputs["pose"])', PREDICT_TESTS),
+    ("predict: Delta of bin 0", LOSSES, 'dy = _pick(_delta_per_bin(outputs["delta"], logits.shape[-1]), best)',
+     'dy = _pick(_delta_per_bin(outputs["delta"], logits.shape[-1]), 0 * best)', PREDICT_TESTS),
+    ("predictor: rows of a chunk reversed", PREDICT, "rotations[start:start + len(chunk)] = r.cpu().numpy()",
+     "rotations[start:start + len(chunk)] = r.cpu().numpy()[::-1]", PREDICT_TESTS),
+    ("predictor: rotation transposed", PREDICT, "result = rotations_in_both(rotation, predictor.convention)",
+     "result = rotations_in_both(rotation.transpose(0, 2, 1), predictor.convention)", ["tests/test_evaluate.py"]),
+    # ---- BatchNorm statistics (per-category heads; merged across torch.distributed ranks)
+    ("grouped BatchNorm: biased running variance", HEADS, "unbiased = var * count / (count - 1).clamp(min=1)",
+     "unbiased = var", ["tests/test_models.py"]),
+    ("grouped BatchNorm: momentum 0.9", HEADS, "def __init__(self, groups: int, features: int, eps: float = 1e-5, momentum: float = 0.1)",
+     "def __init__(self, groups: int, features: int, eps: float = 1e-5, momentum: float = 0.9)", ["tests/test_models.py"]),
+    ("ranks: backbone statistics not averaged", LOOP, "        dist.all_reduce(buf)\n        buf.div_(info.world)",
+     "        pass", BN_MERGE_TESTS),
+    ("ranks: head statistics summed, not the owner's", LOOP, "merged = buf * own", "merged = buf.clone()",
+     BN_MERGE_TESTS),
 ]
 
 
