@@ -1,4 +1,4 @@
-"""Scripted mutations of the training half: does the suite notice a broken data-to-loss path?
+"""Scripted mutations of the training half (and of the cache's promises): does the suite notice?
 
 Each mutation replaces one exact snippet of a product file (the snippet must occur exactly
 once) in a throwaway copy of the package (``posepipe`` = pipeline/ + stages/ + manifests/),
@@ -35,6 +35,9 @@ PREDICT_TESTS = ["tests/test_predict.py", "tests/test_losses_worked.py", "tests/
 HEADS = "pipeline/models/heads.py"
 EPOCH_TESTS = ["tests/test_train_batches.py::test_each_epoch_draws_other_batches_reproducibly"]
 UNLABELLED_TESTS = ["tests/test_train_batches.py::test_rows_the_dictionary_leaves_unlabelled_never_reach_a_batch"]
+CACHE, DEMO = "pipeline/core/cache.py", "pipeline/cli/demo.py"
+DIGEST_TESTS = ["tests/test_digest_cache.py"]
+DEMO_TESTS = ["tests/test_demo.py"]
 BN_MERGE_TESTS = ["tests/test_train_distributed.py::test_two_processes_merge_batchnorm_statistics_as_promised"]
 
 # name, file, old snippet, new snippet, tests
@@ -126,6 +129,13 @@ MUTATIONS = [
      "        pass", BN_MERGE_TESTS),
     ("ranks: head statistics summed, not the owner's", LOOP, "merged = buf * own", "merged = buf.clone()",
      BN_MERGE_TESTS),
+    # ---- the cache's promises (README): the size-and-mtime shortcut; a second demo does nothing
+    ("digest cache: no shortcut", CACHE, "if entry and entry[0] == st.st_size and entry[1] == st.st_mtime_ns:",
+     "if False:", DIGEST_TESTS),
+    ("digest cache: mtime ignored", CACHE, "entry[1] == st.st_mtime_ns:", "True:", DIGEST_TESTS),
+    ("digest cache: size ignored", CACHE, "entry and entry[0] == st.st_size and", "entry and", DIGEST_TESTS),
+    ("demo: every step forced", DEMO, "results = run_chain(steps, workdir, force=force,",
+     "results = run_chain(steps, workdir, force=True,", DEMO_TESTS),
 ]
 
 

@@ -23,7 +23,11 @@ from posepipe.training.predict import load_predictor
 from reliability_helpers import cli, cli_args
 
 pytestmark = [pytest.mark.usefixtures("one_torch_thread"), pytest.mark.slow]
-STEPS = 250
+# Steps a phase. mg+ trains one epoch of its ms+ warm-up first (the paper's), and the "epoch"
+# schedule multiplies lr by lr_decay = 0.1 after it, so its own loss runs at lr / 10: at 250 steps
+# one sample stayed at 5.0 degrees (its bin right, p = 0.997, its Delta not yet fitted); at 400,
+# all 20 are under 2.0. No bug: a longer budget for the slower phase.
+STEPS = {"mg+": 400, "mp": 250, "mxp": 250}
 
 
 @pytest.fixture(scope="module")
@@ -39,9 +43,9 @@ def dictionary_workdir(tmp_path_factory):
 
 @pytest.mark.parametrize("model", ["mg+", "mp", "mxp"])
 def test_model_fits_its_20_training_samples_under_5_degrees_through_the_cli(dictionary_workdir, model):
-    """mp and mxp: all 20 under 5 degrees; mg+: at least 19 of 20 (measured: 19 under 2.1, one at 5.0)."""
+    """All 20 under 5 degrees (measured: mp and mxp under 3.5, mg+ under 2.0)."""
     values = {"model": model, "network.backbone": "small", "network.image_size": 32, "epochs": 1,
-              "data.steps_per_epoch": STEPS, "data.workers": 0, "device": "cpu", "loss.k": 4,
+              "data.steps_per_epoch": STEPS[model], "data.workers": 0, "device": "cpu", "loss.k": 4,
               "data.sources": "rendered", "data.per_category": 10, "optim.lr": 3e-3, "seed": 0}
     result = cli(dictionary_workdir, *cli_args("train", values))
     assert result.exit_code == 0, result.output
@@ -52,7 +56,6 @@ def test_model_fits_its_20_training_samples_under_5_degrees_through_the_cli(dict
     assert len(images) == 20
     out = predictor.predict(images, ["car"] * 20)
     errors = np.degrees(geo.rotmat_geodesic_distance(out["rotation"], rotations))
-    # measured (250 steps, seed 0, threads 1): mp and mxp all 20 under 3.5; mg+ 19 under 2.1 and one
-    # at 5.0 (its ms+ warm-up epoch shares the budget's length). At 150 steps mp's worst was 5.3.
-    under = int((errors < 5.0).sum())
-    assert under >= (19 if model == "mg+" else 20), np.round(np.sort(errors), 1)
+    # measured (seed 0, threads 1): mp and mxp all 20 under 3.5 at 250 steps (at 150 mp's worst was
+    # 5.3); mg+ all 20 under 2.0 at 400 steps a phase.
+    assert (errors < 5.0).all(), np.round(np.sort(errors), 1)

@@ -1,0 +1,45 @@
+"""`posepipe demo`: a second run does no stage work (README: "Running the demo again does nothing").
+
+The demo's own chain (manifests/demo.toml's [quick] table, every stage from synth to report)
+with a smaller override through `--manifest` (the demo's documented way to change its values):
+one class, one model, two training steps. The second `posepipe demo --quick` must report every
+step up to date and leave every file of the work directory with its bytes and mtime.
+"""
+
+import hashlib
+
+from reliability_helpers import cli
+
+TINY = """[quick]
+classes = ["car"]
+pascal_per_class = 8
+rendered_per_class = 12
+size = 32
+k = 4
+models = ["rg"]
+steps_per_epoch = 2
+warmup_steps = 0
+"""
+
+
+def snapshot(workdir):
+    """Every file below the work directory except posepipe's own bookkeeping: (mtime_ns, SHA-256)."""
+    return {p.relative_to(workdir).as_posix(): (p.stat().st_mtime_ns, hashlib.sha256(p.read_bytes()).hexdigest())
+            for p in sorted(workdir.rglob("*")) if p.is_file() and ".posepipe" not in p.relative_to(workdir).parts}
+
+
+def test_second_demo_run_does_no_stage_work(tmp_path):
+    override = tmp_path / "tiny.toml"
+    override.write_text(TINY)
+    workdir = tmp_path / "work"
+    first = cli(workdir, "demo", "--quick", "--manifest", str(override))
+    assert first.exit_code == 0, first.output
+    steps = [line for line in first.output.splitlines() if line.startswith("[") and ": done in" in line]
+    assert len(steps) == 10, first.output  # synth x2, prepare x2, crop, jitter, dictionary, train, evaluate, report
+    before = snapshot(workdir)
+    assert any(name.endswith("index.html") for name in before)
+    second = cli(workdir, "demo", "--quick", "--manifest", str(override))
+    assert second.exit_code == 0, second.output
+    ends = [line for line in second.output.splitlines() if line.startswith("[") and "]" in line and ": " in line]
+    assert len(ends) == 10 and all(line.endswith(": up to date") for line in ends), second.output
+    assert snapshot(workdir) == before
