@@ -35,7 +35,8 @@ PREDICT_TESTS = ["tests/test_predict.py", "tests/test_losses_worked.py", "tests/
 HEADS = "pipeline/models/heads.py"
 EPOCH_TESTS = ["tests/test_train_batches.py::test_each_epoch_draws_other_batches_reproducibly"]
 UNLABELLED_TESTS = ["tests/test_train_batches.py::test_rows_the_dictionary_leaves_unlabelled_never_reach_a_batch"]
-CACHE, DEMO = "pipeline/core/cache.py", "pipeline/cli/demo.py"
+CACHE, DEMO, CAD = "pipeline/core/cache.py", "pipeline/cli/demo.py", "pipeline/synth/procedural_cad.py"
+SYMMETRY_TESTS = ["tests/test_procedural_symmetry.py"]
 DIGEST_TESTS = ["tests/test_digest_cache.py"]
 DEMO_TESTS = ["tests/test_demo.py"]
 BN_MERGE_TESTS = ["tests/test_train_distributed.py::test_two_processes_merge_batchnorm_statistics_as_promised"]
@@ -136,6 +137,10 @@ MUTATIONS = [
     ("digest cache: size ignored", CACHE, "entry and entry[0] == st.st_size and", "entry and", DIGEST_TESTS),
     ("demo: every step forced", DEMO, "results = run_chain(steps, workdir, force=force,",
      "results = run_chain(steps, workdir, force=True,", DEMO_TESTS),
+    # ---- procedural CAD models: mirror-symmetric about x = 0 (docs/synth.md)
+    ("procedural CAD: shifted in x", CAD, "shift[0] = 0.0  # already symmetric in x", "shift[0] = 1e-3", SYMMETRY_TESTS),
+    ("procedural CAD: one face left out", CAD, "f = np.concatenate(self.faces)\n", "f = np.concatenate(self.faces)[1:]\n",
+     SYMMETRY_TESTS),
 ]
 
 
