@@ -37,6 +37,8 @@ EPOCH_TESTS = ["tests/test_train_batches.py::test_each_epoch_draws_other_batches
 UNLABELLED_TESTS = ["tests/test_train_batches.py::test_rows_the_dictionary_leaves_unlabelled_never_reach_a_batch"]
 CACHE, DEMO, CAD = "pipeline/core/cache.py", "pipeline/cli/demo.py", "pipeline/synth/procedural_cad.py"
 SYMMETRY_TESTS = ["tests/test_procedural_symmetry.py"]
+TABLES = "pipeline/core/tables.py"
+REPORT_CELL_TESTS = ["tests/test_report.py::test_category_table_cells_written_by_hand"]
 DIGEST_TESTS = ["tests/test_digest_cache.py"]
 DEMO_TESTS = ["tests/test_demo.py"]
 BN_MERGE_TESTS = ["tests/test_train_distributed.py::test_two_processes_merge_batchnorm_statistics_as_promised"]
@@ -141,6 +143,11 @@ MUTATIONS = [
     ("procedural CAD: shifted in x", CAD, "shift[0] = 0.0  # already symmetric in x", "shift[0] = 1e-3", SYMMETRY_TESTS),
     ("procedural CAD: one face left out", CAD, "f = np.concatenate(self.faces)\n", "f = np.concatenate(self.faces)[1:]\n",
      SYMMETRY_TESTS),
+    # ---- report cells (mean ± std with the stated digits)
+    ("report: std with the mean's digits + 1", TABLES, 'text += f"{separator}{stat[\'std\']:.{digits}f}"',
+     'text += f"{separator}{stat[\'std\']:.{digits + 1}f}"', REPORT_CELL_TESTS),
+    ("report: a std of 0 left out", TABLES, 'if stat.get("std") is not None:', 'if stat.get("std"):',
+     REPORT_CELL_TESTS),
 ]
 
 
