@@ -72,6 +72,8 @@ MUTATIONS = [
     ("same batches every epoch", DATA, "(seed, trial, epoch, c, s)", "(seed, trial, c, s)", EPOCH_TESTS),
     ("unlabelled rows kept", DATA, "cats = np.where(dictionary.labels[source] >= 0, cats, -1)", "cats = cats",
      UNLABELLED_TESTS),
+    ("unlabelled rows given label 0", DATA, "labels = np.full(n, -1, dtype=np.int64)",
+     "labels = np.full(n, 0, dtype=np.int64)", UNLABELLED_TESTS),
     # ---- losses
     ("re: mean instead of sum", LOSSES, "return ((target - pose) ** 2).sum(-1)",
      "return ((target - pose) ** 2).mean(-1)", LOSS_TESTS),
