@@ -123,11 +123,13 @@ def test_an_epoch_draws_every_real_sample_once(tmp_path, monkeypatch):
     assert sorted(i for _, i in real) == list(range(len(rows["real"]["class"])))
 
 
-@pytest.mark.parametrize("model", ["mxp", "mg+"])
-def test_each_sample_reaches_the_loss_with_its_own_dictionary_rows(tmp_path, monkeypatch, model):
-    """Label, soft label (mxp), key poses, network category and image of every batch row."""
+@pytest.mark.parametrize("model,preload", [("mxp", True), ("mg+", True), ("mxp", False)])
+def test_each_sample_reaches_the_loss_with_its_own_dictionary_rows(tmp_path, monkeypatch, model, preload):
+    """Label, soft label (mxp), key poses, network category and image of every batch row, from
+    preloaded memory (the default for small data) and streamed through the DataLoader."""
     calls, forwards, rows, dictionary = train_and_capture(tmp_path, monkeypatch, model,
-                                                          **{"data.steps_per_epoch": 2, "loss.warmup_epochs": 0})
+                                                          **{"data.steps_per_epoch": 2, "loss.warmup_epochs": 0,
+                                                             "data.preload": preload})
     assert len(calls) == 2 and len(forwards) == 2
     images = {s: standardise(rows[s]["image"]) for s in rows}
     for call, (batch_images, category) in zip(calls, forwards):
