@@ -1,4 +1,4 @@
-"""Scripted mutations of the training half: does the suite notice a broken data-to-loss path?
+"""Scripted mutations of the training half (and of the cache's promises): does the suite notice?
 
 Each mutation replaces one exact snippet of a product file (the snippet must occur exactly
 once) in a throwaway copy of the package (``posepipe`` = pipeline/ + stages/ + manifests/),
@@ -37,6 +37,16 @@ STREAM_TESTS = BATCH_TESTS + ["tests/test_train.py::test_preloaded_and_streamed_
 ONE_LOADER_TESTS = ["tests/test_train_batches.py::test_train_stage_batches_are_the_public_samplers_items"]
 LOSS_TESTS = ["tests/test_losses_worked.py", "tests/test_losses.py"]
 PREDICT_TESTS = ["tests/test_predict.py", "tests/test_losses_worked.py", "tests/test_losses.py"]
+HEADS = "pipeline/models/heads.py"
+EPOCH_TESTS = ["tests/test_train_batches.py::test_each_epoch_draws_other_batches_reproducibly"]
+UNLABELLED_TESTS = ["tests/test_train_batches.py::test_rows_the_dictionary_leaves_unlabelled_never_reach_a_batch"]
+CACHE, DEMO, CAD = "pipeline/core/cache.py", "pipeline/cli/demo.py", "pipeline/synth/procedural_cad.py"
+SYMMETRY_TESTS = ["tests/test_procedural_symmetry.py"]
+TABLES = "pipeline/core/tables.py"
+REPORT_CELL_TESTS = ["tests/test_report.py::test_category_table_cells_written_by_hand"]
+DIGEST_TESTS = ["tests/test_digest_cache.py"]
+DEMO_TESTS = ["tests/test_demo.py"]
+BN_MERGE_TESTS = ["tests/test_train_distributed.py::test_two_processes_merge_batchnorm_statistics_as_promised"]
 
 # name, file, old snippet, new snippet, tests
 MUTATIONS = [
@@ -72,8 +82,10 @@ MUTATIONS = [
     ("camera target for paper runs", H5SETS, '("_paper" if convention == "paper" else "")', '("")',
      ["tests/test_train.py::test_missing_target_column_names_the_file"]),
     ("same batches every epoch", SAMPLER, "(seed, trial, epoch, c, s)", "(seed, trial, c, s)",
-     BATCH_TESTS + ONE_LOADER_TESTS),
-    ("unlabelled rows kept", H5SETS, "keep &= self.dictionary.labels >= 0", "keep &= True", BATCH_TESTS),
+     EPOCH_TESTS + ONE_LOADER_TESTS),
+    ("unlabelled rows kept", H5SETS, "keep &= self.dictionary.labels >= 0", "keep &= True", UNLABELLED_TESTS),
+    ("unlabelled rows given label 0", H5SETS, "self.labels = np.full(rows, -1, dtype=np.int64)",
+     "self.labels = np.full(rows, 0, dtype=np.int64)", UNLABELLED_TESTS),
     ("train batches not the sampler's (seed + 1)", LOOP, "epoch_batches(data, r, steps, seed, trial, epoch, categories)",
      "epoch_batches(data, r, steps, seed + 1, trial, epoch, categories)", ONE_LOADER_TESTS),
     # ---- losses
@@ -119,6 +131,39 @@ MUTATIONS = [
      'outputs64["logits"].cpu().numpy()', PREDICT_TESTS),
     ("predictor: convention ignored", PREDICT, "result = rotations_in_both(rotation, predictor.convention)",
      'result = rotations_in_both(rotation, "camera")', ["tests/test_evaluate.py"]),
+    ("predict: regression pose negated", LOSSES, 'return to_rotmat(repr, outputs["pose"])',
+     'return to_rotmat(repr, -outputs["pose"])', PREDICT_TESTS),
+    ("predict: Delta of bin 0", LOSSES, 'dy = _pick(_delta_per_bin(outputs["delta"], logits.shape[-1]), best)',
+     'dy = _pick(_delta_per_bin(outputs["delta"], logits.shape[-1]), 0 * best)', PREDICT_TESTS),
+    ("predictor: rows of a chunk reversed", PREDICT, "rotations[start:start + len(chunk)] = r.cpu().numpy()",
+     "rotations[start:start + len(chunk)] = r.cpu().numpy()[::-1]", PREDICT_TESTS),
+    ("predictor: rotation transposed", PREDICT, "result = rotations_in_both(rotation, predictor.convention)",
+     "result = rotations_in_both(rotation.transpose(0, 2, 1), predictor.convention)", ["tests/test_evaluate.py"]),
+    # ---- BatchNorm statistics (per-category heads; merged across torch.distributed ranks)
+    ("grouped BatchNorm: biased running variance", HEADS, "unbiased = var * count / (count - 1).clamp(min=1)",
+     "unbiased = var", ["tests/test_models.py"]),
+    ("grouped BatchNorm: momentum 0.9", HEADS, "def __init__(self, groups: int, features: int, eps: float = 1e-5, momentum: float = 0.1)",
+     "def __init__(self, groups: int, features: int, eps: float = 1e-5, momentum: float = 0.9)", ["tests/test_models.py"]),
+    ("ranks: backbone statistics not averaged", LOOP, "        dist.all_reduce(buf)\n        buf.div_(info.world)",
+     "        pass", BN_MERGE_TESTS),
+    ("ranks: head statistics summed, not the owner's", LOOP, "merged = buf * own", "merged = buf.clone()",
+     BN_MERGE_TESTS),
+    # ---- the cache's promises (README): the size-and-mtime shortcut; a second demo does nothing
+    ("digest cache: no shortcut", CACHE, "if entry and entry[0] == st.st_size and entry[1] == st.st_mtime_ns:",
+     "if False:", DIGEST_TESTS),
+    ("digest cache: mtime ignored", CACHE, "entry[1] == st.st_mtime_ns:", "True:", DIGEST_TESTS),
+    ("digest cache: size ignored", CACHE, "entry and entry[0] == st.st_size and", "entry and", DIGEST_TESTS),
+    ("demo: every step forced", DEMO, "results = run_chain(steps, workdir, force=force,",
+     "results = run_chain(steps, workdir, force=True,", DEMO_TESTS),
+    # ---- procedural CAD models: mirror-symmetric about x = 0 (docs/synth.md)
+    ("procedural CAD: shifted in x", CAD, "shift[0] = 0.0  # already symmetric in x", "shift[0] = 1e-3", SYMMETRY_TESTS),
+    ("procedural CAD: one face left out", CAD, "f = np.concatenate(self.faces)\n", "f = np.concatenate(self.faces)[1:]\n",
+     SYMMETRY_TESTS),
+    # ---- report cells (mean ± std with the stated digits)
+    ("report: std with the mean's digits + 1", TABLES, 'text += f"{separator}{stat[\'std\']:.{digits}f}"',
+     'text += f"{separator}{stat[\'std\']:.{digits + 1}f}"', REPORT_CELL_TESTS),
+    ("report: a std of 0 left out", TABLES, 'if stat.get("std") is not None:', 'if stat.get("std"):',
+     REPORT_CELL_TESTS),
 ]
 
 

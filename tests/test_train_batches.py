@@ -123,11 +123,13 @@ def test_an_epoch_draws_every_real_sample_once(tmp_path, monkeypatch):
     assert sorted(i for _, i in real) == list(range(len(rows["real"]["class"])))
 
 
-@pytest.mark.parametrize("model", ["mxp", "mg+"])
-def test_each_sample_reaches_the_loss_with_its_own_dictionary_rows(tmp_path, monkeypatch, model):
-    """Label, soft label (mxp), key poses, network category and image of every batch row."""
+@pytest.mark.parametrize("model,preload", [("mxp", True), ("mg+", True), ("mxp", False)])
+def test_each_sample_reaches_the_loss_with_its_own_dictionary_rows(tmp_path, monkeypatch, model, preload):
+    """Label, soft label (mxp), key poses, network category and image of every batch row, from
+    preloaded memory (the default for small data) and streamed through the DataLoader."""
     calls, forwards, rows, dictionary = train_and_capture(tmp_path, monkeypatch, model,
-                                                          **{"data.steps_per_epoch": 2, "loss.warmup_epochs": 0})
+                                                          **{"data.steps_per_epoch": 2, "loss.warmup_epochs": 0,
+                                                             "data.preload": preload})
     assert len(calls) == 2 and len(forwards) == 2
     images = {s: standardise(rows[s]["image"]) for s in rows}
     for call, (batch_images, category) in zip(calls, forwards):
@@ -192,3 +194,48 @@ def test_train_stage_batches_are_the_public_samplers_items(tmp_path, monkeypatch
             assert np.array_equal(calls[n]["soft"], batch["soft_label"].double().numpy())
             assert np.array_equal(forwards[n][1], batch["category"].numpy())
     assert drawn[0] != drawn[1]
+
+
+def test_each_epoch_draws_other_batches_reproducibly(tmp_path, monkeypatch):
+    """The sampling seed holds the epoch: epoch 2's batches are not epoch 1's, and a second run
+    with the same seed draws the same batches epoch by epoch."""
+    runs = []
+    for name in ("a", "b"):
+        calls, _, rows, _ = train_and_capture(tmp_path / name, monkeypatch, "c",
+                                              **{"data.steps_per_epoch": 2, "epochs": 2})
+        assert len(calls) == 4
+        runs.append([identify(rows, call["target"]) for call in calls])
+        monkeypatch.undo()
+    first, second = runs
+    assert first == second  # reproducible, step by step
+    assert first[:2] != first[2:]  # epoch 2 differs from epoch 1 ...
+    for a, b in zip(first[:2], first[2:]):  # ... in the order of each (category, source) stream
+        assert a != b
+
+
+def test_rows_the_dictionary_leaves_unlabelled_never_reach_a_batch(tmp_path, monkeypatch):
+    """Rows missing from the dictionary's ``index`` (unlabelled) are not drawn by a dictionary
+    model, whichever source; the labelled ones still are."""
+    import h5py
+
+    write_fixture(tmp_path, classes=CLASSES)
+    dropped = {}
+    with h5py.File(tmp_path / "dictionary.h5", "r+") as fh:
+        for sub, source in (("rendered", "rendered"), ("jitter", "real")):
+            group = fh["car"][sub]
+            keep = slice(0, len(group["index"]) // 2)  # the second half of car's rows: unlabelled
+            dropped[source] = set(group["index"][()][keep.stop:].tolist())
+            for key in ("index", "labels", "soft_labels", "targets"):
+                value = group[key][()][keep]
+                del group[key]
+                group.create_dataset(key, data=value)
+    calls, forwards = capture(monkeypatch)
+    execute_stage("train", tmp_path, values={"model": "mg", **SMALL, "data.steps_per_epoch": 4,
+                                             "loss.warmup_epochs": 0})
+    rows, _ = read_files(tmp_path)
+    seen = {(s, i) for call in calls for s, i in identify(rows, call["target"])}
+    assert all(dropped.values())
+    assert not {(s, i) for s in dropped for i in dropped[s]} & seen
+    car_real = {i for s, i in seen if s == "real" and rows["real"]["class"][i] == "car"}
+    assert car_real == set(range(len(rows["real"]["class"]))) - dropped["real"] - \
+        {i for i, c in enumerate(rows["real"]["class"]) if c != "car"}
