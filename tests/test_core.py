@@ -473,5 +473,8 @@ def test_set_flags_take_the_train_defaults_types():
 
     values = parse_sets(registry.load("train"), ["epochs=3", "network.backbone=small", "network.head_widths=32,16"])
     assert values == {"epochs": 3, "network.backbone": "small", "network.head_widths": [32, 16]}
+    # a key that takes a word or a bool: true / false in any case are bools, other words stay words
+    for text, value in (("false", False), ("True", True), ("auto", "auto")):
+        assert parse_sets(registry.load("train"), [f"data.preload={text}"]) == {"data.preload": value}
     with pytest.raises(InputError, match="KEY=VALUE"):
         parse_sets(registry.load("train"), ["epochs"])

@@ -97,6 +97,10 @@ def parse_sets(stage: Stage, items: list[str]) -> dict:
     out = {}
     for key, text in values.items():
         value = convert_flag(text, _lookup(base, key), f"--set {key}")
+        check = stage.checks.get(key)
+        if isinstance(value, str) and check is not None and check.types and bool in check.types:
+            # a key that takes a word or a bool (data.preload = "auto" | true | false): true / false are bools
+            value = {"true": True, "false": False}.get(value.strip().lower(), value)
         if isinstance(value, list) and all(isinstance(v, str) and v.isdigit() for v in value):
             value = [int(v) for v in value]  # a list whose default is empty, e.g. network.head_widths
         out[key] = value
