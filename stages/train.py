@@ -47,7 +47,7 @@ CHECKS = {
     "optim.lr": Check(min=0),
     "optim.lr_decay": Check(min=0),
     "monitor.every": Check(min=0),
-    "monitor.objects": Check(min=1),
+    "monitor.objects": Check(min=0),
     "monitor.splits": Check(types=(list,)),
 }
 

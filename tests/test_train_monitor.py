@@ -34,8 +34,7 @@ def test_monitor_records_held_out_errors_and_trains_the_same_model(tmp_path):
         work = tmp_path / str(every)
         write_fixture(work)
         write_crops(work)
-        outputs[every] = Path(execute_stage("train", work, values={**SMALL, "monitor.every": every,
-                                                                  "monitor.objects": 100}).output)
+        outputs[every] = Path(execute_stage("train", work, values={**SMALL, "monitor.every": every}).output)
     plain, monitored = outputs[0], outputs[2]
     assert (plain / "trial-0/model.pt").read_bytes() == (monitored / "trial-0/model.pt").read_bytes()
     epochs = json.loads((monitored / "trial-0/history.json").read_text())["epochs"]
@@ -65,7 +64,10 @@ def test_monitor_samples_objects_per_split_with_the_seed(tmp_path):
     a = Monitor(tmp_path / "crops.h5", ["aeroplane", "car"], "camera", 16, ["val", "test"], 7, seed=0)
     b = Monitor(tmp_path / "crops.h5", ["aeroplane", "car"], "camera", 16, ["val", "test"], 7, seed=0)
     c = Monitor(tmp_path / "crops.h5", ["aeroplane", "car"], "camera", 16, ["val", "test"], 7, seed=1)
-    assert len(a.samples["val"][0]) == 7 and len(a.samples["test"][0]) == 6
+    every = Monitor(tmp_path / "crops.h5", ["aeroplane", "car"], "camera", 16, ["val", "test"], 0, seed=0)
+    assert len(a.samples["val"][0]) == 14 and len(a.samples["test"][0]) == 6  # 7 a class, or all 3
+    assert np.bincount(a.samples["val"][1]).tolist() == [7, 7]
+    assert len(every.samples["val"][0]) == 40
     assert np.array_equal(a.samples["val"][2], b.samples["val"][2])
     assert not np.array_equal(a.samples["val"][2], c.samples["val"][2])
 

@@ -2,8 +2,9 @@
 
 The train stage's ``[monitor]`` table (``every`` steps, ``splits``, ``objects`` a split) makes
 each trial measure, at its step 0, every ``every`` steps and at its last step, the error of the
-current network on up to ``objects`` crops of each split (a seeded sample, the same for every
-measurement and model of a seed), and records it in ``history.json`` (``monitor``: a list of
+current network on the crops of each split (all of them, or with ``objects`` > 0 at most that
+many a class, a seeded sample, the same for every measurement and model of a seed; with all
+crops the last test point is the evaluate stage's ground-truth-box MedErr), and records it in ``history.json`` (``monitor``: a list of
 ``{"step", "<split>": MedErr}``). The report draws these beside the training-batch error
 (``step_train_errors_deg``): the convergence figure.
 
@@ -49,9 +50,11 @@ class Monitor:
             if not len(rows):
                 raise InputError(f"has no {split} crops of the trained classes (monitor.splits)", path=self.path,
                                  hint="set monitor.splits to splits present, or monitor.every = 0")
-            if len(rows) > objects:
+            if objects > 0:  # at most `objects` crops of each class, a seeded choice per class
                 rng = np.random.default_rng([int(seed), k])
-                rows = np.sort(rng.choice(rows, size=objects, replace=False))
+                rows = np.sort(np.concatenate([
+                    rng.choice(rows[crops.categories[rows] == c], size=min(objects, int(np.sum(crops.categories[rows] == c))),
+                               replace=False) for c in np.unique(crops.categories[rows])]))
             self.samples[split] = (crops.images(rows), crops.categories[rows],
                                    np.asarray(crops.targets[rows], dtype=np.float64))
 
