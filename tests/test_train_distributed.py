@@ -110,7 +110,7 @@ def batchnorm_oracle(model, manifest, paths, world):
 
     from posepipe.models.heads import GroupedBatchNorm1d
     from posepipe.training.run import prepare
-    from posepipe.training.data import epoch_batches, rank_categories, steps_per_epoch
+    from posepipe.datasets.sampler import epoch_batches, rank_categories, steps_per_epoch
 
     data, _ = prepare(manifest, paths, log=lambda line: None)
     size = manifest["network"]["image_size"]
