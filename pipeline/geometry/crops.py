@@ -106,7 +106,7 @@ def warp_to_crop(image_rgb_uint8: np.ndarray, homography: np.ndarray, size: int,
     h = np.asarray(homography, dtype=np.float64)
     flags = cv2.INTER_LINEAR
     value = (fill, fill, fill)
-    if np.allclose(h[2], [0.0, 0.0, 1.0], atol=0.0, rtol=0.0):
+    if h[2, 0] == 0.0 and h[2, 1] == 0.0 and h[2, 2] == 1.0:  # affine: exactly (0, 0, 1)
         return cv2.warpAffine(image, h[:2], (size, size), flags=flags, borderMode=_border(border),
                               borderValue=value)
     return cv2.warpPerspective(image, h, (size, size), flags=flags, borderMode=_border(border), borderValue=value)

@@ -94,7 +94,8 @@ def _decode(path: Path, flags: int) -> np.ndarray:
     image = cv2.imdecode(data, flags)
     if image is None:
         return _decode_with_pil(path, apply_exif=not (flags & cv2.IMREAD_IGNORE_ORIENTATION))
-    return image[:, :, ::-1]
+    # BGR to RGB; the same bytes as image[:, :, ::-1], without numpy's slow strided copy of it
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
 def _decode_with_pil(path: Path, apply_exif: bool) -> np.ndarray:
