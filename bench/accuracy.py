@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/accuracy.py --workdir bench-accuracy-work        # target <= 90 min on 2 cores
     .venv/bin/python bench/accuracy.py --workdir /tmp/acc --smoke           # a 3-minute dry run
-    .venv/bin/python bench/accuracy.py --workdir bench-accuracy-work --long # re, rg, c, mg, mg+ trained 8x longer
+    .venv/bin/python bench/accuracy.py --workdir bench-accuracy-work --long # headline + val-best, 4x longer
 
 The data: ``synth pascal3d`` with CAD model 6 of every class held out of the training part
 and the test part showing only that model (``pascal_heldout_only``), so every test image shows
@@ -50,11 +50,13 @@ CONFIG = {
              "size": 48, "heldout_cad": [6], "seed": 0},
     "train": RECIPE,
 }
-# A longer schedule for the headline models only (1 trial): how far training alone takes them.
+# A 4x longer schedule (1 trial): how far training alone takes the headline models and the two
+# Bin & Delta models with the lowest val MedErr of the main run (mxp+ 13.6, mp+ 14.0 deg; chosen
+# on the val split, not on test).
 LONG = {
     "data": CONFIG["data"],
-    "train": {**RECIPE, "steps_per_epoch": 1200, "trials": 1},
-    "models": list(HEADLINE),
+    "train": {**RECIPE, "steps_per_epoch": 1200, "trials": 1, "monitor_every": 100},
+    "models": list(HEADLINE) + ["mxp+", "mp+"],
     "name": "long",
 }
 SMOKE = {
@@ -111,7 +113,7 @@ def main() -> int:
     parser.add_argument("--workdir", type=Path, default=Path("bench-accuracy-work"))
     parser.add_argument("--smoke", action="store_true", help="tiny data and three models: checks the script")
     parser.add_argument("--long", action="store_true",
-                        help="re, rg, c, mg, mg+ with an 8x longer schedule, 1 trial (runs named *-long)")
+                        help="re, rg, c, mg, mg+, mxp+, mp+ with a 4x longer schedule, 1 trial (runs named *-long)")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--results", type=Path, default=Path(__file__).resolve().parent / "results" / "accuracy.md")
     args = parser.parse_args()
@@ -192,7 +194,7 @@ def metrics_of(workdir: Path, name: str) -> dict:
 
 
 def val_mederr(workdir: Path, name: str) -> str:
-    """The held-out monitor's last val MedErr (200 val crops), mean over the run's trials, or "-"."""
+    """The held-out monitor's last val MedErr (every val crop), mean over the run's trials, or "-"."""
     import numpy as np
 
     values = []
