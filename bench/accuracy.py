@@ -116,10 +116,19 @@ def main() -> int:
                         help="re, rg, c, mg, mg+, mxp+, mp+ with a 4x longer schedule, 1 trial (runs named *-long)")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--results", type=Path, default=Path(__file__).resolve().parent / "results" / "accuracy.md")
+    parser.add_argument("--steps", type=int, default=0,
+                        help="with --long: this many steps instead of 1,200 (runs named *-long<STEPS>)")
+    parser.add_argument("--models", default="", help="with --long: these models only (comma-separated)")
     args = parser.parse_args()
+    if (args.steps or args.models) and not args.long:
+        parser.error("--steps and --models go with --long")
     cfg = SMOKE if args.smoke else LONG if args.long else CONFIG
+    if args.steps:
+        cfg = {**cfg, "train": {**cfg["train"], "steps_per_epoch": args.steps}, "name": f"long{args.steps}"}
+    if args.models:
+        cfg = {**cfg, "models": [m.strip() for m in args.models.split(",") if m.strip()]}
     if args.long and args.results.name == "accuracy.md":
-        args.results = args.results.with_name("accuracy-long.md")
+        args.results = args.results.with_name(f"accuracy-{cfg['name']}.md")
     workdir = args.workdir.absolute()
     runner = Runner(jobs=args.jobs, show_progress=False)
     start = time.monotonic()
