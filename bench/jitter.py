@@ -212,7 +212,8 @@ def main() -> None:
                 if label not in cpu or seconds < cpu[label][1]:
                     cpu[label] = (n, seconds)
         png_cpu = cpu["naive + PNG files"][1] / cpu["naive + PNG files"][0]
-        print("CPU time in one process (--jobs 1, best of the rounds), and the rate 2 idle cores would give:")
+        print("CPU time in one process (--jobs 1, best of the rounds), and an upper bound for 2 idle cores "
+              "(with --jobs 2 the parent also receives and stores every patch):")
         for label, (n, seconds) in cpu.items():
             per = seconds / n
             print(f"  {label:18s} {1000 * per:6.3f} ms CPU a patch, about {2 / per:6,.0f}/s on 2 cores, "

@@ -132,7 +132,8 @@ def _main(args, work: Path) -> int:
             if codec not in cpu or seconds < cpu[codec][1]:
                 cpu[codec] = (n, seconds)
     base_cpu = cpu["baseline"][1] / cpu["baseline"][0]
-    print("CPU time in one process (--jobs 1, best of the rounds); 2 / CPU is the rate 2 idle cores would give:")
+    print("CPU time in one process (--jobs 1, best of the rounds); 2 / CPU is an upper bound for 2 idle cores "
+          "(with --jobs 2 the parent also receives and stores every chunk, which this figure leaves out):")
     for codec, (n, seconds) in cpu.items():
         per = seconds / n
         print(f"  {codec:8s}: {1000 * per:.2f} ms CPU a crop, about {2 / per:5.0f} crops/s on 2 cores, "
