@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from posepipe.core.errors import InputError
+from posepipe.geometry.so3 import rotmat_geodesic_distance
 
 SPLITS = ("train", "val", "test")
 
@@ -81,20 +82,12 @@ class Monitor:
                         out64 = {key: v.double() for key, v in outputs.items()}
                         centers = model.centers[cat].double() if model.centers.shape[1] else None
                         pred = predict_rotmat(model_name, repr, out64, centers).cpu().numpy()
-                        angles[start:start + len(pred)] = rotation_angles_deg(pred, true[start:start + len(pred)])
+                        angles[start:start + len(pred)] = np.degrees(
+                            rotmat_geodesic_distance(pred, true[start:start + len(pred)]))
                     out[split] = class_mean_median(angles, category)
         finally:
             model.train(was_training)
         return out
-
-
-def rotation_angles_deg(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
-    """Geodesic distance (degrees) between rotation matrices, row by row (scipy's rotation angle of
-    ``pred^T true``)."""
-    from scipy.spatial.transform import Rotation
-
-    rel = np.einsum("nji,njk->nik", pred, true)
-    return np.degrees(Rotation.from_matrix(rel).magnitude())
 
 
 def class_mean_median(angles: np.ndarray, category: np.ndarray) -> float:
