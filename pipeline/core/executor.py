@@ -136,6 +136,15 @@ def _clean_temporaries(output: Path) -> None:
         _remove(Path(leftover))
 
 
+def _plan_after_cleaning(stage: Stage, workdir: Path, values: dict | None, manifest_file=None,
+                         digests: DigestCache | None = None) -> Plan:
+    """:func:`plan_stage` of a run about to start, after clearing the leftovers of interrupted runs
+    of its output (also when the output is up to date)."""
+    manifest = effective_manifest(stage, values, manifest_file)
+    _clean_temporaries(output_path(stage, manifest, workdir))
+    return plan_stage(stage, workdir, manifest=manifest, digests=digests)
+
+
 def execute_stage(stage: Stage | str, workdir: Path | str, values: dict | None = None, manifest_file=None,
                   force: bool = False, runner: Runner | None = None, log=None, verbose: bool = False,
                   plan: Plan | None = None) -> StageResult:
@@ -151,9 +160,7 @@ def execute_stage(stage: Stage | str, workdir: Path | str, values: dict | None =
     runner = runner or Runner(jobs=1)
     digests = DigestCache(workdir)
     if plan is None:
-        manifest = effective_manifest(stage, values, manifest_file)
-        _clean_temporaries(output_path(stage, manifest, workdir))  # also when the output is up to date
-        plan = plan_stage(stage, workdir, manifest=manifest, digests=digests)
+        plan = _plan_after_cleaning(stage, workdir, values, manifest_file, digests)
     if plan.missing:
         name = plan.missing[0]
         path = plan.inputs[name]
@@ -229,6 +236,11 @@ class Step:
     after: object = None  # callable(StageResult, list[Step]) -> None
     group: str = ""  # consecutive steps of one group are independent: run side by side (see run_chain)
 
+    @property
+    def name(self) -> str:
+        """The stage's name."""
+        return self.stage if isinstance(self.stage, str) else self.stage.name
+
 
 def _execute_in_worker(job: tuple) -> StageResult:
     """One step of a side-by-side group, in a worker process: silent (no log, no progress bars),
@@ -272,8 +284,7 @@ def run_chain(steps: list[Step], workdir: Path | str, force: bool = False, runne
             continue
         step = steps[i]
         i += 1
-        name = step.stage if isinstance(step.stage, str) else step.stage.name
-        label = step.label or name
+        label = step.label or step.name
         if announce:
             log(f"[{i}/{len(steps)}] {label} ...")
         start = time.monotonic()
@@ -293,32 +304,34 @@ def _run_group(group: list[Step], done: int, total: int, workdir, force: bool, r
     ``runner``'s workers (one step a worker, at most ``runner.jobs`` at once), results in order."""
     workdir = Path(workdir).absolute()
     number = {id(step): done + k + 1 for k, step in enumerate(group)}
-    label = {id(step): step.label or (step.stage if isinstance(step.stage, str) else step.stage.name)
-             for step in group}
+
+    def label(step: Step) -> str:
+        return step.label or step.name
+
     results: dict[int, StageResult] = {}
     stale = []
+    digests = DigestCache(workdir)
     for step in group:
         if not force:
-            stage = _resolve(step.stage)
-            manifest = effective_manifest(stage, step.values or None)
-            _clean_temporaries(output_path(stage, manifest, workdir))
-            plan = plan_stage(stage, workdir, manifest=manifest)
+            plan = _plan_after_cleaning(_resolve(step.stage), workdir, step.values or None, digests=digests)
             if plan.up_to_date:
-                results[id(step)] = StageResult(stage.name, plan.output, True, [], manifest=plan.manifest)
-                log(f"[{number[id(step)]}/{total}] {label[id(step)]}: up to date")
+                results[id(step)] = StageResult(step.name, plan.output, True, [], manifest=plan.manifest)
+                log(f"[{number[id(step)]}/{total}] {label(step)}: up to date")
                 continue
         stale.append(step)
-    if announce and stale:
-        log(f"[{number[id(stale[0])]}-{number[id(stale[-1])]}/{total}] {', '.join(label[id(s)] for s in stale)}: "
+    digests.save()
+    if not stale:
+        return [results[id(step)] for step in group]
+    if announce:
+        log(f"[{number[id(stale[0])]}-{number[id(stale[-1])]}/{total}] {', '.join(label(s) for s in stale)}: "
             f"{len(stale)} side by side, {min(runner.jobs, len(stale))} at a time ...")
     start = time.monotonic()
-    jobs = [(step.stage if isinstance(step.stage, str) else step.stage.name, str(workdir), step.values, force,
-             verbose) for step in stale]
+    jobs = [(step.name, str(workdir), step.values, force, verbose) for step in stale]
     worker = Runner(jobs=min(runner.jobs, len(stale)), backend=runner.backend, scheduler=runner.scheduler,
-                    show_progress=runner.show_progress) if stale else None
+                    show_progress=runner.show_progress)
     for step, result in zip(stale, worker.map(_execute_in_worker, jobs, desc="side by side", unit="step",
-                                               batch_size=1) if stale else []):
+                                               batch_size=1)):
         results[id(step)] = result
-        log(f"[{number[id(step)]}/{total}] {label[id(step)]}: done in {result.seconds:.1f} s "
+        log(f"[{number[id(step)]}/{total}] {label(step)}: done in {result.seconds:.1f} s "
             f"({time.monotonic() - start:.1f} s since the group started)")
     return [results[id(step)] for step in group]
