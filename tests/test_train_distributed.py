@@ -35,27 +35,34 @@ def agreeing_fraction(a: dict, b: dict, atol: float = LR / 100) -> float:
     return close / sum(b[k].numel() for k in keys)
 
 
-@pytest.mark.skipif(shutil.which("torchrun", path=str(Path(sys.executable).parent)) is None and
-                    shutil.which("torchrun") is None, reason="torchrun not installed")
-def test_two_gloo_processes_match_one_process(tmp_path):
+def train_in_one_and_in_two_processes(tmp_path: Path, sets: dict, **fixture) -> tuple[Path, Path, Path, str]:
+    """``ms`` trained on two copies of one fixture (3 categories: the ranks get 2 and 1), in this
+    process (1 torch thread) and by torchrun with 2 gloo processes; (single run, 2-process run,
+    the 2-process work directory, its stdout)."""
     one, two = tmp_path / "one", tmp_path / "two"
-    write_fixture(one, classes=("aeroplane", "car", "chair"))  # 3 categories: ranks get 2 and 1
-    write_fixture(two, classes=("aeroplane", "car", "chair"))
+    for workdir in (one, two):
+        write_fixture(workdir, classes=("aeroplane", "car", "chair"), **fixture)
     torch_threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        single = Path(execute_stage("train", one, values={"model": "ms", **SETS}).output)
+        single = Path(execute_stage("train", one, values={"model": "ms", **sets}).output)
     finally:
         torch.set_num_threads(torch_threads)
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
            "-m", "posepipe.cli.train_distributed", "ms", "--workdir", str(two)]
-    for key, value in SETS.items():
+    for key, value in sets.items():
         cmd += ["--set", f"{key}={','.join(map(str, value)) if isinstance(value, list) else value}"]
     env = {**os.environ, "POSEPIPE_PROGRESS": "0", "OMP_NUM_THREADS": "1"}
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)  # a hang guard only
     assert done.returncode == 0, done.stderr[-3000:]
-    assert "2 processes" in done.stdout
-    multi = two / "runs" / "ms-axis-angle"
+    return single, two / "runs" / "ms-axis-angle", two, done.stdout
+
+
+@pytest.mark.skipif(shutil.which("torchrun", path=str(Path(sys.executable).parent)) is None and
+                    shutil.which("torchrun") is None, reason="torchrun not installed")
+def test_two_gloo_processes_match_one_process(tmp_path):
+    single, multi, _, stdout = train_in_one_and_in_two_processes(tmp_path, SETS)
+    assert "2 processes" in stdout
     h1 = json.loads((single / "trial-0/history.json").read_text())["epochs"]
     h2 = json.loads((multi / "trial-0/history.json").read_text())["epochs"]
     l1 = [v for e in h1 for v in e["step_losses"]]
@@ -185,30 +192,14 @@ def buffer_error(state: dict, oracle: dict) -> float:
 def test_two_processes_merge_batchnorm_statistics_as_promised(tmp_path):
     from posepipe.models.network import PoseNetwork
 
-    one, two = tmp_path / "one", tmp_path / "two"
-    for workdir in (one, two):
-        write_fixture(workdir, classes=("aeroplane", "car", "chair"), size=16)  # ranks: 2 categories and 1
-    torch_threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        single = Path(execute_stage("train", one, values={"model": "ms", **BN_SETS}).output)
-    finally:
-        torch.set_num_threads(torch_threads)
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-           "-m", "posepipe.cli.train_distributed", "ms", "--workdir", str(two)]
-    for key, value in BN_SETS.items():
-        cmd += ["--set", f"{key}={','.join(map(str, value)) if isinstance(value, list) else value}"]
-    env = {**os.environ, "POSEPIPE_PROGRESS": "0", "OMP_NUM_THREADS": "1"}
-    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)  # a hang guard only
-    assert done.returncode == 0, done.stderr[-3000:]
-    multi = two / "runs" / "ms-axis-angle"
+    single, multi, two, _ = train_in_one_and_in_two_processes(tmp_path, BN_SETS, size=16)
     run = json.loads((multi / "run.json").read_text())
     paths = {name: two / f"{name}.h5" for name in ("rendered", "jitter", "dictionary")}
     s1 = torch.load(single / "trial-0/model.pt", weights_only=False)["state_dict"]
-    s2 = torch.load(multi / "trial-0/model.pt", weights_only=False)["state_dict"]
     saved = torch.load(multi / "trial-0/model.pt", weights_only=False)
+    s2 = saved["state_dict"]
     model = PoseNetwork(saved["config"], pretrained="none")
-    model.load_state_dict(saved["state_dict"])
+    model.load_state_dict(s2)
     for key, value in s1.items():  # lr 0: both runs kept the initial parameters
         if "running" not in key and value.is_floating_point():
             torch.testing.assert_close(s2[key], value, atol=0, rtol=0, msg=key)
