@@ -85,6 +85,33 @@ def dictionary_file(repr_: str, k: int, gamma: float) -> str:
     return f"dictionary-{tag}-k{k}" + (f"-g{gamma:g}" if gamma else "") + ".h5"
 
 
+def dictionary_of(model: str, repr_: str, cfg: dict) -> tuple[str, int, float] | None:
+    """(representation, K, gamma) of the dictionary a model trains on (gamma 0 but for the mx
+    models' rule), or None for re / rg."""
+    loss = model_loss(model, cfg)
+    if not loss.get("k", 0):
+        return None
+    return repr_, int(loss["k"]), _dictionary_gamma(loss) if model.startswith("mx") else 0.0
+
+
+def train_values(model: str, repr_: str, name: str, sources: str, cfg: dict, trials: int) -> dict:
+    """The ``train`` stage values of one benchmark run: the CPU recipe of ``cfg["train"]``, the
+    model's dictionary, the held-out monitor."""
+    t, d = cfg["train"], cfg["data"]
+    values = {"model": model, "repr": repr_, "name": name, "data.sources": sources,
+              "network.backbone": t["backbone"], "network.image_size": d["size"], "epochs": t["epochs"],
+              "data.steps_per_epoch": t["steps_per_epoch"], "data.per_category": t["per_category"],
+              "data.workers": 0, "data.preload": True, "threads": t["threads"], "optim.name": "adamw",
+              "optim.lr": t["lr"], "optim.schedule": "cosine", "optim.warmup_steps": t["warmup_steps"],
+              "optim.weight_decay": t["weight_decay"], "loss.warmup_epochs": 0, "trials": trials, "device": "cpu"}
+    dictionary = dictionary_of(model, repr_, cfg)
+    if dictionary:
+        values["data.dictionary"] = dictionary_file(*dictionary)
+        values["loss.k"] = dictionary[1]
+    values["monitor.every"] = t.get("monitor_every", 0)
+    return values
+
+
 def runs(smoke: bool, cfg: dict | None = None) -> list[dict]:
     if cfg and cfg.get("models"):
         return [{"model": m, "repr": "axis-angle", "sources": "both", "name": cfg["name"]} for m in cfg["models"]]
@@ -149,12 +176,7 @@ def main() -> int:
     step(log, "jitter", workdir, {"size": d["size"], "materialize": True}, runner)
 
     plan = runs(args.smoke, cfg)
-    dictionaries = {}
-    for r in plan:
-        loss = model_loss(r["model"], cfg)
-        if loss.get("k", 0):
-            gamma = _dictionary_gamma(loss) if r["model"].startswith("mx") else 0.0
-            dictionaries[(r["repr"], int(loss["k"]), gamma)] = None
+    dictionaries = {key: None for key in (dictionary_of(r["model"], r["repr"], cfg) for r in plan) if key}
     for (repr_, k, gamma) in sorted(dictionaries):
         out = dictionary_file(repr_, k, gamma)
         step(log, "dictionary", workdir, {"k": k, "repr": repr_, "gamma": gamma, "output": out, "reduce_k": False},
@@ -163,20 +185,9 @@ def main() -> int:
     t = cfg["train"]
     trained, trainings = [], []
     for r in plan:
-        loss = model_loss(r["model"], cfg)
         headline = r["model"] in HEADLINE and r["repr"] == "axis-angle" and r["sources"] == "both"
-        values = {"model": r["model"], "repr": r["repr"], "name": r["name"], "data.sources": r["sources"],
-                  "network.backbone": t["backbone"], "network.image_size": d["size"], "epochs": t["epochs"],
-                  "data.steps_per_epoch": t["steps_per_epoch"], "data.per_category": t["per_category"],
-                  "data.workers": 0, "data.preload": True, "threads": t["threads"], "optim.name": "adamw",
-                  "optim.lr": t["lr"], "optim.schedule": "cosine", "optim.warmup_steps": t["warmup_steps"],
-                  "optim.weight_decay": t["weight_decay"], "loss.warmup_epochs": 0,
-                  "trials": t["trials"] if headline else t.get("other_trials", t["trials"]), "device": "cpu"}
-        if loss.get("k", 0):
-            gamma = _dictionary_gamma(loss) if r["model"].startswith("mx") else 0.0
-            values["data.dictionary"] = dictionary_file(r["repr"], int(loss["k"]), gamma)
-            values["loss.k"] = int(loss["k"])
-        values["monitor.every"] = t.get("monitor_every", 0)
+        values = train_values(r["model"], r["repr"], r["name"], r["sources"], cfg,
+                              t["trials"] if headline else t.get("other_trials", t["trials"]))
         trainings.append(Step("train", values, label=f"train {run_name(r)} ({values['trials']} trials)",
                               group="train"))
         trained.append(run_name(r))

@@ -74,16 +74,8 @@ def pretrain(workdir: Path, steps: int, size: int, out: Path, seed: int = 0) -> 
 
 def train_mg_plus(workdir: Path, name: str, steps: int, weights: Path | None) -> tuple[float, list[dict]]:
     """``train mg+`` with the benchmark's recipe for ``steps`` steps; (wall s, monitor points)."""
-    t, d = accuracy.RECIPE, accuracy.CONFIG["data"]
-    k = int(accuracy.model_loss("mg+", accuracy.CONFIG)["k"])
-    values = {"model": "mg+", "repr": "axis-angle", "name": name, "data.sources": "both",
-              "network.backbone": "small_flat", "network.image_size": d["size"], "epochs": 1,
-              "data.steps_per_epoch": steps, "data.per_category": t["per_category"], "data.workers": 0,
-              "data.preload": True, "threads": t["threads"], "optim.name": "adamw", "optim.lr": t["lr"],
-              "optim.schedule": "cosine", "optim.warmup_steps": t["warmup_steps"],
-              "optim.weight_decay": t["weight_decay"], "loss.warmup_epochs": 0, "trials": 1, "device": "cpu",
-              "data.dictionary": accuracy.dictionary_file("axis-angle", k, 0.0), "loss.k": k,
-              "monitor.every": 50, "monitor.splits": ["val"]}
+    values = {**accuracy.train_values("mg+", "axis-angle", name, "both", accuracy.CONFIG, trials=1),
+              "data.steps_per_epoch": steps, "monitor.every": 50, "monitor.splits": ["val"]}
     if weights is not None:
         values["network.weights"] = str(weights)
     start = time.monotonic()
