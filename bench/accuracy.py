@@ -1,23 +1,30 @@
-"""Does the paper's story hold on synthetic data? Train and evaluate every model, 3 trials each.
+"""Does the paper's story hold on synthetic data? Every model, the headline ones to convergence.
 
     .venv/bin/python bench/accuracy.py --workdir bench-accuracy-work        # target <= 90 min on 2 cores
     .venv/bin/python bench/accuracy.py --workdir /tmp/acc --smoke           # a 3-minute dry run
-    .venv/bin/python bench/accuracy.py --workdir bench-accuracy-work --long # headline + val-best, 4x longer
 
 The data: ``synth pascal3d`` with CAD model 6 of every class held out of the training part
 and the test part showing only that model (``pascal_heldout_only``), so every test image shows
 a CAD model that no training image (real or rendered) uses; ``synth renderforcnn`` from the
-same five training models. Every model of the paper (and the quaternion variants of re, rg, mg,
-mg+) is trained with the paper's per-model K, alpha and gamma from scratch with the CPU recipe
-of docs/train.md (``small_flat`` at 48 px, AdamW, warm-up + cosine over a step budget, no
-ms(+) warm-up phase, images preloaded, 1 thread), plus the data ablation of mg+ (rendered only,
-real only). The headline models (re, rg, c, mg, mg+) get 3 trials, the others 1. The Pascal
-part is large (~150 test objects a class) so the mean-of-medians' standard error is ~1 deg. It
-is not the paper's configuration (ResNet-50, pretrained, many epochs): compare models with each
-other, not with the paper's numbers. Nothing is selected on the test split.
+same five training models. Every model is trained with the paper's per-model K, alpha and gamma
+from scratch with the CPU recipe of docs/train.md (``small_flat`` at 48 px, AdamW, warm-up +
+cosine over a step budget, no ms(+) warm-up phase, images preloaded, 1 thread, bf16 autocast),
+in three tiers (:data:`TIERS`), run as one chain:
+
+1. ``survey``: every model of the paper, the quaternion variants of re, rg, mg, mg+ and the data
+   ablation of mg+ (rendered only, real only), 300 steps, 1 trial: the orderings between
+   families (one Delta per bin, axis-angle vs quaternion) as paired differences;
+2. ``converged``: the headline models (re, rg, c, mg, mg+), 1,200 steps, 3 trials: the paper's
+   orderings with mean +- std over trials;
+3. ``selected``: the Bin & Delta model with the lowest *val* MedErr of the survey, 2,400 steps.
+
+The Pascal part is large (~150 test objects a class): each MedErr comes with its bootstrap
+standard error. It is not the paper's configuration (ResNet-50, pretrained, many epochs):
+compare models with each other, not with the paper's numbers. Nothing is selected on the test
+split: the "best model" is the run with the lowest val MedErr.
 
 Writes the posepipe report of all runs (``<workdir>/report/``) and ``bench/results/accuracy.md``
-(the summary table and the answers to the questions of the README's accuracy section), and prints the summary.
+(the tables and the answers to the questions of the README's accuracy section), and prints them.
 """
 
 from __future__ import annotations
@@ -41,7 +48,8 @@ MODELS = ["re", "rg", "c"] + [m for b in ONE_DELTA for m in (b, b + "+")]
 QUATERNION = ["re", "rg", "mg", "mg+"]
 
 HEADLINE = ("re", "rg", "c", "mg", "mg+")
-# the CPU recipe (docs/train.md); "trials" for the headline models, "other_trials" for the rest
+BIN_DELTA = [m for m in MODELS if m not in ("re", "rg", "c")]
+# the CPU recipe (docs/train.md); bench/pretrain.py trains with it too
 RECIPE = {"backbone": "small_flat", "epochs": 1, "steps_per_epoch": 300, "per_category": 6, "lr": 2e-3,
           "warmup_steps": 30, "weight_decay": 0.05, "threads": 1, "trials": 3, "other_trials": 1,
           "monitor_every": 50}
@@ -50,19 +58,18 @@ CONFIG = {
              "size": 48, "heldout_cad": [6], "seed": 0},
     "train": RECIPE,
 }
-# A 4x longer schedule (1 trial): how far training alone takes the headline models and the two
-# Bin & Delta models with the lowest val MedErr of the main run (mxp+ 13.6, mp+ 14.0 deg; chosen
-# on the val split, not on test).
-LONG = {
-    "data": CONFIG["data"],
-    "train": {**RECIPE, "steps_per_epoch": 1200, "trials": 1, "monitor_every": 100},
-    "models": list(HEADLINE) + ["mxp+", "mp+"],
-    "name": "long",
-}
+# The benchmark's three tiers: (tier, steps, trials, monitor every, run-name suffix). bf16
+# autocast throughout: small_flat's mg+ step side by side with another training ran 1.37x faster
+# than fp32 on this machine (113.5 vs 82.8 s for 300 steps, val MedErr 17.9 vs 20.0, test 19.7
+# vs 18.8: within one trial's spread); docs/train.md.
+TIERS = {"survey": (300, 1, 50, ""), "converged": (1200, 3, 100, "1200steps"),
+         "selected": (2400, 1, 100, "2400steps")}
+PRECISION = "bf16"
 SMOKE = {
     "data": {"per_class": 12, "pascal_fraction": 0.4, "pascal_val_fraction": 0.5, "rendered_per_class": 40,
              "size": 32, "heldout_cad": [6], "seed": 0},
-    "train": {**RECIPE, "steps_per_epoch": 3, "warmup_steps": 1, "per_category": 3, "trials": 1},
+    "train": {**RECIPE, "warmup_steps": 1, "per_category": 3},
+    "tiers": {"survey": (3, 1, 1, ""), "converged": (4, 2, 2, "4steps"), "selected": (6, 1, 2, "6steps")},
     "k_cap": 8,  # the smoke data has too few rendered poses for the paper's K
 }
 
@@ -109,18 +116,32 @@ def train_values(model: str, repr_: str, name: str, sources: str, cfg: dict, tri
         values["data.dictionary"] = dictionary_file(*dictionary)
         values["loss.k"] = dictionary[1]
     values["monitor.every"] = t.get("monitor_every", 0)
+    if t.get("precision"):
+        values["precision"] = t["precision"]
     return values
 
 
-def runs(smoke: bool, cfg: dict | None = None) -> list[dict]:
-    if cfg and cfg.get("models"):
-        return [{"model": m, "repr": "axis-angle", "sources": "both", "name": cfg["name"]} for m in cfg["models"]]
+def tier_cfg(cfg: dict, tier: str) -> dict:
+    """``cfg`` with the tier's step budget, trials and monitor interval (bf16 unless smoke)."""
+    steps, trials, every, _ = cfg.get("tiers", TIERS)[tier]
+    return {**cfg, "train": {**cfg["train"], "steps_per_epoch": steps, "trials": trials, "other_trials": trials,
+                             "monitor_every": every, "precision": PRECISION}}
+
+
+def survey_plan(smoke: bool) -> list[dict]:
+    """Every model (axis-angle), the quaternion variants and the data ablation of mg+."""
     out = [{"model": m, "repr": "axis-angle", "sources": "both", "name": ""} for m in MODELS]
     out += [{"model": m, "repr": "quaternion", "sources": "both", "name": ""} for m in QUATERNION]
     out += [{"model": "mg+", "repr": "axis-angle", "sources": s, "name": s} for s in ("rendered", "real")]
     if smoke:
-        out = [r for r in out if r["model"] in ("rg", "mg+", "mx") and r["repr"] == "axis-angle"]
-    return out
+        out = [r for r in out if r["model"] in ("rg", "mg+", "mx") and r["repr"] == "axis-angle"
+               and r["sources"] == "both"]
+    return [{**r, "tier": "survey"} for r in out]
+
+
+def tier_run(model: str, tier: str, cfg: dict) -> dict:
+    return {"model": model, "repr": "axis-angle", "sources": "both", "name": cfg.get("tiers", TIERS)[tier][3],
+            "tier": tier}
 
 
 def run_name(r: dict) -> str:
@@ -135,27 +156,57 @@ def step(log, name: str, workdir: Path, values: dict, runner: Runner):
     return result
 
 
+def training_step(r: dict, cfg: dict) -> Step:
+    tcfg = tier_cfg(cfg, r["tier"])
+    values = train_values(r["model"], r["repr"], r["name"], r["sources"], tcfg, tcfg["train"]["trials"])
+    return Step("train", values, group="train",
+                label=f"train {run_name(r)} ({values['data.steps_per_epoch']} steps, {values['trials']} trials)")
+
+
+def train_side_by_side(plan: list[dict], cfg: dict, workdir: Path, runner: Runner, log) -> None:
+    """One side-by-side group (one training a worker, --jobs), the longest first so the workers
+    finish together."""
+    steps = sorted((training_step(r, cfg) for r in plan),
+                   key=lambda s: -s.values["data.steps_per_epoch"] * s.values["trials"])
+    run_chain(steps, workdir, runner=runner, log=log, announce=True)
+
+
+def monitor_points(workdir: Path, name: str) -> list[list[dict]]:
+    """The held-out monitor's points of every trial of a run."""
+    out = []
+    for history in sorted((workdir / "runs" / name).glob("trial-*/history.json")):
+        out.append([p for e in json.loads(history.read_text())["epochs"] for p in e.get("monitor", [])])
+    return out
+
+
+def val_mederr(workdir: Path, name: str, at_fraction: float = 1.0) -> float:
+    """The monitor's val MedErr (every val crop) at the last point at or before this fraction
+    of the step budget, mean over the run's trials; nan without one."""
+    import numpy as np
+
+    values = []
+    for points in monitor_points(workdir, name):
+        points = [p for p in points if "val" in p]
+        if points:
+            last = points[-1]["step"]
+            values.append([p for p in points if p["step"] <= at_fraction * last][-1]["val"])
+    return float(np.mean(values)) if values else float("nan")
+
+
+def select_on_val(workdir: Path, plan: list[dict]) -> str:
+    """The Bin & Delta model (axis-angle, both sources) of ``plan`` with the lowest val MedErr."""
+    candidates = [r for r in plan if r["model"] in BIN_DELTA and r["repr"] == "axis-angle" and r["sources"] == "both"]
+    return min(candidates, key=lambda r: val_mederr(workdir, run_name(r)))["model"]
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--workdir", type=Path, default=Path("bench-accuracy-work"))
     parser.add_argument("--smoke", action="store_true", help="tiny data and three models: checks the script")
-    parser.add_argument("--long", action="store_true",
-                        help="re, rg, c, mg, mg+, mxp+, mp+ with a 4x longer schedule, 1 trial (runs named *-long)")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--results", type=Path, default=Path(__file__).resolve().parent / "results" / "accuracy.md")
-    parser.add_argument("--steps", type=int, default=0,
-                        help="with --long: this many steps instead of 1,200 (runs named *-long<STEPS>)")
-    parser.add_argument("--models", default="", help="with --long: these models only (comma-separated)")
     args = parser.parse_args()
-    if (args.steps or args.models) and not args.long:
-        parser.error("--steps and --models go with --long")
-    cfg = SMOKE if args.smoke else LONG if args.long else CONFIG
-    if args.steps:
-        cfg = {**cfg, "train": {**cfg["train"], "steps_per_epoch": args.steps}, "name": f"long{args.steps}"}
-    if args.models:
-        cfg = {**cfg, "models": [m.strip() for m in args.models.split(",") if m.strip()]}
-    if args.long and args.results.name == "accuracy.md":
-        args.results = args.results.with_name(f"accuracy-{cfg['name']}.md")
+    cfg = SMOKE if args.smoke else CONFIG
     workdir = args.workdir.absolute()
     runner = Runner(jobs=args.jobs, show_progress=False)
     start = time.monotonic()
@@ -175,31 +226,30 @@ def main() -> int:
     step(log, "crop", workdir, {"size": d["size"]}, runner)
     step(log, "jitter", workdir, {"size": d["size"], "materialize": True}, runner)
 
-    plan = runs(args.smoke, cfg)
-    dictionaries = {key: None for key in (dictionary_of(r["model"], r["repr"], cfg) for r in plan) if key}
+    survey = survey_plan(args.smoke)
+    dictionaries = {key: None for key in (dictionary_of(r["model"], r["repr"], cfg) for r in survey) if key}
     for (repr_, k, gamma) in sorted(dictionaries):
         out = dictionary_file(repr_, k, gamma)
         step(log, "dictionary", workdir, {"k": k, "repr": repr_, "gamma": gamma, "output": out, "reduce_k": False},
              runner)
 
-    t = cfg["train"]
-    trained, trainings = [], []
-    for r in plan:
-        headline = r["model"] in HEADLINE and r["repr"] == "axis-angle" and r["sources"] == "both"
-        values = train_values(r["model"], r["repr"], r["name"], r["sources"], cfg,
-                              t["trials"] if headline else t.get("other_trials", t["trials"]))
-        trainings.append(Step("train", values, label=f"train {run_name(r)} ({values['trials']} trials)",
-                              group="train"))
-        trained.append(run_name(r))
-    # every training reads only the data stages' outputs: side by side, one a worker (--jobs), the
-    # 3-trial runs first so the workers finish together; then the evaluations, one after another
-    trainings.sort(key=lambda st: -st.values["trials"])
-    run_chain(trainings + [Step("evaluate", {"run": name}, label=f"evaluate {name}") for name in trained],
+    # the survey first: the selected tier's model is chosen on its val MedErr
+    train_side_by_side(survey, cfg, workdir, runner, log)
+    selected = select_on_val(workdir, survey)
+    log(f"selected on val: {selected} ({val_mederr(workdir, run_name(tier_run(selected, 'survey', cfg))):.1f} deg "
+        f"at {cfg.get('tiers', TIERS)['survey'][0]} steps)" if not args.smoke else f"selected on val: {selected}")
+    longer = [tier_run(m, "converged", cfg) for m in HEADLINE if not args.smoke or m in ("rg", "mg+")]
+    longer.append(tier_run(selected, "selected", cfg))
+    train_side_by_side(longer, cfg, workdir, runner, log)
+
+    plan = survey + longer
+    trained = [run_name(r) for r in plan]
+    run_chain([Step("evaluate", {"run": name}, label=f"evaluate {name}") for name in trained],
               workdir, runner=runner, log=log, announce=True)
     report = step(log, "report", workdir, {"runs": trained, "title": "posepipe accuracy benchmark (synthetic)"},
                   runner)
 
-    summary = summarise(workdir, plan, cfg, time.monotonic() - start)
+    summary = summarise(workdir, plan, cfg, selected, time.monotonic() - start)
     print(summary)
     if not args.smoke:
         args.results.parent.mkdir(parents=True, exist_ok=True)
@@ -213,52 +263,81 @@ def metrics_of(workdir: Path, name: str) -> dict:
     return json.loads((workdir / "evaluations" / name / "test" / "metrics.json").read_text())
 
 
-def val_mederr(workdir: Path, name: str) -> str:
-    """The held-out monitor's last val MedErr (every val crop), mean over the run's trials, or "-"."""
-    import numpy as np
-
-    values = []
-    for history in sorted((workdir / "runs" / name).glob("trial-*/history.json")):
-        points = [p for e in json.loads(history.read_text())["epochs"] for p in e.get("monitor", [])]
-        if points and "val" in points[-1]:
-            values.append(points[-1]["val"])
-    return f"{np.mean(values):.1f}" if values else "-"
-
-
 def mean_std(metrics: dict, metric: str) -> tuple[float, float]:
     """Mean over classes of the per-class value, mean and std over trials (camera convention)."""
     summary = metrics["metrics"]["camera"]["mean"][metric]
     return float(summary["mean"]), float(summary.get("std") or 0.0)
 
 
-def summarise(workdir: Path, plan: list[dict], cfg: dict, seconds: float) -> str:
-    rows, values, spread = [], {}, {}
+def mederr_standard_error(workdir: Path, name: str) -> float:
+    """Bootstrap standard error of the test MedErr (mean over classes of the per-class median,
+    camera convention; objects resampled within each class, 2,000 resamples, seeded), mean over
+    the run's trials."""
+    import h5py
+    import numpy as np
+    from scipy.stats import bootstrap
+
+    def mean_of_medians(*samples, axis=-1):
+        return np.mean([np.median(s, axis=axis) for s in samples], axis=0)
+
+    errors = []
+    with h5py.File(workdir / "evaluations" / name / "test" / "predictions.h5", "r") as f:
+        classes = f["class"][:].astype(str)
+        for trial in sorted(k for k in f if k.startswith("trial-")):
+            error = f[trial]["error"][:]
+            samples = tuple(error[classes == c] for c in np.unique(classes))
+            if min(len(s) for s in samples) < 2:
+                return float("nan")  # a class with a single test object (the smoke data)
+            result = bootstrap(samples, mean_of_medians, n_resamples=2000, paired=False, vectorized=True,
+                               method="percentile", random_state=0)
+            errors.append(result.standard_error)
+    return float(np.mean(errors))
+
+
+def paired(label: str, pairs: list[tuple[str, float, float]]) -> str:
+    """Paired differences b - a over families (a better when positive): mean +- std of the
+    differences, and whether the mean exceeds 2 standard errors of the mean (std / sqrt n)."""
+    import numpy as np
+
+    pairs = [p for p in pairs if p[1] == p[1] and p[2] == p[2]]
+    if len(pairs) < 2:
+        return ""
+    diff = np.array([b - a for _, a, b in pairs])
+    mean, sd = float(diff.mean()), float(diff.std(ddof=1))
+    sem = sd / len(diff) ** 0.5
+    verdict = "yes" if mean > 0 else "no"
+    sig = "> 2 standard errors" if abs(mean) > 2 * sem else "within 2 standard errors"
+    each = ", ".join(f"{n} {a:.1f} / {b:.1f}" for n, a, b in pairs)
+    return (f"- {label}: {verdict}, by {mean:+.1f} ± {sd:.1f} deg (mean ± std of the {len(diff)} paired "
+            f"differences; standard error {sem:.1f}: {sig}). {each}.")
+
+
+def summarise(workdir: Path, plan: list[dict], cfg: dict, selected: str, seconds: float) -> str:
+    tiers = cfg.get("tiers", TIERS)
+    rows, values, spread, val = [], {}, {}, {}
     for r in plan:
         name = run_name(r)
+        steps, trials = tiers[r["tier"]][:2]
         try:
             m = metrics_of(workdir, name)
             med, med_sd = mean_std(m, "MedErr")
             acc, acc_sd = mean_std(m, "Acc_pi/6")
+            se = mederr_standard_error(workdir, name)
         except (OSError, KeyError, ValueError) as exc:
-            rows.append(f"| {name} | (no metrics: {exc}) | | |")
+            rows.append(f"| {r['tier']} | {name} | {steps} | {trials} | (no metrics: {exc}) | | | | |")
             continue
-        values[name] = (med, acc)
-        spread[name] = med_sd
-        rows.append(f"| {name} | {med:.1f} ± {med_sd:.1f} | {acc:.3f} ± {acc_sd:.3f} | {val_mederr(workdir, name)} |")
-
-    suffix = f"-{cfg['name']}" if cfg.get("name") else ""
+        values[name], spread[name] = (med, acc), med_sd
+        val[name] = val_mederr(workdir, name)
+        late = val_mederr(workdir, name, 0.75)
+        sd = f" ± {med_sd:.1f}" if trials > 1 else ""
+        asd = f" ± {acc_sd:.3f}" if trials > 1 else ""
+        se = f"{se:.2f}" if se == se else "-"
+        rows.append(f"| {r['tier']} | {name} | {steps} | {trials} | {med:.1f}{sd} | {se} | {acc:.3f}{asd} | "
+                    f"{val[name]:.1f} | {late:.1f} → {val[name]:.1f} |")
 
     def get(name, i=0):
-        if name in values:
-            return values[name][i]
-        return values.get(name + suffix, (float("nan"), float("nan")))[i]
+        return values.get(name, (float("nan"), float("nan")))[i]
 
-    bd = [f"{m}-axis-angle" for m in MODELS if m not in ("re", "rg", "c")]
-    bd = [n for n in bd if get(n) == get(n)]  # measured ones (nan != nan)
-    best_bd = min(bd, key=lambda n: get(n)) if bd else ""
-    best = min(values, key=lambda n: values[n][0]) if values else ""
-    one = [get(f"{b}-axis-angle") for b in ONE_DELTA]
-    plus = [get(f"{b}+-axis-angle") for b in ONE_DELTA]
     def order(a: str, b: str) -> str:
         """a's MedErr below b's? mean +- std over trials of each, and whether the gap > 2 std."""
         if a not in values or b not in values:
@@ -269,48 +348,67 @@ def summarise(workdir: Path, plan: list[dict], cfg: dict, seconds: float) -> str
         return (f"- {a} better than {b}: {verdict} ({values[a][0]:.1f} ± {spread[a]:.1f} vs "
                 f"{values[b][0]:.1f} ± {spread[b]:.1f} deg; gap {gap:+.1f}, {sig})")
 
-    orderings = [order(f"{a}-axis-angle{suffix}", f"{b}-axis-angle{suffix}")
-                 for a, b in (("rg", "re"), ("mg", "rg"), ("mg", "c"), ("mg+", "mg"), ("mg+", "rg"), ("mg+", "c"))]
+    conv = f"-{tiers['converged'][3]}"
+    orderings = [order(f"{a}-axis-angle{conv}", f"{b}-axis-angle{conv}")
+                 for a, b in (("rg", "re"), ("mg", "rg"), ("mg", "re"), ("mg", "c"), ("mg+", "mg"), ("mg+", "rg"),
+                              ("mg+", "re"), ("mg+", "c"))]
+    bd = [get(f"{m}-axis-angle") for m in BIN_DELTA]
+    bd = [v for v in bd if v == v]
+    best = min(values, key=lambda n: val.get(n, float("inf"))) if values else ""
+    sel = f"{selected}-axis-angle-{tiers['selected'][3]}"
+    converged = [n for n in values if n.endswith(conv) or n == sel]
+    gains = {n: val_mederr(workdir, n, 0.75) - val[n] for n in converged}
+    t = cfg["train"]
     lines = [
         "# Accuracy on synthetic Pascal3D+ (bench/accuracy.py)",
         "",
         f"Configuration: classes {', '.join(CLASSES)}; synth pascal3d {cfg['data']['per_class']} images a class "
         f"(test images show only CAD model {cfg['data']['heldout_cad']}, which no training image uses), "
         f"synth renderforcnn {cfg['data']['rendered_per_class']} a class, crops / patches of "
-        f"{cfg['data']['size']} px, the paper's jitter grid; {cfg['train']['backbone']} from scratch, "
-        f"{cfg['train']['epochs'] * cfg['train']['steps_per_epoch']} steps of r = {cfg['train']['per_category']}, "
-        f"AdamW lr {cfg['train']['lr']:g} (wd {cfg['train']['weight_decay']:g}), {cfg['train']['warmup_steps']} "
-        f"warm-up steps + cosine, {cfg['train']['trials']} trials (headline models; others "
-        f"{cfg['train'].get('other_trials', cfg['train']['trials'])}), the "
-        f"paper's K / alpha / gamma per model. Test split, ground-truth boxes, camera convention; mean over "
-        f"classes of the per-class value, mean ± std over trials. Wall time {seconds / 60:.0f} min on this "
-        "machine's 2 cores.",
+        f"{cfg['data']['size']} px, the paper's jitter grid; {t['backbone']} from scratch, {PRECISION} autocast, "
+        f"r = {t['per_category']}, AdamW lr {t['lr']:g} (wd {t['weight_decay']:g}), {t['warmup_steps']} "
+        f"warm-up steps + cosine over each run's steps, the paper's K / alpha / gamma per model. Tiers: survey "
+        f"{tiers['survey'][0]} steps x {tiers['survey'][1]} trial (every model), converged "
+        f"{tiers['converged'][0]} steps x {tiers['converged'][1]} trials (re, rg, c, mg, mg+), selected "
+        f"{tiers['selected'][0]} steps (the survey's val-best Bin & Delta model: {selected}). Test split, "
+        "ground-truth boxes, camera convention; mean over classes of the per-class value, mean ± std over "
+        "trials; SE: bootstrap standard error of MedErr (objects resampled within classes); val: the held-out "
+        "monitor's val MedErr at the last step (every val crop, mean over trials) and from 3/4 of the steps to "
+        f"the end. Wall time {seconds / 60:.0f} min on this machine's 2 cores.",
         "",
-        "| run | MedErr (deg) | Acc_pi/6 | val MedErr (deg, monitor) |",
-        "|---|---:|---:|---:|",
+        "| tier | run | steps | trials | MedErr (deg) | SE | Acc_pi/6 | val MedErr | val, 3/4 → end |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
         *rows,
         "",
-        "## The paper's orderings (MedErr, mean ± std over trials)",
+        f"## The paper's orderings ({tiers['converged'][0]} steps, MedErr, mean ± std over trials)",
         "",
         *[o for o in orderings if o],
         "",
+        f"## Between families ({tiers['survey'][0]} steps, 1 trial a model: paired differences over families)",
+        "",
+        paired("One Delta per bin (`+` better than its one-Delta model)",
+               [(b, get(f"{b}+-axis-angle"), get(f"{b}-axis-angle")) for b in ONE_DELTA]),
+        paired("Axis-angle better than quaternion",
+               [(m, get(f"{m}-axis-angle"), get(f"{m}-quaternion")) for m in QUATERNION]),
+        (f"- Bin & Delta vs pure regression and classification: {sum(v < get('rg-axis-angle') for v in bd)} "
+         f"of {len(bd)} Bin & Delta models below rg ({get('rg-axis-angle'):.1f} deg), "
+         f"{sum(v < get('re-axis-angle') for v in bd)} below re ({get('re-axis-angle'):.1f}), "
+         f"{sum(v < get('c-axis-angle') for v in bd)} below c ({get('c-axis-angle'):.1f}); their mean "
+         f"{sum(bd) / len(bd):.1f} deg.") if bd else "",
+        (f"- Data: mg+ on rendered + jittered real {get('mg+-axis-angle'):.1f} deg, rendered only "
+         f"{get('mg+-axis-angle-rendered'):.1f}, jittered real only {get('mg+-axis-angle-real'):.1f} (1 trial "
+         "each)."),
+        "",
         "## What the numbers say",
         "",
-        f"- Geodesic vs Euclidean regression: rg {get('rg-axis-angle'):.1f} deg vs re {get('re-axis-angle'):.1f} deg "
-        f"MedErr (Acc {get('rg-axis-angle', 1):.3f} vs {get('re-axis-angle', 1):.3f}).",
-        f"- Bin & Delta vs pure regression / classification: best Bin & Delta {best_bd} "
-        f"{get(best_bd):.1f} deg vs rg {get('rg-axis-angle'):.1f} and c {get('c-axis-angle'):.1f}.",
-        f"- One Delta per bin: mean over the 7 families {sum(plus) / len(plus):.1f} deg with, "
-        f"{sum(one) / len(one):.1f} deg without." if len(one) == len(ONE_DELTA) else "- One Delta per bin: n/a",
-        f"- Axis-angle vs quaternion: " + ", ".join(
-            f"{m} {get(f'{m}-axis-angle'):.1f} / {get(f'{m}-quaternion'):.1f}" for m in QUATERNION) + " deg.",
-        f"- Data: mg+ on rendered + jittered real {get('mg+-axis-angle'):.1f} deg, rendered only "
-        f"{get('mg+-axis-angle-rendered'):.1f}, real (jittered) only {get('mg+-axis-angle-real'):.1f}.",
-        f"- Best model: {best} with MedErr {get(best):.1f} deg and Acc_pi/6 {get(best, 1):.3f} "
-        f"(target: under 10 deg and over 0.9).",
+        f"- Best model, chosen on val: {best} with test MedErr {get(best):.1f} deg and Acc_pi/6 "
+        f"{get(best, 1):.3f} (val {val.get(best, float('nan')):.1f}); target: under 10 deg and over 0.9 "
+        f"({'both met' if get(best) < 10 and get(best, 1) > 0.9 else 'not both met'}).",
+        "- Convergence: val MedErr gained over the last quarter of the steps (cosine to 0): "
+        + ", ".join(f"{n} {g:+.1f} deg" for n, g in gains.items()) + ".",
         "",
     ]
-    # a question the plan did not measure (e.g. --long has no quaternion runs) is left out
+    # a question the plan did not measure (the smoke plan has no quaternion runs) is left out
     return "\n".join(line for line in lines if "nan" not in line)
 
 
