@@ -385,6 +385,32 @@ def test_folder_output_set_aside_by_a_killed_install_is_restored(tmp_path):
     assert again.skipped and (tmp_path / "folder" / "data.txt").read_text() == "1" and not aside.exists()
 
 
+def test_forced_rerun_replaces_a_file_atomically_and_removes_the_old_one_in_the_background(toy, workdir):
+    from posepipe.core.executor import wait_for_removals
+
+    first = execute_stage("toy-source", workdir, {"count": 5})
+    before = digest(first.output)
+    reader = h5py.File(first.output, "r")  # a reader of the old version keeps reading it
+    try:
+        second = execute_stage("toy-source", workdir, {"count": 7})
+        wait_for_removals()
+        assert reader["values"].shape == (5,)
+    finally:
+        reader.close()
+    with h5py.File(second.output, "r") as fh:
+        assert fh["values"].shape == (7,)
+    assert digest(second.output) != before
+    assert not list(workdir.glob(".posepipe-tmp-*"))  # the old version is gone, nothing else left
+
+
+def test_an_old_version_left_by_a_killed_background_removal_goes_with_the_next_run(toy, workdir):
+    out = execute_stage("toy-source", workdir, {"count": 5}).output
+    left = workdir / f".posepipe-tmp-{out.name}-old-99999-0"
+    os.link(out, left)  # as if killed after the rename, before the old version was removed
+    again = execute_stage("toy-source", workdir, {"count": 5})
+    assert again.skipped and not left.exists() and out.exists()
+
+
 # --------------------------------------------------------------------------- registry, chain, tables, flags
 
 def test_registry_is_swapped_and_restored(toy):

@@ -48,3 +48,30 @@ def test_without_a_workdir_nothing_is_stored_and_digests_are_exact(tmp_path):
     assert cache.file_digest(data) == sha(data)
     cache.save()
     assert not (tmp_path / ".posepipe").exists()
+
+
+def test_a_folders_digests_and_memo_keys_equal_each_files_own_through_links(tmp_path):
+    """tree_digests resolves the folder once: its memo keys must be the resolved paths that
+    file_digest computes file by file, for plain files, a linked file, a file below a linked
+    folder (not entered, as before) and a folder reached through a link."""
+    real = tmp_path / "real"
+    (real / "sub").mkdir(parents=True)
+    (real / "a.bin").write_bytes(b"a" * 10)
+    (real / "sub" / "b.bin").write_bytes(b"b" * 20)
+    elsewhere = tmp_path / "elsewhere"
+    (elsewhere / "deep").mkdir(parents=True)
+    (elsewhere / "c.bin").write_bytes(b"c" * 30)
+    (elsewhere / "deep" / "d.bin").write_bytes(b"d")
+    (real / "linked.bin").symlink_to(elsewhere / "c.bin")
+    (real / "linked_dir").symlink_to(elsewhere / "deep")
+    (tmp_path / "via_link").symlink_to(real)
+
+    by_tree = DigestCache(tmp_path / "w1")
+    digests = by_tree.tree_digests(tmp_path / "via_link")
+    assert digests == {"a.bin": sha(real / "a.bin"), "sub/b.bin": sha(real / "sub" / "b.bin"),
+                       "linked.bin": sha(elsewhere / "c.bin")}
+    by_file = DigestCache(tmp_path / "w2")
+    for rel in digests:
+        by_file.file_digest(tmp_path / "via_link" / rel)
+    assert by_tree._table == by_file._table
+    assert str(elsewhere / "c.bin") in by_tree._table  # the link's target, not the link

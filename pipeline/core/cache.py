@@ -38,10 +38,12 @@ class DigestCache:
             except (OSError, ValueError):
                 self._table = {}
 
-    def file_digest(self, path: Path) -> str:
+    def file_digest(self, path: Path, resolved: str | None = None) -> str:
+        """SHA-256 of a file's bytes; ``resolved``: its already resolved path (the memo key),
+        when the caller knows it (:meth:`tree_digests` resolves a folder once, not every file)."""
         path = Path(path)
-        st = path.stat()
-        key = str(path.resolve())
+        st = os.stat(path)
+        key = resolved or str(path.resolve())
         entry = self._table.get(key)
         if entry and entry[0] == st.st_size and entry[1] == st.st_mtime_ns:
             return entry[2]
@@ -59,20 +61,25 @@ class DigestCache:
         """``{relative path: digest}`` for a file (key ``"."``) or every file below a folder.
 
         The stamp of a folder output (``posepipe-stage.json``) is left out: it changes with the
-        stamp, not the content.
+        stamp, not the content. The folder is resolved once: ``os.walk`` enters no linked folder,
+        so a file below it that is no link itself resolves to the resolved folder + its relative
+        path (its memo key, as :meth:`file_digest` would compute it).
         """
         path = Path(path)
         if path.is_file():
             return {".": self.file_digest(path)}
         out = {}
-        for root, dirs, files in os.walk(path):
+        top, resolved_top = str(path), str(path.resolve())
+        for root, dirs, files in os.walk(top):
             dirs.sort()
+            sub = os.path.relpath(root, top)
             for name in sorted(files):
-                full = Path(root) / name
-                rel = full.relative_to(path).as_posix()
+                rel = name if sub == "." else os.path.join(sub, name)
                 if rel == STAMP_FILE or name.startswith(".posepipe-tmp"):
                     continue
-                out[rel] = self.file_digest(full)
+                full = os.path.join(root, name)
+                resolved = None if os.path.islink(full) else os.path.join(resolved_top, rel)
+                out[rel.replace(os.sep, "/")] = self.file_digest(full, resolved)
         return out
 
     def save(self) -> None:

@@ -6,8 +6,10 @@ Used by the CLI and by the tests, with the same registry.
 from __future__ import annotations
 
 import glob
+import itertools
 import os
 import shutil
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -120,7 +122,27 @@ def _remove(path: Path) -> None:
     if path.is_dir() and not path.is_symlink():
         shutil.rmtree(path, ignore_errors=True)
     elif path.exists() or path.is_symlink():
-        path.unlink()
+        path.unlink(missing_ok=True)  # a background removal (see _install) may get there first
+
+
+_REMOVALS: list[threading.Thread] = []
+_ASIDE = itertools.count()
+
+
+def _remove_in_background(path: Path) -> None:
+    """Remove a replaced output in a (non-daemon) thread: freeing a large file's blocks takes
+    the kernel a while (0.4 s for a 540 MB crops.h5 here), and nothing waits for it but the
+    process's exit. A run killed first leaves it as a ``-old-`` leftover: the next run of the
+    output removes it (:func:`_clean_temporaries`)."""
+    thread = threading.Thread(target=_remove, args=(path,), name=f"posepipe-remove-{path.name}")
+    thread.start()
+    _REMOVALS[:] = [t for t in _REMOVALS if t.is_alive()] + [thread]
+
+
+def wait_for_removals() -> None:
+    """Wait until every background removal of replaced outputs has finished."""
+    for thread in list(_REMOVALS):
+        thread.join()
 
 
 def _clean_temporaries(output: Path) -> None:
@@ -201,22 +223,27 @@ def execute_stage(stage: Stage | str, workdir: Path | str, values: dict | None =
 
 
 def _install(tmp: Path, output: Path) -> None:
-    """Move the finished temporary output into place (atomic for files)."""
-    if tmp.is_dir():
-        old = None
-        if output.exists():
-            old = output.parent / f"{TMP_PREFIX}{output.name}-old-{os.getpid()}"
+    """Move the finished temporary output into place: one atomic rename for a file (the old
+    version kept by a hard link until then), two for a folder (old aside, new in); the
+    replaced version is then removed in the background (:func:`_remove_in_background`)."""
+    old = None
+    if output.exists() or output.is_symlink():
+        old = output.parent / f"{TMP_PREFIX}{output.name}-old-{os.getpid()}-{next(_ASIDE)}"
+        if tmp.is_dir():
             os.replace(output, old)
-        os.replace(tmp, output)
-        if old is not None:
-            _remove(old)
-    else:
-        os.replace(tmp, output)
+        else:
+            try:
+                os.link(output, old, follow_symlinks=False)
+            except OSError:  # no hard links on this file system: the rename frees the old file
+                old = None
+    os.replace(tmp, output)
     fd = os.open(output.parent, os.O_RDONLY)
     try:
         os.fsync(fd)
     finally:
         os.close(fd)
+    if old is not None:
+        _remove_in_background(old)
 
 
 @dataclass
