@@ -97,7 +97,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     steps = 6 if args.quick else 20
-    configs = [("small_flat", 48, "fp32"), ("small", 48, "fp32")]
+    configs = [("small_flat", 48, "fp32"), ("small_flat", 48, "bf16"), ("small", 48, "fp32")]
     if not args.quick:
         configs += [("resnet18_s2", 64, "auto"), ("resnet18_s2", 64, "fp32")]
     print(f"torch {torch.__version__}, {args.threads} threads, {steps} steps of 12 x (3 + 3) = 72 images, "
