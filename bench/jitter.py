@@ -41,7 +41,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from posepipe.core.executor import execute_stage  # noqa: E402
+from posepipe.core.executor import execute_stage, wait_for_removals  # noqa: E402
 from posepipe.testing.jitter_fixture import FixtureObject, write_fixture  # noqa: E402
 from posepipe.jitter.homographies import Guard, project_zero_based  # noqa: E402
 from posepipe.jitter.grid import grid_offsets  # noqa: E402
@@ -171,6 +171,7 @@ def main() -> None:
         load_start = os.getloadavg()[0]
         for _ in range(args.repeat):  # rounds: every measurement once a round, the best of each kept
             for label, fn in measures.items():
+                wait_for_removals()  # the previous forced run's old output is gone before the clock starts
                 start = time.perf_counter()
                 n, size = fn()
                 seconds = time.perf_counter() - start
@@ -200,6 +201,7 @@ def main() -> None:
         folder.mkdir(parents=True, exist_ok=True)
         for _ in range(args.repeat):
             for label in ["naive + PNG files"] + [f"codec {c}" for c in CODECS]:
+                wait_for_removals()
                 start = time.process_time()
                 if label.startswith("naive"):
                     n = sum(one.map(naive_object, [(annotations, item, args.size, str(folder))

@@ -9,7 +9,9 @@ nothing stored) in the same run.
 
 The release is written once by ``posepipe synth pascal3d`` into ``DIR/data/pascal3d`` (kept
 between runs: it takes a while); each measurement is a forced rerun of the stage, with each
-image codec (bytes a crop on disk beside each). The crop stage and the baseline loop run in
+image codec (bytes a crop on disk beside each), timed from the stage's start to its renamed
+output (the replaced output's removal, which runs in the background, finished before each
+run starts). The crop stage and the baseline loop run in
 interleaved rounds, the best of each kept, so that other load on the machine hits both alike.
 """
 
@@ -27,7 +29,7 @@ import numpy as np
 
 os.environ.setdefault("POSEPIPE_PROGRESS", "0")
 
-from posepipe.core.executor import execute_stage  # noqa: E402
+from posepipe.core.executor import execute_stage, wait_for_removals  # noqa: E402
 from posepipe.core.parallel import Runner  # noqa: E402
 from posepipe.io.image_stacks import CODECS  # noqa: E402
 
@@ -80,6 +82,7 @@ def _main(args, work: Path) -> int:
 
     prepare = []
     for _ in range(args.repeat):
+        wait_for_removals()
         start = time.perf_counter()
         result = execute_stage("prepare-pascal3d", work, force=True, runner=runner)
         prepare.append(time.perf_counter() - start)
@@ -96,6 +99,7 @@ def _main(args, work: Path) -> int:
     load_start = os.getloadavg()[0]
     for _ in range(args.repeat):  # interleaved rounds, the best of each kept
         for codec in CODECS:
+            wait_for_removals()  # the previous run's old output, removed in the background, is gone
             start = time.perf_counter()
             out = execute_stage("crop", work, values={"size": args.size, "codec": codec}, force=True,
                                 runner=runner)
@@ -122,6 +126,7 @@ def _main(args, work: Path) -> int:
     cpu: dict[str, tuple] = {}
     for _ in range(args.repeat):
         for codec in CODECS + ("baseline",):
+            wait_for_removals()
             start = time.process_time()
             if codec == "baseline":
                 n, _ = baseline_crops(work, args.size)
