@@ -51,8 +51,7 @@ HEADLINE = ("re", "rg", "c", "mg", "mg+")
 BIN_DELTA = [m for m in MODELS if m not in ("re", "rg", "c")]
 # the CPU recipe (docs/train.md); bench/pretrain.py trains with it too
 RECIPE = {"backbone": "small_flat", "epochs": 1, "steps_per_epoch": 300, "per_category": 6, "lr": 2e-3,
-          "warmup_steps": 30, "weight_decay": 0.05, "threads": 1, "trials": 3, "other_trials": 1,
-          "monitor_every": 50}
+          "warmup_steps": 30, "weight_decay": 0.05, "threads": 1, "monitor_every": 50}
 CONFIG = {
     "data": {"per_class": 250, "pascal_fraction": 0.6, "pascal_val_fraction": 0.8, "rendered_per_class": 400,
              "size": 48, "heldout_cad": [6], "seed": 0},
@@ -124,7 +123,7 @@ def train_values(model: str, repr_: str, name: str, sources: str, cfg: dict, tri
 def tier_cfg(cfg: dict, tier: str) -> dict:
     """``cfg`` with the tier's step budget, trials and monitor interval (bf16 unless smoke)."""
     steps, trials, every, _ = cfg.get("tiers", TIERS)[tier]
-    return {**cfg, "train": {**cfg["train"], "steps_per_epoch": steps, "trials": trials, "other_trials": trials,
+    return {**cfg, "train": {**cfg["train"], "steps_per_epoch": steps, "trials": trials,
                              "monitor_every": every, "precision": PRECISION}}
 
 
@@ -160,7 +159,8 @@ def training_step(r: dict, cfg: dict) -> Step:
     tcfg = tier_cfg(cfg, r["tier"])
     values = train_values(r["model"], r["repr"], r["name"], r["sources"], tcfg, tcfg["train"]["trials"])
     return Step("train", values, group="train",
-                label=f"train {run_name(r)} ({values['data.steps_per_epoch']} steps, {values['trials']} trials)")
+                label=f"train {run_name(r)} ({values['data.steps_per_epoch']} steps, {values['trials']} "
+                      f"trial{'s' if values['trials'] != 1 else ''})")
 
 
 def train_side_by_side(plan: list[dict], cfg: dict, workdir: Path, runner: Runner, log) -> None:
