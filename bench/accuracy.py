@@ -120,11 +120,16 @@ def train_values(model: str, repr_: str, name: str, sources: str, cfg: dict, tri
     return values
 
 
+def tiers_of(cfg: dict) -> dict:
+    """The plan's tiers: (steps, trials, monitor every, run-name suffix) by tier name."""
+    return cfg.get("tiers", TIERS)
+
+
 def tier_cfg(cfg: dict, tier: str) -> dict:
-    """``cfg`` with the tier's step budget, trials and monitor interval (bf16 unless smoke)."""
-    steps, trials, every, _ = cfg.get("tiers", TIERS)[tier]
-    return {**cfg, "train": {**cfg["train"], "steps_per_epoch": steps, "trials": trials,
-                             "monitor_every": every, "precision": PRECISION}}
+    """``cfg`` with the tier's step budget, monitor interval and :data:`PRECISION`."""
+    steps, _, every, _ = tiers_of(cfg)[tier]
+    return {**cfg, "train": {**cfg["train"], "steps_per_epoch": steps, "monitor_every": every,
+                             "precision": PRECISION}}
 
 
 def survey_plan(smoke: bool) -> list[dict]:
@@ -139,7 +144,7 @@ def survey_plan(smoke: bool) -> list[dict]:
 
 
 def tier_run(model: str, tier: str, cfg: dict) -> dict:
-    return {"model": model, "repr": "axis-angle", "sources": "both", "name": cfg.get("tiers", TIERS)[tier][3],
+    return {"model": model, "repr": "axis-angle", "sources": "both", "name": tiers_of(cfg)[tier][3],
             "tier": tier}
 
 
@@ -156,8 +161,8 @@ def step(log, name: str, workdir: Path, values: dict, runner: Runner):
 
 
 def training_step(r: dict, cfg: dict) -> Step:
-    tcfg = tier_cfg(cfg, r["tier"])
-    values = train_values(r["model"], r["repr"], r["name"], r["sources"], tcfg, tcfg["train"]["trials"])
+    values = train_values(r["model"], r["repr"], r["name"], r["sources"], tier_cfg(cfg, r["tier"]),
+                          tiers_of(cfg)[r["tier"]][1])
     return Step("train", values, group="train",
                 label=f"train {run_name(r)} ({values['data.steps_per_epoch']} steps, {values['trials']} "
                       f"trial{'s' if values['trials'] != 1 else ''})")
@@ -237,7 +242,7 @@ def main() -> int:
     train_side_by_side(survey, cfg, workdir, runner, log)
     selected = select_on_val(workdir, survey)
     log(f"selected on val: {selected} ({val_mederr(workdir, run_name(tier_run(selected, 'survey', cfg))):.1f} deg "
-        f"at {cfg.get('tiers', TIERS)['survey'][0]} steps)" if not args.smoke else f"selected on val: {selected}")
+        f"at {tiers_of(cfg)['survey'][0]} steps)")
     longer = [tier_run(m, "converged", cfg) for m in HEADLINE if not args.smoke or m in ("rg", "mg+")]
     longer.append(tier_run(selected, "selected", cfg))
     train_side_by_side(longer, cfg, workdir, runner, log)
@@ -313,8 +318,8 @@ def paired(label: str, pairs: list[tuple[str, float, float]]) -> str:
 
 
 def summarise(workdir: Path, plan: list[dict], cfg: dict, selected: str, seconds: float) -> str:
-    tiers = cfg.get("tiers", TIERS)
-    rows, values, spread, val = [], {}, {}, {}
+    tiers = tiers_of(cfg)
+    rows, values, spread, val, late = [], {}, {}, {}, {}
     for r in plan:
         name = run_name(r)
         steps, trials = tiers[r["tier"]][:2]
@@ -328,12 +333,12 @@ def summarise(workdir: Path, plan: list[dict], cfg: dict, selected: str, seconds
             continue
         values[name], spread[name] = (med, acc), med_sd
         val[name] = val_mederr(workdir, name)
-        late = val_mederr(workdir, name, 0.75)
+        late[name] = val_mederr(workdir, name, 0.75)
         sd = f" ± {med_sd:.1f}" if trials > 1 else ""
         asd = f" ± {acc_sd:.3f}" if trials > 1 else ""
         se = f"{se:.2f}" if se == se else "-"
         rows.append(f"| {r['tier']} | {name} | {steps} | {trials} | {med:.1f}{sd} | {se} | {acc:.3f}{asd} | "
-                    f"{val[name]:.1f} | {late:.1f} → {val[name]:.1f} |")
+                    f"{val[name]:.1f} | {late[name]:.1f} → {val[name]:.1f} |")
 
     def get(name, i=0):
         return values.get(name, (float("nan"), float("nan")))[i]
@@ -357,7 +362,7 @@ def summarise(workdir: Path, plan: list[dict], cfg: dict, selected: str, seconds
     best = min(values, key=lambda n: val.get(n, float("inf"))) if values else ""
     sel = f"{selected}-axis-angle-{tiers['selected'][3]}"
     converged = [n for n in values if n.endswith(conv) or n == sel]
-    gains = {n: val_mederr(workdir, n, 0.75) - val[n] for n in converged}
+    gains = {n: late[n] - val[n] for n in converged}
     t = cfg["train"]
     lines = [
         "# Accuracy on synthetic Pascal3D+ (bench/accuracy.py)",
