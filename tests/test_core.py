@@ -403,6 +403,26 @@ def test_forced_rerun_replaces_a_file_atomically_and_removes_the_old_one_in_the_
     assert not list(workdir.glob(".posepipe-tmp-*"))  # the old version is gone, nothing else left
 
 
+def test_a_replaced_file_output_exists_at_every_moment_of_the_install(toy, workdir, monkeypatch):
+    """The file case is one atomic rename over the old version (kept by a hard link), never the
+    folder case's old-aside-then-new-in: every rename made while installing finds the output."""
+    import posepipe.core.executor as executor
+
+    out = execute_stage("toy-source", workdir, {"count": 5}).output
+    renames, real_replace = [], os.replace
+
+    def replace(src, dst):
+        renames.append((Path(src).name, Path(dst).name, out.exists()))
+        real_replace(src, dst)
+
+    monkeypatch.setattr(executor.os, "replace", replace)
+    execute_stage("toy-source", workdir, {"count": 7})
+    executor.wait_for_removals()
+    installs = [r for r in renames if out.name in (r[0], r[1])]
+    assert installs and all(exists for _, _, exists in installs)
+    assert installs[-1][1] == out.name
+
+
 def test_an_old_version_left_by_a_killed_background_removal_goes_with_the_next_run(toy, workdir):
     out = execute_stage("toy-source", workdir, {"count": 5}).output
     left = workdir / f".posepipe-tmp-{out.name}-old-99999-0"
