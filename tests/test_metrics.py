@@ -134,3 +134,73 @@ def test_avp_with_ground_truth_and_detections_on_bin_edges(k):
     out = D.detection_curves(scores, tp, k, {"AVP": below})
     assert out["AVP"] == pytest.approx(1.0 / k)
     assert D.detection_curves(scores, tp, k, {"AVP": same})["AVP"] == pytest.approx(1.0)
+
+
+# --------------------------------------------------------------------------- standard errors
+
+def _three_classes(rng, sizes=(40, 60, 80)):
+    classes = np.concatenate([[c] * n for c, n in zip(("car", "bus", "chair"), sizes)])
+    errors = np.concatenate([rng.gamma(2.0, scale, n) for scale, n in zip((4.0, 8.0, 12.0), sizes)])
+    return errors, classes
+
+
+def test_mederr_standard_error_equals_scipy_stratified_bootstrap():
+    """The oracle: scipy.stats.bootstrap with one sample a class (resampled independently, so
+    within classes) and the mean of the class medians as the statistic."""
+    from scipy.stats import bootstrap
+
+    errors, classes = _three_classes(np.random.default_rng(3))
+    samples = tuple(errors[classes == c] for c in sorted(set(classes)))
+    oracle = bootstrap(samples, lambda *s, axis=-1: np.mean([np.median(x, axis=axis) for x in s], axis=0),
+                       n_resamples=6000, paired=False, vectorized=True, method="percentile",
+                       random_state=1).standard_error
+    ours = M.mederr_standard_error(errors, classes, n_resamples=6000)
+    assert ours == pytest.approx(oracle, rel=0.06)
+    # the statistic of the draws is the metric itself: the replicates centre on the MedErr
+    mederr = M.class_metrics(errors, classes)["mean"]["MedErr"]
+    replicates = M.mederr_replicates(errors, M.bootstrap_draws(classes, 6000))
+    assert abs(np.mean(replicates) - mederr) < 3 * ours
+
+
+def test_mederr_standard_error_halves_with_4x_objects_and_is_one_trials_for_repeated_trials():
+    small, classes = _three_classes(np.random.default_rng(4), (50, 50, 50))
+    # each class's errors four times over: the same distribution, 4x the objects
+    large = np.concatenate([np.tile(small[classes == c], 4) for c in ("car", "bus", "chair")])
+    large_classes = np.repeat(["car", "bus", "chair"], 200)
+    ratio = M.mederr_standard_error(small, classes) / M.mederr_standard_error(large, large_classes)
+    assert 1.7 < ratio < 2.3  # sqrt(4)
+    # the same errors in two trials: the standard error of their mean is that of one trial
+    one = M.mederr_standard_error(small, classes)
+    assert M.mederr_standard_error(np.stack([small, small]), classes) == pytest.approx(one)
+
+
+def test_paired_difference_cancels_what_two_models_share():
+    errors, classes = _three_classes(np.random.default_rng(5))
+    worse = errors + 1.0  # the same hard objects, one degree worse on each
+    difference, se = M.mederr_difference(errors, worse, classes)
+    assert difference == pytest.approx(1.0)
+    assert se < 1e-9 < 0.5 < M.mederr_standard_error(errors, classes)
+    # reversed, the sign flips; a different seed gives the same (exact) answer here
+    assert M.mederr_difference(worse, errors, classes, seed=9)[0] == pytest.approx(-1.0)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_paired_difference_is_seeded_and_antisymmetric(seed):
+    rng = np.random.default_rng(seed)
+    a, classes = _three_classes(rng, (12, 7, 9))
+    b = a + rng.normal(0.0, 3.0, a.shape)
+    d1, se1 = M.mederr_difference(a, b, classes, n_resamples=300, seed=seed)
+    d2, se2 = M.mederr_difference(b, a, classes, n_resamples=300, seed=seed)
+    assert d1 == pytest.approx(-d2) and se1 == pytest.approx(se2) and se1 > 0
+    assert M.mederr_difference(a, b, classes, n_resamples=300, seed=seed) == (d1, se1)
+    assert d1 == pytest.approx(M.class_metrics(b, classes)["mean"]["MedErr"]
+                               - M.class_metrics(a, classes)["mean"]["MedErr"])
+
+
+def test_standard_error_none_when_a_class_cannot_be_resampled_and_mismatch_is_an_error():
+    errors = np.array([1.0, 2.0, 3.0])
+    assert M.mederr_standard_error(errors, ["car", "car", "bus"]) is None
+    assert M.mederr_standard_error([1.0, np.nan, 2.0, 3.0], ["car"] * 4) is None  # a missing prediction
+    with pytest.raises(InputError, match="same objects"):
+        M.mederr_difference(errors, errors[:2], ["car"] * 3)

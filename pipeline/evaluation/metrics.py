@@ -9,6 +9,12 @@ Convention: ``MedErr`` is the median error of a class (degrees); ``Acc_pi/6`` th
     paper's "mean" column), not the median over all objects.
 Convention: the standard deviation over trials is the sample standard deviation (ddof = 1);
     with one trial it is None.
+Convention: a MedErr's standard error is that of its sampling of test objects: the standard
+    deviation (ddof = 1) of the statistic over bootstrap resamples of the objects, drawn with
+    replacement within each class (the classes keep their sizes), the same draws for every
+    trial; the statistic is the mean over trials of the mean over classes of the per-class
+    median. Two models evaluated on the same objects are compared with the same draws (a
+    paired bootstrap), so what they share (the hard objects) cancels out of the difference.
 
 Everything here is pure NumPy on arrays; the stages do the file work.
 """
@@ -117,6 +123,73 @@ def aggregate_trials(trials: Sequence[dict], metrics: Sequence[str] = METRICS) -
         per_class[cls] = entry
     mean = {m: mean_std([t["mean"].get(m) for t in trials]) for m in metrics}
     return {"per_class": per_class, "mean": mean}
+
+
+BOOTSTRAP_RESAMPLES = 2000
+BOOTSTRAP_SEED = 0
+
+
+def bootstrap_draws(classes: Sequence[str], n_resamples: int = BOOTSTRAP_RESAMPLES,
+                    seed: int = BOOTSTRAP_SEED) -> list[np.ndarray]:
+    """One (n_resamples, n_c) array of object indices a class (sorted class order), each row a
+    resample with replacement of that class's objects: the stratified draws of the bootstrap
+    (see the standard-error convention above). Seeded: the same classes give the same draws."""
+    classes = np.asarray(list(classes), dtype=object)
+    rng = np.random.default_rng(seed)
+    draws = []
+    for cls in sorted(set(classes.tolist())):
+        members = np.flatnonzero(classes == cls)
+        draws.append(members[rng.integers(0, len(members), size=(int(n_resamples), len(members)))])
+    return draws
+
+
+def mederr_replicates(errors, draws: list[np.ndarray]) -> np.ndarray:
+    """The MedErr statistic (mean over trials of the mean over classes of the per-class median,
+    degrees) of each resample of ``draws`` (:func:`bootstrap_draws`); ``errors`` (trials, N) or
+    (N,) degrees. Returns (n_resamples,)."""
+    errors = np.atleast_2d(np.asarray(errors, dtype=np.float64))
+    errors = np.where(np.isnan(errors), np.inf, errors)  # a missing prediction never helps (summarize_errors)
+    medians = [np.median(errors[:, idx], axis=-1) for idx in draws]  # each (trials, n_resamples)
+    return np.mean(np.mean(medians, axis=0), axis=0)
+
+
+def mederr_standard_error(errors, classes: Sequence[str], n_resamples: int = BOOTSTRAP_RESAMPLES,
+                          seed: int = BOOTSTRAP_SEED) -> float | None:
+    """Bootstrap standard error (degrees) of a MedErr (the convention above); ``errors``
+    (trials, N) or (N,) degrees of the objects ``classes`` (N,). None when a class has fewer
+    than two objects (nothing to resample) or an error is missing."""
+    classes = list(classes)
+    draws = bootstrap_draws(classes, n_resamples, seed)
+    if not draws or min(d.shape[1] for d in draws) < 2:
+        return None
+    replicates = mederr_replicates(errors, draws)
+    return float(np.std(replicates, ddof=1)) if np.all(np.isfinite(replicates)) else None
+
+
+def mederr_difference(errors_a, errors_b, classes: Sequence[str], n_resamples: int = BOOTSTRAP_RESAMPLES,
+                      seed: int = BOOTSTRAP_SEED) -> tuple[float, float | None]:
+    """MedErr of b minus MedErr of a (degrees; positive: a is better) and the paired bootstrap
+    standard error of that difference, for two models evaluated on the same objects
+    ``classes`` (N,) in the same order (the convention above). The standard error is None as
+    in :func:`mederr_standard_error`."""
+    errors_a = np.atleast_2d(np.asarray(errors_a, dtype=np.float64))
+    errors_b = np.atleast_2d(np.asarray(errors_b, dtype=np.float64))
+    classes = list(classes)
+    if errors_a.shape[-1] != len(classes) or errors_b.shape[-1] != len(classes):
+        raise InputError(f"errors of {errors_a.shape[-1]} and {errors_b.shape[-1]} objects for {len(classes)} "
+                         "class names: a paired difference needs the same objects")
+    difference = _mean_class_median(errors_b, classes) - _mean_class_median(errors_a, classes)
+    draws = bootstrap_draws(classes, n_resamples, seed)
+    if not draws or min(d.shape[1] for d in draws) < 2:
+        return difference, None
+    replicates = mederr_replicates(errors_b, draws) - mederr_replicates(errors_a, draws)
+    return difference, (float(np.std(replicates, ddof=1)) if np.all(np.isfinite(replicates)) else None)
+
+
+def _mean_class_median(errors: np.ndarray, classes: list) -> float:
+    errors = np.where(np.isnan(errors), np.inf, errors)
+    labels = np.asarray(classes, dtype=object)
+    return float(np.mean([np.mean(np.median(errors[:, labels == c], axis=-1)) for c in sorted(set(classes))]))
 
 
 def azimuth_bins(azimuth, k: int) -> np.ndarray:
