@@ -24,7 +24,8 @@ from posepipe.io import contracts as C
 from posepipe.io.runs import trial_dirs
 from posepipe.report.tables import (PAPER_SOURCE, Evaluation, ablation_groups, ablation_table, category_table,
                                     detection_table, load_evaluation, nested_table, paper_results, paper_table,
-                                    quantization_table, side_by_side_conventions, conventions_table)
+                                    quantization_table, side_by_side_conventions, conventions_table, RankedModel,
+                                    ranking, ranking_table)
 from posepipe.core.stage import Argument, Check, Option, Stage
 from posepipe.names import CONVENTION_CHOICES as CONVENTIONS
 from posepipe.pascal3d.layout import CLASSES, SHORT_NAMES
@@ -89,6 +90,31 @@ def _errors(evaluation: Evaluation, convention: str) -> np.ndarray | None:
     except OSError:
         return None
     return np.concatenate(parts) if parts else None
+
+
+def _ranked(evaluation: Evaluation, convention: str) -> RankedModel | None:
+    """An evaluation's per-trial errors for the ranking (None without predictions or a MedErr)."""
+    key = "error" if convention == "camera" else "error_paper"
+    block = evaluation.block(convention) or {}
+    mean = block.get("mean") or {}
+    mederr = (mean.get(MEDERR) or {}).get("mean")
+    if mederr is None:
+        return None
+    try:
+        with h5py.File(evaluation.folder / "predictions.h5", "r") as fh:
+            trials = [fh[k][key][()] for k in sorted(fh, key=_trial_number) if k.startswith("trial-") and key in fh[k]]
+            classes = fh["class"][()].astype(str)
+            objects = fh["object"][()]
+    except (OSError, KeyError):
+        return None
+    if not trials:
+        return None
+    return RankedModel(label=evaluation.label, errors=np.stack(trials), classes=classes, objects=objects,
+                       mederr=float(mederr), acc=(mean.get(ACC) or {}).get("mean"))
+
+
+def _trial_number(name: str) -> int:
+    return int(name.split("-")[1]) if name.startswith("trial-") and name.split("-")[1].isdigit() else -1
 
 
 def _azimuths(evaluation: Evaluation):
@@ -296,8 +322,13 @@ def run(manifest: dict, inputs) -> dict:
                 table = side_by_side_conventions(evaluations, metric)
                 if table:
                     blocks.append(table)
+    rankings = {}
     for convention in present:
         blocks.append(Heading(f"Ground-truth boxes, {convention} convention"))
+        ranked = [r for e in evaluations if (r := _ranked(e, convention)) is not None]
+        if len(ranked) > 1:
+            rankings[convention] = ranking(ranked)
+            blocks.append(ranking_table(rankings[convention], convention))
         for metric in METRICS:
             table = category_table(evaluations, convention, metric)
             if table:
@@ -387,13 +418,14 @@ def run(manifest: dict, inputs) -> dict:
     (out / "report.md").write_text(to_markdown(title, blocks))
     (out / "index.html").write_text(to_html(title, blocks))
     (out / "numbers.json").write_text(json.dumps(_numbers(evaluations), indent=1, sort_keys=True) + "\n")
+    (out / "ranking.json").write_text(json.dumps(rankings, indent=1, sort_keys=True) + "\n")
     tables = sum(1 for b in blocks if hasattr(b, "rows"))
     return {"summary": f"report of {len(evaluations)} evaluation(s): {tables} tables, {len(figures)} figures"}
 
 
 STAGE = Stage(
     name="report",
-    version=2,
+    version=3,
     summary="Tables and figures of every evaluated run, beside the paper's numbers (report.md, index.html).",
     run=run,
     output="report",

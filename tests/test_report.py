@@ -346,3 +346,23 @@ def test_azimuth_polar_labels_do_not_overlap_for_any_number_of_models(models, mo
     monkeypatch.setattr(report_figures, "_png", lambda fig, dpi: (overlaps.extend(_text_overlaps(fig)), png(fig, dpi))[1])
     assert report_figures.azimuth_polar(series)
     assert not overlaps, overlaps
+
+
+def test_report_ranks_models_with_paired_standard_errors(evaluated):
+    """fake-quat's rotations are 3 degrees off fake's on every object: the ranking puts fake
+    first, with the paired standard error of the difference (same objects, same draws) well
+    under what the two standard errors give unpaired."""
+    md = (evaluated / "report/report.md").read_text()
+    rows = table_rows(md, "Ranking by MedErr (camera convention")
+    assert [r[1] for r in sorted(rows.values(), key=lambda r: int(r[0]))] == ["fake (M_G+)", "fake-quat (M_G+)"]
+    ranking = json.loads((evaluated / "report/ranking.json").read_text())
+    first, second = ranking["camera"]
+    mederr = {run: metrics_of(evaluated, run)["metrics"]["camera"]["mean"]["MedErr"]["mean"]
+              for run in ("fake", "fake-quat")}
+    assert first["MedErr"] == mederr["fake"] and second["MedErr"] == mederr["fake-quat"]
+    step = first["next"]
+    assert step["paired"] and step["clear"] and step["difference"] == pytest.approx(mederr["fake-quat"] - mederr["fake"])
+    assert step["standard_error"] < 0.5 * np.hypot(first["standard_error"], second["standard_error"])
+    assert step["clear"] == (step["difference"] > 2 * step["standard_error"])
+    sign = "<" if step["clear"] else "\u2248"
+    assert rows["1"][-1] == ("yes" if step["clear"] else "no") and f"fake (M_G+) {sign} fake-quat (M_G+)" in md

@@ -15,7 +15,9 @@ from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
-from posepipe.evaluation.metrics import ACC, LOWER_IS_BETTER, MEDERR
+import numpy as np
+
+from posepipe.evaluation.metrics import ACC, LOWER_IS_BETTER, MEDERR, mederr_difference, mederr_standard_error
 from posepipe.pascal3d.layout import CLASSES, SHORT_NAMES
 from posepipe.io.runs import FACTORS
 from posepipe.core.tables import fmt_stat  # noqa: F401  (re-exported: the report formats with it)
@@ -102,6 +104,81 @@ def category_table(evaluations: list[Evaluation], convention: str, metric: str) 
                         and len(rows) > 1)
         table.add(cells, bold)
     return table
+
+
+# --------------------------------------------------------------------------- ranking
+
+@dataclass
+class RankedModel:
+    """One evaluation's test errors for the ranking: ``errors`` (trials, N) degrees of the
+    objects ``objects`` (N,) of classes ``classes`` (N,)."""
+
+    label: str
+    errors: np.ndarray
+    classes: np.ndarray
+    objects: np.ndarray
+    mederr: float
+    acc: float | None
+
+
+def ranking(models: list[RankedModel]) -> list[dict]:
+    """The models sorted by MedErr (lower first), each with its bootstrap standard error and
+    the paired difference to the next model (the standard-error convention of
+    posepipe.evaluation.metrics): ``clear`` when the next is worse by more than 2 standard
+    errors of the difference. Models on different objects are compared unpaired (the standard
+    errors combined in quadrature)."""
+    models = sorted(models, key=lambda m: (m.mederr, m.label))
+    rows = []
+    for i, m in enumerate(models):
+        row = {"label": m.label, "trials": int(m.errors.shape[0]), MEDERR: m.mederr, ACC: m.acc,
+               "standard_error": mederr_standard_error(m.errors, m.classes)}
+        if i + 1 < len(models):
+            nxt = models[i + 1]
+            if np.array_equal(m.objects, nxt.objects) and np.array_equal(m.classes, nxt.classes):
+                difference, se = mederr_difference(m.errors, nxt.errors, m.classes)
+                paired = True
+            else:
+                se_a, se_b = row["standard_error"], mederr_standard_error(nxt.errors, nxt.classes)
+                difference = nxt.mederr - m.mederr
+                se = None if se_a is None or se_b is None else float(np.hypot(se_a, se_b))
+                paired = False
+            row["next"] = {"label": nxt.label, "difference": float(difference), "standard_error": se,
+                           "paired": paired, "clear": bool(se is not None and difference > 2.0 * se)}
+        rows.append(row)
+    return rows
+
+
+def ranking_table(rows: list[dict], convention: str) -> Table | None:
+    if not rows:
+        return None
+    table = Table(title=f"Ranking by MedErr ({convention} convention; degrees, lower is better): standard errors "
+                        "by bootstrap over the test objects, each model against the next one below it",
+                  header=["rank", "model", "trials", "MedErr", "SE", ACC, "next model worse by", "clear (> 2 SE)"])
+    for i, row in enumerate(rows):
+        nxt = row.get("next")
+        if nxt is None:
+            step, clear = "", ""
+        else:
+            se = "" if nxt["standard_error"] is None else f" ± {nxt['standard_error']:.1f}"
+            step = f"{nxt['difference']:+.1f}{se}" + ("" if nxt["paired"] else " (unpaired)")
+            clear = "yes" if nxt["clear"] else "no"
+        table.add([str(i + 1), row["label"], str(row["trials"]), fmt_value(row[MEDERR], MEAN_DIGITS[MEDERR]),
+                   fmt_value(row["standard_error"], 2), fmt_value(row[ACC], MEAN_DIGITS[ACC]), step, clear],
+                  [False, i == 0 and len(rows) > 1] + [False] * 6)
+    table.note = ("In one line: " + ordering_line(rows) + ' ("<": better by more than 2 standard errors of the '
+                  'paired difference; "≈": not distinguishable on these test objects).')
+    return table
+
+
+def ordering_line(rows: list[dict]) -> str:
+    """``a < b ≈ c < d``: the ranking with "<" where a model is clearly better than the next."""
+    parts = []
+    for row in rows:
+        parts.append(row["label"])
+        nxt = row.get("next")
+        if nxt is not None:
+            parts.append("<" if nxt["clear"] else "≈")
+    return " ".join(parts)
 
 
 # --------------------------------------------------------------------------- the paper's numbers
