@@ -24,26 +24,31 @@ def digests(folder: Path) -> dict[str, str]:
             for p in sorted(folder.rglob("*")) if p.is_file() and "posepipe-stage" not in p.name}
 
 
-def chain(jobs: int, workdir: Path, lines: list[str]):
-    steps = [Step("train", {"model": m, **SMALL}, label=f"train {m}", group="train") for m in MODELS]
+def chain(jobs: int, workdir: Path, lines: list[str], group_jobs: int = 0):
+    steps = [Step("train", {"model": m, **SMALL}, label=f"train {m}", group="train", group_jobs=group_jobs)
+             for m in MODELS]
     return run_chain(steps, workdir, runner=Runner(jobs=jobs, show_progress=False), log=lines.append, announce=True)
 
 
 def test_a_group_runs_side_by_side_with_the_bytes_of_one_after_another(tmp_path):
+    """Also with more steps at once than workers (``group_jobs``): the cores shared by the
+    operating system, the bytes unchanged."""
     outputs = {}
-    for jobs in (1, 2):
-        write_fixture(tmp_path / str(jobs))
+    for jobs, group_jobs, at_once in ((1, 0, 1), (2, 0, 2), (2, 3, 3)):
+        folder = tmp_path / f"{jobs}-{group_jobs}"
+        write_fixture(folder)
         lines: list[str] = []
-        results = chain(jobs, tmp_path / str(jobs), lines)
+        results = chain(jobs, folder, lines, group_jobs)
         assert [r.output.name for r in results] == [f"{m}-axis-angle" for m in MODELS]  # in step order
         assert not any(r.skipped for r in results)
         side = [line for line in lines if "side by side" in line]
         assert bool(side) == (jobs == 2), lines  # jobs 1: one after another, no group line
-        outputs[jobs] = {m: digests(tmp_path / str(jobs) / "runs" / f"{m}-axis-angle") for m in MODELS}
-        assert all(any(k.endswith("model.pt") for k in outputs[jobs][m]) for m in MODELS)
-    assert outputs[1] == outputs[2]
+        assert not side or f"{at_once} at a time" in side[0], side
+        outputs[at_once] = {m: digests(folder / "runs" / f"{m}-axis-angle") for m in MODELS}
+        assert all(any(k.endswith("model.pt") for k in outputs[at_once][m]) for m in MODELS)
+    assert outputs[1] == outputs[2] == outputs[3]
     lines = []
-    again = chain(2, tmp_path / "2", lines)
+    again = chain(2, tmp_path / "2-0", lines)
     assert all(r.skipped for r in again)
     assert not any("side by side" in line for line in lines)  # checked in the parent: no worker started
     assert sum("up to date" in line for line in lines) == len(MODELS)

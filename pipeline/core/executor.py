@@ -254,7 +254,11 @@ class Step:
     step's :class:`StageResult` and the steps still to run, e.g. to hand the run that ``train``
     made over to ``evaluate``. ``group``: a name shared by consecutive steps that read none of
     each other's outputs (e.g. the demo's trainings of different models), which
-    :func:`run_chain` may run side by side.
+    :func:`run_chain` may run side by side. ``group_jobs`` (read from a group's first step):
+    how many of the group run at once, 0 for the runner's ``--jobs``; more than the cores makes
+    the operating system share them, so that no core idles at the end when the steps take
+    about as long as each other and are more than the cores (5 trainings on 2 cores: 2 + 2 + 1
+    leaves one idle for a whole training, 5 at once do not).
     """
 
     stage: Stage | str
@@ -262,6 +266,7 @@ class Step:
     label: str = ""
     after: object = None  # callable(StageResult, list[Step]) -> None
     group: str = ""  # consecutive steps of one group are independent: run side by side (see run_chain)
+    group_jobs: int = 0  # steps of the group at once (0: the runner's jobs)
 
     @property
     def name(self) -> str:
@@ -328,7 +333,8 @@ def run_chain(steps: list[Step], workdir: Path | str, force: bool = False, runne
 def _run_group(group: list[Step], done: int, total: int, workdir, force: bool, runner: Runner, log,
                verbose: bool, announce: bool) -> list[StageResult]:
     """A group of independent steps: the up-to-date ones checked here, the others side by side in
-    ``runner``'s workers (one step a worker, at most ``runner.jobs`` at once), results in order."""
+    ``runner``'s workers (one step a worker, at most ``group_jobs`` of the first step or else
+    ``runner.jobs`` at once), results in order."""
     workdir = Path(workdir).absolute()
     number = {id(step): done + k + 1 for k, step in enumerate(group)}
 
@@ -349,12 +355,13 @@ def _run_group(group: list[Step], done: int, total: int, workdir, force: bool, r
     digests.save()
     if not stale:
         return [results[id(step)] for step in group]
+    at_once = min(group[0].group_jobs or runner.jobs, len(stale))
     if announce:
         log(f"[{number[id(stale[0])]}-{number[id(stale[-1])]}/{total}] {', '.join(label(s) for s in stale)}: "
-            f"{len(stale)} side by side, {min(runner.jobs, len(stale))} at a time ...")
+            f"{len(stale)} side by side, {at_once} at a time ...")
     start = time.monotonic()
     jobs = [(step.name, str(workdir), step.values, force, verbose) for step in stale]
-    worker = Runner(jobs=min(runner.jobs, len(stale)), backend=runner.backend, scheduler=runner.scheduler,
+    worker = Runner(jobs=at_once, backend=runner.backend, scheduler=runner.scheduler,
                     show_progress=runner.show_progress)
     for step, result in zip(stale, worker.map(_execute_in_worker, jobs, desc="side by side", unit="step",
                                                batch_size=1)):
