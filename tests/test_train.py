@@ -271,7 +271,8 @@ def test_precision_auto_picks_bf16_only_where_native_and_useful(monkeypatch):
     cpu = torch.device("cpu")
     monkeypatch.setattr(loop, "bf16_native", lambda device: True)
     assert loop.resolve_precision("auto", cpu, "resnet18_s2") == "bf16"
-    assert loop.resolve_precision("auto", cpu, "small_flat") == "fp32"
+    assert loop.resolve_precision("auto", cpu, "small_flat") == "bf16"
+    assert loop.resolve_precision("auto", cpu, "small") == "fp32"
     assert loop.resolve_precision("fp32", cpu, "resnet18_s2") == "fp32"
     monkeypatch.setattr(loop, "bf16_native", lambda device: False)
     assert loop.resolve_precision("auto", cpu, "resnet18_s2") == "fp32"

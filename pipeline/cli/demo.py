@@ -64,12 +64,16 @@ def demo_plan(s: dict) -> list[tuple[str, dict]]:
 
 def run_demo(workdir: Path, quick: bool, runner: Runner, log, force: bool = False, verbose: bool = False,
              manifest_file: Path | None = None) -> Path:
-    plan = demo_plan(demo_settings(quick, manifest_file))
+    settings = demo_settings(quick, manifest_file)
+    plan = demo_plan(settings)
     start = time.monotonic()
     # the trainings read only the data stages' outputs: side by side, one a worker process (each
-    # with the manifest's torch threads, so the bytes are those of one after another)
+    # with the manifest's torch threads, so the bytes are those of one after another), all of
+    # them at once with trainings_at_once (the cores shared: none idles at the end)
+    at_once = int(settings.get("trainings_at_once", 0))
     steps = [Step(name, values, label=name + (f" {values['model']}" if "model" in values else "")
-                  + (f" {values['run']}" if "run" in values else ""), group="train" if name == "train" else "")
+                  + (f" {values['run']}" if "run" in values else ""), group="train" if name == "train" else "",
+                  group_jobs=at_once if name == "train" else 0)
              for name, values in plan]
     results = run_chain(steps, workdir, force=force, runner=runner, log=log, verbose=verbose, announce=True)
     last = results[-1].output if results else Path(workdir)

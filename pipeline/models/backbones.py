@@ -35,8 +35,11 @@ FEATURE_DIM = {"resnet50": 2048, "resnet18": 512, "vgg13_bn": 4096, "small": 128
 # keys of the removed last layer in a full torchvision state_dict
 _LAST_LAYER = {"resnet50": ("fc.",), "resnet18": ("fc.",), "vgg13_bn": ("classifier.6.",), "small": (),
                "small_flat": (), "resnet18_s2": ("fc.",)}
-# networks whose speed is bound by GroupNorm / small convolutions: bf16 autocast does not pay on CPU
-GROUPNORM_BOUND = ("small", "small_flat")
+# networks that precision "auto" keeps in fp32: the small CNN (GroupNorm and global average
+# pooling; bf16 measured 0.7x-1.35x of fp32 on a loaded CPU, and the tests that train it have their
+# tolerances in fp32). small_flat is not here: bf16 measured 1.21x (loop) to 1.37x (training) faster
+# at equal accuracy (docs/train.md)
+FP32_BY_DEFAULT = ("small",)
 # our own networks: no torchvision weights exist for them
 UNTRAINED_ONLY = ("small", "small_flat", "resnet18_s2")
 

@@ -123,11 +123,11 @@ def bf16_native(device: torch.device) -> bool:
 
 def resolve_precision(name: str, device: torch.device, backbone: str) -> str:
     """``fp32`` or ``bf16`` for the manifest's ``precision``: ``auto`` is bf16 when the device
-    computes it natively and the network is not GroupNorm-bound (``small``, ``small_flat``:
-    measured no faster in bf16 on CPU), else fp32; ``bf16`` on a device without native bf16 is
-    an InputError (it would be emulated, slower than fp32)."""
+    computes it natively and the network is not one kept in fp32
+    (:data:`posepipe.models.backbones.FP32_BY_DEFAULT`: the small CNN), else fp32; ``bf16`` on a
+    device without native bf16 is an InputError (it would be emulated, slower than fp32)."""
     from posepipe.core.errors import InputError
-    from posepipe.models.backbones import GROUPNORM_BOUND
+    from posepipe.models.backbones import FP32_BY_DEFAULT
 
     if name == "fp32":
         return "fp32"
@@ -138,7 +138,7 @@ def resolve_precision(name: str, device: torch.device, backbone: str) -> str:
                              "(CPU: AMX or AVX512-BF16; CUDA: compute capability 8.0+)", path="manifest",
                              hint="use --precision auto or fp32")
         return "bf16"
-    return "bf16" if native and backbone not in GROUPNORM_BOUND else "fp32"
+    return "bf16" if native and backbone not in FP32_BY_DEFAULT else "fp32"
 
 
 def learning_rate(manifest: dict, span: "Phase", epoch: int, step: int, steps: int) -> float:
