@@ -275,28 +275,18 @@ def mean_std(metrics: dict, metric: str) -> tuple[float, float]:
 
 
 def mederr_standard_error(workdir: Path, name: str) -> float:
-    """Bootstrap standard error of the test MedErr (mean over classes of the per-class median,
-    camera convention; objects resampled within each class, 2,000 resamples, seeded), mean over
-    the run's trials."""
+    """Bootstrap standard error of the test MedErr over the run's trials
+    (posepipe.evaluation.metrics.mederr_standard_error: objects resampled within classes)."""
     import h5py
     import numpy as np
-    from scipy.stats import bootstrap
 
-    def mean_of_medians(*samples, axis=-1):
-        return np.mean([np.median(s, axis=axis) for s in samples], axis=0)
+    from posepipe.evaluation.metrics import mederr_standard_error as standard_error
 
-    errors = []
     with h5py.File(workdir / "evaluations" / name / "test" / "predictions.h5", "r") as f:
         classes = f["class"][:].astype(str)
-        for trial in sorted(k for k in f if k.startswith("trial-")):
-            error = f[trial]["error"][:]
-            samples = tuple(error[classes == c] for c in np.unique(classes))
-            if min(len(s) for s in samples) < 2:
-                return float("nan")  # a class with a single test object (the smoke data)
-            result = bootstrap(samples, mean_of_medians, n_resamples=2000, paired=False, vectorized=True,
-                               method="percentile", random_state=0)
-            errors.append(result.standard_error)
-    return float(np.mean(errors))
+        errors = np.stack([f[t]["error"][:] for t in sorted(f) if t.startswith("trial-")])
+    se = standard_error(errors, classes)
+    return float("nan") if se is None else se  # None: a class with a single test object (the smoke data)
 
 
 def paired(label: str, pairs: list[tuple[str, float, float]]) -> str:
@@ -377,7 +367,7 @@ def summarise(workdir: Path, plan: list[dict], cfg: dict, selected: str, seconds
         f"{tiers['converged'][0]} steps x {tiers['converged'][1]} trials (re, rg, c, mg, mg+), selected "
         f"{tiers['selected'][0]} steps (the survey's val-best Bin & Delta model: {selected}). Test split, "
         "ground-truth boxes, camera convention; mean over classes of the per-class value, mean ± std over "
-        "trials; SE: bootstrap standard error of MedErr (objects resampled within classes); val: the held-out "
+        "trials; SE: bootstrap standard error of MedErr over the run's trials (objects resampled within classes); val: the held-out "
         "monitor's val MedErr at the last step (every val crop, mean over trials) and from 3/4 of the steps to "
         f"the end. Wall time {seconds / 60:.0f} min on this machine's 2 cores.",
         "",
