@@ -25,7 +25,7 @@ from posepipe.io.runs import trial_dirs
 from posepipe.report.tables import (PAPER_SOURCE, Evaluation, ablation_groups, ablation_table, category_table,
                                     detection_table, load_evaluation, nested_table, paper_results, paper_table,
                                     quantization_table, side_by_side_conventions, conventions_table, RankedModel,
-                                    ranking, ranking_table)
+                                    paper_claims, paper_claims_table, ranking, ranking_table)
 from posepipe.core.stage import Argument, Check, Option, Stage
 from posepipe.names import CONVENTION_CHOICES as CONVENTIONS
 from posepipe.pascal3d.layout import CLASSES, SHORT_NAMES
@@ -109,8 +109,10 @@ def _ranked(evaluation: Evaluation, convention: str) -> RankedModel | None:
         return None
     if not trials:
         return None
+    info = evaluation.metrics.get("run_info") or {}
     return RankedModel(label=evaluation.label, errors=np.stack(trials), classes=classes, objects=objects,
-                       mederr=float(mederr), acc=(mean.get(ACC) or {}).get("mean"))
+                       mederr=float(mederr), acc=(mean.get(ACC) or {}).get("mean"), model=info.get("model"),
+                       factors=info.get("factors") or {}, steps=info.get("steps"))
 
 
 def _trial_number(name: str) -> int:
@@ -322,13 +324,17 @@ def run(manifest: dict, inputs) -> dict:
                 table = side_by_side_conventions(evaluations, metric)
                 if table:
                     blocks.append(table)
-    rankings = {}
+    rankings, claims = {}, {}
     for convention in present:
         blocks.append(Heading(f"Ground-truth boxes, {convention} convention"))
         ranked = [r for e in evaluations if (r := _ranked(e, convention)) is not None]
         if len(ranked) > 1:
             rankings[convention] = ranking(ranked)
             blocks.append(ranking_table(rankings[convention], convention))
+            claims[convention] = paper_claims(ranked)
+            table = paper_claims_table(claims[convention], convention)
+            if table:
+                blocks.append(table)
         for metric in METRICS:
             table = category_table(evaluations, convention, metric)
             if table:
@@ -418,14 +424,15 @@ def run(manifest: dict, inputs) -> dict:
     (out / "report.md").write_text(to_markdown(title, blocks))
     (out / "index.html").write_text(to_html(title, blocks))
     (out / "numbers.json").write_text(json.dumps(_numbers(evaluations), indent=1, sort_keys=True) + "\n")
-    (out / "ranking.json").write_text(json.dumps(rankings, indent=1, sort_keys=True) + "\n")
+    (out / "ranking.json").write_text(json.dumps({"ranking": rankings, "paper_orderings": claims}, indent=1,
+                                                 sort_keys=True) + "\n")
     tables = sum(1 for b in blocks if hasattr(b, "rows"))
     return {"summary": f"report of {len(evaluations)} evaluation(s): {tables} tables, {len(figures)} figures"}
 
 
 STAGE = Stage(
     name="report",
-    version=3,
+    version=4,
     summary="Tables and figures of every evaluated run, beside the paper's numbers (report.md, index.html).",
     run=run,
     output="report",

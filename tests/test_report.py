@@ -355,7 +355,7 @@ def test_report_ranks_models_with_paired_standard_errors(evaluated):
     md = (evaluated / "report/report.md").read_text()
     rows = table_rows(md, "Ranking by MedErr (camera convention")
     assert [r[1] for r in sorted(rows.values(), key=lambda r: int(r[0]))] == ["fake (M_G+)", "fake-quat (M_G+)"]
-    ranking = json.loads((evaluated / "report/ranking.json").read_text())
+    ranking = json.loads((evaluated / "report/ranking.json").read_text())["ranking"]
     first, second = ranking["camera"]
     mederr = {run: metrics_of(evaluated, run)["metrics"]["camera"]["mean"]["MedErr"]["mean"]
               for run in ("fake", "fake-quat")}
@@ -366,3 +366,42 @@ def test_report_ranks_models_with_paired_standard_errors(evaluated):
     assert step["clear"] == (step["difference"] > 2 * step["standard_error"])
     sign = "<" if step["clear"] else "\u2248"
     assert rows["1"][-1] == ("yes" if step["clear"] else "no") and f"fake (M_G+) {sign} fake-quat (M_G+)" in md
+
+
+def test_paper_orderings_pair_runs_that_differ_in_the_model_only():
+    """Unit test of the claims table on constructed errors: rg is 2 degrees better than re on
+    every object (a clear step), mg and rg level (noise of 2 degrees an object); the 300-step mg has no 300-step partner; two
+    1,200-step c runs make "mg against c" ambiguous, so it is left out."""
+    from posepipe.report.tables import RankedModel, paper_claims
+
+    rng = np.random.default_rng(0)
+    classes = np.repeat(["car", "bus"], 40)
+    objects = np.arange(80)
+    base = rng.gamma(2.0, 8.0, 80)
+
+    def run(label, model, errors, steps=1200, repr_="axis-angle"):
+        errors = np.atleast_2d(errors)
+        mederr = float(np.mean([np.median(errors[0][classes == c]) for c in ("bus", "car")]))
+        return RankedModel(label=label, errors=errors, classes=classes, objects=objects, mederr=mederr, acc=None,
+                           model=model, factors={"repr": repr_, "backbone": "small_flat", "data": "both"},
+                           steps=steps)
+
+    models = [run("re", "re", base + 2.0), run("rg", "rg", base), run("mg-300", "mg", base, steps=300),
+              run("mg", "mg", base + rng.normal(0.0, 2.0, 80)), run("c-a", "c", base), run("c-b", "c", base + 1.0),
+              run("rg-q", "rg", base + 5.0, repr_="quaternion")]
+    rows = {(r["better"], r["worse"]): r for r in paper_claims(models)}
+    assert set(rows) == {("rg", "re"), ("mg", "rg"), ("rg", "rg-q")}
+    step = rows[("rg", "re")]
+    assert step["difference"] == pytest.approx(2.0) and step["paired"] and step["clear"] and step["steps"] == 1200
+    assert rows[("rg", "rg-q")]["claim"] == "axis-angle beats quaternion" and rows[("rg", "rg-q")]["clear"]
+    level = rows[("mg", "rg")]
+    assert not level["clear"] and not level["clearly_reversed"] and level["standard_error"] > 0.1
+
+
+def test_report_tests_the_papers_orderings_its_runs_allow(evaluated):
+    """The fixture's runs are one mg+ in two representations: the one claim they can test."""
+    claims = json.loads((evaluated / "report/ranking.json").read_text())["paper_orderings"]["camera"]
+    assert [(c["claim"], c["better"], c["worse"]) for c in claims] == [
+        ("axis-angle beats quaternion", "fake (M_G+)", "fake-quat (M_G+)")]
+    md = (evaluated / "report/report.md").read_text()
+    assert "The paper's orderings on these runs (camera convention)" in md

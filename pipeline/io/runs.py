@@ -46,7 +46,9 @@ def _scalar(value):
 
 
 def run_info(run_dir: Path) -> dict | None:
-    """``{"model", "label", "convention", "trials", "factors": {factor: value}}`` of a run, None if absent."""
+    """``{"model", "label", "convention", "trials", "steps", "factors": {factor: value}}`` of a run,
+    None if absent. ``steps``: a trial's optimisation steps (warm-up and the model's own epochs
+    times ``data.steps_per_epoch``), None when an epoch is "every real sample once" (0)."""
     path = Path(run_dir) / "run.json"
     try:
         data = json.loads(path.read_text())
@@ -67,7 +69,16 @@ def run_info(run_dir: Path) -> dict | None:
         factors[factor] = _scalar(value)
     model = str(data.get("model", "")) or None
     return {"model": model, "label": PAPER_LABELS.get(model or "", model), "convention": data.get("convention"),
-            "trials": data.get("trials"), "factors": factors}
+            "trials": data.get("trials"), "steps": _steps(data.get("manifest") or {}), "factors": factors}
+
+
+def _steps(manifest: dict) -> int | None:
+    try:
+        per_epoch = int((manifest.get("data") or {}).get("steps_per_epoch") or 0)
+        epochs = int(manifest.get("epochs") or 0) + int((manifest.get("loss") or {}).get("warmup_epochs") or 0)
+    except (TypeError, ValueError, AttributeError):
+        return None
+    return per_epoch * epochs if per_epoch > 0 and epochs > 0 else None
 
 
 def trial_dirs(run_dir: Path) -> list[Path]:

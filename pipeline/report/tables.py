@@ -119,6 +119,19 @@ class RankedModel:
     objects: np.ndarray
     mederr: float
     acc: float | None
+    model: str | None = None
+    factors: dict = field(default_factory=dict)
+    steps: int | None = None
+
+
+def _difference(better: RankedModel, worse: RankedModel) -> tuple[float, float | None, bool]:
+    """MedErr of ``worse`` minus ``better``, its standard error, and whether it was paired (the
+    same objects) or not (the two standard errors in quadrature)."""
+    if np.array_equal(better.objects, worse.objects) and np.array_equal(better.classes, worse.classes):
+        difference, se = mederr_difference(better.errors, worse.errors, better.classes)
+        return float(difference), se, True
+    se_a, se_b = mederr_standard_error(better.errors, better.classes), mederr_standard_error(worse.errors, worse.classes)
+    return worse.mederr - better.mederr, (None if se_a is None or se_b is None else float(np.hypot(se_a, se_b))), False
 
 
 def ranking(models: list[RankedModel]) -> list[dict]:
@@ -134,14 +147,7 @@ def ranking(models: list[RankedModel]) -> list[dict]:
                "standard_error": mederr_standard_error(m.errors, m.classes)}
         if i + 1 < len(models):
             nxt = models[i + 1]
-            if np.array_equal(m.objects, nxt.objects) and np.array_equal(m.classes, nxt.classes):
-                difference, se = mederr_difference(m.errors, nxt.errors, m.classes)
-                paired = True
-            else:
-                se_a, se_b = row["standard_error"], mederr_standard_error(nxt.errors, nxt.classes)
-                difference = nxt.mederr - m.mederr
-                se = None if se_a is None or se_b is None else float(np.hypot(se_a, se_b))
-                paired = False
+            difference, se, paired = _difference(m, nxt)
             row["next"] = {"label": nxt.label, "difference": float(difference), "standard_error": se,
                            "paired": paired, "clear": bool(se is not None and difference > 2.0 * se)}
         rows.append(row)
@@ -167,6 +173,72 @@ def ranking_table(rows: list[dict], convention: str) -> Table | None:
                   [False, i == 0 and len(rows) > 1] + [False] * 6)
     table.note = ("In one line: " + ordering_line(rows) + ' ("<": better by more than 2 standard errors of the '
                   'paired difference; "≈": not distinguishable on these test objects).')
+    return table
+
+
+# The paper's orderings (its Tables 1-3): (the claim, the model it finds better, the worse one).
+PAPER_CLAIMS = (
+    ("the geodesic loss beats the Euclidean one", "rg", "re"),
+    ("Bin & Delta beats regression", "mg", "rg"),
+    ("Bin & Delta beats regression", "mg+", "rg"),
+    ("Bin & Delta beats classification", "mg", "c"),
+    ("Bin & Delta beats classification", "mg+", "c"),
+) + tuple(("one Delta per bin beats one Delta", f"{m}+", m) for m in ("ms", "mg", "mr", "mp", "mx", "mxp", "mle"))
+# what two runs must share to test a claim: the same representation, features, data and steps
+_COMPARABLE = ("repr", "backbone", "data")
+
+
+def paper_claims(models: list[RankedModel]) -> list[dict]:
+    """Each of the paper's orderings that these runs can test: a pair of runs that differ in the
+    model only (same representation, backbone, data and training steps; for "axis-angle beats
+    quaternion", the same model and everything else but the representation), with the
+    difference (worse minus better, degrees: positive where the paper's order holds) and its
+    paired standard error (the convention of posepipe.evaluation.metrics)."""
+    def key(m: RankedModel, skip=()):
+        return tuple(m.factors.get(f) for f in _COMPARABLE if f not in skip) + (m.steps,)
+
+    by_model: dict[tuple, list[RankedModel]] = {}
+    for m in models:
+        by_model.setdefault((m.model, key(m)), []).append(m)
+    pairs = []
+    for claim, better, worse in PAPER_CLAIMS:
+        for (model, k), runs in sorted(by_model.items(), key=lambda kv: str(kv[0])):
+            others = by_model.get((worse, k), [])
+            if model == better and len(runs) == 1 and len(others) == 1:
+                pairs.append((claim, runs[0], others[0]))
+    for m in models:  # axis-angle against quaternion, the same model and everything else
+        if m.factors.get("repr") != "axis-angle":
+            continue
+        twins = [q for q in models if q.model == m.model and q.factors.get("repr") == "quaternion"
+                 and q.steps == m.steps and all(q.factors.get(f) == m.factors.get(f) for f in FACTORS if f != "repr")]
+        if len(twins) == 1:
+            pairs.append(("axis-angle beats quaternion", m, twins[0]))
+    rows = []
+    for claim, better, worse in pairs:
+        difference, se, paired = _difference(better, worse)
+        rows.append({"claim": claim, "better": better.label, "worse": worse.label, "steps": better.steps,
+                     "better_MedErr": better.mederr, "worse_MedErr": worse.mederr, "difference": difference,
+                     "standard_error": se, "paired": paired, "holds": difference > 0,
+                     "clear": bool(se is not None and difference > 2.0 * se),
+                     "clearly_reversed": bool(se is not None and difference < -2.0 * se)})
+    return rows
+
+
+def paper_claims_table(rows: list[dict], convention: str) -> Table | None:
+    if not rows:
+        return None
+    table = Table(title=f"The paper's orderings on these runs ({convention} convention): each pair differs in "
+                        "the model only (or only in the representation); MedErr in degrees",
+                  header=["the paper finds", "better", "worse", "steps", "MedErr", "worse by", "verdict"])
+    for row in rows:
+        se = "" if row["standard_error"] is None else f" ± {row['standard_error']:.1f}"
+        verdict = ("holds, clearly (> 2 SE)" if row["clear"] else "reversed, clearly (> 2 SE)"
+                   if row["clearly_reversed"] else "holds, within 2 SE" if row["holds"] else "reversed, within 2 SE")
+        table.add([row["claim"], row["better"], row["worse"], "-" if row["steps"] is None else str(row["steps"]),
+                   f"{row['better_MedErr']:.2f} / {row['worse_MedErr']:.2f}",
+                   f"{row['difference']:+.1f}{se}" + ("" if row["paired"] else " (unpaired)"), verdict],
+                  [False] * 6 + [row["clear"]])
+    table.note = "SE: the paired bootstrap standard error of the difference (the same test objects, the same draws)."
     return table
 
 
