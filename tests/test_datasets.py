@@ -178,6 +178,7 @@ def test_lazy_jitter_items_are_the_jitter_stages_patches(tmp_path):
     assert not source.stored
     wd = open_workdir(tmp_path)
     assert len(wd.jitter) == len(source) > 1
+    assert not wd.jitter.pixels_stored and wd.crops.pixels_stored
     for i in (0, len(source) - 1):
         patch, row = source[i]
         item = wd.jitter[i]

@@ -192,6 +192,12 @@ class _PoseDataset:
         """The HDF5 dataset of stored pixels (N, S, S, 3), or None where pixels are made per row."""
         return None
 
+    @property
+    def pixels_stored(self) -> bool:
+        """Whether the rows' pixels are stored in the file (else each is made when read: the
+        jitter patches of a lazy ``jitter.h5``, warped from the source photo)."""
+        return self._stored() is not None
+
     # -- process-local file handle
     def __getstate__(self):
         return {**self.__dict__, "_pid": None, "_fh": None}

@@ -31,15 +31,12 @@ import torch
 import torch.nn.functional as F
 
 from posepipe.geometry import so3_torch as geo
+from posepipe.names import AXIS_ANGLE_ONLY, MODELS, REPRS  # noqa: F401  (the vocabulary, stated once there)
 
-REPRS = ("axis-angle", "quaternion")
 POSE_DIM = {"axis-angle": 3, "quaternion": 4}
 
 # family of each model: "regression", "classification" or "bin-delta"; plus whether it has one
-# Delta network per bin (the "+" models)
-MODELS = ("re", "rg", "c", "ms", "ms+", "mg", "mg+", "mr", "mr+", "mp", "mp+", "mx", "mx+", "mxp", "mxp+",
-          "mle", "mle+")
-AXIS_ANGLE_ONLY = ("mr", "mr+", "mle", "mle+")  # their losses use the exponential / logarithm maps
+# Delta network per bin (the "+" models): ModelKind
 
 
 @dataclass(frozen=True)

@@ -236,7 +236,7 @@ class MemoryData:
             position = np.full(len(d), -1, dtype=np.int64)
             position[used] = np.arange(len(used)) + total
             self.position[source] = position
-            if d._stored() is None:
+            if not d.pixels_stored:
                 log(f"warping {len(used)} jitter patches once into memory (jitter.h5 has no stored patches; "
                     f"`posepipe jitter --materialize` stores them)")
             images.append(d.images(used))
