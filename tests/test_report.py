@@ -388,9 +388,9 @@ def test_paper_orderings_pair_runs_that_differ_in_the_model_only():
 
     models = [run("re", "re", base + 2.0), run("rg", "rg", base), run("mg-300", "mg", base, steps=300),
               run("mg", "mg", base + rng.normal(0.0, 2.0, 80)), run("c-a", "c", base), run("c-b", "c", base + 1.0),
-              run("rg-q", "rg", base + 5.0, repr_="quaternion")]
+              run("rg-q", "rg", base + 5.0, repr_="quaternion"), run("c-q", "c", base, repr_="quaternion")]
     rows = {(r["better"], r["worse"]): r for r in paper_claims(models)}
-    assert set(rows) == {("rg", "re"), ("mg", "rg"), ("rg", "rg-q")}
+    assert set(rows) == {("rg", "re"), ("mg", "rg"), ("rg", "rg-q")}  # not c against c-q: two axis-angle c runs
     step = rows[("rg", "re")]
     assert step["difference"] == pytest.approx(2.0) and step["paired"] and step["clear"] and step["steps"] == 1200
     assert rows[("rg", "rg-q")]["claim"] == "axis-angle beats quaternion" and rows[("rg", "rg-q")]["clear"]

@@ -176,7 +176,8 @@ def ranking_table(rows: list[dict], convention: str) -> Table | None:
     return table
 
 
-# The paper's orderings (its Tables 1-3): (the claim, the model it finds better, the worse one).
+# The paper's orderings (its result tables, ../shared/paper): (the claim, the model it finds
+# better, the worse one).
 PAPER_CLAIMS = (
     ("the geodesic loss beats the Euclidean one", "rg", "re"),
     ("Bin & Delta beats regression", "mg", "rg"),
@@ -206,13 +207,14 @@ def paper_claims(models: list[RankedModel]) -> list[dict]:
             others = by_model.get((worse, k), [])
             if model == better and len(runs) == 1 and len(others) == 1:
                 pairs.append((claim, runs[0], others[0]))
-    for m in models:  # axis-angle against quaternion, the same model and everything else
-        if m.factors.get("repr") != "axis-angle":
-            continue
-        twins = [q for q in models if q.model == m.model and q.factors.get("repr") == "quaternion"
-                 and q.steps == m.steps and all(q.factors.get(f) == m.factors.get(f) for f in FACTORS if f != "repr")]
-        if len(twins) == 1:
-            pairs.append(("axis-angle beats quaternion", m, twins[0]))
+    def twins(m: RankedModel, repr_: str) -> list[RankedModel]:  # the same model and all but the representation
+        return [q for q in models if q.model == m.model and q.factors.get("repr") == repr_ and q.steps == m.steps
+                and all(q.factors.get(f) == m.factors.get(f) for f in FACTORS if f != "repr")]
+
+    for m in models:  # axis-angle against quaternion: one run on each side, as above
+        if m.factors.get("repr") == "axis-angle" and len(twins(m, "axis-angle")) == 1 \
+                and len(quaternion := twins(m, "quaternion")) == 1:
+            pairs.append(("axis-angle beats quaternion", m, quaternion[0]))
     rows = []
     for claim, better, worse in pairs:
         difference, se, paired = _difference(better, worse)
