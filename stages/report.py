@@ -313,6 +313,18 @@ def run(manifest: dict, inputs) -> dict:
                        + ", ".join(e.label for e in evaluations)
                        + ". Our numbers are measured on this work directory's data; the paper's numbers "
                          "(where shown) were measured on the real Pascal3D+ test set."))
+    rankings, claims = {}, {}
+    for convention in present:  # the headline first: which run is better, and how clearly
+        ranked = [r for e in evaluations if (r := _ranked(e, convention)) is not None]
+        if len(ranked) > 1:
+            if not rankings:
+                blocks.append(Heading("Ranking of the runs and the paper's orderings (ground-truth boxes)"))
+            rankings[convention] = ranking(ranked)
+            blocks.append(ranking_table(rankings[convention], convention))
+            claims[convention] = paper_claims(ranked)
+            table = paper_claims_table(claims[convention], convention)
+            if table:
+                blocks.append(table)
     if present:
         blocks.append(Heading("Ground-truth boxes, both conventions side by side"))
         for metric in METRICS:
@@ -324,17 +336,8 @@ def run(manifest: dict, inputs) -> dict:
                 table = side_by_side_conventions(evaluations, metric)
                 if table:
                     blocks.append(table)
-    rankings, claims = {}, {}
     for convention in present:
         blocks.append(Heading(f"Ground-truth boxes, {convention} convention"))
-        ranked = [r for e in evaluations if (r := _ranked(e, convention)) is not None]
-        if len(ranked) > 1:
-            rankings[convention] = ranking(ranked)
-            blocks.append(ranking_table(rankings[convention], convention))
-            claims[convention] = paper_claims(ranked)
-            table = paper_claims_table(claims[convention], convention)
-            if table:
-                blocks.append(table)
         for metric in METRICS:
             table = category_table(evaluations, convention, metric)
             if table:
