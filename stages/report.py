@@ -102,7 +102,7 @@ def _ranked(evaluation: Evaluation, convention: str) -> RankedModel | None:
         return None
     try:
         with h5py.File(evaluation.folder / "predictions.h5", "r") as fh:
-            trials = [fh[k][key][()] for k in sorted(fh, key=_trial_number) if k.startswith("trial-") and key in fh[k]]
+            trials = [fh[k][key][()] for k in sorted(fh) if k.startswith("trial-") and key in fh[k]]  # any order: a mean
             classes = fh["class"][()].astype(str)
             objects = fh["object"][()]
     except (OSError, KeyError):
@@ -113,10 +113,6 @@ def _ranked(evaluation: Evaluation, convention: str) -> RankedModel | None:
     return RankedModel(label=evaluation.label, errors=np.stack(trials), classes=classes, objects=objects,
                        mederr=float(mederr), acc=(mean.get(ACC) or {}).get("mean"), model=info.get("model"),
                        factors=info.get("factors") or {}, steps=info.get("steps"))
-
-
-def _trial_number(name: str) -> int:
-    return int(name.split("-")[1]) if name.startswith("trial-") and name.split("-")[1].isdigit() else -1
 
 
 def _azimuths(evaluation: Evaluation):

@@ -178,7 +178,7 @@ def mederr_difference(errors_a, errors_b, classes: Sequence[str], n_resamples: i
     if errors_a.shape[-1] != len(classes) or errors_b.shape[-1] != len(classes):
         raise InputError(f"errors of {errors_a.shape[-1]} and {errors_b.shape[-1]} objects for {len(classes)} "
                          "class names: a paired difference needs the same objects")
-    difference = _mean_class_median(errors_b, classes) - _mean_class_median(errors_a, classes)
+    difference = _statistic(errors_b, classes) - _statistic(errors_a, classes)
     draws = bootstrap_draws(classes, n_resamples, seed)
     if not draws or min(d.shape[1] for d in draws) < 2:
         return difference, None
@@ -186,10 +186,11 @@ def mederr_difference(errors_a, errors_b, classes: Sequence[str], n_resamples: i
     return difference, (float(np.std(replicates, ddof=1)) if np.all(np.isfinite(replicates)) else None)
 
 
-def _mean_class_median(errors: np.ndarray, classes: list) -> float:
-    errors = np.where(np.isnan(errors), np.inf, errors)
+def _statistic(errors: np.ndarray, classes: list) -> float:
+    """The MedErr statistic of the objects themselves: :func:`mederr_replicates` of the one
+    "resample" that takes every object once."""
     labels = np.asarray(classes, dtype=object)
-    return float(np.mean([np.mean(np.median(errors[:, labels == c], axis=-1)) for c in sorted(set(classes))]))
+    return float(mederr_replicates(errors, [np.flatnonzero(labels == c)[None, :] for c in sorted(set(classes))])[0])
 
 
 def azimuth_bins(azimuth, k: int) -> np.ndarray:

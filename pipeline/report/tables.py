@@ -134,6 +134,16 @@ def _difference(better: RankedModel, worse: RankedModel) -> tuple[float, float |
     return worse.mederr - better.mederr, (None if se_a is None or se_b is None else float(np.hypot(se_a, se_b))), False
 
 
+def _clear(difference: float, se: float | None) -> bool:
+    """Whether a difference exceeds 2 of its standard errors (a known one)."""
+    return bool(se is not None and difference > 2.0 * se)
+
+
+def _difference_cell(difference: float, se: float | None, paired: bool) -> str:
+    """``+2.6 ± 1.5``, marked ``(unpaired)`` when the runs were on different objects."""
+    return f"{difference:+.1f}" + ("" if se is None else f" ± {se:.1f}") + ("" if paired else " (unpaired)")
+
+
 def ranking(models: list[RankedModel]) -> list[dict]:
     """The models sorted by MedErr (lower first), each with its bootstrap standard error and
     the paired difference to the next model (the standard-error convention of
@@ -149,7 +159,7 @@ def ranking(models: list[RankedModel]) -> list[dict]:
             nxt = models[i + 1]
             difference, se, paired = _difference(m, nxt)
             row["next"] = {"label": nxt.label, "difference": float(difference), "standard_error": se,
-                           "paired": paired, "clear": bool(se is not None and difference > 2.0 * se)}
+                           "paired": paired, "clear": _clear(difference, se)}
         rows.append(row)
     return rows
 
@@ -165,8 +175,7 @@ def ranking_table(rows: list[dict], convention: str) -> Table | None:
         if nxt is None:
             step, clear = "", ""
         else:
-            se = "" if nxt["standard_error"] is None else f" ± {nxt['standard_error']:.1f}"
-            step = f"{nxt['difference']:+.1f}{se}" + ("" if nxt["paired"] else " (unpaired)")
+            step = _difference_cell(nxt["difference"], nxt["standard_error"], nxt["paired"])
             clear = "yes" if nxt["clear"] else "no"
         table.add([str(i + 1), row["label"], str(row["trials"]), fmt_value(row[MEDERR], MEAN_DIGITS[MEDERR]),
                    fmt_value(row["standard_error"], 2), fmt_value(row[ACC], MEAN_DIGITS[ACC]), step, clear],
@@ -221,8 +230,7 @@ def paper_claims(models: list[RankedModel]) -> list[dict]:
         rows.append({"claim": claim, "better": better.label, "worse": worse.label, "steps": better.steps,
                      "better_MedErr": better.mederr, "worse_MedErr": worse.mederr, "difference": difference,
                      "standard_error": se, "paired": paired, "holds": difference > 0,
-                     "clear": bool(se is not None and difference > 2.0 * se),
-                     "clearly_reversed": bool(se is not None and difference < -2.0 * se)})
+                     "clear": _clear(difference, se), "clearly_reversed": _clear(-difference, se)})
     return rows
 
 
@@ -233,12 +241,11 @@ def paper_claims_table(rows: list[dict], convention: str) -> Table | None:
                         "the model only (or only in the representation); MedErr in degrees",
                   header=["the paper finds", "better", "worse", "steps", "MedErr", "worse by", "verdict"])
     for row in rows:
-        se = "" if row["standard_error"] is None else f" ± {row['standard_error']:.1f}"
         verdict = ("holds, clearly (> 2 SE)" if row["clear"] else "reversed, clearly (> 2 SE)"
                    if row["clearly_reversed"] else "holds, within 2 SE" if row["holds"] else "reversed, within 2 SE")
         table.add([row["claim"], row["better"], row["worse"], "-" if row["steps"] is None else str(row["steps"]),
                    f"{row['better_MedErr']:.2f} / {row['worse_MedErr']:.2f}",
-                   f"{row['difference']:+.1f}{se}" + ("" if row["paired"] else " (unpaired)"), verdict],
+                   _difference_cell(row["difference"], row["standard_error"], row["paired"]), verdict],
                   [False] * 6 + [row["clear"]])
     table.note = "SE: the paired bootstrap standard error of the difference (the same test objects, the same draws)."
     return table
