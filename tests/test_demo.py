@@ -43,3 +43,20 @@ def test_second_demo_run_does_no_stage_work(tmp_path):
     ends = [line for line in second.output.splitlines() if line.startswith("[") and "]" in line and ": " in line]
     assert len(ends) == 10 and all(line.endswith(": up to date") for line in ends), second.output
     assert snapshot(workdir) == before
+
+
+def test_trainings_at_once_sets_the_training_groups_width(tmp_path, monkeypatch):
+    """``trainings_at_once`` of manifests/demo.toml reaches the chain as the train steps'
+    ``group_jobs`` (and no other step's); the shipped [full] table trains its five models at once."""
+    from posepipe.cli import demo
+    from posepipe.core.parallel import Runner
+
+    seen = []
+    monkeypatch.setattr(demo, "run_chain", lambda steps, *a, **k: seen.extend(steps) or [])
+    override = tmp_path / "demo.toml"
+    override.write_text("[quick]\ntrainings_at_once = 3\n")
+    demo.run_demo(tmp_path, True, Runner(jobs=2), lambda line: None, manifest_file=override)
+    assert {s.group_jobs for s in seen if s.name == "train"} == {3} and len([s for s in seen if s.name == "train"]) == 2
+    assert {s.group_jobs for s in seen if s.name != "train"} == {0}
+    full = demo.demo_settings(False)
+    assert full["trainings_at_once"] == len(full["models"]) == 5

@@ -403,3 +403,18 @@ def test_a_real_trained_run_through_posepipe_predict(tmp_path):
         rot = fh["trial-0/rotation"][()]
         assert np.isfinite(fh["trial-0/error"][()]).all()
     np.testing.assert_allclose(np.swapaxes(rot, 1, 2) @ rot, np.tile(np.eye(3), (3, 1, 1)), atol=1e-6)
+
+
+def test_run_info_records_a_trials_training_steps(tmp_path):
+    """``steps`` of run_info: (warm-up + model epochs) x data.steps_per_epoch; None for the
+    "every real sample once" epoch (0) or without a manifest."""
+    from posepipe.io.runs import run_info
+
+    def info(manifest):
+        (tmp_path / "run.json").write_text(json.dumps({"model": "mg+", "manifest": manifest}))
+        return run_info(tmp_path)["steps"]
+
+    assert info({"epochs": 2, "data": {"steps_per_epoch": 10}, "loss": {"warmup_epochs": 1}}) == 30
+    assert info({"epochs": 1, "data": {"steps_per_epoch": 600}}) == 600
+    assert info({"epochs": 2, "data": {"steps_per_epoch": 0}}) is None
+    assert info({}) is None

@@ -161,3 +161,21 @@ def test_evaluate_and_report_show_both_conventions_by_default(tmp_path, monkeypa
     side = md[start:md.index("\n**", start + 10)]
     assert "camera convention (the truth)" in side and "paper's convention (comparable" in side
     assert "MedErr: measured here (camera" not in md
+
+
+def test_cpu_recipe_flags_set_their_manifest_keys(tmp_path):
+    from click.testing import CliRunner
+
+    from posepipe.cli.app import main
+
+    result = CliRunner().invoke(main, ["train", "mg+", "--workdir", str(tmp_path), "--show-manifest",
+                                       "--optimizer", "adamw", "--weight-decay", "0.05", "--lr-decay", "0.5",
+                                       "--warmup-steps", "7", "--warmup-epochs", "2"])
+    assert result.exit_code == 0, result.output
+    text = result.output
+    shown = json.loads(text[text.index("{"):text.rindex("}") + 1])
+    assert shown["optim"]["name"] == "adamw" and shown["optim"]["weight_decay"] == 0.05
+    assert shown["optim"]["lr_decay"] == 0.5 and shown["optim"]["warmup_steps"] == 7
+    assert shown["loss"]["warmup_epochs"] == 2
+    bad = CliRunner().invoke(main, ["train", "mg+", "--workdir", str(tmp_path), "--optimizer", "sgd"])
+    assert bad.exit_code != 0 and "sgd" in bad.output
