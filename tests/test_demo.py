@@ -60,3 +60,12 @@ def test_trainings_at_once_sets_the_training_groups_width(tmp_path, monkeypatch)
     assert {s.group_jobs for s in seen if s.name != "train"} == {0}
     full = demo.demo_settings(False)
     assert full["trainings_at_once"] == len(full["models"]) == 5
+
+
+def test_negative_trainings_at_once_is_one_error_line_before_any_stage(tmp_path):
+    (tmp_path / "bad.toml").write_text("[quick]\ntrainings_at_once = -1\n")
+    result = cli(tmp_path / "work", "demo", "--quick", "--jobs", "2", "--manifest", str(tmp_path / "bad.toml"))
+    assert result.exit_code != 0
+    assert result.output.strip().splitlines()[-1].startswith("posepipe: error:") and "bad.toml" in result.output
+    assert "trainings_at_once must be 0" in result.output and "Traceback" not in result.output
+    assert not (tmp_path / "work" / "annotations.h5").exists()  # refused before the chain started

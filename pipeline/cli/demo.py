@@ -10,6 +10,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+from posepipe.core.errors import InputError
 from posepipe.core.executor import Step, run_chain
 from posepipe.core.manifest import manifest_dir, merge, read_toml
 from posepipe.core.parallel import Runner
@@ -70,7 +71,10 @@ def run_demo(workdir: Path, quick: bool, runner: Runner, log, force: bool = Fals
     # the trainings read only the data stages' outputs: side by side, one a worker process (each
     # with the manifest's torch threads, so the bytes are those of one after another), all of
     # them at once with trainings_at_once (the cores shared: none idles at the end)
-    at_once = int(settings.get("trainings_at_once", 0))
+    at_once = int(settings["trainings_at_once"])
+    if at_once < 0:
+        raise InputError(f"trainings_at_once must be 0 (--jobs at a time) or more, got {at_once}",
+                         path=manifest_file or manifest_dir() / "demo.toml")
     steps = [Step(name, values, label=name + (f" {values['model']}" if "model" in values else "")
                   + (f" {values['run']}" if "run" in values else ""), group="train" if name == "train" else "",
                   group_jobs=at_once if name == "train" else 0)
