@@ -1,6 +1,7 @@
 """Training speed: posepipe's training loop against the bare step of the same network.
 
     .venv/bin/python bench/train.py [--quick] [--threads N]
+    .venv/bin/python bench/train.py --device cuda --config resnet50:224:bf16 --config resnet50:224:fp32
 
 For each configuration the same mg+ network (K = 16, one Delta network per bin, per-category
 heads and GroupedBatchNorm), the same 12-category balanced batches (r = 3: 72 images a step)
@@ -15,6 +16,8 @@ and the same precision are trained twice, alternately, in this process:
 
 It prints samples/s of both and the ratio loop / bare (target: >= 0.8). Run it on an
 idle machine: the ratio is robust to steady load, not to load that changes between runs.
+``--device cuda`` measures both on the GPU (the paper's ResNet-50 at 224 px in bf16 and fp32
+with the ``--config`` lines above; a CUDA step is timed to its last kernel).
 """
 
 from __future__ import annotations
@@ -36,43 +39,49 @@ from posepipe.pascal3d.layout import CLASSES  # noqa: E402
 from posepipe.testing.train_fixtures import write_fixture  # noqa: E402
 from posepipe.datasets.sampler import epoch_batches  # noqa: E402
 from posepipe.training.data import MemoryData  # noqa: E402
-from posepipe.training.loop import (build_network, derive_seed, make_optimizer, resolve_precision,  # noqa: E402
-                                    train_trial)
+from posepipe.training.loop import (build_network, derive_seed, make_optimizer, resolve_device,  # noqa: E402
+                                    resolve_precision, train_trial)
 from posepipe.training.run import prepare  # noqa: E402
 
 
-def manifest_for(backbone: str, size: int, precision: str, steps: int) -> dict:
+def manifest_for(backbone: str, size: int, precision: str, steps: int, device: str = "cpu") -> dict:
     stage = load("train")
     m = stage.defaults({"model": "mg+"})
-    m["network"].update({"backbone": backbone, "image_size": size})
+    # random initialisation: speed does not depend on the weights, and no download is needed
+    m["network"].update({"backbone": backbone, "image_size": size, "pretrained": "none"})
     m["data"].update({"steps_per_epoch": steps, "per_category": 3, "workers": 0, "preload": True})
     m["loss"].update({"k": 16, "warmup_epochs": 0})
     m["optim"].update({"name": "adamw", "lr": 2e-3, "weight_decay": 0.05, "schedule": "cosine", "warmup_steps": 2})
-    m.update({"epochs": 1, "device": "cpu", "precision": precision})
+    m.update({"epochs": 1, "device": device, "precision": precision})
     return m
 
 
-def loop_rate(manifest: dict, workdir: Path, data, config, run: int) -> float:
+def loop_rate(manifest: dict, workdir: Path, data, config, run: int, device: torch.device) -> float:
     lines = []
-    train_trial(manifest, config, data, run, workdir / f"loop-{run}", torch.device("cpu"), log=lines.append)
+    train_trial(manifest, config, data, run, workdir / f"loop-{run}", device, log=lines.append)
     line = [x for x in lines if "samples/s" in x][-1]
     return float(line.rsplit(",", 1)[1].split()[0])
 
 
-def bare_rate(manifest: dict, data, config, memory: MemoryData) -> float:
-    device = torch.device("cpu")
+def _synchronize(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def bare_rate(manifest: dict, data, config, memory: MemoryData, device: torch.device) -> float:
     precision = resolve_precision(manifest["precision"], device, config["backbone"])
     model = build_network(manifest, config, data, derive_seed(0, 99))
     fmt = torch.channels_last if precision == "bf16" else torch.contiguous_format
-    model = model.to(memory_format=fmt).train()
+    model = model.to(device, memory_format=fmt).train()
     opt = make_optimizer(model, manifest)
     steps = manifest["data"]["steps_per_epoch"]
     batches = [memory.batch(items) for items in epoch_batches(data, 3, steps, 0, 0, 0, list(range(len(data.classes))))]
+    batches = [{k: v.to(device) if torch.is_tensor(v) else v for k, v in b.items()} for b in batches]
     inputs = [(model.normalise(b["image"]).contiguous(memory_format=fmt), b) for b in batches]
 
     def step(x, b):
         if precision == "bf16":
-            with torch.autocast("cpu", dtype=torch.bfloat16):
+            with torch.autocast(device.type, dtype=torch.bfloat16):
                 out = model(x, b["category"])
         else:
             out = model(x, b["category"])
@@ -83,10 +92,20 @@ def bare_rate(manifest: dict, data, config, memory: MemoryData) -> float:
         loss.backward()
         opt.step()
 
+    _synchronize(device)
     tic = time.monotonic()  # the first step (allocations) counts, as in the loop's rate
     for x, b in inputs:
         step(x, b)
+    _synchronize(device)
     return len(inputs) * len(inputs[0][0]) / (time.monotonic() - tic)
+
+
+def parse_config(text: str) -> tuple[str, int, str]:
+    """``BACKBONE:PX:PRECISION`` (``resnet50:224:bf16``) as a (backbone, size, precision) row."""
+    parts = text.split(":")
+    if len(parts) != 3 or not parts[1].isdigit():
+        raise argparse.ArgumentTypeError(f"{text!r}: expected BACKBONE:PX:PRECISION, e.g. resnet50:224:bf16")
+    return parts[0], int(parts[1]), parts[2]
 
 
 def main(argv=None) -> int:
@@ -94,28 +113,35 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="fewer steps and configurations")
     parser.add_argument("--threads", type=int, default=2, help="torch threads (the manifest's threads)")
     parser.add_argument("--repeats", type=int, default=2, help="alternating loop / bare measurements")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda (the loop's --device)")
+    parser.add_argument("--config", action="append", type=parse_config, metavar="BACKBONE:PX:PRECISION",
+                        help="a configuration to measure instead of the default ones (repeatable), e.g. "
+                             "resnet50:224:bf16")
+    parser.add_argument("--steps", type=int, default=0, help="steps a measurement (default 20, --quick 6)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    steps = 6 if args.quick else 20
+    device = resolve_device(args.device)
+    steps = args.steps or (6 if args.quick else 20)
     configs = [("small_flat", 48, "fp32"), ("small_flat", 48, "bf16"), ("small", 48, "fp32")]
     if not args.quick:
         configs += [("resnet18_s2", 64, "auto"), ("resnet18_s2", 64, "fp32")]
-    print(f"torch {torch.__version__}, {args.threads} threads, {steps} steps of 12 x (3 + 3) = 72 images, "
-          f"best of {args.repeats}")
+    configs = args.config or configs
+    where = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu, {args.threads} threads"
+    print(f"torch {torch.__version__}, {where}, {steps} steps of 12 x (3 + 3) = 72 images, best of {args.repeats}")
     print(f"{'backbone':>12} {'px':>3} {'precision':>9} {'loop':>9} {'bare':>9} {'loop/bare':>9}")
     with tempfile.TemporaryDirectory() as tmp:
         for backbone, size, precision in configs:
             work = Path(tmp) / f"{backbone}-{size}-{precision}"
             write_fixture(work, classes=tuple(CLASSES), rendered_per_class=60, real_per_class=60, size=size, k=16)
-            manifest = manifest_for(backbone, size, precision, steps)
+            manifest = manifest_for(backbone, size, precision, steps, device.type)
             paths = {name: work / f"{name}.h5" for name in ("rendered", "jitter", "dictionary")}
             data, config = prepare(manifest, paths, log=lambda line: None)
             memory = MemoryData(data, log=lambda line: None)
-            picked = resolve_precision(precision, torch.device("cpu"), backbone)
+            picked = resolve_precision(precision, device, backbone)
             loops, bares = [], []
             for run in range(args.repeats):
-                loops.append(loop_rate(manifest, work, data, config, run))
-                bares.append(bare_rate(manifest, data, config, memory))
+                loops.append(loop_rate(manifest, work, data, config, run, device))
+                bares.append(bare_rate(manifest, data, config, memory, device))
             loop, bare = max(loops), max(bares)
             label = precision if precision == picked else f"{precision}>{picked}"
             print(f"{backbone:>12} {size:>3} {label:>9} {loop:9.1f} {bare:9.1f} {loop / bare:9.2f}", flush=True)
