@@ -14,11 +14,11 @@ in three tiers (:data:`TIERS`), run as one chain:
 1. ``survey``: every model of the paper, the quaternion variants of re, rg, mg, mg+ and the data
    ablation of mg+ (rendered only, real only), 300 steps, 1 trial: the orderings between
    families (one Delta per bin, axis-angle vs quaternion) as paired differences;
-2. ``converged``: the headline models (re, rg, c, mg, mg+), 1,200 steps, 3 trials: the paper's
+2. ``converged``: the headline models (re, rg, c, mg, mg+), 2,000 steps, 3 trials: the paper's
    orderings with mean +- std over trials;
 3. ``selected``: the Bin & Delta model with the lowest *val* MedErr of the survey, 2,400 steps.
 
-The Pascal part is large (~150 test objects a class): each MedErr comes with its bootstrap
+The Pascal part is large (~380 test objects a class): each MedErr comes with its bootstrap
 standard error. It is not the paper's configuration (ResNet-50, pretrained, many epochs):
 compare models with each other, not with the paper's numbers. Nothing is selected on the test
 split: the "best model" is the run with the lowest val MedErr.
@@ -53,7 +53,10 @@ BIN_DELTA = [m for m in MODELS if m not in ("re", "rg", "c")]
 RECIPE = {"backbone": "small_flat", "epochs": 1, "steps_per_epoch": 300, "per_category": 6, "lr": 2e-3,
           "warmup_steps": 30, "weight_decay": 0.05, "threads": 1, "monitor_every": 50}
 CONFIG = {
-    "data": {"per_class": 250, "pascal_fraction": 0.6, "pascal_val_fraction": 0.8, "rendered_per_class": 400,
+    # 450 images a class: 100 in the ImageNet part (training), 350 in the Pascal part, of them 320
+    # test and 30 val (the held-out monitor); ~380 test objects a class, so that MedErr's
+    # standard error is under a degree
+    "data": {"per_class": 450, "pascal_fraction": 0.7778, "pascal_val_fraction": 0.9143, "rendered_per_class": 400,
              "size": 48, "heldout_cad": [6], "seed": 0},
     "train": RECIPE,
 }
@@ -61,7 +64,7 @@ CONFIG = {
 # autocast throughout: small_flat's mg+ step side by side with another training ran 1.37x faster
 # than fp32 on this machine (113.5 vs 82.8 s for 300 steps, val MedErr 17.9 vs 20.0, test 19.7
 # vs 18.8: within one trial's spread); docs/train.md.
-TIERS = {"survey": (300, 1, 50, ""), "converged": (1200, 3, 100, "1200steps"),
+TIERS = {"survey": (300, 1, 50, ""), "converged": (2000, 3, 100, "2000steps"),
          "selected": (2400, 1, 100, "2400steps")}
 PRECISION = "bf16"
 SMOKE = {
