@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import pickle
+import warnings
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Iterator
 
@@ -18,6 +19,12 @@ from posepipe.core.errors import InputError
 from posepipe.core.progress import progress
 
 BACKENDS = ("loky", "threading", "dask")
+
+# loky replaces a worker whose memory grew by more than 300 MB over its tasks (its leak check,
+# with psutil), as a training that preloads its images does; the work goes on in a fresh worker
+# and every result comes back, so its warning about it is noise to a user
+warnings.filterwarnings("ignore", message="A worker stopped while some jobs were given to the executor",
+                        category=UserWarning)
 
 
 @dataclass
