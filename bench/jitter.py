@@ -18,8 +18,8 @@ threaded in each), and return the patches to the parent process:
   OpenCV's default PNG settings), as the paper's code stores its patches.
 
 Then the whole stage (``execute_stage``: stage start to renamed output), lazy and
-``--materialize`` with every image codec (bytes on disk per patch beside each), for the
-end-to-end rates, and their ratio to ``naive + PNG`` in the same run. Rates are patches per
+``--materialize`` with every image codec (bytes on disk per sample beside each: one stored
+image a flip pair), for the end-to-end rates, and their ratio to ``naive + PNG`` in the same run. Rates are patches per
 second of wall time; only the ratios mean anything on a machine shared with other work.
 """
 
@@ -47,6 +47,7 @@ from posepipe.jitter.homographies import Guard, project_zero_based  # noqa: E402
 from posepipe.jitter.grid import grid_offsets  # noqa: E402
 from posepipe.jitter.selection import select_crops  # noqa: E402
 from posepipe.io.image_stacks import CODECS  # noqa: E402
+from posepipe.jitter.dataset import JitterSource  # noqa: E402
 from posepipe.jitter.worker import JitterParams, jitter_item, load_cad  # noqa: E402
 from posepipe.core.parallel import Runner  # noqa: E402
 
@@ -105,7 +106,7 @@ def naive_object(job) -> int:
 
 def ours_object(job) -> int:
     result = jitter_item(job, encode=False)
-    return len(result.patches)
+    return len(result.sample_patches())
 
 
 def main() -> None:
@@ -221,19 +222,20 @@ def main() -> None:
             print(f"  {label:18s} {1000 * per:6.3f} ms CPU a patch, about {2 / per:6,.0f}/s on 2 cores, "
                   f"{png_cpu / per:5.1f}x naive + PNG")
 
-        # reading: random single patches, as the training loader and --preview read them
+        # reading: random single samples' patches, as the training loader reads them (JitterSource:
+        # the stored image of the sample's flip pair, mirrored for a flipped sample)
         order = np.random.default_rng(1).permutation(best["stage, lazy (homographies only)"][0])[:500]
-        print("reading 500 random patches one at a time (h5py, the filter pipeline):")
+        print("reading 500 random samples' patches one at a time (JitterSource: h5py, the filter pipeline):")
         for codec in CODECS:
             out = execute_stage("jitter", work, {"size": args.size, "materialize": True, "codec": codec},
                                 force=True, runner=runner).output
             times = []
             for _ in range(args.repeat):
-                with h5py.File(out, "r") as fh:
-                    ds = fh["patches"]
+                with JitterSource(out) as source:
+                    source.patch(0)  # opens the file
                     start = time.perf_counter()
                     for i in order:
-                        ds[int(i)]
+                        source.patch(int(i))
                     times.append(time.perf_counter() - start)
             print(f"  codec {codec:5s}: {1000 * min(times) / len(order):.3f} ms a patch")
 

@@ -15,6 +15,7 @@ from scipy.spatial.transform import Rotation
 from posepipe.core.errors import InputError
 from posepipe.datasets import BalancedBatchSampler, CropsDataset, JitterDataset, RenderedDataset, open_workdir
 from posepipe.io.h5 import create_images, write_strings
+from posepipe.io.images import resize_images
 from posepipe.testing import train_fixtures
 from posepipe.datasets import sampler as batches
 from posepipe.training import data as training_data
@@ -201,3 +202,34 @@ def test_bulk_images_and_soft_labels_are_the_items(workdir):
         soft = ds.dictionary.soft_labels(rows)
         assert np.array_equal(soft, np.stack([ds.dictionary.soft_label(int(row)) for row in rows]))
         assert soft.shape == (len(rows), 4) and np.allclose(soft.sum(1), 1, atol=1e-5)
+
+
+def test_materialised_jitter_items_are_the_lazy_warps_one_image_a_flip_pair(tmp_path):
+    """A materialised jitter.h5 stores one image a flip pair; the dataset's single and bulk
+    reads (resized or not, rows in any order, across read blocks) give every sample the pixels
+    of the lazy file's warp, flipped samples included."""
+    from posepipe.core.executor import execute_stage
+    from posepipe.core.parallel import Runner
+    from posepipe.jitter.dataset import JitterSource, read_sample_patches
+    from posepipe.testing import jitter_fixture
+
+    one = Runner(jobs=1, show_progress=False)
+    jitter_fixture.write_fixture(tmp_path, [jitter_fixture.FixtureObject(), jitter_fixture.FixtureObject(azimuth=200.0)],
+                                 crop_size=32)
+    grid = {"size": 32, "grid.azimuth": [-1.0, 0.0], "grid.elevation": [0.0], "grid.theta": [-2.0, 0.0]}
+    lazy = JitterSource(execute_stage("jitter", tmp_path, grid, runner=one).output, tmp_path / "annotations.h5")
+    warps = np.stack([lazy[i][0] for i in range(len(lazy))])
+    lazy.close()
+    out = execute_stage("jitter", tmp_path, {**grid, "materialize": True}, runner=one).output
+    with h5py.File(out, "r") as fh:
+        flip = fh["flip"][()]
+        assert flip.any() and fh["patches"].shape[0] == (~flip).sum() < len(flip)
+    assert np.array_equal(read_sample_patches(out), warps)
+    rows = np.array([len(warps) - 1, 0, 5, 1, 5, 2, 9, 3])
+    for size in (None, 16):
+        ds = JitterDataset(out, image_size=size)
+        assert ds.pixels_stored and len(ds) == len(warps)
+        expected = warps if size is None else resize_images(warps, size)
+        assert np.array_equal(ds.images(rows, block=4), expected[rows])
+        for row in rows:
+            assert np.array_equal(ds.image(int(row)), expected[row])

@@ -6,7 +6,7 @@ import pytest
 
 from posepipe.core import registry
 from posepipe.core.executor import execute_stage
-from posepipe.jitter.dataset import JitterSource
+from posepipe.jitter.dataset import JitterSource, read_sample_patches
 from posepipe.core.parallel import Runner
 
 ONE = Runner(jobs=1, show_progress=False)
@@ -52,7 +52,7 @@ def test_chain_materialised_validated(chain, mode):
         # the unjittered sample has the crop's label; its pixels match the crop where the
         # crop's box lies inside the image (jitter replicates borders, crop fills them)
         assert np.allclose(fh["rotation"][zero], labels, atol=1e-9)
-        patches = fh["patches"][zero]
+    patches = read_sample_patches(result.output, zero)
     same = np.mean([np.mean(np.abs(p.astype(int) - c.astype(int)) <= 1) for p, c in zip(patches, crop_images)])
     assert same > 0.9
 
@@ -62,8 +62,7 @@ def test_jitter_source_in_dataloader_workers(chain):
     execute_stage("crop", chain, {"size": 32}, force=True, runner=ONE)
     values = {"size": 32, "splits": [], "grid.azimuth": [0.0, 1.0], "grid.elevation": [0.0], "grid.theta": [0.0]}
     materialised = execute_stage("jitter", chain, {**values, "materialize": True}, force=True, runner=ONE)
-    with h5py.File(materialised.output, "r") as fh:
-        stored = fh["patches"][()]
+    stored = read_sample_patches(materialised.output)
     execute_stage("jitter", chain, values, force=True, runner=ONE)
     source = JitterSource(chain / "jitter.h5", chain / "annotations.h5", columns=("object", "azimuth"))
     source[0]  # opened in the parent before the fork: the workers must reopen

@@ -11,7 +11,7 @@ from click.testing import CliRunner
 from posepipe.geometry import so3 as geometry
 from posepipe.core.errors import InputError, ManifestError
 from posepipe.core.executor import execute_stage
-from posepipe.jitter.dataset import JitterSource, warp_patch
+from posepipe.jitter.dataset import JitterSource, read_sample_patches, warp_patch
 from posepipe.testing.jitter_fixture import FixtureObject, car_mesh, plate_mesh, write_fixture
 from posepipe.core.parallel import Runner
 
@@ -36,17 +36,25 @@ def materialised(work):
 
 
 def _read(path):
+    """Every dataset of a jitter.h5, plus ``samples``: each sample's pixels when materialised."""
     with h5py.File(path, "r") as fh:
-        return {k: fh[k][()] for k in fh if k != "_posepipe"}, dict(fh.attrs)
+        data = {k: fh[k][()] for k in fh if k != "_posepipe"}, dict(fh.attrs)
+    if "patches" in data[0]:
+        data[0]["samples"] = read_sample_patches(path)
+    return data
 
 
 def test_smoke_columns_and_counts(work, materialised):
     data, attrs = _read(materialised.output)
     assert materialised.output.name == "jitter.h5"
     n = 2 * 90  # the two training crops, 45 grid poses each, flipped
-    assert data["homography"].shape == (n, 3, 3) and data["patches"].shape == (n, 64, 64, 3)
+    assert data["homography"].shape == (n, 3, 3) and data["samples"].shape == (n, 64, 64, 3)
     assert data["object"].tolist() == [0] * 90 + [1] * 90 and data["crop"].tolist() == [0] * 90 + [1] * 90
     assert data["flip"].tolist() == [False, True] * 90
+    # one stored image a flip pair: the flipped sample is its pair's image mirrored
+    assert data["patches"].shape == (n // 2, 64, 64, 3)
+    assert data["patch"].tolist() == [k // 2 for k in range(n)]
+    assert data["patch_mirrored"].tolist() == [False, True] * 90
     assert attrs["size"] == 64 and attrs["samples"] == n and attrs["objects"] == 2 and attrs["materialized"]
     assert attrs["grid_theta"].tolist() == [-4, -2, 0, 2, 4]
     assert json.loads(attrs["skipped"]) == {r: 0 for r in json.loads(attrs["skipped"])}
@@ -81,13 +89,13 @@ def test_unjittered_patch_is_the_crop_and_flip_mirrors_it(work, materialised):
         crop_h = fh["homography"][0]
     zero = int(np.flatnonzero((np.abs(data["offset"]).sum(1) == 0) & ~data["flip"] & (data["crop"] == 0))[0])
     assert np.allclose(data["homography"][zero], crop_h)
-    assert np.array_equal(data["patches"][zero], crop)
+    assert np.array_equal(data["samples"][zero], crop)
     # bilinear taps of a mirrored grid are the mirrored taps: the flip is an exact mirror
-    assert np.array_equal(data["patches"][zero + 1], crop[:, ::-1])
+    assert np.array_equal(data["samples"][zero + 1], crop[:, ::-1])
 
 
 def test_lazy_equals_materialised_pixels(work, materialised, tmp_path):
-    stored = _read(materialised.output)[0]["patches"]
+    stored = _read(materialised.output)[0]["samples"]
     lazy = execute_stage("jitter", work, SMALL, runner=ONE)
     assert not lazy.skipped
     with h5py.File(lazy.output, "r") as fh:
@@ -240,10 +248,11 @@ def test_jitter_source_stored_patches_and_errors(work, materialised):
 
 @pytest.mark.parametrize("codec", ["zstd", "gzip", "none"])
 def test_every_codec_stores_the_same_patches(work, materialised, codec, tmp_path):
-    stored = _read(materialised.output)[0]["patches"]  # the default codec, lz4
+    stored = _read(materialised.output)[0]  # the default codec, lz4
     out = execute_stage("jitter", work, {**SMALL, "materialize": True, "codec": codec}, runner=ONE).output
     data, attrs = _read(out)
-    assert np.array_equal(data["patches"], stored) and attrs["compression"] == codec
+    assert np.array_equal(data["patches"], stored["patches"]) and attrs["compression"] == codec
+    assert np.array_equal(data["samples"], stored["samples"])
     with h5py.File(out, "r") as fh:
         assert fh["patches"].attrs["codec"] == codec and fh["patches"].chunks == (1, 64, 64, 3)
     execute_stage("jitter", work, {**SMALL, "materialize": True}, runner=ONE)  # back to the default

@@ -17,7 +17,7 @@ import numpy as np
 from posepipe.core.errors import InputError
 from posepipe.io import contracts as C
 from posepipe.io.h5 import read_strings
-from posepipe.io.images import resize_images
+from posepipe.io.images import mirror_where, resize_images
 
 TARGETS = ("rotation", "axis-angle", "quaternion")
 CONVENTIONS = ("camera", "paper")
@@ -189,8 +189,12 @@ class _PoseDataset:
         raise NotImplementedError
 
     def _stored(self):
-        """The HDF5 dataset of stored pixels (N, S, S, 3), or None where pixels are made per row."""
+        """The HDF5 dataset of stored pixels, or None where pixels are made per row."""
         return None
+
+    def _stored_rows(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """Rows of :meth:`_stored` holding file rows ``rows``, and which to mirror (None: none)."""
+        return rows, None
 
     @property
     def pixels_stored(self) -> bool:
@@ -229,14 +233,17 @@ class _PoseDataset:
             return np.stack([self.image(int(row)) for row in rows])
         size = self.image_size or int(stored.shape[1])
         out = np.empty((len(rows), size, size, 3), dtype=np.uint8)
-        order = np.argsort(rows, kind="stable")
-        sorted_rows = rows[order]
+        stored_rows, mirrored = self._stored_rows(rows)
+        order = np.argsort(stored_rows, kind="stable")
+        sorted_rows = stored_rows[order]
         start = 0
-        while start < len(rows):  # one read of each block of file rows that holds wanted rows
+        while start < len(rows):  # one read of each block of stored rows that holds wanted rows
             lo = int(sorted_rows[start]) // block * block
             stop = int(np.searchsorted(sorted_rows, lo + block))
             at = order[start:stop]
             chunk = np.asarray(stored[lo:lo + block], dtype=np.uint8)[sorted_rows[start:stop] - lo]
+            if mirrored is not None:  # mirrored before the resize, as image() does
+                mirror_where(chunk, mirrored[at])
             out[at] = resize_images(chunk, size)
             start = stop
         return out
@@ -334,3 +341,6 @@ class JitterDataset(_PoseDataset):
 
     def _stored(self):
         return self._file()["patches"] if self.source.stored else None
+
+    def _stored_rows(self, rows):
+        return self.source.stored_rows(rows)

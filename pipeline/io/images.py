@@ -147,3 +147,10 @@ def resize_images(images: np.ndarray, size: int) -> np.ndarray:
     interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
     return np.stack([cv2.resize(im, (size, size), interpolation=interp) for im in images])
 
+
+def mirror_where(images: np.ndarray, mirrored) -> np.ndarray:
+    """``images`` (n, H, W, C) with those where ``mirrored`` (n,) mirrored horizontally
+    (``x -> W - 1 - x``), in place; returns ``images``."""
+    for k in np.flatnonzero(np.asarray(mirrored, dtype=bool)):
+        images[k] = cv2.flip(images[k], 1)
+    return images

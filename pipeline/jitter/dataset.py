@@ -28,7 +28,7 @@ import numpy as np
 from posepipe.core.errors import InputError
 from posepipe.io import contracts as C
 from posepipe.io.h5 import read_strings, recorded_root
-from posepipe.io.images import read_image_rgb
+from posepipe.io.images import mirror_where, read_image_rgb
 from posepipe.jitter.homographies import flip_matrix
 
 
@@ -99,6 +99,32 @@ class ImageCache:
         return len(self._images)
 
 
+def stored_rows(fh: h5py.File) -> tuple[np.ndarray, np.ndarray] | None:
+    """Where each sample's pixels are in a materialised ``jitter.h5``: ``(patch, mirrored)``,
+    (N,) rows of ``patches`` and (N,) bool (the sample is that image mirrored, ``x -> S - 1 -
+    x``); None for a file with one stored image a sample (no ``patch`` column)."""
+    if "patch" not in fh:
+        return None
+    return np.asarray(fh["patch"][()], dtype=np.int64), np.asarray(fh["patch_mirrored"][()], dtype=bool)
+
+
+def read_sample_patches(path, rows=None) -> np.ndarray:
+    """The pixels of samples ``rows`` (all by default) of a materialised ``jitter.h5``, uint8
+    (n, S, S, 3) RGB in the order given: what :class:`JitterSource` gives for each (for an
+    export, or a check)."""
+    with C.open_input(Path(path), "jitter", require=("patches",)) as fh:
+        n = int(fh["homography"].shape[0]) if "homography" in fh else int(fh["patches"].shape[0])
+        rows = np.arange(n) if rows is None else np.asarray(rows, dtype=np.int64).reshape(-1)
+        where = stored_rows(fh)
+        if where is None:
+            file_rows, mirrored = rows, np.zeros(len(rows), dtype=bool)
+        else:
+            file_rows, mirrored = where[0][rows], where[1][rows]
+        unique, inverse = np.unique(file_rows, return_inverse=True)
+        images = np.asarray(fh["patches"][unique] if len(unique) else fh["patches"][:0])[inverse.reshape(-1)]
+    return mirror_where(images, mirrored)
+
+
 # Per-sample columns of jitter.h5 returned in each row dict (all that exist in the file).
 ROW_COLUMNS = ("object", "crop", "class", "split", "offset", "flip", "azimuth", "elevation", "theta", "rotation",
                "rotation_paper", "rotvec", "rotvec_paper", "quat", "quat_paper", "homography")
@@ -108,7 +134,8 @@ class JitterSource:
     """Random access to the samples of ``jitter.h5``: ``source[i] -> (patch, row)``.
 
     ``patch``: (size, size, 3) uint8 RGB, read from ``patches`` when the file was
-    materialised (and ``use_stored``), else warped from the source image named by
+    materialised (and ``use_stored``; one image a flip pair, the flipped sample its mirror:
+    :func:`stored_rows`), else warped from the source image named by
     ``annotations.h5`` (attr ``root`` + ``objects/image``). Both give the same pixels.
     ``row``: the sample's columns (see :data:`ROW_COLUMNS`; ``class`` and ``split`` as str,
     ``flip`` as bool, numbers as numpy values), plus ``index`` (the row in jitter.h5).
@@ -124,6 +151,7 @@ class JitterSource:
         self._pid = None
         self._jitter = None
         self._cache = None
+        self._where = None
         with C.open_input(self.jitter_h5, "jitter") as fh:
             for name in ("homography", "object"):
                 if name not in fh:
@@ -156,7 +184,7 @@ class JitterSource:
     def __getstate__(self):
         # open HDF5 handles never cross a process boundary (spawned DataLoader workers)
         state = dict(self.__dict__)
-        state.update(_pid=None, _jitter=None, _cache=None)
+        state.update(_pid=None, _jitter=None, _cache=None, _where=None)
         return state
 
     def _ensure_open(self) -> None:
@@ -167,6 +195,7 @@ class JitterSource:
         # a fresh one (and leave the parent's alone)
         self._jitter = h5py.File(self.jitter_h5, "r")
         self._cache = ImageCache(self.cache_bytes)
+        self._where = stored_rows(self._jitter) if self.stored else None
         self._pid = pid
 
     def close(self) -> None:
@@ -198,12 +227,24 @@ class JitterSource:
         """The pixels of sample ``index`` ((size, size, 3) uint8 RGB)."""
         self._ensure_open()
         if self.stored:
-            return self._jitter["patches"][index]
+            if self._where is None:
+                return self._jitter["patches"][index]
+            image = self._jitter["patches"][int(self._where[0][index])]
+            return cv2.flip(image, 1) if self._where[1][index] else image
         homography = self._jitter["homography"][index] if homography is None else homography
         obj = int(self._jitter["object"][index]) if obj is None else int(obj)
         flip = bool(self._jitter["flip"][index]) if flip is None else bool(flip)
         image = self._cache.get(*self._sources.of(obj))
         return sample_patch(image, homography, flip, self.size)
+
+    def stored_rows(self, indices) -> tuple[np.ndarray, np.ndarray | None]:
+        """Rows of ``patches`` that hold samples ``indices`` and whether each is mirrored (None:
+        none is); only for a file with stored patches."""
+        self._ensure_open()
+        indices = np.asarray(indices, dtype=np.int64)
+        if self._where is None:
+            return indices, None
+        return self._where[0][indices], self._where[1][indices]
 
     def __getitem__(self, index):
         index = int(index)

@@ -27,7 +27,7 @@ def preview_grid(result: ItemResult, crop_image: np.ndarray | None, offsets: np.
     """The grid image (uint8 RGB). ``result`` must hold raw uint8 patches (not compressed)."""
     samples = result.samples
     by_key = {(tuple(o), bool(f)): p for o, f, p in zip(samples.offset.tolist(), samples.flip.tolist(),
-                                                         result.patches)}
+                                                         result.sample_patches())}
     pairs = list(dict.fromkeys(map(tuple, offsets[:, :2].tolist())))
     tilts = list(dict.fromkeys(offsets[:, 2].tolist()))
     flips = (False, True) if flip else (False,)

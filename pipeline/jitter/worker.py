@@ -74,12 +74,23 @@ class WorkItem:
 
 @dataclass
 class ItemResult:
+    """One crop's samples and, materialised, its stored images: ``patches`` holds one image a
+    flip pair (the unflipped warp) or a sample without a pair; sample ``k``'s pixels are
+    ``patches[patch_of[k]]``, mirrored (``x -> S - 1 - x``) where ``mirrored[k]``."""
+
     item: WorkItem
     samples: SampleSet
     patches: list = field(default_factory=list)  # encoded chunks (bytes), or uint8 arrays with encode=False
+    patch_of: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    mirrored: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
 
     def __len__(self) -> int:
         return len(self.samples)
+
+    def sample_patches(self) -> list[np.ndarray]:
+        """Every sample's pixels, uint8 (S, S, 3) (the result of ``encode=False``)."""
+        return [cv2.flip(self.patches[j], 1) if m else self.patches[j]
+                for j, m in zip(self.patch_of.tolist(), self.mirrored.tolist())]
 
 
 def cad_group_names(cad_index: int) -> tuple[str, ...]:
@@ -159,29 +170,34 @@ def jitter_item(job: tuple[JitterParams, WorkItem], encode: bool = True) -> Item
     if params.single_thread:
         _single_thread()
     samples = samples_of(params, item)
-    patches = []
-    if params.materialize and len(samples):
-        image = read_source_image(item.image_path, item.expected_size, item.quarter_turns)
-        check_image_size(image, item)
-        patches = make_patches(image, samples, params.size)
-        if encode:
-            patches = [encode_chunk(p, params.codec) for p in patches]
-    return ItemResult(item=item, samples=samples, patches=patches)
+    if not (params.materialize and len(samples)):
+        return ItemResult(item=item, samples=samples)
+    image = read_source_image(item.image_path, item.expected_size, item.quarter_turns)
+    check_image_size(image, item)
+    patches, patch_of, mirrored = make_patches(image, samples, params.size)
+    if encode:
+        patches = [encode_chunk(p, params.codec) for p in patches]
+    return ItemResult(item=item, samples=samples, patches=patches, patch_of=patch_of, mirrored=mirrored)
 
 
-def make_patches(image: np.ndarray, samples: SampleSet, size: int) -> list[np.ndarray]:
-    """Every sample's patch, as :func:`posepipe.jitter.dataset.sample_patch` makes it, with one
-    warp per flip pair: a flipped sample right after its unflipped one whose homography is
-    ``M @ H`` bit for bit is the mirror of that patch."""
+def make_patches(image: np.ndarray, samples: SampleSet, size: int) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    """The images to store for ``samples`` and where each sample's pixels are: ``(patches,
+    patch_of, mirrored)``, sample ``k`` being ``patches[patch_of[k]]``, mirrored where
+    ``mirrored[k]``; each pixel for pixel :func:`posepipe.jitter.dataset.sample_patch` of its
+    homography. One warp and one stored image a flip pair: a flipped sample right after its
+    unflipped one whose homography is ``M @ H`` bit for bit is the mirror of that patch."""
     mirror = flip_matrix(size)
     patches: list[np.ndarray] = []
+    patch_of = np.zeros(len(samples), dtype=np.int64)
+    mirrored = np.zeros(len(samples), dtype=bool)
     for k, (homography, flipped) in enumerate(zip(samples.homography, samples.flip)):
         if flipped and k > 0 and not samples.flip[k - 1] and np.array_equal(mirror @ homography,
                                                                              samples.homography[k - 1]):
-            patches.append(cv2.flip(patches[-1], 1))  # the mirror; much faster than a strided numpy copy
+            mirrored[k] = True
         else:
             patches.append(sample_patch(image, homography, bool(flipped), size))
-    return patches
+        patch_of[k] = len(patches) - 1
+    return patches, patch_of, mirrored
 
 
 def check_image_size(image: np.ndarray, item: WorkItem) -> None:

@@ -1,5 +1,10 @@
 """Writing ``jitter.h5`` incrementally: per-sample columns and, materialised, the patches.
 
+Materialised, ``patches`` holds one image a flip pair (the unflipped warp; a flipped sample
+is its exact mirror) and the per-sample columns ``patch`` (its row of ``patches``) and
+``patch_mirrored`` say where each sample's pixels are: half the bytes and half the
+compression of one image a sample (readers: :class:`posepipe.jitter.dataset.JitterSource`).
+
 Rows are appended one object at a time as the workers' results arrive (in item order), so
 memory is bounded by a few objects' samples. Patches arrive already encoded by the workers
 (the bytes the HDF5 filter of the dataset's codec stores, see :mod:`posepipe.io.image_stacks`)
@@ -43,6 +48,12 @@ COLUMNS = {
     "quat_paper": (np.float64, (4,)),
 }
 
+# materialised only: where each sample's pixels are in ``patches``
+PATCH_COLUMNS = {
+    "patch": (np.int64, ()),
+    "patch_mirrored": (np.bool_, ()),
+}
+
 
 class JitterWriter:
     """Append each object's samples (and patches) to an open ``jitter.h5``.
@@ -58,12 +69,14 @@ class JitterWriter:
         self.size = int(size)
         self.count = 0  # rows added
         self.written = 0  # rows of the columns already in the file
+        self.stored = 0  # images in ``patches``
         self.codec = codec
+        self.columns = {**COLUMNS, **(PATCH_COLUMNS if materialize else {})}
         self.datasets = {
             name: fh.create_dataset(name, shape=(0,) + shape, maxshape=(None,) + shape, dtype=dtype,
                                     chunks=(ROW_CHUNK,) + shape)
-            for name, (dtype, shape) in COLUMNS.items()}
-        self.pending: dict[str, list] = {name: [] for name in COLUMNS}
+            for name, (dtype, shape) in self.columns.items()}
+        self.pending: dict[str, list] = {name: [] for name in self.columns}
         self.patches = None
         if materialize:
             self.patches = create_image_stack(fh, "patches", 0, self.size, codec, resizable=True)
@@ -77,16 +90,19 @@ class JitterWriter:
                   "offset": samples.offset, "flip": samples.flip, "class": np.array([item.cls] * n, dtype=object),
                   "split": np.array([item.split] * n, dtype=object)}
         values.update({name: samples.targets[name] for name in COLUMNS if name in samples.targets})
-        for name in COLUMNS:
-            self.pending[name].append(values[name])
-        start = self.count
         if self.patches is not None:
-            if len(result.patches) != n:
-                raise ValueError(f"object {item.object}: {len(result.patches)} patches for {n} samples")
-            if self.patches.shape[0] < start + n:  # grow in steps; flush() sets the final size
-                self.patches.resize(max(start + n, self.patches.shape[0] + ROW_CHUNK), axis=0)
+            m = len(result.patches)
+            if len(result.patch_of) != n or m == 0 or result.patch_of.max() >= m:
+                raise ValueError(f"object {item.object}: {m} patches do not cover its {n} samples")
+            start = self.stored
+            if self.patches.shape[0] < start + m:  # grow in steps; flush() sets the final size
+                self.patches.resize(max(start + m, self.patches.shape[0] + ROW_CHUNK), axis=0)
             for k, chunk in enumerate(result.patches):
                 write_chunk(self.patches, start + k, chunk)
+            values.update(patch=start + result.patch_of, patch_mirrored=result.mirrored)
+            self.stored += m
+        for name in self.columns:
+            self.pending[name].append(values[name])
         self.count += n
         if self.count - self.written >= ROW_CHUNK:
             self.flush()
@@ -99,7 +115,7 @@ class JitterWriter:
                 ds[self.written:self.count] = np.concatenate(self.pending[name])
                 self.pending[name] = []
             self.written = self.count
-        if self.patches is not None and self.patches.shape[0] != self.count:
-            self.patches.resize(self.count, axis=0)
+        if self.patches is not None and self.patches.shape[0] != self.stored:
+            self.patches.resize(self.stored, axis=0)
 
     close = flush
