@@ -87,3 +87,17 @@ def test_projective_depth_sign_marks_the_line_at_infinity():
     h = np.array([[1.0, 0, 0], [0, 1.0, 0], [-0.01, 0, 1.0]])  # x = 100 goes to infinity
     assert np.all(projective_depth(h, np.array([[0.0, 0.0], [99.0, 5.0]])) > 0)
     assert projective_depth(h, np.array([[101.0, 0.0]]))[0] < 0
+
+
+def test_a_stack_of_homographies_maps_like_each_one():
+    """apply_homography / projective_depth of (M, 3, 3) give each matrix's result (M, N, ...)."""
+    rng = np.random.default_rng(3)
+    stack = np.eye(3) + rng.normal(0, 0.2, (6, 3, 3))
+    points = rng.uniform(-50, 50, (7, 2))
+    mapped, depth = apply_homography(stack, points), projective_depth(stack, points)
+    assert mapped.shape == (6, 7, 2) and depth.shape == (6, 7)
+    for k, h in enumerate(stack):
+        np.testing.assert_allclose(mapped[k], apply_homography(h, points), rtol=1e-13)
+        np.testing.assert_allclose(depth[k], projective_depth(h, points), rtol=1e-13)
+        homogeneous = np.column_stack([points, np.ones(7)]) @ h.T  # the oracle: H (u, v, 1)
+        np.testing.assert_allclose(mapped[k], homogeneous[:, :2] / homogeneous[:, 2:], rtol=1e-12)

@@ -162,3 +162,31 @@ def test_guards_skip_and_count():
     assert len(area) == 1 and area.skipped == {"area_change": 1}
     conditioned = jitter_object(vertices, VP, (500, 375), frame, PAPER, False, 64, Guard(min_conditioning=0.99))
     assert len(conditioned) == 5 and conditioned.skipped == {"ill_conditioned": 40}
+
+
+def test_horizon_guard_skips_exactly_the_warps_that_send_the_box_to_infinity():
+    """A car seen from close by, offsets of 45 and 40 degrees, the other guards off: the samples
+    skipped as crossing the horizon are those whose warp (fitted one offset at a time here) gives
+    a box corner a projective depth <= 0, in the image or in the crop."""
+    from posepipe.geometry.homography import projective_depth
+    from posepipe.jitter.homographies import out_of_plane_fit, tilt_homography, visible_cad_points
+    from posepipe.testing.jitter_fixture import car_mesh
+
+    vertices, faces, _ = car_mesh()
+    vp = Viewpoint(azimuth=35.0, elevation=0.0, theta=4.0, distance=1.5, focal=1.0, viewport=3000.0, px=260.0, py=190.0)
+    p = project_points(vertices, vp)
+    bbox = [p[:, 0].min(), p[:, 1].min(), p[:, 0].max(), p[:, 1].max()]
+    frame = CropFrame.of_crop(box_crop_homography(bbox, 64), 64, bbox)
+    points = visible_cad_points(vertices, faces, vp, "rendered")
+    grid = grid_offsets([-45, 0, 45], [-40, 0, 40], [-10, 0])
+    samples = jitter_object(points, vp, (500, 375), frame, grid, True, 64,
+                            Guard(paper_factor=1e9, max_area_change=1e9, min_conditioning=0.0))
+    crossing = []
+    for d_az, d_el, d_ct in grid:
+        warp = tilt_homography(vp, d_ct) @ out_of_plane_fit(points, vp, d_az, d_el).matrix
+        depths = np.concatenate([projective_depth(warp, frame.box), projective_depth(frame.homography @ warp, frame.box)])
+        crossing.append(bool(np.any(depths <= 1e-9)))
+    assert 0 < sum(crossing) < len(grid)
+    assert samples.skipped == {"crosses_horizon": 2 * sum(crossing)}
+    kept = [tuple(o) for o, c in zip(grid.tolist(), crossing) if not c]
+    assert [tuple(o) for o in samples.offset[::2].tolist()] == kept

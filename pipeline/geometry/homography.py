@@ -55,25 +55,32 @@ def normalising_transform(points) -> np.ndarray:
 
 
 def apply_homography(matrix, points) -> np.ndarray:
-    """Map (N, 2) points through ``H``; points mapped to infinity (w = 0) come back inf/nan."""
+    """Map (N, 2) points through ``H`` (3, 3), or through each of a stack of them (M, 3, 3) to
+    (M, N, 2); points mapped to infinity (w = 0) come back inf/nan."""
     points = np.asarray(points, dtype=np.float64)
     check_shape("points", points, (2,))
     h = np.asarray(matrix, dtype=np.float64)
-    mapped = points @ h[:2, :2].T + h[:2, 2]
-    w = points @ h[2, :2] + h[2, 2]
+    if h.ndim == 2:
+        mapped = points @ h[:2, :2].T + h[:2, 2]
+    else:
+        mapped = points @ np.swapaxes(h[:, :2, :2], -1, -2) + h[:, None, :2, 2]
+    w = projective_depth(h, points)
     with np.errstate(divide="ignore", invalid="ignore"):
         return mapped / w[..., None]
 
 
 def projective_depth(matrix, points) -> np.ndarray:
-    """The third homogeneous coordinate ``w`` of ``H (u, v, 1)`` for (N, 2) points.
+    """The third homogeneous coordinate ``w`` of ``H (u, v, 1)`` for (N, 2) points: (N,), or
+    (M, N) for a stack of homographies (M, 3, 3).
 
     ``w > 0`` everywhere on a region means the region does not cross the line that ``H``
     sends to infinity, so its image is a proper (bounded, not folded) region.
     """
     points = np.asarray(points, dtype=np.float64)
     h = np.asarray(matrix, dtype=np.float64)
-    return points @ h[2, :2] + h[2, 2]
+    if h.ndim == 2:
+        return points @ h[2, :2] + h[2, 2]
+    return h[:, 2, :2] @ points.T + h[:, 2, 2, None]
 
 
 def fit_homography(src, dst) -> HomographyFit:

@@ -194,10 +194,18 @@ class CropFrame:
 def extent_map(points, target_lo, target_hi) -> np.ndarray:
     """Scale and shift (3, 3) mapping the axis-aligned extent of (N, 2) points onto the
     rectangle ``[target_lo, target_hi]`` (each (2,))."""
-    lo, hi = points.min(axis=0), points.max(axis=0)
+    return extent_maps(np.asarray(points)[None], target_lo, target_hi)[0]
+
+
+def extent_maps(points, target_lo, target_hi) -> np.ndarray:
+    """:func:`extent_map` of each of M point sets (M, N, 2): (M, 3, 3)."""
+    lo, hi = points.min(axis=1), points.max(axis=1)
     scale = (np.asarray(target_hi) - np.asarray(target_lo)) / (hi - lo)
     shift = np.asarray(target_lo) - scale * lo
-    return np.array([[scale[0], 0.0, shift[0]], [0.0, scale[1], shift[1]], [0.0, 0.0, 1.0]])
+    out = np.zeros((len(points), 3, 3))
+    out[:, 0, 0], out[:, 1, 1], out[:, 2, 2] = scale[:, 0], scale[:, 1], 1.0
+    out[:, :2, 2] = shift
+    return out
 
 
 def resize_matrix(from_size: int, to_size: int) -> np.ndarray:
@@ -293,54 +301,51 @@ def jitter_object(points, viewpoint: Viewpoint, image_size: tuple[int, int], cro
     box_in_crop = apply_homography(crop.homography, crop.box)
     target_lo, target_hi = box_in_crop.min(axis=0), box_in_crop.max(axis=0)
     target_area = float(np.prod(target_hi - target_lo))
-    resize = resize_matrix(crop.size, size)
-    mirror = flip_matrix(size)
-    kept: dict[str, list] = {"homography": [], "jitter_homography": [], "frame": [], "offset": [], "flip": []}
-    tilts: dict[float, np.ndarray] = {}
-    for offset in offsets:
-        fit = fits[(offset[0], offset[1])]
-        if isinstance(fit, str):
-            skip(fit)
-            continue
-        if offset[2] not in tilts:
-            tilts[offset[2]] = tilt_homography(viewpoint, offset[2])
-        warp = tilts[offset[2]] @ fit.matrix
+    # every offset at once (one stack of 3 x 3 matrices); a sample that fails a guard is
+    # skipped for the first that fails, in this order: fit, paper, horizon, area
+    reasons = [fit if isinstance(fit, str) else "" for fit in (fits[(o[0], o[1])] for o in offsets.tolist())]
+    fitted = np.flatnonzero([not r for r in reasons])
+    if len(fitted):
+        tilts = {t: tilt_homography(viewpoint, t) for t in dict.fromkeys(offsets[fitted, 2].tolist())}
+        warp = np.matmul(np.stack([tilts[offsets[i, 2]] for i in fitted]),
+                         np.stack([fits[(offsets[i, 0], offsets[i, 1])].matrix for i in fitted]))
         corners = apply_homography(warp, image_corners)
-        spread = np.abs(corners[1] - corners[0])
-        if not np.all(np.isfinite(spread)) or (spread[0] > guard.paper_factor * width
-                                                and spread[1] > guard.paper_factor * height):
-            skip("paper_guard")
-            continue
-        to_crop = crop.homography @ warp
-        if np.any(projective_depth(warp, crop.box) <= 1e-9) or np.any(projective_depth(to_crop, crop.box) <= 1e-9):
-            skip("crosses_horizon")
-            continue
+        spread = np.abs(corners[:, 1] - corners[:, 0])
+        paper = ~np.all(np.isfinite(spread), axis=1) | ((spread[:, 0] > guard.paper_factor * width)
+                                                        & (spread[:, 1] > guard.paper_factor * height))
+        to_crop = np.matmul(crop.homography, warp)
+        horizon = (np.any(projective_depth(warp, crop.box) <= 1e-9, axis=1)
+                   | np.any(projective_depth(to_crop, crop.box) <= 1e-9, axis=1))
         warped_box = apply_homography(to_crop, crop.box)
-        change = float(np.prod(np.ptp(warped_box, axis=0))) / target_area
-        if not (np.isfinite(change) and 1.0 / guard.max_area_change <= change <= guard.max_area_change):
-            skip("area_change")
-            continue
-        frame = resize @ extent_map(warped_box, target_lo, target_hi) @ crop.homography
-        patch = frame @ warp
-        if flip:
-            # the stored pair satisfies M @ H_flipped == H_unflipped bit for bit, so a flipped
-            # patch can be made as the mirror of its unflipped warp (jitter_data.sample_patch)
-            flipped_patch = mirror @ patch
-            pair = ((mirror @ flipped_patch, False), (flipped_patch, True))
-        else:
-            pair = ((patch, False),)
-        for homography, flipped in pair:
-            kept["homography"].append(homography)
-            kept["jitter_homography"].append(warp)
-            kept["frame"].append(frame)
-            kept["offset"].append(offset)
-            kept["flip"].append(flipped)
-
-    if kept["offset"]:
-        arrays = {name: np.asarray(values, dtype=bool if name == "flip" else np.float64)
-                  for name, values in kept.items()}
-    else:
+        with np.errstate(all="ignore"):  # boxes sent to infinity: refused by the horizon guard first
+            change = np.prod(np.ptp(warped_box, axis=1), axis=1) / target_area
+            area = ~(np.isfinite(change) & (change >= 1.0 / guard.max_area_change) & (change <= guard.max_area_change))
+        for i, refused in zip(fitted.tolist(), np.where(paper, "paper_guard", np.where(
+                horizon, "crosses_horizon", np.where(area, "area_change", ""))).tolist()):
+            reasons[i] = refused
+        keep = ~(paper | horizon | area)
+        warp, warped_box = warp[keep], warped_box[keep]
+        frame = np.matmul(np.matmul(resize_matrix(crop.size, size), extent_maps(warped_box, target_lo, target_hi)),
+                          crop.homography)
+        patch = np.matmul(frame, warp)
+    for reason in reasons:
+        if reason:
+            skip(reason)
+    kept = np.flatnonzero([not r for r in reasons])
+    if len(kept) == 0:
         arrays = _empty()
+    elif flip:
+        # the stored pair satisfies M @ H_flipped == H_unflipped bit for bit, so a flipped
+        # patch can be made as the mirror of its unflipped warp (jitter_data.sample_patch)
+        mirror = flip_matrix(size)
+        flipped = np.matmul(mirror, patch)
+        pairs = np.stack([np.matmul(mirror, flipped), flipped], axis=1).reshape(-1, 3, 3)
+        arrays = {"homography": pairs, "jitter_homography": np.repeat(warp, 2, axis=0),
+                  "frame": np.repeat(frame, 2, axis=0), "offset": np.repeat(offsets[kept], 2, axis=0),
+                  "flip": np.tile([False, True], len(kept))}
+    else:
+        arrays = {"homography": patch, "jitter_homography": warp, "frame": frame, "offset": offsets[kept],
+                  "flip": np.zeros(len(kept), dtype=bool)}
     conditioning = {key: (fit.conditioning if not isinstance(fit, str) else 0.0) for key, fit in fits.items()}
     return SampleSet(**arrays, targets=targets_of(arrays), skipped=skipped, conditioning=conditioning,
                      visible_count=len(points))
