@@ -297,3 +297,26 @@ def test_bf16_training_has_finite_gradients_at_identity_and_half_turn_targets(wo
         assert all(torch.isfinite(t).all() for t in state.values() if t.is_floating_point()), model
         history = json.loads((run / "trial-0" / "history.json").read_text())["epochs"]
         assert all(np.isfinite(e["loss"]) for e in history) and history[-1]["precision"] == "bf16"
+
+
+def test_training_batch_error_is_the_median_geodesic_angle_in_degrees():
+    """train_error_deg (the convergence figure's training curve) against scipy: the median over
+    the batch of the angle of R_pred^T R_true, in degrees, for a regression and a Bin & Delta model."""
+    from scipy.spatial.transform import Rotation
+
+    from posepipe.training.loop import train_error_deg
+
+    rng = np.random.default_rng(4)
+    true, pred = Rotation.random(9, random_state=1), Rotation.random(9, random_state=2)
+    target = torch.tensor(true.as_rotvec())
+    expected = np.degrees(np.median((pred.inv() * true).magnitude()))
+    got = train_error_deg("re", "axis-angle", {"pose": torch.tensor(pred.as_rotvec())}, target, None)
+    assert got == pytest.approx(expected, abs=1e-9)
+    # mg: the argmax bin's centre composed with its Delta; zero Deltas predict the centre
+    centers = torch.tensor(Rotation.random(4, random_state=3).as_rotvec())
+    logits = torch.tensor(rng.normal(size=(9, 4)))
+    best = logits.argmax(-1)
+    outputs = {"logits": logits, "delta": torch.zeros(9, 3)}  # mg: one Delta network for every bin
+    expected = np.degrees(np.median((Rotation.from_rotvec(centers[best].numpy()).inv() * true).magnitude()))
+    per_sample = centers[None].expand(9, 4, 3)  # each sample's class's centres, as the loop passes them
+    assert train_error_deg("mg", "axis-angle", outputs, target, per_sample) == pytest.approx(expected, abs=1e-9)

@@ -281,16 +281,14 @@ def train_error_deg(model_name: str, repr: str, outputs: dict, target: torch.Ten
                     centers: torch.Tensor | None) -> float:
     """Median geodesic error (degrees) of the batch's predictions against its targets (the
     training-split error of one step, before the step's update)."""
-    from scipy.spatial.transform import Rotation
-
+    from posepipe.geometry.so3 import rotmat_geodesic_distance
     from posepipe.models.losses import predict_rotmat, to_rotmat
 
     with torch.no_grad():
         out64 = {key: v.detach().double() for key, v in outputs.items()}
         pred = predict_rotmat(model_name, repr, out64, None if centers is None else centers.double())
         true = to_rotmat(repr, target.double())
-        rel = torch.linalg.matmul(pred.transpose(-1, -2), true).cpu().numpy()
-    return float(np.degrees(np.median(Rotation.from_matrix(rel).magnitude())))
+    return float(np.degrees(np.median(rotmat_geodesic_distance(pred.cpu().numpy(), true.cpu().numpy()))))
 
 
 def merge_buffers(model: torch.nn.Module, info: DistInfo) -> None:
