@@ -46,8 +46,8 @@ from posepipe.testing.jitter_fixture import FixtureObject, write_fixture  # noqa
 from posepipe.jitter.homographies import Guard, project_zero_based  # noqa: E402
 from posepipe.jitter.grid import grid_offsets  # noqa: E402
 from posepipe.jitter.selection import select_crops  # noqa: E402
-from posepipe.io.image_stacks import CODECS  # noqa: E402
-from posepipe.jitter.dataset import JitterSource  # noqa: E402
+from posepipe.io.image_stacks import CODECS, create_image_stack, encode_chunk, write_chunk  # noqa: E402
+from posepipe.jitter.dataset import JitterSource, read_sample_patches  # noqa: E402
 from posepipe.jitter.worker import JitterParams, jitter_item, load_cad  # noqa: E402
 from posepipe.core.parallel import Runner  # noqa: E402
 
@@ -107,6 +107,20 @@ def naive_object(job) -> int:
 def ours_object(job) -> int:
     result = jitter_item(job, encode=False)
     return len(result.sample_patches())
+
+
+def one_a_sample(src: Path, dst: Path, codec: str) -> None:
+    """A copy of a materialised jitter.h5 with one stored image a sample (``patches[i]`` is
+    sample ``i``, no ``patch`` column): the layout of stage version 2, for the reading figure."""
+    images = read_sample_patches(src)
+    with h5py.File(src, "r") as fh, h5py.File(dst, "w") as out:
+        for name in fh:
+            if name not in ("patches", "patch", "patch_mirrored", "_posepipe"):
+                fh.copy(name, out)
+        out.attrs.update(fh.attrs)
+        stack = create_image_stack(out, "patches", len(images), images.shape[1], codec)
+        for k, image in enumerate(images):
+            write_chunk(stack, k, encode_chunk(image, codec))
 
 
 def main() -> None:
@@ -238,6 +252,19 @@ def main() -> None:
                         source.patch(int(i))
                     times.append(time.perf_counter() - start)
             print(f"  codec {codec:5s}: {1000 * min(times) / len(order):.3f} ms a patch")
+            if codec == CODECS[0]:  # the default: against one stored image a sample, in the same run
+                per_sample = work / "per-sample.h5"
+                one_a_sample(out, per_sample, codec)
+                times = []
+                for _ in range(args.repeat):
+                    with JitterSource(per_sample) as source:
+                        source.patch(0)
+                        start = time.perf_counter()
+                        for i in order:
+                            source.patch(int(i))
+                        times.append(time.perf_counter() - start)
+                print(f"  codec {codec:5s}, one stored image a sample (the layout before): "
+                      f"{1000 * min(times) / len(order):.3f} ms a patch")
 
 if __name__ == "__main__":
     main()

@@ -152,6 +152,7 @@ class JitterSource:
         self._jitter = None
         self._cache = None
         self._where = None
+        self._patches = None
         with C.open_input(self.jitter_h5, "jitter") as fh:
             for name in ("homography", "object"):
                 if name not in fh:
@@ -184,7 +185,7 @@ class JitterSource:
     def __getstate__(self):
         # open HDF5 handles never cross a process boundary (spawned DataLoader workers)
         state = dict(self.__dict__)
-        state.update(_pid=None, _jitter=None, _cache=None, _where=None)
+        state.update(_pid=None, _jitter=None, _cache=None, _where=None, _patches=None)
         return state
 
     def _ensure_open(self) -> None:
@@ -196,12 +197,13 @@ class JitterSource:
         self._jitter = h5py.File(self.jitter_h5, "r")
         self._cache = ImageCache(self.cache_bytes)
         self._where = stored_rows(self._jitter) if self.stored else None
+        self._patches = self._jitter["patches"] if self.stored else None
         self._pid = pid
 
     def close(self) -> None:
         if self._jitter is not None and self._pid == os.getpid():
             self._jitter.close()
-        self._jitter = None
+        self._jitter = self._patches = None
         self._pid = None
 
     def __enter__(self):
@@ -228,8 +230,8 @@ class JitterSource:
         self._ensure_open()
         if self.stored:
             if self._where is None:
-                return self._jitter["patches"][index]
-            image = self._jitter["patches"][int(self._where[0][index])]
+                return self._patches[index]
+            image = self._patches[int(self._where[0][index])]
             return cv2.flip(image, 1) if self._where[1][index] else image
         homography = self._jitter["homography"][index] if homography is None else homography
         obj = int(self._jitter["object"][index]) if obj is None else int(obj)
