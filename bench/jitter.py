@@ -118,7 +118,7 @@ def one_a_sample(src: Path, dst: Path, codec: str) -> None:
             if name not in ("patches", "patch", "patch_mirrored", "_posepipe"):
                 fh.copy(name, out)
         out.attrs.update(fh.attrs)
-        stack = create_image_stack(out, "patches", len(images), images.shape[1], codec)
+        stack = create_image_stack(out, "patches", len(images), images.shape[1], codec, resizable=True)  # as the stage
         for k, image in enumerate(images):
             write_chunk(stack, k, encode_chunk(image, codec))
 
@@ -240,31 +240,29 @@ def main() -> None:
         # the stored image of the sample's flip pair, mirrored for a flipped sample)
         order = np.random.default_rng(1).permutation(best["stage, lazy (homographies only)"][0])[:500]
         print("reading 500 random samples' patches one at a time (JitterSource: h5py, the filter pipeline):")
+
+        def read_time(path: Path) -> float:
+            with JitterSource(path) as source:
+                source.patch(0)  # opens the file
+                start = time.perf_counter()
+                for i in order:
+                    source.patch(int(i))
+                return (time.perf_counter() - start) / len(order)
+
         for codec in CODECS:
             out = execute_stage("jitter", work, {"size": args.size, "materialize": True, "codec": codec},
                                 force=True, runner=runner).output
-            times = []
-            for _ in range(args.repeat):
-                with JitterSource(out) as source:
-                    source.patch(0)  # opens the file
-                    start = time.perf_counter()
-                    for i in order:
-                        source.patch(int(i))
-                    times.append(time.perf_counter() - start)
-            print(f"  codec {codec:5s}: {1000 * min(times) / len(order):.3f} ms a patch")
-            if codec == CODECS[0]:  # the default: against one stored image a sample, in the same run
-                per_sample = work / "per-sample.h5"
-                one_a_sample(out, per_sample, codec)
-                times = []
-                for _ in range(args.repeat):
-                    with JitterSource(per_sample) as source:
-                        source.patch(0)
-                        start = time.perf_counter()
-                        for i in order:
-                            source.patch(int(i))
-                        times.append(time.perf_counter() - start)
-                print(f"  codec {codec:5s}, one stored image a sample (the layout before): "
-                      f"{1000 * min(times) / len(order):.3f} ms a patch")
+            files = {f"codec {codec:5s}": out}
+            if codec == CODECS[0]:  # the default, against one stored image a sample, interleaved
+                files[f"codec {codec:5s}, one stored image a sample (the layout before)"] = work / "per-sample.h5"
+                one_a_sample(out, work / "per-sample.h5", codec)
+            times: dict[str, list[float]] = {label: [] for label in files}
+            for _ in range(max(args.repeat, 3)):
+                for label, path in files.items():
+                    times[label].append(read_time(path))
+            for label, values in times.items():
+                print(f"  {label}: {1000 * min(values):.3f} ms a patch")
+
 
 if __name__ == "__main__":
     main()

@@ -152,5 +152,5 @@ def mirror_where(images: np.ndarray, mirrored) -> np.ndarray:
     """``images`` (n, H, W, C) with those where ``mirrored`` (n,) mirrored horizontally
     (``x -> W - 1 - x``), in place; returns ``images``."""
     for k in np.flatnonzero(np.asarray(mirrored, dtype=bool)):
-        images[k] = cv2.flip(images[k], 1)
+        cv2.flip(images[k], 1, dst=images[k])
     return images

@@ -232,7 +232,9 @@ class JitterSource:
             if self._where is None:
                 return self._patches[index]
             image = self._patches[int(self._where[0][index])]
-            return cv2.flip(image, 1) if self._where[1][index] else image
+            # in place: the array is this call's own, and a second 150 KB allocation costs
+            # more than the mirror itself
+            return cv2.flip(image, 1, dst=image) if self._where[1][index] else image
         homography = self._jitter["homography"][index] if homography is None else homography
         obj = int(self._jitter["object"][index]) if obj is None else int(obj)
         flip = bool(self._jitter["flip"][index]) if flip is None else bool(flip)
