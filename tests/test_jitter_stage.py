@@ -100,6 +100,8 @@ def test_lazy_equals_materialised_pixels(work, materialised, tmp_path):
     assert not lazy.skipped
     with h5py.File(lazy.output, "r") as fh:
         assert "patches" not in fh and fh["homography"].shape == (180, 3, 3)
+    with pytest.raises(InputError, match="no stored patches"):
+        read_sample_patches(lazy.output)
     source = JitterSource(lazy.output, work / "annotations.h5")
     assert len(source) == 180 and not source.stored
     for i in (0, 1, 44, 91, 179):

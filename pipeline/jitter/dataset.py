@@ -99,30 +99,15 @@ class ImageCache:
         return len(self._images)
 
 
-def stored_rows(fh: h5py.File) -> tuple[np.ndarray, np.ndarray] | None:
+def stored_rows(fh: h5py.File) -> tuple[np.ndarray, np.ndarray]:
     """Where each sample's pixels are in a materialised ``jitter.h5``: ``(patch, mirrored)``,
     (N,) rows of ``patches`` and (N,) bool (the sample is that image mirrored, ``x -> S - 1 -
-    x``); None for a file with one stored image a sample (no ``patch`` column)."""
+    x``). A file with one stored image a sample (no ``patch`` column: stage version 2, the
+    test fixtures) has sample ``i`` in row ``i``, unmirrored."""
     if "patch" not in fh:
-        return None
+        n = int(fh["patches"].shape[0])
+        return np.arange(n, dtype=np.int64), np.zeros(n, dtype=bool)
     return np.asarray(fh["patch"][()], dtype=np.int64), np.asarray(fh["patch_mirrored"][()], dtype=bool)
-
-
-def read_sample_patches(path, rows=None) -> np.ndarray:
-    """The pixels of samples ``rows`` (all by default) of a materialised ``jitter.h5``, uint8
-    (n, S, S, 3) RGB in the order given: what :class:`JitterSource` gives for each (for an
-    export, or a check)."""
-    with C.open_input(Path(path), "jitter", require=("patches",)) as fh:
-        n = int(fh["homography"].shape[0]) if "homography" in fh else int(fh["patches"].shape[0])
-        rows = np.arange(n) if rows is None else np.asarray(rows, dtype=np.int64).reshape(-1)
-        where = stored_rows(fh)
-        if where is None:
-            file_rows, mirrored = rows, np.zeros(len(rows), dtype=bool)
-        else:
-            file_rows, mirrored = where[0][rows], where[1][rows]
-        unique, inverse = np.unique(file_rows, return_inverse=True)
-        images = np.asarray(fh["patches"][unique] if len(unique) else fh["patches"][:0])[inverse.reshape(-1)]
-    return mirror_where(images, mirrored)
 
 
 # Per-sample columns of jitter.h5 returned in each row dict (all that exist in the file).
@@ -229,8 +214,6 @@ class JitterSource:
         """The pixels of sample ``index`` ((size, size, 3) uint8 RGB)."""
         self._ensure_open()
         if self.stored:
-            if self._where is None:
-                return self._patches[index]
             image = self._patches[int(self._where[0][index])]
             # in place: the array is this call's own, and a second 150 KB allocation costs
             # more than the mirror itself
@@ -241,13 +224,11 @@ class JitterSource:
         image = self._cache.get(*self._sources.of(obj))
         return sample_patch(image, homography, flip, self.size)
 
-    def stored_rows(self, indices) -> tuple[np.ndarray, np.ndarray | None]:
-        """Rows of ``patches`` that hold samples ``indices`` and whether each is mirrored (None:
-        none is); only for a file with stored patches."""
+    def stored_rows(self, indices) -> tuple[np.ndarray, np.ndarray]:
+        """Rows of ``patches`` that hold samples ``indices`` and whether each is mirrored
+        (:func:`stored_rows`); only for a file with stored patches."""
         self._ensure_open()
         indices = np.asarray(indices, dtype=np.int64)
-        if self._where is None:
-            return indices, None
         return self._where[0][indices], self._where[1][indices]
 
     def __getitem__(self, index):
@@ -259,6 +240,21 @@ class JitterSource:
         row = self.row(index)
         patch = self.patch(index, homography=row.get("homography"), obj=row.get("object"), flip=row.get("flip"))
         return patch, row
+
+
+def read_sample_patches(path, rows=None) -> np.ndarray:
+    """The pixels of samples ``rows`` (all by default) of a materialised ``jitter.h5``, uint8
+    (n, S, S, 3) RGB in the order given: what :class:`JitterSource` gives for each, each stored
+    image read once (for an export, or a check)."""
+    with JitterSource(path) as source:
+        if not source.stored:
+            raise InputError("jitter.h5 has no stored patches", path=path,
+                             hint="`posepipe jitter --materialize` stores them")
+        rows = np.arange(len(source)) if rows is None else np.asarray(rows, dtype=np.int64).reshape(-1)
+        file_rows, mirrored = source.stored_rows(rows)
+        unique, inverse = np.unique(file_rows, return_inverse=True)
+        images = np.asarray(source._patches[unique] if len(unique) else source._patches[:0])[inverse.reshape(-1)]
+    return mirror_where(images, mirrored)
 
 
 class _SourceImages:

@@ -191,14 +191,9 @@ class CropFrame:
         return cls(homography=homography, size=int(size), box=box, turn=turn)
 
 
-def extent_map(points, target_lo, target_hi) -> np.ndarray:
-    """Scale and shift (3, 3) mapping the axis-aligned extent of (N, 2) points onto the
-    rectangle ``[target_lo, target_hi]`` (each (2,))."""
-    return extent_maps(np.asarray(points)[None], target_lo, target_hi)[0]
-
-
 def extent_maps(points, target_lo, target_hi) -> np.ndarray:
-    """:func:`extent_map` of each of M point sets (M, N, 2): (M, 3, 3)."""
+    """For each of M point sets (M, N, 2), the scale and shift (3, 3) mapping its axis-aligned
+    extent onto the rectangle ``[target_lo, target_hi]`` (each (2,)): (M, 3, 3)."""
     lo, hi = points.min(axis=1), points.max(axis=1)
     scale = (np.asarray(target_hi) - np.asarray(target_lo)) / (hi - lo)
     shift = np.asarray(target_lo) - scale * lo
