@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/accuracy.py --workdir bench-accuracy-work        # target <= 90 min on 2 cores
     .venv/bin/python bench/accuracy.py --workdir /tmp/acc --smoke           # a 3-minute dry run
+    .venv/bin/python bench/accuracy.py --workdir /scratch/acc-gpu --gpu     # one mg+ run, ResNet-50, GPU
 
 The data: ``synth pascal3d`` with CAD model 6 of every class held out of the training part
 and the test part showing only that model (``pascal_heldout_only``), so every test image shows
@@ -22,6 +23,10 @@ The Pascal part is large (~380 test objects a class): each MedErr comes with its
 standard error. It is not the paper's configuration (ResNet-50, pretrained, many epochs):
 compare models with each other, not with the paper's numbers. Nothing is selected on the test
 split: the "best model" is the run with the lowest val MedErr.
+
+``--gpu`` trains one mg+ of the paper's network instead (ResNet-50 at 224 px, random
+initialisation, bf16, the converged tier's recipe and steps) on the same data, on CUDA, and writes
+``bench/results/accuracy-gpu.md``; ``--gpu --smoke --device cpu`` checks that path here.
 
 Writes the posepipe report of all runs (``<workdir>/report/``) and ``bench/results/accuracy.md``
 (the tables and the answers to the questions of the README's accuracy section), and prints them.
@@ -74,6 +79,20 @@ SMOKE = {
     "tiers": {"survey": (3, 1, 1, ""), "converged": (4, 2, 2, "4steps"), "selected": (6, 1, 2, "6steps")},
     "k_cap": 8,  # the smoke data has too few rendered poses for the paper's K
 }
+# --gpu: one mg+ run of the paper's network on the benchmark's data, for a GPU machine: ResNet-50
+# at 224 px from random initialisation (a lent machine has no network for ImageNet weights), bf16,
+# the same recipe and step budget as the converged tier, 1 trial; jitter warped on the fly in 8
+# DataLoader workers (materialised 224 px patches of the whole grid would take ~5 GB)
+GPU = {
+    "data": {**CONFIG["data"], "size": 224},
+    "train": {**RECIPE, "backbone": "resnet50", "pretrained": "none", "threads": 4, "workers": 8, "preload": False,
+              "device": "cuda"},
+    "tiers": {"gpu": (2000, 1, 200, "resnet50-224px")},
+    "materialize": False,
+}
+GPU_SMOKE = {**SMOKE, "train": {**SMOKE["train"], **{k: GPU["train"][k] for k in ("backbone", "pretrained", "device")},
+                                "workers": 2, "preload": False},
+             "tiers": {"gpu": (4, 1, 2, "resnet50-smoke")}, "materialize": False}
 
 
 def model_loss(model: str, cfg: dict) -> dict:
@@ -110,9 +129,12 @@ def train_values(model: str, repr_: str, name: str, sources: str, cfg: dict, tri
     values = {"model": model, "repr": repr_, "name": name, "data.sources": sources,
               "network.backbone": t["backbone"], "network.image_size": d["size"], "epochs": t["epochs"],
               "data.steps_per_epoch": t["steps_per_epoch"], "data.per_category": t["per_category"],
-              "data.workers": 0, "data.preload": True, "threads": t["threads"], "optim.name": "adamw",
-              "optim.lr": t["lr"], "optim.schedule": "cosine", "optim.warmup_steps": t["warmup_steps"],
-              "optim.weight_decay": t["weight_decay"], "loss.warmup_epochs": 0, "trials": trials, "device": "cpu"}
+              "data.workers": t.get("workers", 0), "data.preload": t.get("preload", True), "threads": t["threads"],
+              "optim.name": "adamw", "optim.lr": t["lr"], "optim.schedule": "cosine",
+              "optim.warmup_steps": t["warmup_steps"], "optim.weight_decay": t["weight_decay"],
+              "loss.warmup_epochs": 0, "trials": trials, "device": t.get("device", "cpu")}
+    if t.get("pretrained"):
+        values["network.pretrained"] = t["pretrained"]
     dictionary = dictionary_of(model, repr_, cfg)
     if dictionary:
         values["data.dictionary"] = dictionary_file(*dictionary)
@@ -207,21 +229,9 @@ def select_on_val(workdir: Path, plan: list[dict]) -> str:
     return min(candidates, key=lambda r: val_mederr(workdir, run_name(r)))["model"]
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--workdir", type=Path, default=Path("bench-accuracy-work"))
-    parser.add_argument("--smoke", action="store_true", help="tiny data and three models: checks the script")
-    parser.add_argument("--jobs", type=int, default=2)
-    parser.add_argument("--results", type=Path, default=Path(__file__).resolve().parent / "results" / "accuracy.md")
-    args = parser.parse_args()
-    cfg = SMOKE if args.smoke else CONFIG
-    workdir = args.workdir.absolute()
-    runner = Runner(jobs=args.jobs, show_progress=False)
-    start = time.monotonic()
-
-    def log(line: str) -> None:
-        print(f"[{time.monotonic() - start:7.0f} s] {line}", flush=True)
-
+def prepare_data(cfg: dict, workdir: Path, runner: Runner, log) -> None:
+    """The benchmark's data stages: synth Pascal3D+ with the held-out CAD model, rendered images,
+    crops and the paper's jitter grid."""
     d = cfg["data"]
     step(log, "synth-pascal3d", workdir, {"classes": CLASSES, "per_class": d["per_class"], "seed": d["seed"],
                                           "heldout_cad": d["heldout_cad"], "pascal_heldout_only": True,
@@ -232,37 +242,75 @@ def main() -> int:
     step(log, "prepare-pascal3d", workdir, {}, runner)
     step(log, "prepare-renderforcnn", workdir, {"size": d["size"]}, runner)
     step(log, "crop", workdir, {"size": d["size"]}, runner)
-    step(log, "jitter", workdir, {"size": d["size"], "materialize": True}, runner)
+    step(log, "jitter", workdir, {"size": d["size"], "materialize": cfg.get("materialize", True)}, runner)
 
-    survey = survey_plan(args.smoke)
-    dictionaries = {key: None for key in (dictionary_of(r["model"], r["repr"], cfg) for r in survey) if key}
+
+def make_dictionaries(plan: list[dict], cfg: dict, workdir: Path, runner: Runner, log) -> None:
+    dictionaries = {key: None for key in (dictionary_of(r["model"], r["repr"], cfg) for r in plan) if key}
     for (repr_, k, gamma) in sorted(dictionaries):
         out = dictionary_file(repr_, k, gamma)
         step(log, "dictionary", workdir, {"k": k, "repr": repr_, "gamma": gamma, "output": out, "reduce_k": False},
              runner)
 
-    # the survey first: the selected tier's model is chosen on its val MedErr
-    train_side_by_side(survey, cfg, workdir, runner, log)
-    selected = select_on_val(workdir, survey)
-    log(f"selected on val: {selected} ({val_mederr(workdir, run_name(tier_run(selected, 'survey', cfg))):.1f} deg "
-        f"at {tiers_of(cfg)['survey'][0]} steps)")
-    longer = [tier_run(m, "converged", cfg) for m in HEADLINE if not args.smoke or m in ("rg", "mg+")]
-    longer.append(tier_run(selected, "selected", cfg))
-    train_side_by_side(longer, cfg, workdir, runner, log)
 
-    plan = survey + longer
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--workdir", type=Path, default=Path("bench-accuracy-work"))
+    parser.add_argument("--smoke", action="store_true", help="tiny data and three models: checks the script")
+    parser.add_argument("--gpu", action="store_true",
+                        help="one mg+ run of ResNet-50 at 224 px on the same data instead (results/accuracy-gpu.md)")
+    parser.add_argument("--device", default="", help="the training device (default: cuda with --gpu, else cpu)")
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--results", type=Path, default=None,
+                        help="the summary's file (default bench/results/accuracy.md, accuracy-gpu.md with --gpu)")
+    args = parser.parse_args()
+    cfg = (GPU_SMOKE if args.smoke else GPU) if args.gpu else SMOKE if args.smoke else CONFIG
+    if args.device:
+        cfg = {**cfg, "train": {**cfg["train"], "device": args.device}}
+    results = args.results or Path(__file__).resolve().parent / "results" / (
+        "accuracy-gpu.md" if args.gpu else "accuracy.md")
+    workdir = args.workdir.absolute()
+    runner = Runner(jobs=args.jobs, show_progress=False)
+    start = time.monotonic()
+
+    def log(line: str) -> None:
+        print(f"[{time.monotonic() - start:7.0f} s] {line}", flush=True)
+
+    prepare_data(cfg, workdir, runner, log)
+    if args.gpu:
+        plan = [tier_run("mg+", "gpu", cfg)]
+        make_dictionaries(plan, cfg, workdir, runner, log)
+        tic = time.monotonic()
+        train_side_by_side(plan, cfg, workdir, runner, log)
+        train_seconds = time.monotonic() - tic
+        selected = ""
+    else:
+        # the survey first: the selected tier's model is chosen on its val MedErr
+        survey = survey_plan(args.smoke)
+        make_dictionaries(survey, cfg, workdir, runner, log)
+        train_side_by_side(survey, cfg, workdir, runner, log)
+        selected = select_on_val(workdir, survey)
+        log(f"selected on val: {selected} ({val_mederr(workdir, run_name(tier_run(selected, 'survey', cfg))):.1f} "
+            f"deg at {tiers_of(cfg)['survey'][0]} steps)")
+        longer = [tier_run(m, "converged", cfg) for m in HEADLINE if not args.smoke or m in ("rg", "mg+")]
+        longer.append(tier_run(selected, "selected", cfg))
+        train_side_by_side(longer, cfg, workdir, runner, log)
+        plan = survey + longer
     trained = [run_name(r) for r in plan]
     run_chain([Step("evaluate", {"run": name}, label=f"evaluate {name}") for name in trained],
               workdir, runner=runner, log=log, announce=True)
     report = step(log, "report", workdir, {"runs": trained, "title": "posepipe accuracy benchmark (synthetic)"},
                   runner)
 
-    summary = summarise(workdir, plan, cfg, selected, time.monotonic() - start)
+    if args.gpu:
+        summary = summarise_gpu(workdir, plan[0], cfg, train_seconds, time.monotonic() - start)
+    else:
+        summary = summarise(workdir, plan, cfg, selected, time.monotonic() - start)
     print(summary)
     if not args.smoke:
-        args.results.parent.mkdir(parents=True, exist_ok=True)
-        args.results.write_text(summary)
-        log(f"summary written to {args.results}")
+        results.parent.mkdir(parents=True, exist_ok=True)
+        results.write_text(summary)
+        log(f"summary written to {results}")
     log(f"report: {report.output / 'index.html'}")
     return 0
 
@@ -308,6 +356,38 @@ def paired(label: str, pairs: list[tuple[str, float, float]]) -> str:
     each = ", ".join(f"{n} {a:.1f} / {b:.1f}" for n, a, b in pairs)
     return (f"- {label}: {verdict}, by {mean:+.1f} ± {sd:.1f} deg (mean ± std of the {len(diff)} paired "
             f"differences; standard error {sem:.1f}: {sig}). {each}.")
+
+
+def summarise_gpu(workdir: Path, r: dict, cfg: dict, train_seconds: float, seconds: float) -> str:
+    """The --gpu run's table: test MedErr (SE), Acc_pi/6, val MedErr, and the training's samples/s
+    (the train stage's wall time: data loading, the held-out monitor and checkpoints included)."""
+    import torch
+
+    name = run_name(r)
+    m = metrics_of(workdir, name)
+    history = json.loads((workdir / "runs" / name / "trial-0" / "history.json").read_text())
+    samples = sum(e["samples"] for e in history["epochs"])
+    precision = history["epochs"][-1]["precision"]
+    t, d = cfg["train"], cfg["data"]
+    device = t["device"]
+    where = torch.cuda.get_device_name(0) if device.startswith("cuda") and torch.cuda.is_available() else device
+    steps = tiers_of(cfg)[r["tier"]][0]
+    return "\n".join([
+        f"# mg+ with {t['backbone']} at {d['size']} px on {where} (bench/accuracy.py --gpu)",
+        "",
+        f"Data: the benchmark's (bench/results/accuracy.md: test images show only the held-out CAD model "
+        f"{d['heldout_cad']}), crops and jitter at {d['size']} px; {t['backbone']} from random initialisation, "
+        f"{precision}, r = {t['per_category']}, AdamW lr {t['lr']:g} (wd {t['weight_decay']:g}), "
+        f"{t['warmup_steps']} warm-up steps + cosine over {steps} steps, 1 trial, on {where}. Wall time "
+        f"{seconds / 60:.1f} min (data stages included).",
+        "",
+        "| run | steps | samples/s (train stage) | MedErr (deg) | SE | Acc_pi/6 | val MedErr |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+        f"| {name} | {steps} | {samples / train_seconds:.0f} | {mean_std(m, 'MedErr')[0]:.1f} | "
+        f"{mederr_standard_error(workdir, name):.2f} | {mean_std(m, 'Acc_pi/6')[0]:.3f} | "
+        f"{val_mederr(workdir, name):.1f} |",
+        "",
+    ])
 
 
 def summarise(workdir: Path, plan: list[dict], cfg: dict, selected: str, seconds: float) -> str:
