@@ -26,8 +26,10 @@ pytestmark = [pytest.mark.usefixtures("one_torch_thread"), pytest.mark.slow]
 # Steps a phase. mg+ trains one epoch of its ms+ warm-up first (the paper's), and the "epoch"
 # schedule multiplies lr by lr_decay = 0.1 after it, so its own loss runs at lr / 10: at 250 steps
 # one sample stayed at 5.0 degrees (its bin right, p = 0.997, its Delta not yet fitted); at 400,
-# all 20 are under 2.0. No bug: a longer budget for the slower phase.
-STEPS = {"mg+": 400, "mp": 250, "mxp": 250}
+# all 20 were under 2.0 on an Intel CPU with AMX, but one stayed at 5.2 on an AMD EPYC (AVX512-BF16,
+# no AMX: other float kernels, other trajectories); at 600 all 20 are under 1.6 there (mp under
+# 3.1, mxp under 2.3). No bug: a longer budget for the slower phase.
+STEPS = {"mg+": 600, "mp": 250, "mxp": 250}
 
 
 @pytest.fixture(scope="module")
@@ -57,5 +59,5 @@ def test_model_fits_its_20_training_samples_under_5_degrees_through_the_cli(dict
     out = predictor.predict(images, ["car"] * 20)
     errors = np.degrees(geo.rotmat_geodesic_distance(out["rotation"], rotations))
     # measured (seed 0, threads 1): mp and mxp all 20 under 3.5 at 250 steps (at 150 mp's worst was
-    # 5.3); mg+ all 20 under 2.0 at 400 steps a phase.
+    # 5.3); mg+ all 20 under 2.0 at 400 steps a phase on one CPU, under 1.6 at 600 on another (STEPS).
     assert (errors < 5.0).all(), np.round(np.sort(errors), 1)
