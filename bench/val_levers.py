@@ -1,0 +1,75 @@
+"""A lever of bench/accuracy.py measured on val only: one model on the benchmark's data and recipe.
+
+    .venv/bin/python bench/val_levers.py --workdir /tmp/levers --steps 2400,6000
+    .venv/bin/python bench/val_levers.py --workdir /tmp/levers-r400 --rendered 400 --steps 2400
+    .venv/bin/python bench/val_levers.py --workdir /tmp/levers-64 --size 64 --steps 3300
+
+Runs the benchmark's data stages (``bench/accuracy.py``'s CONFIG, with ``--size`` / ``--rendered``
+overriding the crop size and the renders a class), trains ``--model`` (default mxp+, the
+benchmark's selected model) once for each step budget of ``--steps`` with the held-out monitor on
+the val split only, side by side, then scores each run with ``evaluate --split val``: nothing
+on the test split is computed, so a lever can be chosen on what this prints. 1 trial a budget;
+with the benchmark's 30 val images a class (217 objects) the val MedErr moves by ~0.5 degree and
+Acc_pi/6 by ~0.016 (binomial SE) from noise alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("POSEPIPE_PROGRESS", "0")
+
+import accuracy as bench  # noqa: E402  (bench/accuracy.py, beside this file)
+from posepipe.core.executor import Step, execute_stage, run_chain  # noqa: E402
+from posepipe.core.parallel import Runner  # noqa: E402
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--workdir", type=Path, required=True)
+    parser.add_argument("--model", default="mxp+")
+    parser.add_argument("--steps", default="2400", help="step budgets, comma-separated (one run each)")
+    parser.add_argument("--size", type=int, default=bench.CONFIG["data"]["size"])
+    parser.add_argument("--rendered", type=int, default=bench.CONFIG["data"]["rendered_per_class"])
+    parser.add_argument("--jobs", type=int, default=2)
+    args = parser.parse_args()
+    budgets = [int(s) for s in args.steps.split(",")]
+    cfg = {**bench.CONFIG, "data": {**bench.CONFIG["data"], "size": args.size, "rendered_per_class": args.rendered}}
+    workdir = args.workdir.absolute()
+    runner = Runner(jobs=args.jobs, show_progress=False)
+    start = time.monotonic()
+
+    def log(line: str) -> None:
+        print(f"[{time.monotonic() - start:7.0f} s] {line}", flush=True)
+
+    bench.prepare_data(cfg, workdir, runner, log)
+    plan = [{"model": args.model, "repr": "axis-angle", "sources": "both", "name": f"val{b}"} for b in budgets]
+    bench.make_dictionaries(plan, cfg, workdir, runner, log)
+    steps = []
+    for b, r in zip(budgets, plan):
+        tier = {**cfg, "train": {**cfg["train"], "steps_per_epoch": b, "monitor_every": 200,
+                                 "precision": bench.PRECISION}}
+        values = bench.train_values(r["model"], r["repr"], r["name"], r["sources"], tier, 1)
+        values["monitor.splits"] = ["val"]
+        steps.append(Step("train", values, group="train", label=f"train {bench.run_name(r)} ({b} steps)"))
+    run_chain(steps, workdir, runner=runner, log=log, announce=True)
+    print(f"{args.model}, {args.size} px, {args.rendered} renders a class (val split, camera convention):")
+    for b, r in zip(budgets, plan):
+        name = bench.run_name(r)
+        execute_stage("evaluate", workdir, values={"run": name, "split": "val", "convention": "camera"},
+                      runner=runner)
+        mean = json.loads((workdir / "evaluations" / name / "val" / "metrics.json").read_text())
+        mean = mean["metrics"]["camera"]["mean"]
+        curve = " ".join(f"{p['step']}:{p['val']:.1f}" for p in bench.monitor_points(workdir, name)[0])
+        print(f"  {b:5d} steps: val MedErr {mean['MedErr']['mean']:.2f}, Acc_pi/6 {mean['Acc_pi/6']['mean']:.3f}; "
+              f"monitor {curve}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
