@@ -62,7 +62,7 @@ CONFIG = {
     # test and 30 val (the held-out monitor); ~380 test objects a class, so that MedErr's
     # standard error is under a degree. 1,200 renders a class (of the five training CAD models):
     # the selected mxp+ at 2,400 steps had val MedErr 8.0 / Acc_pi/6 0.976 against 9.1 / 0.942 with
-    # 400 (one-off runs on val only, docs/train.md)
+    # 400 (bench/val_levers.py, val only; docs/train.md)
     "data": {"per_class": 450, "pascal_fraction": 0.7778, "pascal_val_fraction": 0.9143, "rendered_per_class": 1200,
              "size": 48, "heldout_cad": [6], "seed": 0},
     "train": RECIPE,
