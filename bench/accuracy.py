@@ -152,11 +152,16 @@ def tiers_of(cfg: dict) -> dict:
     return cfg.get("tiers", TIERS)
 
 
-def tier_cfg(cfg: dict, tier: str) -> dict:
-    """``cfg`` with the tier's step budget, monitor interval and :data:`PRECISION`."""
-    steps, _, every, _ = tiers_of(cfg)[tier]
+def budget_cfg(cfg: dict, steps: int, every: int) -> dict:
+    """``cfg`` with a step budget, a monitor interval and :data:`PRECISION`."""
     return {**cfg, "train": {**cfg["train"], "steps_per_epoch": steps, "monitor_every": every,
                              "precision": PRECISION}}
+
+
+def tier_cfg(cfg: dict, tier: str) -> dict:
+    """``cfg`` with the tier's step budget and monitor interval (:func:`budget_cfg`)."""
+    steps, _, every, _ = tiers_of(cfg)[tier]
+    return budget_cfg(cfg, steps, every)
 
 
 def survey_plan(smoke: bool) -> list[dict]:
@@ -317,8 +322,8 @@ def main() -> int:
     return 0
 
 
-def metrics_of(workdir: Path, name: str) -> dict:
-    return json.loads((workdir / "evaluations" / name / "test" / "metrics.json").read_text())
+def metrics_of(workdir: Path, name: str, split: str = "test") -> dict:
+    return json.loads((workdir / "evaluations" / name / split / "metrics.json").read_text())
 
 
 def mean_std(metrics: dict, metric: str) -> tuple[float, float]:

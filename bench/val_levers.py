@@ -16,7 +16,6 @@ Acc_pi/6 by ~0.016 (binomial SE) from noise alone.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -52,9 +51,7 @@ def main() -> int:
     bench.make_dictionaries(plan, cfg, workdir, runner, log)
     steps = []
     for b, r in zip(budgets, plan):
-        tier = {**cfg, "train": {**cfg["train"], "steps_per_epoch": b, "monitor_every": 200,
-                                 "precision": bench.PRECISION}}
-        values = bench.train_values(r["model"], r["repr"], r["name"], r["sources"], tier, 1)
+        values = bench.train_values(r["model"], r["repr"], r["name"], r["sources"], bench.budget_cfg(cfg, b, 200), 1)
         values["monitor.splits"] = ["val"]
         steps.append(Step("train", values, group="train", label=f"train {bench.run_name(r)} ({b} steps)"))
     run_chain(steps, workdir, runner=runner, log=log, announce=True)
@@ -63,11 +60,10 @@ def main() -> int:
         name = bench.run_name(r)
         execute_stage("evaluate", workdir, values={"run": name, "split": "val", "convention": "camera"},
                       runner=runner)
-        mean = json.loads((workdir / "evaluations" / name / "val" / "metrics.json").read_text())
-        mean = mean["metrics"]["camera"]["mean"]
+        metrics = bench.metrics_of(workdir, name, split="val")
+        med, acc = bench.mean_std(metrics, "MedErr")[0], bench.mean_std(metrics, "Acc_pi/6")[0]
         curve = " ".join(f"{p['step']}:{p['val']:.1f}" for p in bench.monitor_points(workdir, name)[0])
-        print(f"  {b:5d} steps: val MedErr {mean['MedErr']['mean']:.2f}, Acc_pi/6 {mean['Acc_pi/6']['mean']:.3f}; "
-              f"monitor {curve}")
+        print(f"  {b:5d} steps: val MedErr {med:.2f}, Acc_pi/6 {acc:.3f}; monitor {curve}")
     return 0
 
 

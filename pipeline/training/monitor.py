@@ -7,8 +7,8 @@ many a class, a seeded sample, the same for every measurement and model of a see
 crops the last test point is the evaluate stage's ground-truth-box MedErr, up to rounding: the
 monitor runs in the training's precision, the evaluate stage in fp32, so a bf16 run's last val
 point was 8.53 degrees where evaluate gave 8.66), and records it in ``history.json``
-(``monitor``: a list of ``{"step", "<split>": MedErr}``). The report draws these beside the training-batch error
-(``step_train_errors_deg``): the convergence figure.
+(``monitor``: a list of ``{"step", "<split>": MedErr}``). The report draws these beside the
+training-batch error (``step_train_errors_deg``): the convergence figure.
 
 Convention: errors are geodesic distances in degrees between the predicted and the true rotation
     in the run's convention, camera or paper (posepipe.geometry; ``crops.h5``'s ``rotation`` /
