@@ -17,7 +17,8 @@ in three tiers (:data:`TIERS`), run as one chain:
    families (one Delta per bin, axis-angle vs quaternion) as paired differences;
 2. ``converged``: the headline models (re, rg, c, mg, mg+), 2,000 steps, 3 trials: the paper's
    orderings with mean +- std over trials;
-3. ``selected``: the Bin & Delta model with the lowest *val* MedErr of the survey, 2,400 steps.
+3. ``selected``: the :data:`SELECTED` Bin & Delta models with the lowest *val* MedErr of the
+   survey, 2,400 steps each (side by side with the converged tier, on the core it leaves idle).
 
 The Pascal part is large (~380 test objects a class): each MedErr comes with its bootstrap
 standard error. It is not the paper's configuration (ResNet-50, pretrained, many epochs):
@@ -74,6 +75,11 @@ CONFIG = {
 TIERS = {"survey": (300, 1, 50, ""), "converged": (2000, 3, 100, "2000steps"),
          "selected": (2400, 1, 100, "2400steps")}
 PRECISION = "bf16"
+# how many of the survey's val-best Bin & Delta models the selected tier trains: at 300 steps the
+# first two can lie a tenth of a degree of val MedErr apart (mxp 13.2, mxp+ 13.3), closer than one
+# trial's spread, so a single pick is a coin flip; the second fits on the core the converged tier
+# leaves idle (its 15 trainings of 2,000 steps do not split evenly over 2 workers)
+SELECTED = 2
 SMOKE = {
     "data": {"per_class": 12, "pascal_fraction": 0.4, "pascal_val_fraction": 0.5, "rendered_per_class": 40,
              "size": 32, "heldout_cad": [6], "seed": 0},
@@ -230,10 +236,11 @@ def val_mederr(workdir: Path, name: str, at_fraction: float = 1.0) -> float:
     return float(np.mean(values)) if values else float("nan")
 
 
-def select_on_val(workdir: Path, plan: list[dict]) -> str:
-    """The Bin & Delta model (axis-angle, both sources) of ``plan`` with the lowest val MedErr."""
+def select_on_val(workdir: Path, plan: list[dict], count: int = SELECTED) -> list[str]:
+    """The ``count`` Bin & Delta models (axis-angle, both sources) of ``plan`` with the lowest
+    val MedErr, the lowest first."""
     candidates = [r for r in plan if r["model"] in BIN_DELTA and r["repr"] == "axis-angle" and r["sources"] == "both"]
-    return min(candidates, key=lambda r: val_mederr(workdir, run_name(r)))["model"]
+    return [r["model"] for r in sorted(candidates, key=lambda r: val_mederr(workdir, run_name(r)))[:count]]
 
 
 def prepare_data(cfg: dict, workdir: Path, runner: Runner, log) -> None:
@@ -290,17 +297,18 @@ def main() -> int:
         tic = time.monotonic()
         train_side_by_side(plan, cfg, workdir, runner, log)
         train_seconds = time.monotonic() - tic
-        selected = ""
+        selected = []
     else:
-        # the survey first: the selected tier's model is chosen on its val MedErr
+        # the survey first: the selected tier's models are chosen on its val MedErr
         survey = survey_plan(args.smoke)
         make_dictionaries(survey, cfg, workdir, runner, log)
         train_side_by_side(survey, cfg, workdir, runner, log)
         selected = select_on_val(workdir, survey)
-        log(f"selected on val: {selected} ({val_mederr(workdir, run_name(tier_run(selected, 'survey', cfg))):.1f} "
-            f"deg at {tiers_of(cfg)['survey'][0]} steps)")
+        log("selected on val: " + ", ".join(
+            f"{m} ({val_mederr(workdir, run_name(tier_run(m, 'survey', cfg))):.1f} deg)" for m in selected)
+            + f" at {tiers_of(cfg)['survey'][0]} steps")
         longer = [tier_run(m, "converged", cfg) for m in HEADLINE if not args.smoke or m in ("rg", "mg+")]
-        longer.append(tier_run(selected, "selected", cfg))
+        longer += [tier_run(m, "selected", cfg) for m in selected]
         train_side_by_side(longer, cfg, workdir, runner, log)
         plan = survey + longer
     trained = [run_name(r) for r in plan]
@@ -397,7 +405,7 @@ def summarise_gpu(workdir: Path, r: dict, cfg: dict, train_seconds: float, secon
     ])
 
 
-def summarise(workdir: Path, plan: list[dict], cfg: dict, selected: str, seconds: float) -> str:
+def summarise(workdir: Path, plan: list[dict], cfg: dict, selected: list[str], seconds: float) -> str:
     tiers = tiers_of(cfg)
     rows, values, spread, val, late = [], {}, {}, {}, {}
     for r in plan:
@@ -440,8 +448,8 @@ def summarise(workdir: Path, plan: list[dict], cfg: dict, selected: str, seconds
     bd = [get(f"{m}-axis-angle") for m in BIN_DELTA]
     bd = [v for v in bd if v == v]
     best = min(values, key=lambda n: val.get(n, float("inf"))) if values else ""
-    sel = f"{selected}-axis-angle-{tiers['selected'][3]}"
-    converged = [n for n in values if n.endswith(conv) or n == sel]
+    sel = [f"{m}-axis-angle-{tiers['selected'][3]}" for m in selected]
+    converged = [n for n in values if n.endswith(conv) or n in sel]
     gains = {n: late[n] - val[n] for n in converged}
     t = cfg["train"]
     lines = [
@@ -455,7 +463,8 @@ def summarise(workdir: Path, plan: list[dict], cfg: dict, selected: str, seconds
         f"warm-up steps + cosine over each run's steps, the paper's K / alpha / gamma per model. Tiers: survey "
         f"{tiers['survey'][0]} steps x {tiers['survey'][1]} trial (every model), converged "
         f"{tiers['converged'][0]} steps x {tiers['converged'][1]} trials (re, rg, c, mg, mg+), selected "
-        f"{tiers['selected'][0]} steps (the survey's val-best Bin & Delta model: {selected}). Test split, "
+        f"{tiers['selected'][0]} steps (the survey's {len(selected)} val-best Bin & Delta models: "
+        f"{', '.join(selected)}). Test split, "
         "ground-truth boxes, camera convention; mean over classes of the per-class value, mean ± std over "
         "trials; SE: bootstrap standard error of MedErr over the run's trials (objects resampled within classes); val: the held-out "
         "monitor's val MedErr at the last step (every val crop, mean over trials) and from 3/4 of the steps to "
