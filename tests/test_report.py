@@ -348,6 +348,86 @@ def test_azimuth_polar_labels_do_not_overlap_for_any_number_of_models(models, mo
     assert not overlaps, overlaps
 
 
+def _legend_and_plot_area(fig):
+    """The drawn legend's and the axes' plotting area's boxes (display pixels)."""
+    fig.canvas.draw()
+    ax = fig.axes[0]
+    return ax.get_legend().get_window_extent(), ax.get_window_extent()
+
+
+@pytest.mark.parametrize("count", [3, 30])
+def test_line_figures_of_many_runs_keep_the_legend_off_the_data_and_every_line_distinct(count, monkeypatch):
+    """The benchmark's report draws 30 runs in one CDF: with more than LEGEND_INSIDE series the
+    legend lies beside the plot, not on it, and no two lines share colour and line style."""
+    from posepipe.report import figures as report_figures
+
+    rng = np.random.default_rng(count)
+    drawn = []
+    png = report_figures._png
+    monkeypatch.setattr(report_figures, "_png", lambda fig, dpi: (drawn.append(
+        (_legend_and_plot_area(fig), [(line.get_color(), line.get_linestyle()) for line in fig.axes[0].get_lines()
+                                      if line.get_label().startswith("run-")])), png(fig, dpi))[1])
+    cdf = [(f"run-{i}", rng.gamma(2.0, 10.0, 50)) for i in range(count)]
+    loss = [(f"run-{i}", [(t / 10, float(rng.uniform(1, 2))) for t in range(10)]) for i in range(count)]
+    assert report_figures.error_cdf(cdf, "camera") and report_figures.loss_curves(loss)
+    for (legend, area), styles in drawn:
+        assert len(styles) == count and len(set(styles)) == count
+        if count == 30:  # the benchmark's count of runs: the legend beside the plot
+            assert legend.x0 >= area.x1, (legend, area)
+
+
+def test_bar_figure_of_many_runs_keeps_the_legend_off_the_bars_and_every_series_distinct(monkeypatch):
+    from posepipe.report import figures as report_figures
+
+    drawn = []
+    png = report_figures._png
+
+    def record(fig, dpi):
+        bars = [c for c in fig.axes[0].containers if hasattr(c, "patches")]
+        drawn.append((_legend_and_plot_area(fig), [(p.get_facecolor(), p.get_hatch())
+                                                    for p in (b.patches[0] for b in bars)]))
+        return png(fig, dpi)
+
+    monkeypatch.setattr(report_figures, "_png", record)
+    series = [(f"run-{i}", {"per_class": {"car": {"MedErr": {"mean": 10.0 + i, "std": 1.0}}},
+                            "mean": {"MedErr": {"mean": 10.0 + i, "std": 0.5}}}) for i in range(30)]
+    assert report_figures.category_bars(series, "MedErr", "camera")
+    (legend, area), styles = drawn[0]
+    assert len(styles) == 30 and len(set(styles)) == 30
+    assert legend.x0 >= area.x1, (legend, area)
+
+
+def test_attribute_and_near_180_figures_of_30_runs_lay_out_with_the_legend_beside_the_panels(monkeypatch):
+    """With 30 runs the attribute figure's legend once collapsed its constrained layout (a
+    warning, four empty-looking panels): it now stands beside the panels, as the near-180 one's."""
+    import warnings
+
+    from posepipe.report import figures as report_figures
+    from posepipe.report import gallery
+
+    rng = np.random.default_rng(0)
+    n = 60
+    attrs = {"occluded": rng.random(n) < 0.3, "truncated": rng.random(n) < 0.3, "size": rng.uniform(50, 250, n)}
+    series = [(f"run-{i}", rng.gamma(2.0, 10.0, n), attrs, rng.uniform(0, 360, n)) for i in range(30)]
+    shares = [(f"run-{i}", {"car": 0.1, "mean": 0.1}) for i in range(30)]
+    drawn = []
+    png = report_figures._png
+
+    def record(fig, dpi):
+        fig.canvas.draw()
+        legend = (fig.legends or [ax.get_legend() for ax in fig.axes if ax.get_legend()])[0]
+        drawn.append((legend.get_window_extent(), [ax.get_window_extent() for ax in fig.axes]))
+        return png(fig, dpi)
+
+    monkeypatch.setattr(report_figures, "_png", record)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert gallery.attribute_figure(series) and gallery.near_180_figure(shares)
+    for legend, panels in drawn:
+        assert all(legend.x0 >= panel.x1 for panel in panels), (legend, panels)
+        assert all(panel.width > 50 and panel.height > 50 for panel in panels), panels
+
+
 def test_report_ranks_models_with_paired_standard_errors(evaluated):
     """fake-quat's rotations are 3 degrees off fake's on every object: the ranking puts fake
     first, with the paired standard error of the difference (same objects, same draws) well

@@ -27,6 +27,40 @@ def _pyplot():
     return plt
 
 
+# a plot of more series than this gets its legend outside the axes, in columns of
+# LEGEND_ROWS entries, so that the legend never hides the data (the benchmark's report has 30 runs)
+LEGEND_INSIDE = 8
+LEGEND_ROWS = 16
+LINE_STYLES = ("-", "--", ":", "-.")
+
+
+def _distinct_lines(ax) -> None:
+    """Colours x line styles for the axes' lines: 10 colours, then the next style, so that the
+    first 40 lines all differ (matplotlib's default repeats its colours after 10)."""
+    from matplotlib import cycler
+
+    plt = _pyplot()
+    ax.set_prop_cycle(cycler(linestyle=LINE_STYLES) * cycler(color=plt.get_cmap("tab10").colors))
+
+
+def _bar_styles(count: int) -> list[dict]:
+    """Face colour and hatch of each bar series: tab10, tab20 up to 20 series, then hatches on tab20."""
+    plt = _pyplot()
+    colours = plt.get_cmap("tab10" if count <= 10 else "tab20").colors
+    hatches = ("", "//", "..", "xx")
+    return [{"color": colours[i % len(colours)], "hatch": hatches[(i // len(colours)) % len(hatches)]}
+            for i in range(count)]
+
+
+def _legend(ax, count: int, **inside) -> None:
+    """The legend inside the axes for a few series, else outside on the right (see LEGEND_INSIDE)."""
+    if count <= LEGEND_INSIDE:
+        ax.legend(fontsize="small", **inside)
+    else:
+        ax.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0,
+                  ncol=-(-count // LEGEND_ROWS))
+
+
 def _png(fig, dpi: int) -> bytes:
     plt = _pyplot()
     buf = io.BytesIO()
@@ -48,16 +82,17 @@ def category_bars(series: list[tuple[str, dict]], metric: str, convention: str, 
     x = np.arange(len(classes) + 1)
     width = 0.8 / len(series)
     fig, ax = plt.subplots(figsize=(max(6.0, 0.6 * len(x) * max(1, len(series)) ** 0.5 + 2), 3.6))
-    for i, (label, block) in enumerate(series):
+    for i, ((label, block), style) in enumerate(zip(series, _bar_styles(len(series)))):
         stats = [((block.get("per_class") or {}).get(c) or {}).get(metric) or {} for c in classes]
         stats.append((block.get("mean") or {}).get(metric) or {})
         means = [s.get("mean") if s.get("mean") is not None else np.nan for s in stats]
         stds = [s.get("std") if s.get("std") is not None else 0.0 for s in stats]
-        ax.bar(x + (i - (len(series) - 1) / 2) * width, means, width, yerr=stds, capsize=2, label=label)
+        ax.bar(x + (i - (len(series) - 1) / 2) * width, means, width, yerr=stds, capsize=2, label=label,
+               **style)
     ax.set_xticks(x, [SHORT_NAMES[c] for c in classes] + ["mean"], rotation=45, ha="right")
     ax.set_ylabel(metric + (" (degrees)" if metric == "MedErr" else ""))
     ax.set_title(f"{metric} per category ({convention} convention), error bars: std over trials")
-    ax.legend(fontsize="small", ncol=min(4, len(series)))
+    _legend(ax, len(series), ncol=min(4, len(series)))
     ax.grid(axis="y", alpha=0.3)
     return _png(fig, dpi)
 
@@ -69,6 +104,7 @@ def error_cdf(series: list[tuple[str, np.ndarray]], convention: str, dpi: int = 
         return None
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.0, 3.8))
+    _distinct_lines(ax)
     for label, errors in series:
         e = np.sort(np.where(np.isnan(errors), 180.0, errors))
         ax.plot(e, np.arange(1, e.size + 1) / e.size, label=label)
@@ -78,7 +114,7 @@ def error_cdf(series: list[tuple[str, np.ndarray]], convention: str, dpi: int = 
     ax.set_xlabel("geodesic error (degrees)")
     ax.set_ylabel("fraction of objects")
     ax.set_title(f"Cumulative distribution of errors ({convention} convention); dashed: pi/6")
-    ax.legend(fontsize="small")
+    _legend(ax, len(series))
     ax.grid(alpha=0.3)
     return _png(fig, dpi)
 
@@ -90,6 +126,7 @@ def loss_curves(series: list[tuple[str, list[tuple[float, float]]]], dpi: int = 
         return None
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.0, 3.8))
+    _distinct_lines(ax)
     for label, pts in series:
         xy = np.asarray(pts, dtype=float)
         ax.plot(xy[:, 0], xy[:, 1], marker="o" if len(xy) < 30 else None, markersize=3, label=label)
@@ -98,7 +135,7 @@ def loss_curves(series: list[tuple[str, list[tuple[float, float]]]], dpi: int = 
     if all(np.all(np.asarray(p, float)[:, 1] > 0) for _, p in series):
         ax.set_yscale("log")
     ax.set_title("Training loss")
-    ax.legend(fontsize="small")
+    _legend(ax, len(series))
     ax.grid(alpha=0.3)
     return _png(fig, dpi)
 

@@ -229,7 +229,7 @@ def attribute_figure(series: list[tuple[str, np.ndarray, dict, np.ndarray]], dpi
 
     ``series``: (label, errors (N,), attributes of :func:`attributes`, true azimuth (N,)).
     """
-    from posepipe.report.figures import _png, _pyplot
+    from posepipe.report.figures import LEGEND_INSIDE, LEGEND_ROWS, _bar_styles, _distinct_lines, _png, _pyplot
 
     series = [s for s in series if np.size(s[1])]
     if not series:
@@ -237,12 +237,14 @@ def attribute_figure(series: list[tuple[str, np.ndarray, dict, np.ndarray]], dpi
     plt = _pyplot()
     fig, axes = plt.subplots(1, 4, figsize=(13.0, 3.4), layout="constrained")
     width = 0.8 / len(series)
-    for j, (label, errors, attrs, azimuth) in enumerate(series):
+    for ax in axes[2:]:
+        _distinct_lines(ax)
+    for j, ((label, errors, attrs, azimuth), style) in enumerate(zip(series, _bar_styles(len(series)))):
         errors = np.asarray(errors, float)
         for ax, name in zip(axes[:2], ("occluded", "truncated")):
             flag = np.asarray(attrs[name], bool)
             vals = [np.median(errors[flag == v]) if np.any(flag == v) else np.nan for v in (False, True)]
-            ax.bar(np.arange(2) + (j - (len(series) - 1) / 2) * width, vals, width, label=label)
+            ax.bar(np.arange(2) + (j - (len(series) - 1) / 2) * width, vals, width, label=label, **style)
         size = np.asarray(attrs["size"], float)
         if np.isfinite(size).any():
             edges = np.quantile(size[np.isfinite(size)], np.linspace(0, 1, 6))
@@ -261,7 +263,11 @@ def attribute_figure(series: list[tuple[str, np.ndarray, dict, np.ndarray]], dpi
     for ax in axes:
         ax.set_ylabel("median error (degrees)", fontsize=8)
         ax.grid(axis="y", alpha=0.3)
-    axes[3].legend(fontsize="x-small")
+    if len(series) <= LEGEND_INSIDE:
+        axes[3].legend(fontsize="x-small")
+    else:  # one legend for the four panels, beside them (constrained layout makes room for it)
+        fig.legend(*axes[3].get_legend_handles_labels(), loc="outside right upper", fontsize="x-small",
+                   ncol=-(-len(series) // LEGEND_ROWS))
     return _png(fig, dpi)
 
 
@@ -280,7 +286,7 @@ def near_180_shares(pred_errors: np.ndarray, classes: np.ndarray) -> dict[str, f
 def near_180_figure(series: list[tuple[str, dict[str, float]]], dpi: int = 100) -> bytes | None:
     """Grouped bars of the near-180-degree share per class, one bar per model."""
     from posepipe.pascal3d.layout import SHORT_NAMES
-    from posepipe.report.figures import _png, _pyplot
+    from posepipe.report.figures import _bar_styles, _legend, _png, _pyplot
 
     series = [(label, s) for label, s in series if s]
     if not series:
@@ -290,12 +296,12 @@ def near_180_figure(series: list[tuple[str, dict[str, float]]], dpi: int = 100) 
     x = np.arange(len(classes) + 1)
     width = 0.8 / len(series)
     fig, ax = plt.subplots(figsize=(max(6.0, 0.6 * len(x) * max(1, len(series)) ** 0.5 + 2), 3.6))
-    for i, (label, s) in enumerate(series):
+    for i, ((label, s), style) in enumerate(zip(series, _bar_styles(len(series)))):
         ax.bar(x + (i - (len(series) - 1) / 2) * width, [s.get(c, np.nan) for c in classes] + [s["mean"]], width,
-               label=label)
+               label=label, **style)
     ax.set_xticks(x, [SHORT_NAMES[c] for c in classes] + ["mean"], rotation=45, ha="right")
     ax.set_ylabel(f"share of errors > {NEAR_180_DEG:.0f} deg")
     ax.set_title("Near-180-degree errors (front/back confusions) per class, trial 0")
-    ax.legend(fontsize="small", ncol=min(4, len(series)))
+    _legend(ax, len(series), ncol=min(4, len(series)))
     ax.grid(axis="y", alpha=0.3)
     return _png(fig, dpi)
