@@ -1,11 +1,19 @@
-"""Shared test settings: no progress bars, a path to ../shared (tests using it skip when absent)."""
+"""Shared test settings: no progress bars, seeded property tests, a path to ../shared (tests
+using it skip when absent)."""
 
 import os
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
 
 os.environ.setdefault("POSEPIPE_PROGRESS", "0")
+
+# every property test draws the same examples in every run (hypothesis derives them from the
+# test's name), and no example database carries failures from one run into the next: a CI run
+# cannot fail on a draw the previous one did not make. A test's own @settings keeps this.
+settings.register_profile("posepipe", derandomize=True, database=None)
+settings.load_profile("posepipe")
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 

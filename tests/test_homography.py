@@ -3,7 +3,7 @@
 import cv2
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from posepipe.geometry.camera import Viewpoint
@@ -20,13 +20,18 @@ def random_homography(rng) -> np.ndarray:
 
 @settings(max_examples=25, deadline=None)
 @given(st.integers(0, 2**31 - 1), st.integers(4, 200))
+@example(seed=1517, n=4)  # 4 nearly collinear points: a CI run drew it and failed the fixed tolerance
 def test_exact_correspondences_recover_the_homography(seed, n):
     rng = np.random.default_rng(seed)
     truth = random_homography(rng)
     src = rng.uniform(0, 500, size=(n, 2))
     dst = apply_homography(truth, src)
     fit = fit_homography(src, dst)
-    assert np.allclose(fit.matrix, truth, rtol=0, atol=1e-7 * np.abs(truth).max())
+    # the matrix is only as well determined as the points allow: 4 nearly collinear points
+    # (conditioning ~7e-5, seed 1517) still fit exactly (rms 3e-10) but move the recovered matrix
+    # by ~3e-6 of its size, within rounding / conditioning
+    tolerance = max(1e-7, 1e-9 / fit.conditioning)
+    assert np.allclose(fit.matrix, truth, rtol=0, atol=tolerance * np.abs(truth).max())
     assert fit.rms_error < 1e-6
     oracle, _ = cv2.findHomography(src, dst, 0)
     # OpenCV is the less exact of the two on minimal sets (2e-5 px seen for 4 points)
