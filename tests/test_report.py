@@ -402,6 +402,8 @@ def test_attribute_and_near_180_figures_of_30_runs_lay_out_with_the_legend_besid
     warning, four empty-looking panels): it now stands beside the panels, as the near-180 one's."""
     import warnings
 
+    from matplotlib.colors import to_rgb
+
     from posepipe.report import figures as report_figures
     from posepipe.report import gallery
 
@@ -417,6 +419,9 @@ def test_attribute_and_near_180_figures_of_30_runs_lay_out_with_the_legend_besid
         fig.canvas.draw()
         legend = (fig.legends or [ax.get_legend() for ax in fig.axes if ax.get_legend()])[0]
         drawn.append((legend.get_window_extent(), [ax.get_window_extent() for ax in fig.axes]))
+        if len(fig.axes) == 4:  # the attribute figure: one legend for bars and lines, so run i has one colour
+            bars = [to_rgb(c.patches[0].get_facecolor()) for c in fig.axes[0].containers]
+            assert bars == [to_rgb(line.get_color()) for line in fig.axes[3].get_lines()]
         return png(fig, dpi)
 
     monkeypatch.setattr(report_figures, "_png", record)

@@ -32,6 +32,7 @@ def _pyplot():
 LEGEND_INSIDE = 8
 LEGEND_ROWS = 16
 LINE_STYLES = ("-", "--", ":", "-.")
+BAR_HATCHES = ("", "//", "..", "xx")  # the bars' counterpart of LINE_STYLES
 
 
 def _distinct_lines(ax) -> None:
@@ -44,11 +45,12 @@ def _distinct_lines(ax) -> None:
 
 
 def _bar_styles(count: int) -> list[dict]:
-    """Face colour and hatch of each bar series: tab10, tab20 up to 20 series, then hatches on tab20."""
+    """Face colour and hatch of each bar series: series i has the colour of line i of
+    :func:`_distinct_lines` and a hatch for its line style, so that a run looks the same in the
+    bars and the lines of one figure (and across figures)."""
     plt = _pyplot()
-    colours = plt.get_cmap("tab10" if count <= 10 else "tab20").colors
-    hatches = ("", "//", "..", "xx")
-    return [{"color": colours[i % len(colours)], "hatch": hatches[(i // len(colours)) % len(hatches)]}
+    colours = plt.get_cmap("tab10").colors
+    return [{"color": colours[i % len(colours)], "hatch": BAR_HATCHES[(i // len(colours)) % len(BAR_HATCHES)]}
             for i in range(count)]
 
 
