@@ -393,7 +393,7 @@ def summarise_gpu(workdir: Path, r: dict, cfg: dict, train_seconds: float, secon
         f"Data: the benchmark's (bench/results/accuracy.md: test images show only the held-out CAD model "
         f"{d['heldout_cad']}), crops and jitter at {d['size']} px; {t['backbone']} from random initialisation, "
         f"{precision}, r = {t['per_category']}, AdamW lr {t['lr']:g} (wd {t['weight_decay']:g}), "
-        f"{t['warmup_steps']} warm-up steps + cosine over {steps} steps, 1 trial, on {where}. Wall time "
+        f"{t['warmup_steps']} warm-up steps + cosine over {steps} steps, 1 trial. Wall time "
         f"{seconds / 60:.1f} min (data stages included).",
         "",
         "| run | steps | samples/s (train stage) | MedErr (deg) | SE | Acc_pi/6 | val MedErr |",
