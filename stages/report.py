@@ -431,7 +431,7 @@ def run(manifest: dict, inputs) -> dict:
 
 STAGE = Stage(
     name="report",
-    version=5,
+    version=6,
     summary="Tables and figures of every evaluated run, beside the paper's numbers (report.md, index.html).",
     run=run,
     output="report",
