@@ -54,12 +54,17 @@ def _bar_styles(count: int) -> list[dict]:
             for i in range(count)]
 
 
-def _legend(ax, count: int, **inside) -> None:
-    """The legend inside the axes for a few series, else outside on the right (see LEGEND_INSIDE)."""
+def _legend(ax, count: int, fontsize: str = "small", fig=None, **inside) -> None:
+    """The legend of ``ax``'s series inside the axes for a few series, else outside on the right
+    (see LEGEND_INSIDE): beside ``ax``, or with ``fig`` (a constrained layout) one figure legend
+    beside all its panels."""
     if count <= LEGEND_INSIDE:
-        ax.legend(fontsize="small", **inside)
+        ax.legend(fontsize=fontsize, **inside)
+    elif fig is not None:
+        fig.legend(*ax.get_legend_handles_labels(), loc="outside right upper", fontsize=fontsize,
+                   ncol=-(-count // LEGEND_ROWS))
     else:
-        ax.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0,
+        ax.legend(fontsize=fontsize, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0,
                   ncol=-(-count // LEGEND_ROWS))
 
 

@@ -229,7 +229,7 @@ def attribute_figure(series: list[tuple[str, np.ndarray, dict, np.ndarray]], dpi
 
     ``series``: (label, errors (N,), attributes of :func:`attributes`, true azimuth (N,)).
     """
-    from posepipe.report.figures import LEGEND_INSIDE, LEGEND_ROWS, _bar_styles, _distinct_lines, _png, _pyplot
+    from posepipe.report.figures import _bar_styles, _distinct_lines, _legend, _png, _pyplot
 
     series = [s for s in series if np.size(s[1])]
     if not series:
@@ -263,11 +263,7 @@ def attribute_figure(series: list[tuple[str, np.ndarray, dict, np.ndarray]], dpi
     for ax in axes:
         ax.set_ylabel("median error (degrees)", fontsize=8)
         ax.grid(axis="y", alpha=0.3)
-    if len(series) <= LEGEND_INSIDE:
-        axes[3].legend(fontsize="x-small")
-    else:  # one legend for the four panels, beside them (constrained layout makes room for it)
-        fig.legend(*axes[3].get_legend_handles_labels(), loc="outside right upper", fontsize="x-small",
-                   ncol=-(-len(series) // LEGEND_ROWS))
+    _legend(axes[3], len(series), fontsize="x-small", fig=fig)  # beside all four panels for many runs
     return _png(fig, dpi)
 
 
