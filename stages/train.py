@@ -46,6 +46,10 @@ CHECKS = {
     "loss.warmup_alpha": Check(min=0),
     "optim.lr": Check(min=0),
     "optim.lr_decay": Check(min=0),
+    "augment.shift": Check(min=0),
+    "augment.brightness": Check(min=0, max=1),
+    "augment.contrast": Check(min=0, max=1),
+    "augment.saturation": Check(min=0, max=1),
     "monitor.every": Check(min=0),
     "monitor.objects": Check(min=0),
     "monitor.splits": Check(types=(list,)),
@@ -276,6 +280,8 @@ STAGE = Stage(
         Option(("--warmup-steps",), "optim.warmup_steps", "Linear warm-up steps (--schedule cosine).", metavar="N"),
         Option(("--warmup-epochs",), "loss.warmup_epochs", "Epochs of the warm-up model's loss first (e.g. ms+ "
                "before mg+).", metavar="N"),
+        Option(("--shift",), "augment.shift", "Largest 2D shift of the training images in pixels (0: none).",
+               metavar="PX"),
         Option(("--resume",), "resume", "Continue an interrupted run from its checkpoints.", is_flag=True,
                action=resume_action),
     ),
@@ -286,6 +292,7 @@ posepipe train mg --backbone small --image-size 64 --device cpu --epochs 1
 posepipe train mg+ --dictionary dictionary-k16.h5   # the + models use K = 16
 posepipe train mg+ --weights resnet50.pth   # feature network from a saved state_dict
 posepipe train mxp --sources rendered       # data ablation: rendered images only
+posepipe train mg+ --shift 4 --set augment.brightness=0.2   # 2D shifts and colour jitter on top of 3D jitter
 posepipe train mg+ --resume                 # after an interruption (kill -9 included)
 posepipe train mx --show-manifest           # the settings a run would use, without training
 torchrun --nproc-per-node 2 -m posepipe.cli.train_distributed mg+ --workdir W   # several processes

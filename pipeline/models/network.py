@@ -62,8 +62,15 @@ class PoseNetwork(nn.Module):
 
     def normalise(self, images_uint8_nhwc: torch.Tensor) -> torch.Tensor:
         """uint8 (N, S, S, 3) at the network's size -> normalised float (N, 3, S, S)."""
-        x = images_uint8_nhwc.permute(0, 3, 1, 2).to(self.mean.dtype) / 255.0
-        return (x - self.mean) / self.std
+        return self.standardise(self.unit_float(images_uint8_nhwc))
+
+    def unit_float(self, images_uint8_nhwc: torch.Tensor) -> torch.Tensor:
+        """uint8 (N, S, S, 3) -> float RGB in [0, 1], (N, 3, S, S) (what augmentation works on)."""
+        return images_uint8_nhwc.permute(0, 3, 1, 2).to(self.mean.dtype) / 255.0
+
+    def standardise(self, images_unit: torch.Tensor) -> torch.Tensor:
+        """Float RGB in [0, 1], (N, 3, S, S) -> the network's input (mean / std per channel)."""
+        return (images_unit - self.mean) / self.std
 
     def forward(self, images: torch.Tensor, category: torch.Tensor) -> dict:
         return self.head(self.backbone(images), category)

@@ -27,6 +27,10 @@ Data: with ``data.preload`` (``auto``: when the used images take at most
 process; otherwise a DataLoader with ``data.workers`` processes streams them. Both give the
 same batches, so the same model bytes.
 
+Augmentation (``[augment]``, :mod:`posepipe.training.augment`): 2D shifts and colour jitter of
+every training image, after the batch is gathered and before the mean / std normalisation; off
+by default.
+
 Determinism: the network is initialised from a torch seed derived from (seed, trial); before
 every step the global torch RNG is seeded from (seed, trial, epoch, step) (dropout of
 ``vgg13_bn``); batches depend on (seed, trial, epoch) only (:mod:`posepipe.datasets.sampler`). So a
@@ -66,6 +70,8 @@ from posepipe.models.losses import per_sample_loss
 from posepipe.models.network import PoseNetwork
 from posepipe.core.progress import progress
 from posepipe.datasets.sampler import epoch_batches, rank_categories, steps_per_epoch
+from posepipe.training.augment import (AUGMENT_STREAM, AugmentConfig, apply_augmentation, rows_of_categories,
+                                       sample_augmentation)
 from posepipe.training.data import MemoryData, TrainDataset, TrainingData, preload_bytes
 
 MODEL_FORMAT = "posepipe-train-model"
@@ -387,6 +393,8 @@ def train_trial(manifest: dict, config: dict, data: TrainingData, trial: int, fo
     dataset = TrainDataset(data)
     workers = manifest["data"]["workers"]
     centers = model.centers
+    augment = AugmentConfig.from_manifest(manifest["augment"])
+    augment_rows = rows_of_categories(categories, global_batch // len(data.classes))
     done_steps = 0
     measure_at = monitor_steps(manifest["monitor"]["every"], steps, total) if monitor is not None else set()
 
@@ -426,7 +434,12 @@ def train_trial(manifest: dict, config: dict, data: TrainingData, trial: int, fo
                 step_lr = learning_rate(manifest, span, epoch, step, steps)
                 for group in optimizer.param_groups:
                     group["lr"] = step_lr
-                images = model.normalise(batch["image"].to(device, non_blocking=True))
+                images = model.unit_float(batch["image"].to(device, non_blocking=True))
+                if augment.active:
+                    draws = torch.Generator().manual_seed(derive_seed(seed, trial, epoch, step, AUGMENT_STREAM))
+                    params = sample_augmentation(augment, global_batch, draws)
+                    images = apply_augmentation(images, params.select(augment_rows))
+                images = model.standardise(images)
                 images = images.contiguous(memory_format=memory_format)
                 category = batch["category"].to(device)
                 target = batch["target"].to(device)

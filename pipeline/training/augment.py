@@ -1,0 +1,137 @@
+"""2D image augmentation of training batches: shifts and colour jitter.
+
+Drawing the parameters (:func:`sample_augmentation`) is kept apart from applying them
+(:func:`apply_augmentation`), so that a test or a figure can apply known parameters and a run's
+draws depend only on its seeds. The train stage's ``[augment]`` manifest table
+(:class:`AugmentConfig`) sets the ranges; all zero (the default) leaves every image as it is and
+draws nothing.
+
+Convention: images are float RGB in [0, 1], (N, 3, S, S), before the network's mean / std
+    normalisation.
+Convention: a shift (dx, dy) is in integer pixels of the network's input; +dx moves the
+    content right, +dy down: ``out[y, x] = in[clamp(y - dy), clamp(x - dx)]``, the edge pixels
+    replicated (OpenCV's ``BORDER_REPLICATE``). dx and dy are drawn uniformly from the integers
+    ``-shift .. shift``.
+Convention: the pose target is not changed by a shift: moving the crop window over the same
+    photo leaves the object's rotation in the camera frame as it is (both target conventions
+    are functions of that rotation), as a detection box a few pixels off does. Colour jitter
+    does not touch geometry.
+Convention: colour factors are drawn uniformly from ``[1 - b, 1 + b]`` (torchvision's
+    ``ColorJitter`` ranges) and applied in the fixed order brightness, contrast, saturation,
+    each the image blended with black, with its mean grey level, and with its greyscale image
+    (ITU-R 601 weights), clamped to [0, 1] after each: per image the same as torchvision's
+    ``adjust_brightness``, ``adjust_contrast``, ``adjust_saturation`` (tested).
+
+Seeds: the train loop draws a step's parameters from a ``torch.Generator`` seeded by (seed,
+trial, epoch, step, :data:`AUGMENT_STREAM`), apart from the global RNG (dropout), for the whole
+batch of every category (:func:`rows_of_categories` picks a process's rows), so one process and
+several processes (torch.distributed) augment every sample alike.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torchvision.transforms.v2 import functional as TF
+
+AUGMENT_STREAM = 0xA06  # the last number of an augmentation seed tuple: a stream apart from the steps' own
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    """Ranges of the augmentation (the train manifest's ``[augment]`` table).
+
+    ``shift``: largest |dx|, |dy| in pixels; ``brightness`` / ``contrast`` / ``saturation``:
+    ``b`` of the factor range ``[1 - b, 1 + b]``, in [0, 1]. Zero turns one off.
+    """
+
+    shift: int = 0
+    brightness: float = 0.0
+    contrast: float = 0.0
+    saturation: float = 0.0
+
+    @classmethod
+    def from_manifest(cls, table: dict) -> "AugmentConfig":
+        return cls(shift=int(table["shift"]), brightness=float(table["brightness"]),
+                   contrast=float(table["contrast"]), saturation=float(table["saturation"]))
+
+    @property
+    def active(self) -> bool:
+        return bool(self.shift or self.brightness or self.contrast or self.saturation)
+
+
+@dataclass
+class AugmentParams:
+    """Per-image parameters: ``shift`` (N, 2) int64 (dx, dy) pixels; ``brightness``,
+    ``contrast``, ``saturation`` (N,) float32 factors (1: unchanged)."""
+
+    shift: torch.Tensor
+    brightness: torch.Tensor
+    contrast: torch.Tensor
+    saturation: torch.Tensor
+
+    def __len__(self) -> int:
+        return self.shift.shape[0]
+
+    def select(self, rows: torch.Tensor) -> "AugmentParams":
+        return AugmentParams(self.shift[rows], self.brightness[rows], self.contrast[rows], self.saturation[rows])
+
+
+def identity_params(n: int) -> AugmentParams:
+    """Parameters that change nothing."""
+    ones = torch.ones(n)
+    return AugmentParams(torch.zeros(n, 2, dtype=torch.int64), ones, ones.clone(), ones.clone())
+
+
+def sample_augmentation(config: AugmentConfig, n: int, generator: torch.Generator) -> AugmentParams:
+    """Parameters of ``n`` images. Every range is drawn, in a fixed order (shift, brightness,
+    contrast, saturation), whether it is zero or not, so turning one on leaves the others' draws
+    as they were."""
+    shift = torch.randint(-config.shift, config.shift + 1, (n, 2), generator=generator)
+    factors = []
+    for b in (config.brightness, config.contrast, config.saturation):
+        u = torch.rand(n, generator=generator)
+        factors.append((1.0 - b) + 2.0 * b * u if b else torch.ones(n))
+    return AugmentParams(shift, *factors)
+
+
+def rows_of_categories(categories: list[int], per_category: int) -> torch.Tensor:
+    """The rows of a whole batch (every category, ``per_category`` consecutive rows each, in
+    class order: :func:`posepipe.datasets.sampler.epoch_batches`) that a process training
+    ``categories`` holds, in its batch's order."""
+    return torch.cat([torch.arange(c * per_category, (c + 1) * per_category) for c in categories])
+
+
+def _blend(images: torch.Tensor, other: torch.Tensor, factor: torch.Tensor) -> torch.Tensor:
+    f = factor.to(images.dtype).view(-1, 1, 1, 1)
+    return (f * images + (1.0 - f) * other).clamp_(0.0, 1.0)
+
+
+def shift_images(images: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+    """Each image moved by its (dx, dy), edges replicated (the Convention above)."""
+    n, c, h, w = images.shape
+    shift = shift.to(images.device)
+    rows = (torch.arange(h, device=images.device)[None, :] - shift[:, 1:2]).clamp_(0, h - 1)
+    cols = (torch.arange(w, device=images.device)[None, :] - shift[:, 0:1]).clamp_(0, w - 1)
+    batch = torch.arange(n, device=images.device)[:, None, None, None]
+    channel = torch.arange(c, device=images.device)[None, :, None, None]
+    return images[batch, channel, rows[:, None, :, None], cols[:, None, None, :]]
+
+
+def apply_augmentation(images: torch.Tensor, params: AugmentParams) -> torch.Tensor:
+    """``images`` (N, 3, S, S) float in [0, 1] with ``params`` applied: shift, then brightness,
+    contrast, saturation (an operation whose factors are all 1 is skipped)."""
+    if len(params) != images.shape[0]:
+        raise ValueError(f"{len(params)} parameter rows for {images.shape[0]} images")
+    out = images
+    if bool((params.shift != 0).any()):
+        out = shift_images(out, params.shift)
+    if bool((params.brightness != 1).any()):
+        out = _blend(out, torch.zeros((), dtype=out.dtype, device=out.device), params.brightness.to(out.device))
+    if bool((params.contrast != 1).any()):
+        grey_mean = TF.rgb_to_grayscale(out).mean(dim=(-3, -2, -1), keepdim=True)
+        out = _blend(out, grey_mean, params.contrast.to(out.device))
+    if bool((params.saturation != 1).any()):
+        out = _blend(out, TF.rgb_to_grayscale(out), params.saturation.to(out.device))
+    return out
