@@ -86,6 +86,19 @@ def test_two_gloo_processes_match_one_process(tmp_path):
     torch.testing.assert_close(s2[bn], s1[bn], atol=1e-3, rtol=1e-3)
 
 
+@pytest.mark.skipif(shutil.which("torchrun", path=str(Path(sys.executable).parent)) is None and
+                    shutil.which("torchrun") is None, reason="torchrun not installed")
+def test_two_gloo_processes_augment_every_sample_as_one_process(tmp_path):
+    """With shifts and colour jitter on, each rank applies to its samples the parameters one
+    process draws for them (drawn for the whole batch, the rank's rows taken): the same losses."""
+    sets = {**SETS, "augment.shift": 2, "augment.brightness": 0.3, "augment.contrast": 0.3}
+    single, multi, _, _ = train_in_one_and_in_two_processes(tmp_path, sets)
+    l1 = [v for e in json.loads((single / "trial-0/history.json").read_text())["epochs"] for v in e["step_losses"]]
+    l2 = [v for e in json.loads((multi / "trial-0/history.json").read_text())["epochs"] for v in e["step_losses"]]
+    assert len(l1) == len(l2) == STEPS
+    assert l2 == pytest.approx(l1, rel=1e-4)
+
+
 def test_launcher_reads_the_train_commands_own_flags_and_sets():
     from posepipe.cli.train_distributed import parse_sets, train_values
     from posepipe.core.errors import InputError
