@@ -3,12 +3,17 @@
     .venv/bin/python bench/val_levers.py --workdir /tmp/levers --steps 2400,6000
     .venv/bin/python bench/val_levers.py --workdir /tmp/levers-r400 --rendered 400 --steps 2400
     .venv/bin/python bench/val_levers.py --workdir /tmp/levers-64 --size 64 --steps 3300
+    .venv/bin/python bench/val_levers.py --workdir bench-accuracy-work --levers shift,colour
 
 Runs the benchmark's data stages (``bench/accuracy.py``'s CONFIG, with ``--size`` / ``--rendered``
 overriding the crop size and the renders a class), trains ``--model`` (default mxp+, the
 benchmark's selected model) once for each step budget of ``--steps`` with the held-out monitor on
 the val split only, side by side, then scores each run with ``evaluate --split val``: nothing
-on the test split is computed, so a lever can be chosen on what this prints. 1 trial a budget;
+on the test split is computed, so a lever can be chosen on what this prints. ``--levers``: one
+run a budget and lever, the levers of ``bench/demo_levers.py`` (``plain``, ``shift``, ``colour``,
+``shift-colour``: the train stage's ``[augment]`` table; ``ms-warmup``: half the budget of the
+model file's warm-up loss first); ``plain`` runs are named ``val<steps>``,
+the others ``val<steps>-<lever>``. 1 trial a budget;
 with the benchmark's 30 val images a class (217 objects) the val MedErr moves by ~0.5 degree and
 Acc_pi/6 by ~0.016 (binomial SE) from noise alone.
 """
@@ -24,6 +29,7 @@ from pathlib import Path
 os.environ.setdefault("POSEPIPE_PROGRESS", "0")
 
 import accuracy as bench  # noqa: E402  (bench/accuracy.py, beside this file)
+from demo_levers import LEVERS, lever_values  # noqa: E402
 from posepipe.core.executor import Step, execute_stage, run_chain  # noqa: E402
 from posepipe.core.parallel import Runner  # noqa: E402
 
@@ -35,9 +41,13 @@ def main() -> int:
     parser.add_argument("--steps", default="2400", help="step budgets, comma-separated (one run each)")
     parser.add_argument("--size", type=int, default=bench.CONFIG["data"]["size"])
     parser.add_argument("--rendered", type=int, default=bench.CONFIG["data"]["rendered_per_class"])
+    parser.add_argument("--levers", default="plain", help=f"comma-separated, of {', '.join(LEVERS)}")
     parser.add_argument("--jobs", type=int, default=2)
     args = parser.parse_args()
     budgets = [int(s) for s in args.steps.split(",")]
+    levers = args.levers.split(",")
+    if any(lever not in LEVERS for lever in levers):
+        parser.error(f"--levers: each one of {', '.join(LEVERS)}")
     cfg = {**bench.CONFIG, "data": {**bench.CONFIG["data"], "size": args.size, "rendered_per_class": args.rendered}}
     workdir = args.workdir.absolute()
     runner = Runner(jobs=args.jobs, show_progress=False)
@@ -47,23 +57,26 @@ def main() -> int:
         print(f"[{time.monotonic() - start:7.0f} s] {line}", flush=True)
 
     bench.prepare_data(cfg, workdir, runner, log)
-    plan = [{"model": args.model, "repr": "axis-angle", "sources": "both", "name": f"val{b}"} for b in budgets]
+    runs = [(b, lever) for b in budgets for lever in levers]
+    plan = [{"model": args.model, "repr": "axis-angle", "sources": "both",
+             "name": f"val{b}" + ("" if lever == "plain" else f"-{lever}")} for b, lever in runs]
     bench.make_dictionaries(plan, cfg, workdir, runner, log)
     steps = []
-    for b, r in zip(budgets, plan):
+    for (b, lever), r in zip(runs, plan):
         values = bench.train_values(r["model"], r["repr"], r["name"], r["sources"], bench.budget_cfg(cfg, b, 200), 1)
         values["monitor.splits"] = ["val"]
+        values.update(lever_values(lever, b))
         steps.append(Step("train", values, group="train", label=f"train {bench.run_name(r)} ({b} steps)"))
     run_chain(steps, workdir, runner=runner, log=log, announce=True)
     print(f"{args.model}, {args.size} px, {args.rendered} renders a class (val split, camera convention):")
-    for b, r in zip(budgets, plan):
+    for (b, lever), r in zip(runs, plan):
         name = bench.run_name(r)
         execute_stage("evaluate", workdir, values={"run": name, "split": "val", "convention": "camera"},
                       runner=runner)
         metrics = bench.metrics_of(workdir, name, split="val")
         med, acc = bench.mean_std(metrics, "MedErr")[0], bench.mean_std(metrics, "Acc_pi/6")[0]
         curve = " ".join(f"{p['step']}:{p['val']:.1f}" for p in bench.monitor_points(workdir, name)[0])
-        print(f"  {b:5d} steps: val MedErr {med:.2f}, Acc_pi/6 {acc:.3f}; monitor {curve}")
+        print(f"  {b:5d} steps, {lever}: val MedErr {med:.2f}, Acc_pi/6 {acc:.3f}; monitor {curve}")
     return 0
 
 

@@ -1,0 +1,116 @@
+"""Levers of the demo measured on val only, on another draw of the demo's synthetic data.
+
+    .venv/bin/python bench/demo_levers.py --workdir /tmp/demo-levers
+    .venv/bin/python bench/demo_levers.py --workdir /tmp/demo-levers-r600 --rendered 600 --levers plain
+
+The demo's settings (``manifests/demo.toml``, table ``full``, without its ``model_warmup``: the
+base every lever here, that one included, was measured from) with two changes to its data, so
+that nothing here is the demo's own test: another seed of the synthetic data (``--data-seed``,
+default 1: other procedural CAD models, other photos, other renders) and a larger val split
+(``--val-fraction`` of the Pascal part goes to val instead of the demo's 0.1: with 0.5, 60 val
+images a class, 883 objects; the rest is a test split nothing here reads). Trains each of
+``--models`` (default mg and mg+, the pair the demo cannot tell apart) with each lever of
+``--levers`` on the demo's recipe, side by side (``--at-once`` trainings at a time, 1 torch
+thread each, as the demo), with the held-out monitor on val only, then scores every run with
+``evaluate --split val``. Levers (the train stage's ``[augment]`` table; 1 trial each):
+
+- ``plain``: the demo's recipe without a warm-up phase (the demo before ``model_warmup``);
+- ``shift``: 2D shifts of up to 4 pixels (of 48);
+- ``colour``: brightness, contrast and saturation factors in [0.6, 1.4] (torchvision's
+  ``ColorJitter(0.4, 0.4, 0.4)``);
+- ``shift-colour``: both;
+- ``ms-warmup``: the paper's start for mg, mg+, mr, mr+ (their model files' ``ms`` / ``ms+``
+  warm-up) within the demo's 600 steps: 300 steps of the warm-up loss, then 300 of the model's,
+  one optimiser and one cosine schedule across the two (kept: the demo's ``model_warmup``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("POSEPIPE_PROGRESS", "0")
+
+from posepipe.cli.demo import demo_plan, demo_settings  # noqa: E402
+from posepipe.core.executor import Step, execute_stage, run_chain  # noqa: E402
+from posepipe.core.parallel import Runner  # noqa: E402
+
+COLOUR = {"augment.brightness": 0.4, "augment.contrast": 0.4, "augment.saturation": 0.4}
+LEVERS = {"plain": {}, "shift": {"augment.shift": 4}, "colour": COLOUR, "shift-colour": {"augment.shift": 4, **COLOUR},
+          # the paper's warm-up inside the same budget (lever_values): half the steps of ms / ms+, then half of
+          # the model's own loss, one AdamW and one cosine schedule across both
+          "ms-warmup": {"loss.warmup_epochs": 1}}
+
+
+def lever_values(lever: str, steps: int) -> dict:
+    """The train values of ``lever`` for a budget of ``steps`` steps in one epoch: a warm-up
+    epoch splits the budget in two epochs of half the steps each."""
+    values = dict(LEVERS[lever])
+    if values.get("loss.warmup_epochs"):
+        values["data.steps_per_epoch"] = steps // 2
+    return values
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--workdir", type=Path, required=True)
+    parser.add_argument("--models", default="mg,mg+")
+    parser.add_argument("--levers", default=",".join(LEVERS), help=f"comma-separated, of {', '.join(LEVERS)}")
+    parser.add_argument("--data-seed", type=int, default=1, help="seed of the synthetic data (the demo's: 0)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the trainings (the demo's: 0)")
+    parser.add_argument("--val-fraction", type=float, default=0.5, help="share of the Pascal part in val")
+    parser.add_argument("--rendered", type=int, default=0, help="renders a class (0: the demo's)")
+    parser.add_argument("--at-once", type=int, default=4, help="trainings at a time")
+    args = parser.parse_args()
+    levers = args.levers.split(",")
+    unknown = [lever for lever in levers if lever not in LEVERS]
+    if unknown:
+        parser.error(f"unknown lever {unknown[0]!r}: one of {', '.join(LEVERS)}")
+    settings = dict(demo_settings(quick=False))
+    settings["model_warmup"] = False  # the base the levers were measured from; ms-warmup is the demo's model_warmup
+    settings["pascal_val_fraction"] = 1.0 - args.val_fraction  # the demo.toml key is the test share
+    if args.rendered:
+        settings["rendered_per_class"] = args.rendered
+    plan = demo_plan(settings)
+    workdir = args.workdir.absolute()
+    runner = Runner(jobs=2, show_progress=False)
+    start = time.monotonic()
+
+    def log(line: str) -> None:
+        print(f"[{time.monotonic() - start:7.0f} s] {line}", flush=True)
+
+    steps, runs = [], []
+    for name, values in plan:
+        if name.startswith("synth-"):
+            steps.append(Step(name, {**values, "seed": args.data_seed}, label=name))
+        elif name == "train" and values["model"] in args.models.split(","):
+            for lever in levers:
+                v = {**values, **lever_values(lever, settings["steps_per_epoch"]), "seed": args.seed, "name": lever, "monitor.splits": ["val"]}
+                runs.append((values["model"], lever, f"{values['model']}-axis-angle-{lever}"))
+                steps.append(Step("train", v, label=f"train {runs[-1][2]}", group="train", group_jobs=args.at_once))
+        elif name not in ("train", "evaluate", "report"):
+            steps.append(Step(name, values, label=name))
+    run_chain(steps, workdir, runner=runner, log=log, announce=True)
+    print(f"\nval split, camera convention (data seed {args.data_seed}, training seed {args.seed}, "
+          f"{settings['rendered_per_class']} renders a class, {settings['steps_per_epoch']} steps):")
+    print("| model | lever | val MedErr (deg) | val Acc_pi/6 | monitor (step: val MedErr) |")
+    print("| --- | --- | ---: | ---: | --- |")
+    for model, lever, name in runs:
+        execute_stage("evaluate", workdir, values={"run": name, "split": "val", "convention": "camera"},
+                      runner=runner)
+        metrics = json.loads((workdir / "evaluations" / name / "val" / "metrics.json").read_text())
+        mean = metrics["metrics"]["camera"]["mean"]
+        history = json.loads((workdir / "runs" / name / "trial-0" / "history.json").read_text())
+        curve = " ".join(f"{p['step']}:{p['val']:.1f}" for e in history["epochs"] for p in e.get("monitor", [])
+                         if p["step"] >= 300)
+        print(f"| {model} | {lever} | {mean['MedErr']['mean']:.2f} | {mean['Acc_pi/6']['mean']:.3f} | {curve} |")
+    log("done")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
