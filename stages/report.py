@@ -150,18 +150,21 @@ def _history_points(path: Path) -> list[tuple[float, float]]:
 
 
 def _convergence(path: Path) -> dict | None:
-    """Training-batch error (step, median degrees of the step's batch) and the held-out monitor's
-    points (step, {split: MedErr}) of a train history, steps counted across epochs; None when the
-    history has neither."""
+    """Training-batch error (step, median degrees of the step's batch), the held-out monitor's
+    points (step, {split: MedErr}) and the phases (first step, model: a warm-up loss, then the
+    model's own) of a train history, steps counted across epochs; None when the history has
+    neither errors nor points."""
     try:
         data = json.loads(Path(path).read_text())
     except (OSError, ValueError):
         return None
     epochs = data.get("epochs", []) if isinstance(data, dict) else []
-    train, held_out, done = [], {}, 0
+    train, held_out, phases, done = [], {}, [], 0
     for e in epochs if isinstance(epochs, list) else []:
         if not isinstance(e, dict):
             continue
+        if isinstance(e.get("model"), str) and (not phases or phases[-1][1] != e["model"]):
+            phases.append((done, e["model"]))
         errors = e.get("step_train_errors_deg") or []
         train += [(done + j + 1, float(v)) for j, v in enumerate(errors) if v is not None]
         for point in e.get("monitor") or []:
@@ -169,7 +172,7 @@ def _convergence(path: Path) -> dict | None:
                 if split != "step":
                     held_out.setdefault(split, []).append((int(point["step"]), float(value)))
         done += int(e.get("steps", len(errors)))
-    return {"train": train, "held_out": held_out} if train or held_out else None
+    return {"train": train, "held_out": held_out, "phases": phases} if train or held_out else None
 
 
 def _json_attr(value):
@@ -431,7 +434,7 @@ def run(manifest: dict, inputs) -> dict:
 
 STAGE = Stage(
     name="report",
-    version=6,
+    version=7,
     summary="Tables and figures of every evaluated run, beside the paper's numbers (report.md, index.html).",
     run=run,
     output="report",

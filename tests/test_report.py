@@ -490,3 +490,31 @@ def test_report_tests_the_papers_orderings_its_runs_allow(evaluated):
         ("axis-angle beats quaternion", "fake (M_G+)", "fake-quat (M_G+)")]
     md = (evaluated / "report/report.md").read_text()
     assert "The paper's orderings on these runs (camera convention)" in md
+
+
+def test_convergence_marks_where_the_warmup_phase_ends(tmp_path, monkeypatch):
+    """A run that trains ms+ and then mg+ (two epochs) has its phases in the convergence data and
+    a dotted line at the first mg+ step, with both models' names in the panel; a one-phase run
+    has neither."""
+    import json as _json
+
+    from posepipe.report import figures as report_figures
+    from posepipe.stages.report import _convergence
+
+    def history(path, models):
+        path.write_text(_json.dumps({"epochs": [{"model": m, "steps": 3, "step_train_errors_deg": [50.0, 40.0, 30.0]}
+                                                for m in models]}))
+        return _convergence(path)
+
+    warm = history(tmp_path / "warm.json", ["ms+", "mg+"])
+    plain = history(tmp_path / "plain.json", ["rg"])
+    assert warm["phases"] == [(0, "ms+"), (3, "mg+")] and plain["phases"] == [(0, "rg")]
+    drawn = []
+    png = report_figures._png
+    monkeypatch.setattr(report_figures, "_png", lambda fig, dpi: (drawn.append(fig), png(fig, dpi))[1])
+    assert report_figures.convergence_curves([("mg+", warm), ("rg", plain)])
+    warm_ax, plain_ax = drawn[0].axes[:2]
+    dotted = [line for line in warm_ax.get_lines() if line.get_linestyle() == ":"]
+    assert len(dotted) == 1 and list(dotted[0].get_xdata()) == [3, 3]
+    assert {t.get_text().strip() for t in warm_ax.texts} == {"ms+", "mg+"}
+    assert not [line for line in plain_ax.get_lines() if line.get_linestyle() == ":"] and not plain_ax.texts

@@ -149,7 +149,9 @@ def loss_curves(series: list[tuple[str, list[tuple[float, float]]]], dpi: int = 
 
 def convergence_curves(series: list[tuple[str, dict]], dpi: int = 100, smooth: int = 15) -> bytes | None:
     """Error (degrees) against training steps, one panel per run: the training batches' median
-    error (running median over ``smooth`` steps) and the held-out splits' MedErr points."""
+    error (running median over ``smooth`` steps) and the held-out splits' MedErr points; a run
+    with a warm-up phase (``phases``: first step, model) has a dotted line where each later
+    phase starts and every phase's model written at the top."""
     series = [(label, c) for label, c in series if c and (c["train"] or c["held_out"])]
     if not series:
         return None
@@ -169,6 +171,13 @@ def convergence_curves(series: list[tuple[str, dict]], dpi: int = 100, smooth: i
             xy = np.asarray(points, dtype=float)
             colour, marker = styles.get(split, ("tab:gray", "d"))
             ax.plot(xy[:, 0], xy[:, 1], color=colour, marker=marker, markersize=3, lw=1.0, label=f"{split} crops")
+        phases = c.get("phases") or []
+        if len(phases) > 1:
+            for start, _ in phases[1:]:
+                ax.axvline(start, color="0.45", ls=":", lw=1.0)
+            for start, model in phases:
+                ax.text(start, 0.97, f" {model}", transform=ax.get_xaxis_transform(), ha="left", va="top",
+                        fontsize="x-small", color="0.3")
         ax.set_title(label, fontsize="medium")
         ax.set_xlabel("step")
         ax.grid(alpha=0.3)
