@@ -69,3 +69,22 @@ def test_negative_trainings_at_once_is_one_error_line_before_any_stage(tmp_path)
     assert result.output.strip().splitlines()[-1].startswith("posepipe: error:") and "bad.toml" in result.output
     assert "trainings_at_once must be 0" in result.output and "Traceback" not in result.output
     assert not (tmp_path / "work" / "annotations.h5").exists()  # refused before the chain started
+
+
+def test_model_warmup_spends_half_the_budget_on_the_model_files_warmup_loss(tmp_path):
+    """``model_warmup``: mg and mg+ train their model files' warm-up epoch (ms / ms+) first, in
+    the same step budget (two epochs of half the steps); models without a warm-up keep one
+    epoch of the whole budget; off, every model trains the budget without a warm-up."""
+    from posepipe.cli import demo
+
+    full = demo.demo_settings(False)
+    trains = {v["model"]: v for name, v in demo.demo_plan(full) if name == "train"}
+    budget = full["steps_per_epoch"]
+    for model in ("mg", "mg+"):
+        v = trains[model]
+        assert (v["loss.warmup_epochs"], v["data.steps_per_epoch"]) == (1, budget // 2)
+        assert (v["loss.warmup_epochs"] + v["epochs"]) * v["data.steps_per_epoch"] == budget
+    for model in ("re", "rg", "c"):
+        assert (trains[model]["loss.warmup_epochs"], trains[model]["data.steps_per_epoch"]) == (0, budget)
+    off = {v["model"]: v for name, v in demo.demo_plan({**full, "model_warmup": False}) if name == "train"}
+    assert all((v["loss.warmup_epochs"], v["data.steps_per_epoch"]) == (0, budget) for v in off.values())

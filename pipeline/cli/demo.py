@@ -27,6 +27,19 @@ def demo_settings(quick: bool, manifest_file: Path | None = None) -> dict:
     return settings
 
 
+def model_warmup_epochs(model: str, s: dict) -> int:
+    """Epochs of ``model``'s warm-up loss in the demo: with ``model_warmup`` those of its model
+    file (``manifests/models/<model>.toml``: one epoch of ms / ms+ for mg, mg+, mr, mr+, mx,
+    mx+, mxp, mxp+, as the paper), else 0. The step budget stays ``epochs x steps_per_epoch``:
+    :func:`demo_plan` shortens the epochs to fit the warm-up ones in."""
+    if not s["model_warmup"]:
+        return 0
+    from posepipe.stages.train import defaults
+
+    loss = defaults({"model": model})["loss"]
+    return int(loss["warmup_epochs"]) if loss["warmup_model"] else 0
+
+
 def demo_plan(s: dict) -> list[tuple[str, dict]]:
     """The stages to run, in order, each with its manifest values (dotted keys)."""
     classes = list(s["classes"])
@@ -43,15 +56,19 @@ def demo_plan(s: dict) -> list[tuple[str, dict]]:
     ]
     runs = []
     for model in s["models"]:
-        # the CPU recipe (docs/train.md): AdamW, warm-up + cosine over a step budget, no ms(+) warm-up
-        # phase, images preloaded in memory (no DataLoader workers)
+        # the CPU recipe (docs/train.md): AdamW, warm-up + cosine over a step budget, images preloaded
+        # in memory (no DataLoader workers); with model_warmup the models whose model file starts from
+        # ms / ms+ (mg, mg+, ...) spend the first half of the budget on it (model_warmup_epochs)
+        warm_epochs = model_warmup_epochs(model, s)
+        steps = s["steps_per_epoch"] * s["epochs"] // (s["epochs"] + warm_epochs) if warm_epochs else \
+            s["steps_per_epoch"]
         values = {"model": model, "network.backbone": s["backbone"], "network.image_size": s["size"],
                   "epochs": s["epochs"], "trials": s["trials"], "seed": s["seed"],
-                  "data.steps_per_epoch": s["steps_per_epoch"], "data.per_category": s["per_category"],
+                  "data.steps_per_epoch": steps, "data.per_category": s["per_category"],
                   "data.workers": 0, "data.preload": True, "device": "cpu", "precision": s["precision"],
                   "threads": s["threads"], "optim.name": "adamw", "optim.lr": s["lr"],
                   "optim.schedule": "cosine", "optim.warmup_steps": s["warmup_steps"],
-                  "optim.weight_decay": s["weight_decay"], "loss.warmup_epochs": 0,
+                  "optim.weight_decay": s["weight_decay"], "loss.warmup_epochs": warm_epochs,
                   "monitor.every": s["monitor_every"]}
         if model not in ("re", "rg"):
             values["loss.k"] = s["k"]
