@@ -168,14 +168,14 @@ def test_train_stage_batches_are_the_public_samplers_items(tmp_path, monkeypatch
         drawn.append(epoch_batches(*args, **kwargs))
         return drawn[-1]
 
-    normalise = PoseNetwork.normalise
+    unit_float = PoseNetwork.unit_float  # the loop's first step from the uint8 batch
 
-    def recording_normalise(self, x):
+    def recording_unit_float(self, x):
         images.append(x.detach().cpu().numpy().copy())
-        return normalise(self, x)
+        return unit_float(self, x)
 
     monkeypatch.setattr(loop, "epoch_batches", recording_batches)
-    monkeypatch.setattr(PoseNetwork, "normalise", recording_normalise)
+    monkeypatch.setattr(PoseNetwork, "unit_float", recording_unit_float)
     execute_stage("train", tmp_path, values={"model": "mxp", **SMALL, "seed": seed, "data.per_category": r,
                                              "data.steps_per_epoch": steps, "data.preload": preload})
     assert len(drawn) == 2 and len(calls) == len(images) == 2 * steps  # ms warm-up epoch, then mxp
