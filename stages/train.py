@@ -235,6 +235,7 @@ STAGE = Stage(
     defaults=defaults,
     checks=CHECKS,
     instances=instances,
+    neutral={"augment.shift": 0, "augment.brightness": 0.0, "augment.contrast": 0.0, "augment.saturation": 0.0},
     options=(
         Argument("model", "model", "One of " + ", ".join(MODELS) + "."),
         Option(("--repr",), "repr", "Pose representation.", choices=REPRS),

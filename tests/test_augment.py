@@ -120,3 +120,17 @@ def test_bad_augmentation_ranges_are_manifest_errors(tmp_path, key, value):
     with pytest.raises(ManifestError, match=key.replace(".", r"\.")):
         execute_stage("train", tmp_path, values={**SMALL, key: value})
     assert not (tmp_path / "runs").exists()
+
+
+def test_runs_made_before_the_augment_table_existed_stay_up_to_date():
+    """The train stage's defaults of ``[augment]`` are its neutral values (``Stage.neutral``): the
+    cache key of a default run is the key it had before the table existed."""
+    from posepipe.core.manifest import effective_manifest, key_manifest
+    from posepipe.core.registry import load
+
+    stage = load("train")
+    manifest = effective_manifest(stage, {"model": "mg+"})
+    assert {f"augment.{k}": v for k, v in manifest["augment"].items()} == stage.neutral
+    assert "augment" not in key_manifest(manifest, stage.neutral)
+    assert key_manifest({**manifest, "augment": {**manifest["augment"], "shift": 2}}, stage.neutral)["augment"] == \
+        {"shift": 2}

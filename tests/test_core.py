@@ -349,6 +349,36 @@ def test_list_flags_take_the_element_type():
         convert_flag("x", 1, "--n")
 
 
+def test_a_key_added_with_its_neutral_value_keeps_older_outputs_up_to_date(toy, workdir):
+    """A stage that gained a manifest key after an output was made: with ``Stage.neutral`` holding
+    the key's default the output stays up to date until the key is set to something else; without
+    it the output is stale, and status and the reasons say the key is new."""
+    import dataclasses
+
+    from posepipe.cli.app import status_of
+    from posepipe.core.cache import DigestCache
+
+    execute_stage("toy-source", workdir)
+    defaults = toy.TOY_SOURCE.defaults
+
+    def grown(neutral):
+        return dataclasses.replace(toy.TOY_SOURCE, defaults=lambda v: {**defaults(v), "extra": {"gain": 0.0}},
+                                   neutral=neutral)
+
+    kept = grown({"extra.gain": 0.0})
+    assert plan_stage(kept, workdir).up_to_date
+    assert plan_stage(kept, workdir, {"extra.gain": 0}).up_to_date  # 0 is 0.0
+    assert plan_stage(kept, workdir, {"extra.gain": 2.0}).reasons == ["changed manifest key extra.gain"]
+    plain = grown({})
+    plan = plan_stage(plain, workdir)
+    assert plan.reasons == ["new manifest key extra (the stage gained it after this output was made)"]
+    assert status_of(plain, plan, workdir, DigestCache(workdir))[0] == "stale"
+    # an output made with the key set is keyed by it, and by nothing else the key-less output lacked
+    execute_stage(kept, workdir, {"extra.gain": 2.0})
+    assert plan_stage(kept, workdir, {"extra.gain": 2.0}).up_to_date
+    assert plan_stage(kept, workdir).reasons == ["changed manifest key extra.gain"]
+
+
 def test_status_of_an_output_made_with_flags(toy, workdir):
     execute_stage("toy-source", workdir, {"count": 9})
     status = CliRunner().invoke(main, ["status", "--workdir", str(workdir)])

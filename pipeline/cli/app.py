@@ -280,6 +280,8 @@ def status_of(stage: Stage, plan, workdir: Path, digests) -> tuple[str, str]:
 
     if plan.up_to_date or plan.stamp is None:
         return ("up to date" if plan.up_to_date else "stale"), "; ".join(plan.reasons)
+    if any(r.startswith("new manifest key ") or r.endswith(" no longer exists") for r in plan.reasons):
+        return "stale", "; ".join(plan.reasons)  # the stage's keys changed since: any run would redo it
     try:
         own = plan_stage(stage, workdir, manifest=plan.stamp.get("manifest", {}), digests=digests)
     except Exception:  # a stamp from an older stage version whose manifest lacks today's keys

@@ -8,21 +8,12 @@ taking each value's type from the stage's default manifest.
 from __future__ import annotations
 
 from posepipe.core.errors import InputError, ManifestError
-from posepipe.core.manifest import default_manifest
+from posepipe.core.manifest import default_manifest, lookup
 from posepipe.core.stage import Option, Stage
 
 
 def _dest(key: str) -> str:
     return "opt_" + key.replace(".", "__").replace("-", "_")
-
-
-def _lookup(manifest: dict, dotted: str):
-    node = manifest
-    for part in dotted.split("."):
-        if not isinstance(node, dict) or part not in node:
-            return None
-        node = node[part]
-    return node
 
 
 def convert_flag(text, default, flag: str):
@@ -82,7 +73,7 @@ def stage_values(stage: Stage, kwargs: dict) -> dict:
     values = {k: v for k, (v, _) in raw.items()}
     # convert plain strings to the default's type (defaults may depend on arguments, e.g. train MODEL)
     defaults, _ = default_manifest(stage, values)
-    return {key: convert_flag(value, _lookup(defaults, key), label) for key, (value, label) in raw.items()}
+    return {key: convert_flag(value, lookup(defaults, key), label) for key, (value, label) in raw.items()}
 
 
 def parse_sets(stage: Stage, items: list[str]) -> dict:
@@ -96,7 +87,7 @@ def parse_sets(stage: Stage, items: list[str]) -> dict:
     base, _ = default_manifest(stage, {"model": values["model"]} if "model" in values else {})
     out = {}
     for key, text in values.items():
-        value = convert_flag(text, _lookup(base, key), f"--set {key}")
+        value = convert_flag(text, lookup(base, key), f"--set {key}")
         check = stage.checks.get(key)
         if isinstance(value, str) and check is not None and check.types and bool in check.types:
             # a key that takes a word or a bool (data.preload = "auto" | true | false): true / false are bools

@@ -196,7 +196,7 @@ def write_stamp(path: Path, kind: str, stamp: dict) -> None:
 def stale_reasons(stamp: dict | None, stage_name: str, version: int, manifest: dict,
                   inputs: dict[str, dict[str, str]], key: str) -> list[str]:
     """Why an output with ``stamp`` is not up to date (empty list: it is)."""
-    from posepipe.core.manifest import diff_keys
+    from posepipe.core.manifest import diff_keys, lookup
 
     if stamp is None:
         return ["missing output"]
@@ -207,8 +207,15 @@ def stale_reasons(stamp: dict | None, stage_name: str, version: int, manifest: d
         reasons.append(f"written by another stage ({stamp.get('stage')})")
     if stamp.get("version") != version:
         reasons.append(f"new stage version ({stamp.get('version')} -> {version})")
-    for k in diff_keys(stamp.get("manifest", {}), manifest):
-        reasons.append(f"changed manifest key {k}")
+    absent = object()
+    old_manifest = stamp.get("manifest", {})
+    for k in diff_keys(old_manifest, manifest):
+        if lookup(old_manifest, k, absent) is absent:
+            reasons.append(f"new manifest key {k} (the stage gained it after this output was made)")
+        elif lookup(manifest, k, absent) is absent:
+            reasons.append(f"manifest key {k} no longer exists")
+        else:
+            reasons.append(f"changed manifest key {k}")
     old_inputs = stamp.get("inputs", {})
     for name, files in inputs.items():
         old = old_inputs.get(name)

@@ -17,7 +17,7 @@ from pathlib import Path
 from posepipe.core import registry
 from posepipe.core.cache import DigestCache, StampError, cache_key, make_stamp, read_stamp, stale_reasons, write_stamp
 from posepipe.core.errors import InputError
-from posepipe.core.manifest import effective_manifest
+from posepipe.core.manifest import effective_manifest, key_manifest, with_neutral
 from posepipe.core.parallel import Runner
 from posepipe.core.stage import Stage, StageInputs
 
@@ -107,14 +107,18 @@ def plan_stage(stage: Stage | str, workdir: Path, values: dict | None = None, ma
     if plan.missing:
         plan.reasons = [f"missing input {name} ({plan.inputs[name]})" for name in plan.missing]
         return plan
-    plan.key = cache_key(stage.name, stage.version, manifest, {n: f for n, f in plan.input_files.items()})
+    keyed = key_manifest(manifest, stage.neutral)
+    plan.key = cache_key(stage.name, stage.version, keyed, {n: f for n, f in plan.input_files.items()})
     try:
         plan.stamp = read_stamp(plan.output, stage.output_kind)
     except StampError as exc:
         plan.stamp_error = str(exc)
         plan.reasons = [f"output {exc}"]
         return plan
-    plan.reasons = stale_reasons(plan.stamp, stage.name, stage.version, manifest, plan.input_files, plan.key)
+    stamp = plan.stamp if plan.stamp is None else \
+        {**plan.stamp, "manifest": with_neutral(plan.stamp.get("manifest", {}), stage.neutral)}
+    plan.reasons = stale_reasons(stamp, stage.name, stage.version, with_neutral(manifest, stage.neutral),
+                                 plan.input_files, plan.key)
     return plan
 
 

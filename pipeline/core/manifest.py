@@ -157,6 +157,57 @@ def canonical_json(manifest: dict) -> str:
     return json.dumps(manifest, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
 
 
+def key_manifest(manifest: dict, neutral: dict[str, Any]) -> dict:
+    """``manifest`` without the ``neutral`` keys (dotted) that hold their neutral value, and
+    without tables left empty by that: what a cache key is computed from (``Stage.neutral``)."""
+    if not neutral:
+        return manifest
+
+    def strip(node: dict, prefix: str) -> dict:
+        out = {}
+        for key, value in node.items():
+            dotted = f"{prefix}{key}"
+            if isinstance(value, dict):
+                inner = strip(value, f"{dotted}.")
+                if inner or not value:
+                    out[key] = inner
+            elif not (dotted in neutral and value == neutral[dotted]
+                      and isinstance(value, bool) == isinstance(neutral[dotted], bool)):
+                out[key] = value
+        return out
+
+    return strip(manifest, "")
+
+
+def with_neutral(manifest: dict, neutral: dict[str, Any]) -> dict:
+    """``manifest`` with every ``neutral`` key it lacks set to its neutral value: an output made
+    before the stage gained a key, read as if it had been made with that key's neutral value (for
+    the stale reasons, which compare whole manifests)."""
+    if not neutral:
+        return manifest
+    out = copy.deepcopy(manifest)
+    for dotted, value in neutral.items():
+        *tables, last = dotted.split(".")
+        node = out
+        for part in tables:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                break
+        else:
+            node.setdefault(last, value)
+    return out
+
+
+def lookup(manifest: dict, dotted: str, missing: Any = None) -> Any:
+    """The value at a dotted key, ``missing`` where a part of the path is absent."""
+    node: Any = manifest
+    for part in dotted.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return missing
+        node = node[part]
+    return node
+
+
 def diff_keys(old: dict, new: dict, prefix: str = "") -> list[str]:
     """Dotted keys whose values differ between two manifests."""
     keys = []

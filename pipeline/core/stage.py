@@ -124,6 +124,11 @@ class Stage:
     # The dataset folder whose files the stage reads, ``(manifest, workdir) -> Path | None``
     # (shown by `posepipe status`).
     dataset_root: Callable[[dict, Path], Path | None] | None = None
+    # Manifest keys added to the stage after outputs were made, each (dotted key -> value) with the
+    # value that computes what the stage computed before the key existed: while a key holds it, it
+    # is left out of the cache key (posepipe.core.manifest.key_manifest), so those outputs stay up to
+    # date; any other value is part of the key like every other key.
+    neutral: dict[str, Any] = field(default_factory=dict)
 
     def output_path(self, manifest: dict) -> str:
         return self.output(manifest) if callable(self.output) else self.output
