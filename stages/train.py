@@ -283,6 +283,10 @@ STAGE = Stage(
                "before mg+).", metavar="N"),
         Option(("--shift",), "augment.shift", "Largest 2D shift of the training images in pixels (0: none).",
                metavar="PX"),
+        Option(("--brightness",), "augment.brightness", "Brightness jitter b: factors in [1 - b, 1 + b] (0: none).",
+               metavar="B"),
+        Option(("--contrast",), "augment.contrast", "Contrast jitter b (0: none).", metavar="B"),
+        Option(("--saturation",), "augment.saturation", "Saturation jitter b (0: none).", metavar="B"),
         Option(("--resume",), "resume", "Continue an interrupted run from its checkpoints.", is_flag=True,
                action=resume_action),
     ),
@@ -293,7 +297,7 @@ posepipe train mg --backbone small --image-size 64 --device cpu --epochs 1
 posepipe train mg+ --dictionary dictionary-k16.h5   # the + models use K = 16
 posepipe train mg+ --weights resnet50.pth   # feature network from a saved state_dict
 posepipe train mxp --sources rendered       # data ablation: rendered images only
-posepipe train mg+ --shift 4 --set augment.brightness=0.2   # 2D shifts and colour jitter on top of 3D jitter
+posepipe train mg+ --shift 4 --brightness 0.2   # 2D shifts and colour jitter on top of 3D jitter
 posepipe train mg+ --resume                 # after an interruption (kill -9 included)
 posepipe train mx --show-manifest           # the settings a run would use, without training
 torchrun --nproc-per-node 2 -m posepipe.cli.train_distributed mg+ --workdir W   # several processes

@@ -134,3 +134,21 @@ def test_runs_made_before_the_augment_table_existed_stay_up_to_date():
     assert "augment" not in key_manifest(manifest, stage.neutral)
     assert key_manifest({**manifest, "augment": {**manifest["augment"], "shift": 2}}, stage.neutral)["augment"] == \
         {"shift": 2}
+
+
+def test_cli_flags_set_the_augment_table_and_bad_values_are_one_line(tmp_path):
+    from click.testing import CliRunner
+
+    from posepipe.cli.app import main
+
+    write_fixture(tmp_path)
+    args = ["train", "mg", "--workdir", str(tmp_path), "--backbone", "small", "--image-size", "16", "--epochs", "1",
+            "--steps-per-epoch", "1", "--workers", "0", "--device", "cpu", "--k", "4", "--show-manifest"]
+    shown = CliRunner().invoke(main, args + ["--shift", "3", "--brightness", "0.2", "--contrast", "0.1",
+                                             "--saturation", "0.3"])
+    assert shown.exit_code == 0, shown.output
+    assert '"shift": 3' in shown.output and '"brightness": 0.2' in shown.output
+    assert '"contrast": 0.1' in shown.output and '"saturation": 0.3' in shown.output
+    bad = CliRunner().invoke(main, args + ["--brightness", "2"])
+    assert bad.exit_code != 0 and "Traceback" not in bad.output
+    assert bad.output.strip().splitlines()[-1] == "posepipe: error: command line: key 'augment.brightness' must be <= 1, got 2.0"
