@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/train.py [--quick] [--threads N]
     .venv/bin/python bench/train.py --device cuda --config resnet50:224:bf16 --config resnet50:224:fp32
+    .venv/bin/python bench/train.py --threads 1 --config small_flat:48:bf16 --augment
 
 For each configuration the same mg+ network (K = 16, one Delta network per bin, per-category
 heads and GroupedBatchNorm), the same 12-category balanced batches (r = 3: 72 images a step)
@@ -14,7 +15,10 @@ and the same precision are trained twice, alternately, in this process:
 - ``bare``: forward + mg+ loss + backward + AdamW (foreach) step of the same network on the
   same batches already in memory as normalised tensors.
 
-It prints samples/s of both and the ratio loop / bare (target: >= 0.8). Run it on an
+It prints samples/s of both and the ratio loop / bare (target: >= 0.8). ``--augment`` also
+times the loop with the train stage's 2D augmentation on (``[augment]``: shifts of up to 4
+pixels, brightness, contrast and saturation 0.4), alternately with the other two, and prints its
+rate and ratio to bare as well. Run it on an
 idle machine: the ratio is robust to steady load, not to load that changes between runs.
 ``--device cuda`` measures both on the GPU (the paper's ResNet-50 at 224 px in bf16 and fp32
 with the ``--config`` lines above; a CUDA step is timed to its last kernel).
@@ -42,6 +46,9 @@ from posepipe.training.data import MemoryData  # noqa: E402
 from posepipe.training.loop import (build_network, derive_seed, make_optimizer, resolve_device,  # noqa: E402
                                     resolve_precision, train_trial)
 from posepipe.training.run import prepare  # noqa: E402
+
+
+AUGMENTED = {"shift": 4, "brightness": 0.4, "contrast": 0.4, "saturation": 0.4}  # bench/demo_levers.py's shift-colour
 
 
 def manifest_for(backbone: str, size: int, precision: str, steps: int, device: str = "cpu") -> dict:
@@ -118,6 +125,7 @@ def main(argv=None) -> int:
                         help="a configuration to measure instead of the default ones (repeatable), e.g. "
                              "resnet50:224:bf16")
     parser.add_argument("--steps", type=int, default=0, help="steps a measurement (default 20, --quick 6)")
+    parser.add_argument("--augment", action="store_true", help="also time the loop with [augment] on")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     device = resolve_device(args.device)
@@ -128,7 +136,8 @@ def main(argv=None) -> int:
     configs = args.config or configs
     where = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu, {args.threads} threads"
     print(f"torch {torch.__version__}, {where}, {steps} steps of 12 x (3 + 3) = 72 images, best of {args.repeats}")
-    print(f"{'backbone':>12} {'px':>3} {'precision':>9} {'loop':>9} {'bare':>9} {'loop/bare':>9}")
+    extra = f" {'augmented':>9} {'aug/bare':>9}" if args.augment else ""
+    print(f"{'backbone':>12} {'px':>3} {'precision':>9} {'loop':>9} {'bare':>9} {'loop/bare':>9}" + extra)
     with tempfile.TemporaryDirectory() as tmp:
         for backbone, size, precision in configs:
             work = Path(tmp) / f"{backbone}-{size}-{precision}"
@@ -138,13 +147,17 @@ def main(argv=None) -> int:
             data, config = prepare(manifest, paths, log=lambda line: None)
             memory = MemoryData(data, log=lambda line: None)
             picked = resolve_precision(precision, device, backbone)
-            loops, bares = [], []
+            augmented_manifest = {**manifest, "augment": AUGMENTED}
+            loops, bares, augmented = [], [], []
             for run in range(args.repeats):
                 loops.append(loop_rate(manifest, work, data, config, run, device))
                 bares.append(bare_rate(manifest, data, config, memory, device))
+                if args.augment:
+                    augmented.append(loop_rate(augmented_manifest, work, data, config, 100 + run, device))
             loop, bare = max(loops), max(bares)
             label = precision if precision == picked else f"{precision}>{picked}"
-            print(f"{backbone:>12} {size:>3} {label:>9} {loop:9.1f} {bare:9.1f} {loop / bare:9.2f}", flush=True)
+            tail = f" {max(augmented):9.1f} {max(augmented) / bare:9.2f}" if augmented else ""
+            print(f"{backbone:>12} {size:>3} {label:>9} {loop:9.1f} {bare:9.1f} {loop / bare:9.2f}" + tail, flush=True)
     return 0
 
 
