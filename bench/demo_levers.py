@@ -27,7 +27,6 @@ thread each, as the demo), with the held-out monitor on val only, then scores ev
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -35,41 +34,51 @@ from pathlib import Path
 
 os.environ.setdefault("POSEPIPE_PROGRESS", "0")
 
-from posepipe.cli.demo import demo_plan, demo_settings  # noqa: E402
+import accuracy as bench  # noqa: E402  (bench/accuracy.py, beside this file)
+from posepipe.cli.demo import demo_plan, demo_settings, model_budget  # noqa: E402
 from posepipe.core.executor import Step, execute_stage, run_chain  # noqa: E402
 from posepipe.core.parallel import Runner  # noqa: E402
 
 COLOUR = {"augment.brightness": 0.4, "augment.contrast": 0.4, "augment.saturation": 0.4}
+# ms-warmup: the model file's warm-up loss first, inside the same budget (lever_values)
 LEVERS = {"plain": {}, "shift": {"augment.shift": 4}, "colour": COLOUR, "shift-colour": {"augment.shift": 4, **COLOUR},
-          # the paper's warm-up inside the same budget (lever_values): half the steps of ms / ms+, then half of
-          # the model's own loss, one AdamW and one cosine schedule across both
-          "ms-warmup": {"loss.warmup_epochs": 1}}
+          "ms-warmup": {}}
 
 
-def lever_values(lever: str, steps: int) -> dict:
-    """The train values of ``lever`` for a budget of ``steps`` steps in one epoch: a warm-up
-    epoch splits the budget in two epochs of half the steps each."""
+def lever_values(lever: str, model: str, steps: int) -> dict:
+    """The train values of ``lever`` for ``model`` and a budget of ``steps`` steps in one epoch;
+    ``ms-warmup`` splits the budget as the demo's ``model_warmup`` does
+    (:func:`posepipe.cli.demo.model_budget`: two epochs of half the steps where the model file
+    has a warm-up loss, the whole budget where it has none)."""
     values = dict(LEVERS[lever])
-    if values.get("loss.warmup_epochs"):
-        values["data.steps_per_epoch"] = steps // 2
+    if lever == "ms-warmup":
+        warm, per_epoch = model_budget(model, {"model_warmup": True, "steps_per_epoch": steps, "epochs": 1})
+        values.update({"loss.warmup_epochs": warm, "data.steps_per_epoch": per_epoch})
     return values
+
+
+def parse_levers(text: str) -> list[str]:
+    """``--levers``: comma-separated names of LEVERS."""
+    levers = text.split(",")
+    unknown = [lever for lever in levers if lever not in LEVERS]
+    if unknown:
+        raise argparse.ArgumentTypeError(f"unknown lever {unknown[0]!r}: one of {', '.join(LEVERS)}")
+    return levers
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--workdir", type=Path, required=True)
     parser.add_argument("--models", default="mg,mg+")
-    parser.add_argument("--levers", default=",".join(LEVERS), help=f"comma-separated, of {', '.join(LEVERS)}")
+    parser.add_argument("--levers", type=parse_levers, default=list(LEVERS),
+                        help=f"comma-separated, of {', '.join(LEVERS)}")
     parser.add_argument("--data-seed", type=int, default=1, help="seed of the synthetic data (the demo's: 0)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the trainings (the demo's: 0)")
     parser.add_argument("--val-fraction", type=float, default=0.5, help="share of the Pascal part in val")
     parser.add_argument("--rendered", type=int, default=0, help="renders a class (0: the demo's)")
     parser.add_argument("--at-once", type=int, default=4, help="trainings at a time")
     args = parser.parse_args()
-    levers = args.levers.split(",")
-    unknown = [lever for lever in levers if lever not in LEVERS]
-    if unknown:
-        parser.error(f"unknown lever {unknown[0]!r}: one of {', '.join(LEVERS)}")
+    levers = args.levers
     settings = dict(demo_settings(quick=False))
     settings["model_warmup"] = False  # the base the levers were measured from; ms-warmup is the demo's model_warmup
     settings["pascal_val_fraction"] = 1.0 - args.val_fraction  # the demo.toml key is the test share
@@ -89,7 +98,7 @@ def main() -> int:
             steps.append(Step(name, {**values, "seed": args.data_seed}, label=name))
         elif name == "train" and values["model"] in args.models.split(","):
             for lever in levers:
-                v = {**values, **lever_values(lever, settings["steps_per_epoch"]), "seed": args.seed, "name": lever, "monitor.splits": ["val"]}
+                v = {**values, **lever_values(lever, values["model"], settings["steps_per_epoch"]), "seed": args.seed, "name": lever, "monitor.splits": ["val"]}
                 runs.append((values["model"], lever, f"{values['model']}-axis-angle-{lever}"))
                 steps.append(Step("train", v, label=f"train {runs[-1][2]}", group="train", group_jobs=args.at_once))
         elif name not in ("train", "evaluate", "report"):
@@ -102,12 +111,11 @@ def main() -> int:
     for model, lever, name in runs:
         execute_stage("evaluate", workdir, values={"run": name, "split": "val", "convention": "camera"},
                       runner=runner)
-        metrics = json.loads((workdir / "evaluations" / name / "val" / "metrics.json").read_text())
-        mean = metrics["metrics"]["camera"]["mean"]
-        history = json.loads((workdir / "runs" / name / "trial-0" / "history.json").read_text())
-        curve = " ".join(f"{p['step']}:{p['val']:.1f}" for e in history["epochs"] for p in e.get("monitor", [])
+        metrics = bench.metrics_of(workdir, name, split="val")
+        med, acc = bench.mean_std(metrics, "MedErr")[0], bench.mean_std(metrics, "Acc_pi/6")[0]
+        curve = " ".join(f"{p['step']}:{p['val']:.1f}" for p in bench.monitor_points(workdir, name)[0]
                          if p["step"] >= 300)
-        print(f"| {model} | {lever} | {mean['MedErr']['mean']:.2f} | {mean['Acc_pi/6']['mean']:.3f} | {curve} |")
+        print(f"| {model} | {lever} | {med:.2f} | {acc:.3f} | {curve} |")
     log("done")
     return 0
 

@@ -46,9 +46,11 @@ from posepipe.training.data import MemoryData  # noqa: E402
 from posepipe.training.loop import (build_network, derive_seed, make_optimizer, resolve_device,  # noqa: E402
                                     resolve_precision, train_trial)
 from posepipe.training.run import prepare  # noqa: E402
+from demo_levers import LEVERS  # noqa: E402  (bench/demo_levers.py, beside this file)
 
 
-AUGMENTED = {"shift": 4, "brightness": 0.4, "contrast": 0.4, "saturation": 0.4}  # bench/demo_levers.py's shift-colour
+# the [augment] table of bench/demo_levers.py's shift-colour lever
+AUGMENTED = {key.split(".", 1)[1]: value for key, value in LEVERS["shift-colour"].items()}
 
 
 def manifest_for(backbone: str, size: int, precision: str, steps: int, device: str = "cpu") -> dict:

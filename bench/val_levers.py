@@ -29,7 +29,7 @@ from pathlib import Path
 os.environ.setdefault("POSEPIPE_PROGRESS", "0")
 
 import accuracy as bench  # noqa: E402  (bench/accuracy.py, beside this file)
-from demo_levers import LEVERS, lever_values  # noqa: E402
+from demo_levers import LEVERS, lever_values, parse_levers  # noqa: E402
 from posepipe.core.executor import Step, execute_stage, run_chain  # noqa: E402
 from posepipe.core.parallel import Runner  # noqa: E402
 
@@ -41,13 +41,11 @@ def main() -> int:
     parser.add_argument("--steps", default="2400", help="step budgets, comma-separated (one run each)")
     parser.add_argument("--size", type=int, default=bench.CONFIG["data"]["size"])
     parser.add_argument("--rendered", type=int, default=bench.CONFIG["data"]["rendered_per_class"])
-    parser.add_argument("--levers", default="plain", help=f"comma-separated, of {', '.join(LEVERS)}")
+    parser.add_argument("--levers", type=parse_levers, default=["plain"], help=f"comma-separated, of {', '.join(LEVERS)}")
     parser.add_argument("--jobs", type=int, default=2)
     args = parser.parse_args()
     budgets = [int(s) for s in args.steps.split(",")]
-    levers = args.levers.split(",")
-    if any(lever not in LEVERS for lever in levers):
-        parser.error(f"--levers: each one of {', '.join(LEVERS)}")
+    levers = args.levers
     cfg = {**bench.CONFIG, "data": {**bench.CONFIG["data"], "size": args.size, "rendered_per_class": args.rendered}}
     workdir = args.workdir.absolute()
     runner = Runner(jobs=args.jobs, show_progress=False)
@@ -65,7 +63,7 @@ def main() -> int:
     for (b, lever), r in zip(runs, plan):
         values = bench.train_values(r["model"], r["repr"], r["name"], r["sources"], bench.budget_cfg(cfg, b, 200), 1)
         values["monitor.splits"] = ["val"]
-        values.update(lever_values(lever, b))
+        values.update(lever_values(lever, r["model"], b))
         steps.append(Step("train", values, group="train", label=f"train {bench.run_name(r)} ({b} steps)"))
     run_chain(steps, workdir, runner=runner, log=log, announce=True)
     print(f"{args.model}, {args.size} px, {args.rendered} renders a class (val split, camera convention):")

@@ -27,17 +27,18 @@ def demo_settings(quick: bool, manifest_file: Path | None = None) -> dict:
     return settings
 
 
-def model_warmup_epochs(model: str, s: dict) -> int:
-    """Epochs of ``model``'s warm-up loss in the demo: with ``model_warmup`` those of its model
-    file (``manifests/models/<model>.toml``: one epoch of ms / ms+ for mg, mg+, mr, mr+, mx,
-    mx+, mxp, mxp+, as the paper), else 0. The step budget stays ``epochs x steps_per_epoch``:
-    :func:`demo_plan` shortens the epochs to fit the warm-up ones in."""
-    if not s["model_warmup"]:
-        return 0
-    from posepipe.stages.train import defaults
+def model_budget(model: str, s: dict) -> tuple[int, int]:
+    """(warm-up epochs, steps an epoch) of ``model`` in the demo's budget of ``epochs x
+    steps_per_epoch`` steps. With ``model_warmup`` the warm-up epochs are those of its model file
+    (``manifests/models/<model>.toml``: one epoch of ms / ms+ for mg, mg+, mr, mr+, mx, mx+, mxp,
+    mxp+, as the paper), and the epochs are shortened to fit them in the same budget; else 0."""
+    warm = 0
+    if s["model_warmup"]:
+        from posepipe.stages.train import defaults
 
-    loss = defaults({"model": model})["loss"]
-    return int(loss["warmup_epochs"]) if loss["warmup_model"] else 0
+        loss = defaults({"model": model})["loss"]
+        warm = int(loss["warmup_epochs"]) if loss["warmup_model"] else 0
+    return warm, s["steps_per_epoch"] * s["epochs"] // (s["epochs"] + warm)
 
 
 def demo_plan(s: dict) -> list[tuple[str, dict]]:
@@ -58,10 +59,8 @@ def demo_plan(s: dict) -> list[tuple[str, dict]]:
     for model in s["models"]:
         # the CPU recipe (docs/train.md): AdamW, warm-up + cosine over a step budget, images preloaded
         # in memory (no DataLoader workers); with model_warmup the models whose model file starts from
-        # ms / ms+ (mg, mg+, ...) spend the first half of the budget on it (model_warmup_epochs)
-        warm_epochs = model_warmup_epochs(model, s)
-        steps = s["steps_per_epoch"] * s["epochs"] // (s["epochs"] + warm_epochs) if warm_epochs else \
-            s["steps_per_epoch"]
+        # ms / ms+ (mg, mg+, ...) spend the first half of the budget on it (model_budget)
+        warm_epochs, steps = model_budget(model, s)
         values = {"model": model, "network.backbone": s["backbone"], "network.image_size": s["size"],
                   "epochs": s["epochs"], "trials": s["trials"], "seed": s["seed"],
                   "data.steps_per_epoch": steps, "data.per_category": s["per_category"],
