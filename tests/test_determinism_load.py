@@ -113,3 +113,20 @@ def test_train_in_bf16_writes_the_same_bytes_in_fresh_processes_with_and_without
     fp32 = execute_stage("train", workdir, values={**TRAIN, "precision": "fp32", "name": "fp32"},
                          runner=rh.quiet_runner()).output
     assert (fp32 / "trial-0" / "model.pt").read_bytes() != (output / "trial-0" / "model.pt").read_bytes()
+
+
+def test_augmented_training_writes_the_same_bytes_in_fresh_processes_with_and_without_cpu_load(workdir, tmp_path):
+    """Shifts and colour jitter are drawn from the run's seeds: the same bytes in fresh processes,
+    idle or loaded, and another model than the plain run's."""
+    for upstream, values in CHAIN[: NAMES.index("train")]:
+        execute_stage(upstream, workdir, values=values, runner=rh.quiet_runner())
+    values = {**TRAIN, "augment.shift": 2, "augment.brightness": 0.3, "augment.contrast": 0.3,
+              "augment.saturation": 0.3, "name": "augmented"}
+    output = rh.stage_output("train", workdir, values)
+    args = rh.cli_args("train", values) + ["--jobs", "1", "--force"]
+    idle = rh.posepipe(args, workdir, tmp_path)
+    assert idle.returncode == 0, idle.output
+    expected = rh.output_digests(output)
+    assert_same_bytes_under_load(args, output, expected, workdir, tmp_path)
+    plain = execute_stage("train", workdir, values={**TRAIN, "name": "plain"}, runner=rh.quiet_runner()).output
+    assert (plain / "trial-0" / "model.pt").read_bytes() != (output / "trial-0" / "model.pt").read_bytes()
