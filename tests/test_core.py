@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import pickle
 import signal
 import subprocess
 import sys
@@ -98,9 +99,14 @@ def test_rerun_does_nothing_and_reasons(toy, workdir):
 
     plan = plan_stage("toy-source", workdir, {"count": 6})
     assert plan.reasons == ["changed manifest key count"]
+    assert [(r.kind, r.subject) for r in plan.reasons] == [("changed-key", "count")]
     (workdir / "input.txt").write_text("hello again")
     plan = plan_stage("toy-source", workdir)
     assert plan.reasons == ["changed input file text"]
+    assert [(r.kind, r.subject) for r in plan.reasons] == [("changed-input-file", "text")]
+    # reasons travel to worker processes and back with their kind
+    again = pickle.loads(pickle.dumps(plan.reasons))
+    assert again == plan.reasons and [(r.kind, r.subject) for r in again] == [("changed-input-file", "text")]
 
 
 def test_effective_manifest_is_stored_in_hdf5(toy, workdir):
@@ -372,6 +378,7 @@ def test_a_key_added_with_its_neutral_value_keeps_older_outputs_up_to_date(toy, 
     plain = grown({})
     plan = plan_stage(plain, workdir)
     assert plan.reasons == ["new manifest key extra (the stage gained it after this output was made)"]
+    assert [(r.kind, r.subject) for r in plan.reasons] == [("new-key", "extra")]
     assert status_of(plain, plan, workdir, DigestCache(workdir))[0] == "stale"
     # an output made with the key set is keyed by it, and by nothing else the key-less output lacked
     execute_stage(kept, workdir, {"extra.gain": 2.0})

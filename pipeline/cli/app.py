@@ -280,13 +280,13 @@ def status_of(stage: Stage, plan, workdir: Path, digests) -> tuple[str, str]:
 
     if plan.up_to_date or plan.stamp is None:
         return ("up to date" if plan.up_to_date else "stale"), "; ".join(plan.reasons)
-    if any(r.startswith("new manifest key ") or r.endswith(" no longer exists") for r in plan.reasons):
+    if any(r.kind in ("new-key", "removed-key") for r in plan.reasons):
         return "stale", "; ".join(plan.reasons)  # the stage's keys changed since: any run would redo it
     try:
         own = plan_stage(stage, workdir, manifest=plan.stamp.get("manifest", {}), digests=digests)
     except Exception:  # a stamp from an older stage version whose manifest lacks today's keys
         return "stale", "; ".join(plan.reasons)
-    keyed = [r[len("changed manifest key "):] for r in plan.reasons if r.startswith("changed manifest key ")]
+    keyed = [r.subject for r in plan.reasons if r.kind == "changed-key"]
     if own.up_to_date:
         return "up to date", (f"made with non-default {', '.join(keyed)} (`posepipe run` would redo it)"
                               if keyed else "")

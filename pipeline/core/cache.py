@@ -193,34 +193,58 @@ def write_stamp(path: Path, kind: str, stamp: dict) -> None:
         os.fsync(fh.fileno())
 
 
+class Reason(str):
+    """One reason an output is not up to date: its text (the str itself, as ``posepipe status``
+    and the logs print it), a ``kind`` (one of REASON_KINDS) and the ``subject`` it names (a
+    dotted manifest key, an input name or file, "" for the output itself)."""
+
+    kind: str
+    subject: str
+
+    def __new__(cls, kind: str, subject: str, text: str) -> "Reason":
+        if kind not in REASON_KINDS:
+            raise ValueError(f"unknown reason kind {kind!r}")
+        reason = super().__new__(cls, text)
+        reason.kind, reason.subject = kind, subject
+        return reason
+
+    def __getnewargs__(self) -> tuple[str, str, str]:  # pickles (plans cross process boundaries)
+        return self.kind, self.subject, str(self)
+
+
+REASON_KINDS = ("missing-output", "damaged-output", "other-stage", "stage-version", "new-key", "removed-key",
+                "changed-key", "missing-input", "new-input", "removed-input-file", "new-input-file",
+                "changed-input-file", "more-changed-files", "unused-input", "key-differs")
+
+
 def stale_reasons(stamp: dict | None, stage_name: str, version: int, manifest: dict,
-                  inputs: dict[str, dict[str, str]], key: str) -> list[str]:
+                  inputs: dict[str, dict[str, str]], key: str) -> list[Reason]:
     """Why an output with ``stamp`` is not up to date (empty list: it is)."""
     from posepipe.core.manifest import diff_keys, lookup
 
     if stamp is None:
-        return ["missing output"]
+        return [Reason("missing-output", "", "missing output")]
     if stamp.get("key") == key:
         return []
     reasons = []
     if stamp.get("stage") != stage_name:
-        reasons.append(f"written by another stage ({stamp.get('stage')})")
+        reasons.append(Reason("other-stage", "", f"written by another stage ({stamp.get('stage')})"))
     if stamp.get("version") != version:
-        reasons.append(f"new stage version ({stamp.get('version')} -> {version})")
+        reasons.append(Reason("stage-version", "", f"new stage version ({stamp.get('version')} -> {version})"))
     absent = object()
     old_manifest = stamp.get("manifest", {})
     for k in diff_keys(old_manifest, manifest):
         if lookup(old_manifest, k, absent) is absent:
-            reasons.append(f"new manifest key {k} (the stage gained it after this output was made)")
+            reasons.append(Reason("new-key", k, f"new manifest key {k} (the stage gained it after this output was made)"))
         elif lookup(manifest, k, absent) is absent:
-            reasons.append(f"manifest key {k} no longer exists")
+            reasons.append(Reason("removed-key", k, f"manifest key {k} no longer exists"))
         else:
-            reasons.append(f"changed manifest key {k}")
+            reasons.append(Reason("changed-key", k, f"changed manifest key {k}"))
     old_inputs = stamp.get("inputs", {})
     for name, files in inputs.items():
         old = old_inputs.get(name)
         if old is None:
-            reasons.append(f"new input {name}")
+            reasons.append(Reason("new-input", name, f"new input {name}"))
             continue
         if old.get("digest") == combine(files):
             continue
@@ -229,14 +253,14 @@ def stale_reasons(stamp: dict | None, stage_name: str, version: int, manifest: d
         for rel in changed[:5]:
             label = name if rel == "." else f"{name}/{rel}"
             if rel not in files:
-                reasons.append(f"removed input file {label}")
+                reasons.append(Reason("removed-input-file", label, f"removed input file {label}"))
             elif rel not in old_files:
-                reasons.append(f"new input file {label}")
+                reasons.append(Reason("new-input-file", label, f"new input file {label}"))
             else:
-                reasons.append(f"changed input file {label}")
+                reasons.append(Reason("changed-input-file", label, f"changed input file {label}"))
         if len(changed) > 5:
-            reasons.append(f"... and {len(changed) - 5} more changed files in {name}")
+            reasons.append(Reason("more-changed-files", name, f"... and {len(changed) - 5} more changed files in {name}"))
     for name in old_inputs:
         if name not in inputs:
-            reasons.append(f"input {name} no longer used")
-    return reasons or ["cache key differs"]
+            reasons.append(Reason("unused-input", name, f"input {name} no longer used"))
+    return reasons or [Reason("key-differs", "", "cache key differs")]

@@ -15,7 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from posepipe.core import registry
-from posepipe.core.cache import DigestCache, StampError, cache_key, make_stamp, read_stamp, stale_reasons, write_stamp
+from posepipe.core.cache import (DigestCache, Reason, StampError, cache_key, make_stamp, read_stamp, stale_reasons,
+                                  write_stamp)
 from posepipe.core.errors import InputError
 from posepipe.core.manifest import effective_manifest, key_manifest, with_neutral
 from posepipe.core.parallel import Runner
@@ -52,7 +53,7 @@ class Plan:
     stamp: dict | None = None
     stamp_error: str | None = None
     missing: list[str] = field(default_factory=list)
-    reasons: list[str] = field(default_factory=list)
+    reasons: list[Reason] = field(default_factory=list)
 
     @property
     def up_to_date(self) -> bool:
@@ -64,7 +65,7 @@ class StageResult:
     name: str
     output: Path
     skipped: bool
-    reasons: list[str]
+    reasons: list[Reason]
     summary: str = ""
     seconds: float = 0.0
     manifest: dict = field(default_factory=dict)
@@ -105,7 +106,8 @@ def plan_stage(stage: Stage | str, workdir: Path, values: dict | None = None, ma
             continue
         plan.input_files[name] = digests.tree_digests(path)
     if plan.missing:
-        plan.reasons = [f"missing input {name} ({plan.inputs[name]})" for name in plan.missing]
+        plan.reasons = [Reason("missing-input", name, f"missing input {name} ({plan.inputs[name]})")
+                        for name in plan.missing]
         return plan
     keyed = key_manifest(manifest, stage.neutral)
     plan.key = cache_key(stage.name, stage.version, keyed, {n: f for n, f in plan.input_files.items()})
@@ -113,7 +115,7 @@ def plan_stage(stage: Stage | str, workdir: Path, values: dict | None = None, ma
         plan.stamp = read_stamp(plan.output, stage.output_kind)
     except StampError as exc:
         plan.stamp_error = str(exc)
-        plan.reasons = [f"output {exc}"]
+        plan.reasons = [Reason("damaged-output", "", f"output {exc}")]
         return plan
     stamp = plan.stamp if plan.stamp is None else \
         {**plan.stamp, "manifest": with_neutral(plan.stamp.get("manifest", {}), stage.neutral)}
