@@ -18,6 +18,17 @@ AXIS_ANGLE_ONLY = ("mr", "mr+", "mle", "mle+")
 # Models with no pose dictionary (pure regression).
 DICTIONARY_FREE = ("re", "rg")
 
+
+def model_network(model: str) -> str:
+    """The network ``model`` trains: ``regression`` (re, rg), ``classification`` (c), ``bin-delta``
+    (one Delta network) or ``bin-delta-per-bin`` (the + models). A warm-up model must train the
+    same network as the model it starts."""
+    if model in DICTIONARY_FREE:
+        return "regression"
+    if model == "c":
+        return "classification"
+    return "bin-delta-per-bin" if model.endswith("+") else "bin-delta"
+
 # Pose representations of the regression / Delta outputs.
 REPRS = ("axis-angle", "quaternion")
 # Every (model, repr) pair trained (run names are ``<model>-<repr>``, e.g. ``mg+-axis-angle``).

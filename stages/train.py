@@ -12,8 +12,8 @@ from pathlib import Path
 from posepipe.core.errors import InputError
 from posepipe.core.manifest import manifest_dir, merge, read_toml
 from posepipe.core.stage import Argument, Check, Option, Stage
-
-from posepipe.names import AXIS_ANGLE_ONLY, BACKBONES, CONVENTIONS, DEVICES, DICTIONARY_FREE, MODELS, PRECISIONS, REPRS
+from posepipe.names import (AXIS_ANGLE_ONLY, BACKBONES, CONVENTIONS, DEVICES, DICTIONARY_FREE, MODELS, PRECISIONS, REPRS,
+                            model_network)
 
 CHECKS = {
     "model": Check(choices=MODELS),
@@ -152,10 +152,10 @@ def check_manifest(manifest: dict) -> None:
         raise InputError(f"model {model} is defined for axis-angle only (it uses the exponential map)",
                          path="manifest", hint="use --repr axis-angle")
     warm = manifest["loss"]["warmup_model"]
-    if warm and warm not in ("ms", "ms+", model):
-        raise InputError(f"loss.warmup_model {warm!r} must be ms or ms+ (the same network)", path="manifest")
-    if warm and (warm.endswith("+") != model.endswith("+")):
-        raise InputError(f"warm-up model {warm} and model {model} have different Delta networks", path="manifest")
+    if warm and model_network(warm) != model_network(model):
+        raise InputError(f"warm-up model {warm} trains a {model_network(warm)} network, model {model} a "
+                         f"{model_network(model)} one", path="manifest",
+                         hint="re before rg; ms before mg, mr, mp, mx, mxp, mle; ms+ before their + models")
     gamma = manifest["loss"]["gamma"]
     if isinstance(gamma, str) and gamma != "dictionary":
         raise InputError(f"loss.gamma must be a number or \"dictionary\" (the dictionary's rule gamma), got {gamma!r}",
@@ -279,6 +279,8 @@ STAGE = Stage(
         Option(("--lr-decay",), "optim.lr_decay", "Learning-rate factor after every epoch (--schedule epoch).",
                metavar="F"),
         Option(("--warmup-steps",), "optim.warmup_steps", "Linear warm-up steps (--schedule cosine).", metavar="N"),
+        Option(("--warmup-model",), "loss.warmup_model", "Model whose loss trains the first --warmup-epochs epochs "
+               "(same network: ms+ before mg+, re before rg).", choices=("",) + MODELS),
         Option(("--warmup-epochs",), "loss.warmup_epochs", "Epochs of the warm-up model's loss first (e.g. ms+ "
                "before mg+).", metavar="N"),
         Option(("--shift",), "augment.shift", "Largest 2D shift of the training images in pixels (0: none).",

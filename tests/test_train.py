@@ -1,6 +1,7 @@
 """The train stage on tiny synthetic inputs: every model, cache, determinism, bad input, CLI."""
 
 import json
+import re
 from pathlib import Path
 
 import h5py
@@ -53,6 +54,24 @@ def test_every_model_trains_and_writes_its_run(workdir, model):
     assert [e["lr"] for e in history] == pytest.approx([1e-4 * 0.1 ** i for i in range(len(history))])
     for name in ("model.pt", "manifest.json", f"checkpoint-epoch{len(history)}.pt"):
         assert (run / "trial-0" / name).is_file()
+
+
+def test_rg_can_start_from_re_which_trains_the_same_network(workdir):
+    run = Path(execute_stage("train", workdir, values=values("rg", loss__warmup_model="re",
+                                                            loss__warmup_epochs=1)).output)
+    history = json.loads((run / "trial-0" / "history.json").read_text())["epochs"]
+    assert [e["model"] for e in history] == ["re", "rg"]
+    # the warm-up epoch is re's own first epoch: same network, seeds, batches and loss
+    re_run = Path(execute_stage("train", workdir, values=values("re")).output)
+    re_history = json.loads((re_run / "trial-0" / "history.json").read_text())["epochs"]
+    assert history[0]["loss"] == re_history[0]["loss"]
+    assert history[1]["loss"] != history[0]["loss"]
+
+
+@pytest.mark.parametrize("warm, model", [("ms", "rg"), ("re", "mg"), ("ms", "mg+"), ("ms+", "mg"), ("c", "mg")])
+def test_a_warm_up_model_must_train_the_same_network(workdir, warm, model):
+    with pytest.raises(InputError, match=rf"warm-up model {re.escape(warm)} trains a .* network, model {re.escape(model)} a"):
+        execute_stage("train", workdir, values=values(model, loss__warmup_model=warm, loss__warmup_epochs=1))
 
 
 def test_quaternion_models_train(workdir):
