@@ -8,6 +8,8 @@ step up to date and leave every file of the work directory with its bytes and mt
 
 import hashlib
 
+import pytest
+
 from reliability_helpers import cli
 
 TINY = """[quick]
@@ -71,20 +73,40 @@ def test_negative_trainings_at_once_is_one_error_line_before_any_stage(tmp_path)
     assert not (tmp_path / "work" / "annotations.h5").exists()  # refused before the chain started
 
 
-def test_model_warmup_spends_half_the_budget_on_the_model_files_warmup_loss(tmp_path):
-    """``model_warmup``: mg and mg+ train their model files' warm-up epoch (ms / ms+) first, in
-    the same step budget (two epochs of half the steps); models without a warm-up keep one
-    epoch of the whole budget; off, every model trains the budget without a warm-up."""
+@pytest.mark.parametrize("table, message", [("{ rg = \"ms\" }", "warm-up model ms trains a bin-delta network, model rg"),
+                                            ("{ rg = \"rx\" }", "unknown model 'rx'")])
+def test_bad_warmup_models_are_one_error_line_before_any_stage(tmp_path, table, message):
+    (tmp_path / "bad.toml").write_text(f"[quick]\nwarmup_models = {table}\n")
+    result = cli(tmp_path / "work", "demo", "--quick", "--manifest", str(tmp_path / "bad.toml"))
+    assert result.exit_code != 0
+    assert result.output.strip().splitlines()[-1].startswith("posepipe: error:") and "bad.toml" in result.output
+    assert message in result.output and "Traceback" not in result.output
+    assert not (tmp_path / "work" / "annotations.h5").exists()  # refused before the chain started
+
+
+def test_model_warmup_spends_half_the_budget_on_the_warmup_loss(tmp_path):
+    """``model_warmup``: mg and mg+ train their model files' warm-up epoch (ms / ms+) first, rg
+    the warm-up of ``warmup_models`` (re), in the same step budget (two epochs of half the
+    steps); models without a warm-up keep one epoch of the whole budget; off, every model trains
+    the budget without a warm-up."""
     from posepipe.cli import demo
 
     full = demo.demo_settings(False)
+    assert full["warmup_models"] == {"rg": "re"}
     trains = {v["model"]: v for name, v in demo.demo_plan(full) if name == "train"}
     budget = full["steps_per_epoch"]
-    for model in ("mg", "mg+"):
+    for model, warm in (("mg", "ms"), ("mg+", "ms+"), ("rg", "re")):
         v = trains[model]
-        assert (v["loss.warmup_epochs"], v["data.steps_per_epoch"]) == (1, budget // 2)
+        assert (v["loss.warmup_model"], v["loss.warmup_epochs"], v["data.steps_per_epoch"]) == (warm, 1, budget // 2)
         assert (v["loss.warmup_epochs"] + v["epochs"]) * v["data.steps_per_epoch"] == budget
-    for model in ("re", "rg", "c"):
+    for model in ("re", "c"):
         assert (trains[model]["loss.warmup_epochs"], trains[model]["data.steps_per_epoch"]) == (0, budget)
+        assert "loss.warmup_model" not in trains[model]
     off = {v["model"]: v for name, v in demo.demo_plan({**full, "model_warmup": False}) if name == "train"}
     assert all((v["loss.warmup_epochs"], v["data.steps_per_epoch"]) == (0, budget) for v in off.values())
+    # the warm-up the plan asks for is what the train stage trains: re's epoch, then rg's
+    from posepipe.core.manifest import effective_manifest
+    from posepipe.core.registry import load
+
+    manifest = effective_manifest(load("train"), values=trains["rg"])
+    assert (manifest["loss"]["warmup_model"], manifest["loss"]["warmup_epochs"]) == ("re", 1)

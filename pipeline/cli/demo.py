@@ -14,6 +14,7 @@ from posepipe.core.errors import InputError
 from posepipe.core.executor import Step, run_chain
 from posepipe.core.manifest import manifest_dir, merge, read_toml
 from posepipe.core.parallel import Runner
+from posepipe.names import MODELS, model_network
 
 
 def demo_settings(quick: bool, manifest_file: Path | None = None) -> dict:
@@ -27,18 +28,23 @@ def demo_settings(quick: bool, manifest_file: Path | None = None) -> dict:
     return settings
 
 
-def model_budget(model: str, s: dict) -> tuple[int, int]:
-    """(warm-up epochs, steps an epoch) of ``model`` in the demo's budget of ``epochs x
-    steps_per_epoch`` steps. With ``model_warmup`` the warm-up epochs are those of its model file
+def model_budget(model: str, s: dict) -> tuple[str, int, int]:
+    """(warm-up model, warm-up epochs, steps an epoch) of ``model`` in the demo's budget of
+    ``epochs x steps_per_epoch`` steps. With ``model_warmup`` a model starts from the warm-up of
+    ``warmup_models`` (model -> warm-up model, one epoch: re before rg) or else of its model file
     (``manifests/models/<model>.toml``: one epoch of ms / ms+ for mg, mg+, mr, mr+, mx, mx+, mxp,
-    mxp+, as the paper), and the epochs are shortened to fit them in the same budget; else 0."""
-    warm = 0
+    mxp+, as the paper), and the epochs are shortened to fit the warm-up in the same budget; else,
+    or without either, no warm-up ("", 0, the whole budget)."""
+    warm_model, warm = "", 0
     if s["model_warmup"]:
         from posepipe.stages.train import defaults
 
         loss = defaults({"model": model})["loss"]
-        warm = int(loss["warmup_epochs"]) if loss["warmup_model"] else 0
-    return warm, s["steps_per_epoch"] * s["epochs"] // (s["epochs"] + warm)
+        if s.get("warmup_models", {}).get(model):
+            warm_model, warm = s["warmup_models"][model], 1
+        elif loss["warmup_model"] and loss["warmup_epochs"] > 0:
+            warm_model, warm = loss["warmup_model"], int(loss["warmup_epochs"])
+    return warm_model, warm, s["steps_per_epoch"] * s["epochs"] // (s["epochs"] + warm)
 
 
 def demo_plan(s: dict) -> list[tuple[str, dict]]:
@@ -59,8 +65,9 @@ def demo_plan(s: dict) -> list[tuple[str, dict]]:
     for model in s["models"]:
         # the CPU recipe (docs/train.md): AdamW, warm-up + cosine over a step budget, images preloaded
         # in memory (no DataLoader workers); with model_warmup the models whose model file starts from
-        # ms / ms+ (mg, mg+, ...) spend the first half of the budget on it (model_budget)
-        warm_epochs, steps = model_budget(model, s)
+        # ms / ms+ (mg, mg+, ...), and those of warmup_models (rg from re), spend the first half of
+        # the budget on the warm-up loss (model_budget)
+        warm_model, warm_epochs, steps = model_budget(model, s)
         values = {"model": model, "network.backbone": s["backbone"], "network.image_size": s["size"],
                   "epochs": s["epochs"], "trials": s["trials"], "seed": s["seed"],
                   "data.steps_per_epoch": steps, "data.per_category": s["per_category"],
@@ -68,6 +75,7 @@ def demo_plan(s: dict) -> list[tuple[str, dict]]:
                   "threads": s["threads"], "optim.name": "adamw", "optim.lr": s["lr"],
                   "optim.schedule": "cosine", "optim.warmup_steps": s["warmup_steps"],
                   "optim.weight_decay": s["weight_decay"], "loss.warmup_epochs": warm_epochs,
+                  **({"loss.warmup_model": warm_model} if warm_model else {}),
                   "monitor.every": s["monitor_every"]}
         if model not in ("re", "rg"):
             values["loss.k"] = s["k"]
@@ -79,18 +87,31 @@ def demo_plan(s: dict) -> list[tuple[str, dict]]:
     return plan
 
 
+def check_settings(s: dict, source: Path) -> None:
+    """One error line naming ``source`` for demo settings no stage would check before training."""
+    if int(s["trainings_at_once"]) < 0:
+        raise InputError(f"trainings_at_once must be 0 (--jobs at a time) or more, got {s['trainings_at_once']}",
+                         path=source)
+    for model, warm in s.get("warmup_models", {}).items():
+        unknown = [name for name in (model, warm) if name not in MODELS]
+        if unknown:
+            raise InputError(f"warmup_models: unknown model {unknown[0]!r}", path=source,
+                             hint=f"models: {', '.join(MODELS)}")
+        if model_network(warm) != model_network(model):
+            raise InputError(f"warmup_models: warm-up model {warm} trains a {model_network(warm)} network, model "
+                             f"{model} a {model_network(model)} one", path=source, hint="re before rg")
+
+
 def run_demo(workdir: Path, quick: bool, runner: Runner, log, force: bool = False, verbose: bool = False,
              manifest_file: Path | None = None) -> Path:
     settings = demo_settings(quick, manifest_file)
+    check_settings(settings, manifest_file or manifest_dir() / "demo.toml")
     plan = demo_plan(settings)
     start = time.monotonic()
     # the trainings read only the data stages' outputs: side by side, one a worker process (each
     # with the manifest's torch threads, so the bytes are those of one after another), all of
     # them at once with trainings_at_once (the cores shared: none idles at the end)
     at_once = int(settings["trainings_at_once"])
-    if at_once < 0:
-        raise InputError(f"trainings_at_once must be 0 (--jobs at a time) or more, got {at_once}",
-                         path=manifest_file or manifest_dir() / "demo.toml")
     steps = [Step(name, values, label=name + (f" {values['model']}" if "model" in values else "")
                   + (f" {values['run']}" if "run" in values else ""), group="train" if name == "train" else "",
                   group_jobs=at_once if name == "train" else 0)
