@@ -21,7 +21,8 @@ thread each, as the demo), with the held-out monitor on val only, then scores ev
 - ``shift-colour``: both;
 - ``ms-warmup``: the paper's start for mg, mg+, mr, mr+ (their model files' ``ms`` / ``ms+``
   warm-up) within the demo's 600 steps: 300 steps of the warm-up loss, then 300 of the model's,
-  one optimiser and one cosine schedule across the two (kept: the demo's ``model_warmup``).
+  one optimiser and one cosine schedule across the two (kept: the demo's ``model_warmup``);
+- ``re-warmup`` (rg only): the same split with re's Euclidean loss before rg's geodesic loss.
 """
 
 from __future__ import annotations
@@ -42,19 +43,31 @@ from posepipe.core.parallel import Runner  # noqa: E402
 COLOUR = {"augment.brightness": 0.4, "augment.contrast": 0.4, "augment.saturation": 0.4}
 # ms-warmup: the model file's warm-up loss first, inside the same budget (lever_values)
 LEVERS = {"plain": {}, "shift": {"augment.shift": 4}, "colour": COLOUR, "shift-colour": {"augment.shift": 4, **COLOUR},
-          "ms-warmup": {}}
+          "ms-warmup": {}, "re-warmup": {}}
 
 
 def lever_values(lever: str, model: str, steps: int) -> dict:
     """The train values of ``lever`` for ``model`` and a budget of ``steps`` steps in one epoch;
-    ``ms-warmup`` splits the budget as the demo's ``model_warmup`` does
-    (:func:`posepipe.cli.demo.model_budget`: two epochs of half the steps where the model file
-    has a warm-up loss, the whole budget where it has none)."""
+    ``ms-warmup`` and ``re-warmup`` split the budget as the demo's ``model_warmup`` does
+    (:func:`posepipe.cli.demo.model_budget`: two epochs of half the steps where the model has a
+    warm-up loss, the whole budget where it has none)."""
     values = dict(LEVERS[lever])
-    if lever == "ms-warmup":
-        warm, per_epoch = model_budget(model, {"model_warmup": True, "steps_per_epoch": steps, "epochs": 1})
+    if not lever_applies(lever, model):
+        raise ValueError(f"the {lever} lever is rg's (the Euclidean loss before the geodesic), not {model}'s")
+    if lever in ("ms-warmup", "re-warmup"):
+        budget = {"model_warmup": True, "steps_per_epoch": steps, "epochs": 1,
+                  "warmup_models": {"rg": "re"} if lever == "re-warmup" else {}}
+        warm_model, warm, per_epoch = model_budget(model, budget)
         values.update({"loss.warmup_epochs": warm, "data.steps_per_epoch": per_epoch})
+        if warm_model:
+            values["loss.warmup_model"] = warm_model
     return values
+
+
+def lever_applies(lever: str, model: str) -> bool:
+    """Whether ``lever`` is defined for ``model`` (``re-warmup`` only for rg); the scripts skip the
+    pairs where it is not."""
+    return lever != "re-warmup" or model == "rg"
 
 
 def parse_levers(text: str) -> list[str]:
@@ -97,9 +110,12 @@ def main() -> int:
         if name.startswith("synth-"):
             steps.append(Step(name, {**values, "seed": args.data_seed}, label=name))
         elif name == "train" and values["model"] in args.models.split(","):
-            for lever in levers:
-                v = {**values, **lever_values(lever, values["model"], settings["steps_per_epoch"]), "seed": args.seed, "name": lever, "monitor.splits": ["val"]}
-                runs.append((values["model"], lever, f"{values['model']}-axis-angle-{lever}"))
+            for lever in (lever for lever in levers if lever_applies(lever, values["model"])):
+                # one run folder a training seed: the seeds of a lever sit side by side
+                name = lever if args.seed == 0 else f"{lever}-seed{args.seed}"
+                v = {**values, **lever_values(lever, values["model"], settings["steps_per_epoch"]),
+                     "seed": args.seed, "name": name, "monitor.splits": ["val"]}
+                runs.append((values["model"], lever, f"{values['model']}-axis-angle-{name}"))
                 steps.append(Step("train", v, label=f"train {runs[-1][2]}", group="train", group_jobs=args.at_once))
         elif name not in ("train", "evaluate", "report"):
             steps.append(Step(name, values, label=name))
