@@ -9,7 +9,8 @@ and the test part showing only that model (``pascal_heldout_only``), so every te
 a CAD model that no training image (real or rendered) uses; ``synth renderforcnn`` from the
 same five training models. Every model is trained with the paper's per-model K, alpha and gamma
 from scratch with the CPU recipe of docs/train.md (``small_flat`` at 48 px, AdamW, warm-up +
-cosine over a step budget, no ms(+) warm-up phase, images preloaded, 1 thread, bf16 autocast),
+cosine over a step budget, no ms(+) warm-up phase, rg's first half on re's loss (:data:`WARMUP`),
+images preloaded, 1 thread, bf16 autocast),
 in three tiers (:data:`TIERS`), run as one chain:
 
 1. ``survey``: every model of the paper, the quaternion variants of re, rg, mg, mg+ and the data
@@ -75,6 +76,12 @@ CONFIG = {
 TIERS = {"survey": (300, 1, 50, ""), "converged": (2000, 3, 100, "2000steps"),
          "selected": (2400, 1, 100, "2400steps")}
 PRECISION = "bf16"
+# warm-up losses inside a run's step budget (bench/accuracy.py's one departure from "no warm-up
+# phase"): rg trains the first half of its steps on re's Euclidean loss, then the second on its
+# geodesic loss. Chosen on val (bench/val_levers.py --model rg --steps 2000 --levers
+# plain,re-warmup: val MedErr 21.5 -> 17.7, re 19.8; docs/train.md); the Bin & Delta models'
+# ms / ms+ warm-up made no difference at these budgets and is left out
+WARMUP = {"rg": "re"}
 # how many of the survey's val-best Bin & Delta models the selected tier trains: at 300 steps the
 # first two can lie a tenth of a degree of val MedErr apart (mxp 13.2, mxp+ 13.3), closer than one
 # trial's spread, so a single pick is a coin flip; the second fits on the core the converged tier
@@ -198,11 +205,30 @@ def step(log, name: str, workdir: Path, values: dict, runner: Runner):
     return result
 
 
+def with_warmup(model: str, values: dict) -> dict:
+    """``values`` with the :data:`WARMUP` of ``model``, if any, inside the same step budget (the
+    demo's rule, :func:`posepipe.cli.demo.model_budget`: one epoch of the warm-up loss and one of
+    the model's, of half the steps each, one AdamW and one cosine across both)."""
+    if model not in WARMUP:
+        return values
+    from posepipe.cli.demo import model_budget
+
+    warm_model, warm, per_epoch = model_budget(model, {"model_warmup": True, "warmup_models": WARMUP,
+                                                       "steps_per_epoch": values["data.steps_per_epoch"],
+                                                       "epochs": values["epochs"]})
+    return {**values, "loss.warmup_model": warm_model, "loss.warmup_epochs": warm, "data.steps_per_epoch": per_epoch}
+
+
+def budget_of(values: dict) -> int:
+    """The steps of one trial, warm-up included."""
+    return values["data.steps_per_epoch"] * (values["epochs"] + values["loss.warmup_epochs"])
+
+
 def training_step(r: dict, cfg: dict) -> Step:
-    values = train_values(r["model"], r["repr"], r["name"], r["sources"], tier_cfg(cfg, r["tier"]),
-                          tiers_of(cfg)[r["tier"]][1])
+    values = with_warmup(r["model"], train_values(r["model"], r["repr"], r["name"], r["sources"],
+                                                  tier_cfg(cfg, r["tier"]), tiers_of(cfg)[r["tier"]][1]))
     return Step("train", values, group="train",
-                label=f"train {run_name(r)} ({values['data.steps_per_epoch']} steps, {values['trials']} "
+                label=f"train {run_name(r)} ({budget_of(values)} steps, {values['trials']} "
                       f"trial{'s' if values['trials'] != 1 else ''})")
 
 
@@ -210,7 +236,7 @@ def train_side_by_side(plan: list[dict], cfg: dict, workdir: Path, runner: Runne
     """One side-by-side group (one training a worker, --jobs), the longest first so the workers
     finish together."""
     steps = sorted((training_step(r, cfg) for r in plan),
-                   key=lambda s: -s.values["data.steps_per_epoch"] * s.values["trials"])
+                   key=lambda s: -budget_of(s.values) * s.values["trials"])
     run_chain(steps, workdir, runner=runner, log=log, announce=True)
 
 
@@ -460,7 +486,9 @@ def summarise(workdir: Path, plan: list[dict], cfg: dict, selected: list[str], s
         f"synth renderforcnn {cfg['data']['rendered_per_class']} a class, crops / patches of "
         f"{cfg['data']['size']} px, the paper's jitter grid; {t['backbone']} from scratch, {PRECISION} autocast, "
         f"r = {t['per_category']}, AdamW lr {t['lr']:g} (wd {t['weight_decay']:g}), {t['warmup_steps']} "
-        f"warm-up steps + cosine over each run's steps, the paper's K / alpha / gamma per model. Tiers: survey "
+        f"warm-up steps + cosine over each run's steps, the paper's K / alpha / gamma per model; "
+        + "".join(f"{m} trains the first half of its steps on {w}'s loss, then its own; " for m, w in WARMUP.items())
+        + f"Tiers: survey "
         f"{tiers['survey'][0]} steps x {tiers['survey'][1]} trial (every model), converged "
         f"{tiers['converged'][0]} steps x {tiers['converged'][1]} trials (re, rg, c, mg, mg+), selected "
         f"{tiers['selected'][0]} steps (the survey's {len(selected)} val-best Bin & Delta models: "
@@ -468,7 +496,8 @@ def summarise(workdir: Path, plan: list[dict], cfg: dict, selected: list[str], s
         "ground-truth boxes, camera convention; mean over classes of the per-class value, mean ± std over "
         "trials; SE: bootstrap standard error of MedErr over the run's trials (objects resampled within classes); val: the held-out "
         "monitor's val MedErr at the last step (every val crop, mean over trials) and from 3/4 of the steps to "
-        f"the end. Wall time {seconds / 60:.0f} min on this machine's 2 cores.",
+        f"the end. Wall time of this invocation {seconds / 60:.0f} min on this machine's 2 cores (runs already "
+        "up to date in the work directory are not trained again).",
         "",
         "| tier | run | steps | trials | MedErr (deg) | SE | Acc_pi/6 | val MedErr | val, 3/4 → end |",
         "|---|---|---:|---:|---:|---:|---:|---:|---:|",
