@@ -323,7 +323,6 @@ def main() -> int:
         tic = time.monotonic()
         train_side_by_side(plan, cfg, workdir, runner, log)
         train_seconds = time.monotonic() - tic
-        selected = []
     else:
         # the survey first: the selected tier's models are chosen on its val MedErr
         survey = survey_plan(args.smoke)
