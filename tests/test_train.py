@@ -61,11 +61,12 @@ def test_rg_can_start_from_re_which_trains_the_same_network(workdir):
                                                             loss__warmup_epochs=1)).output)
     history = json.loads((run / "trial-0" / "history.json").read_text())["epochs"]
     assert [e["model"] for e in history] == ["re", "rg"]
-    # the warm-up epoch is re's own first epoch: same network, seeds, batches and loss
-    re_run = Path(execute_stage("train", workdir, values=values("re")).output)
-    re_history = json.loads((re_run / "trial-0" / "history.json").read_text())["epochs"]
-    assert history[0]["loss"] == re_history[0]["loss"]
-    assert history[1]["loss"] != history[0]["loss"]
+    # the warm-up epoch is the first half of re's run of the whole budget (one epoch of twice the
+    # steps): same network, seeds, batches, learning rate and loss, step by step
+    re_run = Path(execute_stage("train", workdir, values=values("re", data__steps_per_epoch=4)).output)
+    re_steps = json.loads((re_run / "trial-0" / "history.json").read_text())["epochs"][0]["step_losses"]
+    assert history[0]["step_losses"] == re_steps[:2]
+    assert history[1]["step_losses"] != re_steps[2:]
 
 
 @pytest.mark.parametrize("warm, model", [("ms", "rg"), ("re", "mg"), ("ms", "mg+"), ("ms+", "mg"), ("c", "mg")])
