@@ -12,8 +12,9 @@ the val split only, side by side, then scores each run with ``evaluate --split v
 on the test split is computed, so a lever can be chosen on what this prints. ``--levers``: one
 run a budget and lever, the levers of ``bench/demo_levers.py`` (``plain``, ``shift``, ``colour``,
 ``shift-colour``: the train stage's ``[augment]`` table; ``ms-warmup``: half the budget of the
-model file's warm-up loss first); ``plain`` runs are named ``val<steps>``,
-the others ``val<steps>-<lever>``. 1 trial a budget;
+model file's warm-up loss first; ``re-warmup``, rg only: half the budget of re's loss first, the
+benchmark's rg since; ``plain`` is without it); ``--repr quaternion`` for the quaternion variant;
+``plain`` runs are named ``<model>-<repr>-val<steps>``, the others ``...-val<steps>-<lever>``. 1 trial a budget;
 with the benchmark's 30 val images a class (217 objects) the val MedErr moves by ~0.5 degree and
 Acc_pi/6 by ~0.016 (binomial SE) from noise alone.
 """
@@ -38,6 +39,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--workdir", type=Path, required=True)
     parser.add_argument("--model", default="mxp+")
+    parser.add_argument("--repr", default="axis-angle", choices=("axis-angle", "quaternion"))
     parser.add_argument("--steps", default="2400", help="step budgets, comma-separated (one run each)")
     parser.add_argument("--size", type=int, default=bench.CONFIG["data"]["size"])
     parser.add_argument("--rendered", type=int, default=bench.CONFIG["data"]["rendered_per_class"])
@@ -56,7 +58,7 @@ def main() -> int:
 
     bench.prepare_data(cfg, workdir, runner, log)
     runs = [(b, lever) for b in budgets for lever in levers]
-    plan = [{"model": args.model, "repr": "axis-angle", "sources": "both",
+    plan = [{"model": args.model, "repr": args.repr, "sources": "both",
              "name": f"val{b}" + ("" if lever == "plain" else f"-{lever}")} for b, lever in runs]
     bench.make_dictionaries(plan, cfg, workdir, runner, log)
     steps = []
@@ -66,7 +68,7 @@ def main() -> int:
         values.update(lever_values(lever, r["model"], b))
         steps.append(Step("train", values, group="train", label=f"train {bench.run_name(r)} ({b} steps)"))
     run_chain(steps, workdir, runner=runner, log=log, announce=True)
-    print(f"{args.model}, {args.size} px, {args.rendered} renders a class (val split, camera convention):")
+    print(f"{args.model} ({args.repr}), {args.size} px, {args.rendered} renders a class (val split, camera convention):")
     for (b, lever), r in zip(runs, plan):
         name = bench.run_name(r)
         execute_stage("evaluate", workdir, values={"run": name, "split": "val", "convention": "camera"},
