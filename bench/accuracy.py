@@ -232,12 +232,13 @@ def training_step(r: dict, cfg: dict) -> Step:
                       f"trial{'s' if values['trials'] != 1 else ''})")
 
 
-def train_side_by_side(plan: list[dict], cfg: dict, workdir: Path, runner: Runner, log) -> None:
+def train_side_by_side(plan: list[dict], cfg: dict, workdir: Path, runner: Runner, log) -> list[str]:
     """One side-by-side group (one training a worker, --jobs), the longest first so the workers
-    finish together."""
+    finish together; the runs it trained (not those already up to date)."""
     steps = sorted((training_step(r, cfg) for r in plan),
                    key=lambda s: -budget_of(s.values) * s.values["trials"])
-    run_chain(steps, workdir, runner=runner, log=log, announce=True)
+    results = run_chain(steps, workdir, runner=runner, log=log, announce=True)
+    return [result.output.name for result in results if not result.skipped]
 
 
 def monitor_points(workdir: Path, name: str) -> list[list[dict]]:
@@ -327,14 +328,14 @@ def main() -> int:
         # the survey first: the selected tier's models are chosen on its val MedErr
         survey = survey_plan(args.smoke)
         make_dictionaries(survey, cfg, workdir, runner, log)
-        train_side_by_side(survey, cfg, workdir, runner, log)
+        trained_now = train_side_by_side(survey, cfg, workdir, runner, log)
         selected = select_on_val(workdir, survey)
         log("selected on val: " + ", ".join(
             f"{m} ({val_mederr(workdir, run_name(tier_run(m, 'survey', cfg))):.1f} deg)" for m in selected)
             + f" at {tiers_of(cfg)['survey'][0]} steps")
         longer = [tier_run(m, "converged", cfg) for m in HEADLINE if not args.smoke or m in ("rg", "mg+")]
         longer += [tier_run(m, "selected", cfg) for m in selected]
-        train_side_by_side(longer, cfg, workdir, runner, log)
+        trained_now += train_side_by_side(longer, cfg, workdir, runner, log)
         plan = survey + longer
     trained = [run_name(r) for r in plan]
     run_chain([Step("evaluate", {"run": name}, label=f"evaluate {name}") for name in trained],
@@ -345,7 +346,7 @@ def main() -> int:
     if args.gpu:
         summary = summarise_gpu(workdir, plan[0], cfg, train_seconds, time.monotonic() - start)
     else:
-        summary = summarise(workdir, plan, cfg, selected, time.monotonic() - start)
+        summary = summarise(workdir, plan, cfg, selected, time.monotonic() - start, trained_now)
     print(summary)
     if not args.smoke:
         results.parent.mkdir(parents=True, exist_ok=True)
@@ -363,6 +364,13 @@ def mean_std(metrics: dict, metric: str) -> tuple[float, float]:
     """Mean over classes of the per-class value, mean and std over trials (camera convention)."""
     summary = metrics["metrics"]["camera"]["mean"][metric]
     return float(summary["mean"]), float(summary.get("std") or 0.0)
+
+
+def trial_mederrs(workdir: Path, name: str):
+    """Each trial's test MedErr (mean over classes, camera convention), in trial order."""
+    import numpy as np
+
+    return np.array([t["mean"]["MedErr"] for t in metrics_of(workdir, name)["metrics"]["camera"]["trials"]])
 
 
 def mederr_standard_error(workdir: Path, name: str) -> float:
@@ -430,7 +438,8 @@ def summarise_gpu(workdir: Path, r: dict, cfg: dict, train_seconds: float, secon
     ])
 
 
-def summarise(workdir: Path, plan: list[dict], cfg: dict, selected: list[str], seconds: float) -> str:
+def summarise(workdir: Path, plan: list[dict], cfg: dict, selected: list[str], seconds: float,
+              trained_now: list[str]) -> str:
     tiers = tiers_of(cfg)
     rows, values, spread, val, late = [], {}, {}, {}, {}
     for r in plan:
@@ -463,8 +472,18 @@ def summarise(workdir: Path, plan: list[dict], cfg: dict, selected: list[str], s
         gap, sd = values[b][0] - values[a][0], (spread[a] ** 2 + spread[b] ** 2) ** 0.5
         verdict = "yes" if gap > 0 else "no"
         sig = "> 2 std" if sd > 0 and abs(gap) > 2 * sd else "within 2 std" if sd > 0 else "1 trial"
-        return (f"- {a} better than {b}: {verdict} ({values[a][0]:.1f} ± {spread[a]:.1f} vs "
+        line = (f"- {a} better than {b}: {verdict} ({values[a][0]:.1f} ± {spread[a]:.1f} vs "
                 f"{values[b][0]:.1f} ± {spread[b]:.1f} deg; gap {gap:+.1f}, {sig})")
+        model_a, model_b = a.split("-")[0], b.split("-")[0]
+        if WARMUP.get(model_a) == model_b:  # trial i of a is trial i of b up to the switch: paired
+            diffs = trial_mederrs(workdir, b) - trial_mederrs(workdir, a)
+            if len(diffs) > 1:
+                sd_pair = float(diffs.std(ddof=1))
+                line += (f"; paired over trials (trial i of {model_a} trains the first half of its steps as "
+                         f"trial i of {model_b} does, bit for bit): {', '.join(f'{d:+.1f}' for d in diffs)}, "
+                         f"{diffs.mean():+.1f} ± {sd_pair:.1f}, "
+                         + ("> 2 std" if abs(diffs.mean()) > 2 * sd_pair else "within 2 std"))
+        return line
 
     conv = f"-{tiers['converged'][3]}"
     orderings = [order(f"{a}-axis-angle{conv}", f"{b}-axis-angle{conv}")
@@ -495,8 +514,10 @@ def summarise(workdir: Path, plan: list[dict], cfg: dict, selected: list[str], s
         "ground-truth boxes, camera convention; mean over classes of the per-class value, mean ± std over "
         "trials; SE: bootstrap standard error of MedErr over the run's trials (objects resampled within classes); val: the held-out "
         "monitor's val MedErr at the last step (every val crop, mean over trials) and from 3/4 of the steps to "
-        f"the end. Wall time of this invocation {seconds / 60:.0f} min on this machine's 2 cores (runs already "
-        "up to date in the work directory are not trained again).",
+        f"the end. Wall time of this invocation {seconds / 60:.0f} min on this machine's 2 cores, which trained "
+        + ("every run" if len(trained_now) == len(plan) else
+           f"{len(trained_now)} of the {len(plan)} runs ({', '.join(trained_now) or 'none'}; the others were up to "
+           "date in the work directory)") + ".",
         "",
         "| tier | run | steps | trials | MedErr (deg) | SE | Acc_pi/6 | val MedErr | val, 3/4 → end |",
         "|---|---|---:|---:|---:|---:|---:|---:|---:|",
