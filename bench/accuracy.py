@@ -480,8 +480,8 @@ def summarise(workdir: Path, plan: list[dict], cfg: dict, selected: list[str], s
             if len(diffs) > 1:
                 sd_pair = float(diffs.std(ddof=1))
                 line += (f"; paired over trials (trial i of {model_a} trains the first half of its steps as "
-                         f"trial i of {model_b} does, bit for bit): {', '.join(f'{d:+.1f}' for d in diffs)}, "
-                         f"{diffs.mean():+.1f} ± {sd_pair:.1f}, "
+                         f"trial i of {model_b} does, bit for bit): {', '.join(f'{d:+.1f}' for d in diffs)} "
+                         f"(mean {diffs.mean():+.1f} ± {sd_pair:.1f}), "
                          + ("> 2 std" if abs(diffs.mean()) > 2 * sd_pair else "within 2 std"))
         return line
 
