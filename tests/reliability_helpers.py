@@ -179,6 +179,28 @@ def wait_for(condition, proc: subprocess.Popen | None = None, log: Path | None =
 
 # --------------------------------------------------------------------------- kill -9
 
+def child_pids(pid: int) -> list[int]:
+    """The processes whose parent is ``pid`` (Linux ``/proc``)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:  # the process ended meanwhile
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def alive(pid: int) -> bool:
+    """Whether ``pid`` runs (a zombie or a vanished process does not)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state not in ("Z", "X")
+
+
 def temporaries(output: Path) -> list[str]:
     """Temporary outputs of ``output`` (the executor's ``.posepipe-tmp-<name>-<pid>``)."""
     return sorted(glob.glob(str(Path(output).parent / f"{TMP_PREFIX}{Path(output).name}-*")))

@@ -237,6 +237,30 @@ def toy_cli(workdir: Path, *args: str, env_extra: dict | None = None, stdout=sub
                             stdout=stdout, stderr=subprocess.STDOUT, env=env, cwd=HERE)
 
 
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc")
+def test_sigkill_of_the_parent_alone_ends_its_loky_workers(toy, workdir, tmp_path):
+    """``kill -9`` of posepipe only (not its process group): its workers, one of them stuck in an
+    item that never ends, exit by themselves instead of computing for nobody."""
+    from reliability_helpers import alive, child_pids
+
+    assert toy_cli(workdir, "toy", "source", "--count", "20").wait(60) == 0
+    mark = tmp_path / "mark"
+    proc = toy_cli(workdir, "toy-square", "--jobs", "2", env_extra={"TOY_MARK": str(mark), "TOY_STOP_AFTER": "2"})
+    workers = []
+    try:
+        wait_for(lambda: mark.exists() and len(mark.read_text().split()) >= 2, proc)
+        workers = child_pids(proc.pid)
+        assert workers and all(alive(pid) for pid in workers)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(30)
+        wait_for(lambda: not any(alive(pid) for pid in workers), what="the workers of the killed parent to exit")
+    finally:
+        for pid in workers:
+            if alive(pid):
+                os.kill(pid, signal.SIGKILL)
+    assert not plan_stage("toy-square", workdir).up_to_date
+
+
 def test_sigkill_mid_stage_leaves_nothing_valid_then_rerun_equals_clean_run(toy, workdir, tmp_path):
     assert toy_cli(workdir, "toy", "source", "--count", "20").wait(60) == 0
     kill_after = int(np.random.default_rng(0).integers(1, 19))  # a random point, seeded

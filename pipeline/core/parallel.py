@@ -10,7 +10,10 @@ memory): a stage can write each result before the next ones are computed.
 from __future__ import annotations
 
 import contextlib
+import os
 import pickle
+import threading
+import time
 import warnings
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Iterator
@@ -60,6 +63,8 @@ class Runner:
                 return
             import joblib
 
+            if self.backend == "loky":
+                fn = ExitWithParent(fn, os.getpid())
             with self._backend_context() as n_jobs:
                 parallel = joblib.Parallel(n_jobs=n_jobs, return_as="generator", batch_size=batch_size,
                                            pre_dispatch="2*n_jobs")
@@ -88,6 +93,41 @@ class Runner:
         else:
             with joblib.parallel_config(backend=self.backend):
                 yield self.jobs
+
+
+class ExitWithParent:
+    """``fn`` for a loky worker process that ends itself once the process that started the pool
+    is gone: killing only that process (``kill -9`` of ``posepipe``) leaves no worker computing
+    for nobody (a training can take minutes). The first call in a worker starts a daemon thread
+    that polls the worker's parent every :data:`PARENT_POLL_S` seconds; when the worker has been
+    re-parented (its parent died), it exits at once (``os._exit``: its temporary outputs are
+    left for the next run to clear, as after any kill). Called in the parent process itself it
+    is ``fn``."""
+
+    def __init__(self, fn: Callable[[Any], Any], parent_pid: int):
+        self.fn, self.parent_pid = fn, parent_pid
+
+    def __call__(self, item: Any) -> Any:
+        _watch_parent(self.parent_pid)
+        return self.fn(item)
+
+
+PARENT_POLL_S = 0.5
+_watched_parent: int | None = None
+
+
+def _watch_parent(parent_pid: int) -> None:
+    global _watched_parent
+    if os.getpid() == parent_pid or _watched_parent == parent_pid:
+        return
+    _watched_parent = parent_pid
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="posepipe-exit-with-parent", daemon=True).start()
 
 
 def check_picklable(fn: Callable, items: list) -> None:
