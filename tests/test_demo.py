@@ -74,7 +74,8 @@ def test_negative_trainings_at_once_is_one_error_line_before_any_stage(tmp_path)
 
 
 @pytest.mark.parametrize("table, message", [("{ rg = \"ms\" }", "warm-up model ms trains a bin-delta network, model rg"),
-                                            ("{ rg = \"rx\" }", "unknown model 'rx'")])
+                                            ("{ rg = \"rx\" }", "unknown model 'rx'"),
+                                            ("\"re\"", "warmup_models must be a table")])
 def test_bad_warmup_models_are_one_error_line_before_any_stage(tmp_path, table, message):
     (tmp_path / "bad.toml").write_text(f"[quick]\nwarmup_models = {table}\n")
     result = cli(tmp_path / "work", "demo", "--quick", "--manifest", str(tmp_path / "bad.toml"))
@@ -82,6 +83,23 @@ def test_bad_warmup_models_are_one_error_line_before_any_stage(tmp_path, table, 
     assert result.output.strip().splitlines()[-1].startswith("posepipe: error:") and "bad.toml" in result.output
     assert message in result.output and "Traceback" not in result.output
     assert not (tmp_path / "work" / "annotations.h5").exists()  # refused before the chain started
+
+
+def test_a_manifest_file_replaces_the_warmup_models_table(tmp_path):
+    """``warmup_models`` in a ``--manifest`` file is the whole table: it can name any model, or
+    none (``{}``: rg from scratch), instead of merging into the default's ``rg = "re"``."""
+    from posepipe.cli import demo
+
+    def rg_warmup(text):
+        (tmp_path / "m.toml").write_text(f"[full]\n{text}\n")
+        settings = demo.demo_settings(False, tmp_path / "m.toml")
+        demo.check_settings(settings, tmp_path / "m.toml")
+        trains = {v["model"]: v for name, v in demo.demo_plan(settings) if name == "train"}
+        return settings["warmup_models"], trains["rg"]["loss.warmup_epochs"], trains["mg+"].get("loss.warmup_model")
+
+    assert rg_warmup("seed = 0") == ({"rg": "re"}, 1, "ms+")
+    assert rg_warmup("warmup_models = {}") == ({}, 0, "ms+")
+    assert rg_warmup('warmup_models = { "mg+" = "ms+", rg = "" }') == ({"mg+": "ms+", "rg": ""}, 0, "ms+")
 
 
 def test_model_warmup_spends_half_the_budget_on_the_warmup_loss(tmp_path):

@@ -23,8 +23,17 @@ def demo_settings(quick: bool, manifest_file: Path | None = None) -> dict:
     mode = "quick" if quick else "full"
     settings = table[mode]
     if manifest_file is not None:
-        override = read_toml(manifest_file)
-        settings = merge(settings, override.get(mode, override), {}, Path(manifest_file))
+        override = dict(read_toml(manifest_file))
+        override = dict(override.get(mode, override))
+        # warmup_models is a whole table (model -> warm-up model): a file's replaces the default's,
+        # so that it can name any model, or none ({})
+        warmups = override.pop("warmup_models", None)
+        settings = merge(settings, override, {}, Path(manifest_file))
+        if warmups is not None:
+            if not isinstance(warmups, dict):
+                raise InputError(f"warmup_models must be a table (model = \"warm-up model\"), got {warmups!r}",
+                                 path=manifest_file)
+            settings["warmup_models"] = warmups
     return settings
 
 
@@ -93,6 +102,8 @@ def check_settings(s: dict, source: Path) -> None:
         raise InputError(f"trainings_at_once must be 0 (--jobs at a time) or more, got {s['trainings_at_once']}",
                          path=source)
     for model, warm in s.get("warmup_models", {}).items():
+        if warm == "":  # none: the model file's warm-up, if any
+            continue
         unknown = [name for name in (model, warm) if name not in MODELS]
         if unknown:
             raise InputError(f"warmup_models: unknown model {unknown[0]!r}", path=source,
