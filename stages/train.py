@@ -280,7 +280,7 @@ STAGE = Stage(
                metavar="F"),
         Option(("--warmup-steps",), "optim.warmup_steps", "Linear warm-up steps (--schedule cosine).", metavar="N"),
         Option(("--warmup-model",), "loss.warmup_model", "Model whose loss trains the first --warmup-epochs epochs "
-               "(same network: ms+ before mg+, re before rg).", choices=("",) + MODELS),
+               "(same network: ms+ before mg+, re before rg; --warmup-epochs 0: none).", choices=MODELS),
         Option(("--warmup-epochs",), "loss.warmup_epochs", "Epochs of the warm-up model's loss first (e.g. ms+ "
                "before mg+).", metavar="N"),
         Option(("--shift",), "augment.shift", "Largest 2D shift of the training images in pixels (0: none).",

@@ -75,6 +75,22 @@ def test_a_warm_up_model_must_train_the_same_network(workdir, warm, model):
         execute_stage("train", workdir, values=values(model, loss__warmup_model=warm, loss__warmup_epochs=1))
 
 
+def test_warmup_model_flag_sets_the_manifest_and_another_network_is_one_line(workdir):
+    from click.testing import CliRunner
+
+    from posepipe.cli.app import main
+
+    args = ["train", "rg", "--workdir", str(workdir), "--backbone", "small", "--image-size", "16", "--device", "cpu",
+            "--warmup-epochs", "1", "--show-manifest"]
+    shown = CliRunner().invoke(main, args + ["--warmup-model", "re"])
+    assert shown.exit_code == 0, shown.output
+    assert '"warmup_model": "re"' in shown.output and '"warmup_epochs": 1' in shown.output
+    bad = CliRunner().invoke(main, args + ["--warmup-model", "ms"])
+    assert bad.exit_code != 0 and "Traceback" not in bad.output
+    assert bad.output.strip().splitlines()[-1].startswith(
+        "posepipe: error: manifest: warm-up model ms trains a bin-delta network, model rg a regression one")
+
+
 def test_quaternion_models_train(workdir):
     for model in ("re", "rg", "mg", "mg+"):
         write_fixture(workdir, repr="quaternion")
