@@ -146,16 +146,23 @@ def _differences(base: dict, manifest: dict, prefix: str = "") -> dict:
     return out
 
 
+def check_warmup_network(warm: str, model: str, path, prefix: str = "") -> None:
+    """An :class:`InputError` (naming ``path``, message after ``prefix``) unless the warm-up model
+    ``warm`` trains the same network as ``model`` (:func:`posepipe.names.model_network`)."""
+    if model_network(warm) != model_network(model):
+        raise InputError(f"{prefix}warm-up model {warm} trains a {model_network(warm)} network, model {model} a "
+                         f"{model_network(model)} one", path=path,
+                         hint="re before rg; ms before mg, mr, mp, mx, mxp, mle; ms+ before their + models")
+
+
 def check_manifest(manifest: dict) -> None:
     model = manifest["model"]
     if manifest["repr"] == "quaternion" and model in AXIS_ANGLE_ONLY:
         raise InputError(f"model {model} is defined for axis-angle only (it uses the exponential map)",
                          path="manifest", hint="use --repr axis-angle")
     warm = manifest["loss"]["warmup_model"]
-    if warm and model_network(warm) != model_network(model):
-        raise InputError(f"warm-up model {warm} trains a {model_network(warm)} network, model {model} a "
-                         f"{model_network(model)} one", path="manifest",
-                         hint="re before rg; ms before mg, mr, mp, mx, mxp, mle; ms+ before their + models")
+    if warm:
+        check_warmup_network(warm, model, "manifest")
     gamma = manifest["loss"]["gamma"]
     if isinstance(gamma, str) and gamma != "dictionary":
         raise InputError(f"loss.gamma must be a number or \"dictionary\" (the dictionary's rule gamma), got {gamma!r}",

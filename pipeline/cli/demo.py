@@ -14,7 +14,7 @@ from posepipe.core.errors import InputError
 from posepipe.core.executor import Step, run_chain
 from posepipe.core.manifest import manifest_dir, merge, read_toml
 from posepipe.core.parallel import Runner
-from posepipe.names import MODELS, model_network
+from posepipe.names import MODELS
 
 
 def demo_settings(quick: bool, manifest_file: Path | None = None) -> dict:
@@ -108,9 +108,9 @@ def check_settings(s: dict, source: Path) -> None:
         if unknown:
             raise InputError(f"warmup_models: unknown model {unknown[0]!r}", path=source,
                              hint=f"models: {', '.join(MODELS)}")
-        if model_network(warm) != model_network(model):
-            raise InputError(f"warmup_models: warm-up model {warm} trains a {model_network(warm)} network, model "
-                             f"{model} a {model_network(model)} one", path=source, hint="re before rg")
+        from posepipe.stages.train import check_warmup_network
+
+        check_warmup_network(warm, model, source, prefix="warmup_models: ")
 
 
 def run_demo(workdir: Path, quick: bool, runner: Runner, log, force: bool = False, verbose: bool = False,
