@@ -207,16 +207,15 @@ def step(log, name: str, workdir: Path, values: dict, runner: Runner):
 
 def with_warmup(model: str, values: dict) -> dict:
     """``values`` with the :data:`WARMUP` of ``model``, if any, inside the same step budget (the
-    demo's rule, :func:`posepipe.cli.demo.model_budget`: one epoch of the warm-up loss and one of
+    demo's rule, :func:`posepipe.cli.demo.budget_values`: one epoch of the warm-up loss and one of
     the model's, of half the steps each, one AdamW and one cosine across both)."""
     if model not in WARMUP:
         return values
-    from posepipe.cli.demo import model_budget
+    from posepipe.cli.demo import budget_values
 
-    warm_model, warm, per_epoch = model_budget(model, {"model_warmup": True, "warmup_models": WARMUP,
-                                                       "steps_per_epoch": values["data.steps_per_epoch"],
-                                                       "epochs": values["epochs"]})
-    return {**values, "loss.warmup_model": warm_model, "loss.warmup_epochs": warm, "data.steps_per_epoch": per_epoch}
+    return {**values, **budget_values(model, {"model_warmup": True, "warmup_models": WARMUP,
+                                              "steps_per_epoch": values["data.steps_per_epoch"],
+                                              "epochs": values["epochs"]})}
 
 
 def budget_of(values: dict) -> int:

@@ -36,7 +36,7 @@ from pathlib import Path
 os.environ.setdefault("POSEPIPE_PROGRESS", "0")
 
 import accuracy as bench  # noqa: E402  (bench/accuracy.py, beside this file)
-from posepipe.cli.demo import demo_plan, demo_settings, model_budget  # noqa: E402
+from posepipe.cli.demo import budget_values, demo_plan, demo_settings  # noqa: E402
 from posepipe.core.executor import Step, execute_stage, run_chain  # noqa: E402
 from posepipe.core.parallel import Runner  # noqa: E402
 
@@ -49,7 +49,7 @@ LEVERS = {"plain": {}, "shift": {"augment.shift": 4}, "colour": COLOUR, "shift-c
 def lever_values(lever: str, model: str, steps: int) -> dict:
     """The train values of ``lever`` for ``model`` and a budget of ``steps`` steps in one epoch;
     ``ms-warmup`` and ``re-warmup`` split the budget as the demo's ``model_warmup`` does
-    (:func:`posepipe.cli.demo.model_budget`: two epochs of half the steps where the model has a
+    (:func:`posepipe.cli.demo.budget_values`: two epochs of half the steps where the model has a
     warm-up loss, the whole budget where it has none)."""
     values = dict(LEVERS[lever])
     if not lever_applies(lever, model):
@@ -57,10 +57,7 @@ def lever_values(lever: str, model: str, steps: int) -> dict:
     if lever in ("ms-warmup", "re-warmup"):
         budget = {"model_warmup": True, "steps_per_epoch": steps, "epochs": 1,
                   "warmup_models": {"rg": "re"} if lever == "re-warmup" else {}}
-        warm_model, warm, per_epoch = model_budget(model, budget)
-        values.update({"loss.warmup_epochs": warm, "data.steps_per_epoch": per_epoch})
-        if warm_model:
-            values["loss.warmup_model"] = warm_model
+        values.update(budget_values(model, budget))
     return values
 
 

@@ -46,14 +46,24 @@ def model_budget(model: str, s: dict) -> tuple[str, int, int]:
     or without either, no warm-up ("", 0, the whole budget)."""
     warm_model, warm = "", 0
     if s["model_warmup"]:
-        from posepipe.stages.train import defaults
+        warm_model = s.get("warmup_models", {}).get(model, "")
+        if warm_model:
+            warm = 1
+        else:
+            from posepipe.stages.train import defaults
 
-        loss = defaults({"model": model})["loss"]
-        if s.get("warmup_models", {}).get(model):
-            warm_model, warm = s["warmup_models"][model], 1
-        elif loss["warmup_model"] and loss["warmup_epochs"] > 0:
-            warm_model, warm = loss["warmup_model"], int(loss["warmup_epochs"])
+            loss = defaults({"model": model})["loss"]
+            if loss["warmup_model"] and loss["warmup_epochs"] > 0:
+                warm_model, warm = loss["warmup_model"], int(loss["warmup_epochs"])
     return warm_model, warm, s["steps_per_epoch"] * s["epochs"] // (s["epochs"] + warm)
+
+
+def budget_values(model: str, s: dict) -> dict:
+    """:func:`model_budget` as train stage values: ``loss.warmup_epochs``, ``data.steps_per_epoch``
+    and, with a warm-up, ``loss.warmup_model``."""
+    warm_model, warm, steps = model_budget(model, s)
+    return {"loss.warmup_epochs": warm, "data.steps_per_epoch": steps,
+            **({"loss.warmup_model": warm_model} if warm_model else {})}
 
 
 def demo_plan(s: dict) -> list[tuple[str, dict]]:
@@ -75,16 +85,14 @@ def demo_plan(s: dict) -> list[tuple[str, dict]]:
         # the CPU recipe (docs/train.md): AdamW, warm-up + cosine over a step budget, images preloaded
         # in memory (no DataLoader workers); with model_warmup the models whose model file starts from
         # ms / ms+ (mg, mg+, ...), and those of warmup_models (rg from re), spend the first half of
-        # the budget on the warm-up loss (model_budget)
-        warm_model, warm_epochs, steps = model_budget(model, s)
+        # the budget on the warm-up loss (model_budget, budget_values)
         values = {"model": model, "network.backbone": s["backbone"], "network.image_size": s["size"],
                   "epochs": s["epochs"], "trials": s["trials"], "seed": s["seed"],
-                  "data.steps_per_epoch": steps, "data.per_category": s["per_category"],
+                  "data.per_category": s["per_category"],
                   "data.workers": 0, "data.preload": True, "device": "cpu", "precision": s["precision"],
                   "threads": s["threads"], "optim.name": "adamw", "optim.lr": s["lr"],
                   "optim.schedule": "cosine", "optim.warmup_steps": s["warmup_steps"],
-                  "optim.weight_decay": s["weight_decay"], "loss.warmup_epochs": warm_epochs,
-                  **({"loss.warmup_model": warm_model} if warm_model else {}),
+                  "optim.weight_decay": s["weight_decay"], **budget_values(model, s),
                   "monitor.every": s["monitor_every"]}
         if model not in ("re", "rg"):
             values["loss.k"] = s["k"]
