@@ -16,8 +16,9 @@ in three tiers (:data:`TIERS`), run as one chain:
 1. ``survey``: every model of the paper, the quaternion variants of re, rg, mg, mg+ and the data
    ablation of mg+ (rendered only, real only), 300 steps, 1 trial: the orderings between
    families (one Delta per bin, axis-angle vs quaternion) as paired differences;
-2. ``converged``: the headline models (re, rg, c, mg, mg+), 2,000 steps, 3 trials: the paper's
-   orderings with mean +- std over trials;
+2. ``converged``: the headline models (re, rg, c, mg, mg+) and mg+'s quaternion twin
+   (:data:`CONVERGED_QUATERNION`), 2,000 steps, 3 trials: the paper's orderings with mean +- std
+   over trials;
 3. ``selected``: the :data:`SELECTED` Bin & Delta models with the lowest *val* MedErr of the
    survey, 2,400 steps each (side by side with the converged tier, on the core it leaves idle).
 
@@ -55,6 +56,10 @@ MODELS = ["re", "rg", "c"] + [m for b in ONE_DELTA for m in (b, b + "+")]
 QUATERNION = ["re", "rg", "mg", "mg+"]
 
 HEADLINE = ("re", "rg", "c", "mg", "mg+")
+# the headline models whose quaternion twin the converged tier trains too: axis-angle vs quaternion
+# with mean +- std over trials (at 300 steps the survey's gaps between the two were mixed, up to 8
+# degrees either way, and closed on val at 2,000 steps); mg+ alone, to stay inside 90 minutes
+CONVERGED_QUATERNION = ("mg+",)
 BIN_DELTA = [m for m in MODELS if m not in ("re", "rg", "c")]
 # the CPU recipe (docs/train.md); bench/pretrain.py trains with it too
 RECIPE = {"backbone": "small_flat", "epochs": 1, "steps_per_epoch": 300, "per_category": 6, "lr": 2e-3,
@@ -188,9 +193,8 @@ def survey_plan(smoke: bool) -> list[dict]:
     return [{**r, "tier": "survey"} for r in out]
 
 
-def tier_run(model: str, tier: str, cfg: dict) -> dict:
-    return {"model": model, "repr": "axis-angle", "sources": "both", "name": tiers_of(cfg)[tier][3],
-            "tier": tier}
+def tier_run(model: str, tier: str, cfg: dict, repr_: str = "axis-angle") -> dict:
+    return {"model": model, "repr": repr_, "sources": "both", "name": tiers_of(cfg)[tier][3], "tier": tier}
 
 
 def run_name(r: dict) -> str:
@@ -333,7 +337,9 @@ def main() -> int:
             f"{m} ({val_mederr(workdir, run_name(tier_run(m, 'survey', cfg))):.1f} deg)" for m in selected)
             + f" at {tiers_of(cfg)['survey'][0]} steps")
         longer = [tier_run(m, "converged", cfg) for m in HEADLINE if not args.smoke or m in ("rg", "mg+")]
+        longer += [tier_run(m, "converged", cfg, "quaternion") for m in CONVERGED_QUATERNION]
         longer += [tier_run(m, "selected", cfg) for m in selected]
+        make_dictionaries(longer, cfg, workdir, runner, log)
         trained_now += train_side_by_side(longer, cfg, workdir, runner, log)
         plan = survey + longer
     trained = [run_name(r) for r in plan]
@@ -488,6 +494,7 @@ def summarise(workdir: Path, plan: list[dict], cfg: dict, selected: list[str], s
     orderings = [order(f"{a}-axis-angle{conv}", f"{b}-axis-angle{conv}")
                  for a, b in (("rg", "re"), ("mg", "rg"), ("mg", "re"), ("mg", "c"), ("mg+", "mg"), ("mg+", "rg"),
                               ("mg+", "re"), ("mg+", "c"))]
+    orderings += [order(f"{m}-axis-angle{conv}", f"{m}-quaternion{conv}") for m in CONVERGED_QUATERNION]
     bd = [get(f"{m}-axis-angle") for m in BIN_DELTA]
     bd = [v for v in bd if v == v]
     best = min(values, key=lambda n: val.get(n, float("inf"))) if values else ""
@@ -507,7 +514,8 @@ def summarise(workdir: Path, plan: list[dict], cfg: dict, selected: list[str], s
         + "".join(f"{m} trains the first half of its steps on {w}'s loss, then its own; " for m, w in WARMUP.items())
         + f"Tiers: survey "
         f"{tiers['survey'][0]} steps x {tiers['survey'][1]} trial (every model), converged "
-        f"{tiers['converged'][0]} steps x {tiers['converged'][1]} trials (re, rg, c, mg, mg+), selected "
+        f"{tiers['converged'][0]} steps x {tiers['converged'][1]} trials (re, rg, c, mg, mg+; "
+        f"{', '.join(CONVERGED_QUATERNION)} in quaternions too), selected "
         f"{tiers['selected'][0]} steps (the survey's {len(selected)} val-best Bin & Delta models: "
         f"{', '.join(selected)}). Test split, "
         "ground-truth boxes, camera convention; mean over classes of the per-class value, mean ± std over "
