@@ -231,10 +231,15 @@ def test_unexpected_exception_is_one_line_exit_1_and_traceback_with_v(toy, workd
 
 # --------------------------------------------------------------------------- kill -9 and lock
 
-def toy_cli(workdir: Path, *args: str, env_extra: dict | None = None, stdout=subprocess.PIPE) -> subprocess.Popen:
+def toy_cli(workdir: Path, *args: str, env_extra: dict | None = None, stdout=subprocess.PIPE,
+            new_session: bool = False) -> subprocess.Popen:
+    """``toy_stages.py ARGS --workdir W``; ``new_session``: in a process group of its own, with
+    SIGINT's default handling (a shell's background job may have inherited it ignored), so a
+    test can send it a terminal's Ctrl-C (SIGINT to the group)."""
     env = {**os.environ, "POSEPIPE_PROGRESS": "0", **(env_extra or {})}
     return subprocess.Popen([sys.executable, str(HERE / "toy_stages.py"), *args, "--workdir", str(workdir)],
-                            stdout=stdout, stderr=subprocess.STDOUT, env=env, cwd=HERE)
+                            stdout=stdout, stderr=subprocess.STDOUT, env=env, cwd=HERE, start_new_session=new_session,
+                            preexec_fn=(lambda: signal.signal(signal.SIGINT, signal.SIG_DFL)) if new_session else None)
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc")
@@ -259,6 +264,103 @@ def test_sigkill_of_the_parent_alone_ends_its_loky_workers(toy, workdir, tmp_pat
             if alive(pid):
                 os.kill(pid, signal.SIGKILL)
     assert not plan_stage("toy-square", workdir).up_to_date
+
+
+INTERRUPTED = "posepipe: interrupted; the running stage wrote nothing, finished stages are kept (rerun to go on)"
+
+# a sitecustomize that holds every loky worker in its start-up (before it has imported joblib)
+WORKER_START_HOOK = """
+import os, sys, time
+mark = os.environ.get("TOY_WORKER_START_MARK")
+if mark and "popen_loky_posix" in " ".join(sys.orig_argv):
+    with open(mark, "a") as fh:
+        fh.write(f"{os.getpid()}\\n")
+    while True:
+        time.sleep(1)
+"""
+
+
+def ctrl_c_with_workers(proc: subprocess.Popen, ready) -> str:
+    """Once ``ready()``, a terminal's Ctrl-C (SIGINT to the process group); the command's output,
+    after it and every process it had started have ended."""
+    from reliability_helpers import alive, child_pids
+
+    workers = []
+    try:
+        wait_for(ready, proc)
+        workers = child_pids(proc.pid)
+        assert workers and all(alive(pid) for pid in workers)
+        os.killpg(proc.pid, signal.SIGINT)
+        output = proc.communicate(timeout=60)[0].decode()
+        wait_for(lambda: not any(alive(pid) for pid in workers), what="the workers to exit after Ctrl-C")
+    finally:
+        for pid in workers:
+            if alive(pid):
+                os.kill(pid, signal.SIGKILL)
+    return output
+
+
+def assert_interrupted_then_rerun_equals_clean_run(proc, output, workdir, tmp_path):
+    assert proc.returncode == 130, output
+    assert output.strip().splitlines() == [INTERRUPTED], output  # one line: no traceback, no warning
+    assert not [p for p in workdir.iterdir() if p.name.startswith(".posepipe-tmp")]
+    assert not plan_stage("toy-square", workdir).up_to_date
+    assert toy_cli(workdir, "toy-square").wait(60) == 0
+    clean = tmp_path / "clean"
+    clean.mkdir()
+    (clean / "input.txt").write_text("hello")
+    execute_stage("toy-source", clean, {"count": 20})
+    execute_stage("toy-square", clean)
+    assert digest(clean / "squares.h5") == digest(workdir / "squares.h5")
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc")
+def test_ctrl_c_while_the_workers_start_is_one_line_exit_130_no_worker_left_and_rerun_equals_clean_run(
+        toy, workdir, tmp_path):
+    """Ctrl-C in a terminal (SIGINT to the whole process group) while both loky workers are in
+    their start-up: one ``interrupted`` line and nothing else (a worker interrupted there prints
+    a traceback of its own), exit status 130, no temporary output, every process gone, and the
+    rerun writes the bytes of an uninterrupted run."""
+    assert toy_cli(workdir, "toy", "source", "--count", "20").wait(60) == 0
+    hook = tmp_path / "hook"
+    hook.mkdir()
+    (hook / "sitecustomize.py").write_text(WORKER_START_HOOK)
+    started = tmp_path / "started"
+    path = os.pathsep.join([str(hook)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])
+    proc = toy_cli(workdir, "toy-square", "--jobs", "2",
+                   env_extra={"TOY_WORKER_START_MARK": str(started), "PYTHONPATH": path}, new_session=True)
+    output = ctrl_c_with_workers(proc, lambda: started.exists() and len(started.read_text().split()) >= 2)
+    assert_interrupted_then_rerun_equals_clean_run(proc, output, workdir, tmp_path)
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc")
+def test_ctrl_c_mid_items_is_one_line_exit_130_no_worker_left_and_rerun_equals_clean_run(toy, workdir, tmp_path):
+    """The same, with both workers in the middle of an item."""
+    assert toy_cli(workdir, "toy", "source", "--count", "20").wait(60) == 0
+    mark = tmp_path / "mark"
+    # every item waits forever (to be interrupted): once two are marked, both workers are in one
+    proc = toy_cli(workdir, "toy-square", "--jobs", "2", env_extra={"TOY_MARK": str(mark), "TOY_STOP_AFTER": "1"},
+                   new_session=True)
+    output = ctrl_c_with_workers(proc, lambda: mark.exists() and len(mark.read_text().split()) >= 2)
+    assert_interrupted_then_rerun_equals_clean_run(proc, output, workdir, tmp_path)
+
+
+def test_a_pool_work_item_ignores_ctrl_c_in_its_worker(tmp_path):
+    """A worker that loky starts in place of another (outside
+    :func:`posepipe.core.parallel.ctrl_c_ignored_while_the_pool_starts`) ignores SIGINT from its
+    first item on; in the parent process the item leaves SIGINT alone."""
+    from posepipe.core.parallel import PoolWorkItem
+
+    assert signal.getsignal(signal.SIGINT) is not signal.SIG_IGN
+    PoolWorkItem(abs, os.getpid())(-1)  # in the parent: fn alone
+    assert signal.getsignal(signal.SIGINT) is not signal.SIG_IGN
+    code = ("import os, signal; from posepipe.core.parallel import PoolWorkItem; "
+            "before = signal.getsignal(signal.SIGINT); "
+            "after = PoolWorkItem(lambda x: signal.getsignal(signal.SIGINT), os.getppid())(0); "
+            "print(before is signal.default_int_handler, after is signal.SIG_IGN)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    assert out.stdout.split() == ["True", "True"], out.stdout + out.stderr
 
 
 def test_sigkill_mid_stage_leaves_nothing_valid_then_rerun_equals_clean_run(toy, workdir, tmp_path):

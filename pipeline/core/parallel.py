@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import os
 import pickle
+import signal
 import threading
 import time
 import warnings
@@ -64,11 +65,13 @@ class Runner:
             import joblib
 
             if self.backend == "loky":
-                fn = ExitWithParent(fn, os.getpid())
+                fn = PoolWorkItem(fn, os.getpid())
             with self._backend_context() as n_jobs:
                 parallel = joblib.Parallel(n_jobs=n_jobs, return_as="generator", batch_size=batch_size,
                                            pre_dispatch="2*n_jobs")
-                for result in parallel(joblib.delayed(fn)(item) for item in items):
+                with ctrl_c_ignored_while_the_pool_starts() if self.backend == "loky" else contextlib.nullcontext():
+                    results = parallel(joblib.delayed(fn)(item) for item in items)  # starts the pool
+                for result in results:
                     bar.update(1)
                     yield result
 
@@ -95,32 +98,64 @@ class Runner:
                 yield self.jobs
 
 
-class ExitWithParent:
-    """``fn`` for a loky worker process that ends itself once the process that started the pool
-    is gone: killing only that process (``kill -9`` of ``posepipe``) leaves no worker computing
-    for nobody (a training can take minutes). The first call in a worker starts a daemon thread
-    that polls the worker's parent every :data:`PARENT_POLL_S` seconds; when the worker has been
-    re-parented (its parent died), it exits at once (``os._exit``: its temporary outputs are
-    left for the next run to clear, as after any kill). Called in the parent process itself it
-    is ``fn``."""
+@contextlib.contextmanager
+def ctrl_c_ignored_while_the_pool_starts():
+    """SIGINT ignored while a process pool starts, so that the workers it starts inherit the
+    ignored SIGINT and a terminal's Ctrl-C (SIGINT to the whole process group) reaches posepipe
+    alone: it gets a ``KeyboardInterrupt`` and stops the pool (joblib kills the workers), and no
+    worker is interrupted in its start-up or in an item, printing a traceback of its own (an
+    ignored signal stays ignored through ``exec``; Python installs its own SIGINT handler only
+    where it starts with the default one). A worker started later, in place of one that stopped,
+    ignores SIGINT from its first item on (:class:`PoolWorkItem`).
+
+    SIGINT is blocked in this thread meanwhile, so that one coming in that moment is held and
+    delivered, not dropped, once the handler is back (Linux never discards a blocked signal).
+    Outside the main thread, or without ``pthread_sigmask``, it does nothing.
+    """
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, handler)
+        signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+
+
+class PoolWorkItem:
+    """``fn`` for a loky worker process, which belongs to the process that started the pool.
+
+    - It ends with that process: killing only ``posepipe`` (``kill -9``) leaves no worker
+      computing for nobody (a training can take minutes). The first call in a worker starts a
+      daemon thread that polls the worker's parent every :data:`PARENT_POLL_S` seconds; when the
+      worker has been re-parented (its parent died), it exits at once (``os._exit``: its
+      temporary outputs are left for the next run to clear, as after any kill).
+    - Ctrl-C is the parent's: the first call ignores SIGINT in the worker (the workers the pool
+      starts with ignore it from their start, :func:`ctrl_c_ignored_while_the_pool_starts`).
+
+    Called in the parent process itself it is ``fn``."""
 
     def __init__(self, fn: Callable[[Any], Any], parent_pid: int):
         self.fn, self.parent_pid = fn, parent_pid
 
     def __call__(self, item: Any) -> Any:
-        _watch_parent(self.parent_pid)
+        _become_worker_of(self.parent_pid)
         return self.fn(item)
 
 
 PARENT_POLL_S = 0.5
-_watched_parent: int | None = None
+_parent: int | None = None
 
 
-def _watch_parent(parent_pid: int) -> None:
-    global _watched_parent
-    if os.getpid() == parent_pid or _watched_parent == parent_pid:
+def _become_worker_of(parent_pid: int) -> None:
+    global _parent
+    if os.getpid() == parent_pid or _parent == parent_pid:
         return
-    _watched_parent = parent_pid
+    _parent = parent_pid
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     def watch() -> None:
         while os.getppid() == parent_pid:
