@@ -37,7 +37,8 @@ def reported_errors(verbose: bool, what: str = ""):
         click.echo(f"posepipe: error: {exc.line()}", err=True)
         sys.exit(exc.exit_code)
     except KeyboardInterrupt:
-        click.echo("posepipe: interrupted; the running stage wrote nothing, finished stages are kept (rerun to go on)", err=True)
+        click.echo("posepipe: interrupted; the running stage wrote nothing, finished stages are kept "
+                   "(rerun to go on)", err=True)
         sys.exit(130)
     except (click.exceptions.Exit, click.exceptions.Abort, click.ClickException, SystemExit):
         raise
