@@ -453,6 +453,42 @@ def test_report_ranks_models_with_paired_standard_errors(evaluated):
     assert rows["1"][-1] == ("yes" if step["clear"] else "no") and f"fake (M_G+) {sign} fake-quat (M_G+)" in md
 
 
+def test_ranking_standard_errors_are_the_metrics_conventions():
+    """Each model's bootstrap is computed once and shared by its comparisons: every standard
+    error of the ranking is still posepipe.evaluation.metrics' own, paired (mederr_difference)
+    for models on the same objects, the two in quadrature otherwise."""
+    from posepipe.evaluation.metrics import mederr_difference, mederr_standard_error
+    from posepipe.report.tables import RankedModel, ranking
+
+    rng = np.random.default_rng(3)
+    classes = np.repeat(["car", "bus", "chair"], [30, 20, 25])
+    objects = np.arange(len(classes))
+
+    def model(label, errors, classes=classes, objects=objects):
+        return RankedModel(label=label, errors=errors, classes=classes, objects=objects, acc=None,
+                           mederr=float(np.mean([np.median(errors[:, classes == c]) for c in set(classes)])))
+
+    same = [model(f"m{i}", rng.gamma(2.0, 8.0 + 3 * i, (3, len(classes)))) for i in range(3)]
+    other_classes = np.repeat(["car", "bus"], 25)
+    other = model("other", rng.gamma(2.0, 30.0, (1, 50)), other_classes, np.arange(50))
+    rows = {r["label"]: r for r in ranking(same + [other])}
+    by_label = {m.label: m for m in same + [other]}
+    for label, row in rows.items():
+        m = by_label[label]
+        assert row["standard_error"] == mederr_standard_error(m.errors, m.classes)
+        if "next" not in row:
+            continue
+        n = by_label[row["next"]["label"]]
+        if n is other or m is other:
+            assert not row["next"]["paired"]
+            assert row["next"]["standard_error"] == pytest.approx(
+                np.hypot(mederr_standard_error(m.errors, m.classes), mederr_standard_error(n.errors, n.classes)))
+        else:
+            assert row["next"]["paired"]
+            assert (row["next"]["difference"], row["next"]["standard_error"]) == mederr_difference(
+                m.errors, n.errors, m.classes)
+
+
 def test_paper_orderings_pair_runs_that_differ_in_the_model_only():
     """Unit test of the claims table on constructed errors: rg is 2 degrees better than re on
     every object (a clear step), mg and rg level (noise of 2 degrees an object); the 300-step mg has no 300-step partner; two

@@ -153,17 +153,38 @@ def mederr_replicates(errors, draws: list[np.ndarray]) -> np.ndarray:
     return np.mean(np.mean(medians, axis=0), axis=0)
 
 
+def mederr_bootstrap(errors, classes: Sequence[str], n_resamples: int = BOOTSTRAP_RESAMPLES,
+                     seed: int = BOOTSTRAP_SEED) -> tuple[float, np.ndarray | None]:
+    """The MedErr statistic of the objects themselves (degrees) and its bootstrap replicates
+    (:func:`mederr_replicates` over :func:`bootstrap_draws` of ``classes``), or None for the
+    replicates when a class has fewer than two objects (nothing to resample). ``errors``
+    (trials, N) or (N,) degrees of the objects ``classes`` (N,). The draws depend on the classes
+    and the seed alone, so two models of the same objects have paired replicates: their
+    difference is the replicate of the difference (:func:`mederr_difference`)."""
+    errors = np.atleast_2d(np.asarray(errors, dtype=np.float64))
+    classes = list(classes)
+    labels = np.asarray(classes, dtype=object)
+    statistic = float(mederr_replicates(errors, [np.flatnonzero(labels == c)[None, :] for c in sorted(set(classes))])[0])
+    draws = bootstrap_draws(classes, n_resamples, seed)
+    if not draws or min(d.shape[1] for d in draws) < 2:
+        return statistic, None
+    return statistic, mederr_replicates(errors, draws)
+
+
+def replicates_standard_error(replicates: np.ndarray | None) -> float | None:
+    """The standard deviation (ddof 1) of bootstrap replicates: the standard error; None without
+    replicates or when one is not finite (a missing prediction)."""
+    if replicates is None or not np.all(np.isfinite(replicates)):
+        return None
+    return float(np.std(replicates, ddof=1))
+
+
 def mederr_standard_error(errors, classes: Sequence[str], n_resamples: int = BOOTSTRAP_RESAMPLES,
                           seed: int = BOOTSTRAP_SEED) -> float | None:
     """Bootstrap standard error (degrees) of a MedErr (the convention above); ``errors``
     (trials, N) or (N,) degrees of the objects ``classes`` (N,). None when a class has fewer
     than two objects (nothing to resample) or an error is missing."""
-    classes = list(classes)
-    draws = bootstrap_draws(classes, n_resamples, seed)
-    if not draws or min(d.shape[1] for d in draws) < 2:
-        return None
-    replicates = mederr_replicates(errors, draws)
-    return float(np.std(replicates, ddof=1)) if np.all(np.isfinite(replicates)) else None
+    return replicates_standard_error(mederr_bootstrap(errors, classes, n_resamples, seed)[1])
 
 
 def mederr_difference(errors_a, errors_b, classes: Sequence[str], n_resamples: int = BOOTSTRAP_RESAMPLES,
@@ -178,19 +199,17 @@ def mederr_difference(errors_a, errors_b, classes: Sequence[str], n_resamples: i
     if errors_a.shape[-1] != len(classes) or errors_b.shape[-1] != len(classes):
         raise InputError(f"errors of {errors_a.shape[-1]} and {errors_b.shape[-1]} objects for {len(classes)} "
                          "class names: a paired difference needs the same objects")
-    difference = _statistic(errors_b, classes) - _statistic(errors_a, classes)
-    draws = bootstrap_draws(classes, n_resamples, seed)
-    if not draws or min(d.shape[1] for d in draws) < 2:
-        return difference, None
-    replicates = mederr_replicates(errors_b, draws) - mederr_replicates(errors_a, draws)
-    return difference, (float(np.std(replicates, ddof=1)) if np.all(np.isfinite(replicates)) else None)
+    return paired_difference(*(mederr_bootstrap(e, classes, n_resamples, seed) for e in (errors_a, errors_b)))
 
 
-def _statistic(errors: np.ndarray, classes: list) -> float:
-    """The MedErr statistic of the objects themselves: :func:`mederr_replicates` of the one
-    "resample" that takes every object once."""
-    labels = np.asarray(classes, dtype=object)
-    return float(mederr_replicates(errors, [np.flatnonzero(labels == c)[None, :] for c in sorted(set(classes))])[0])
+def paired_difference(bootstrap_a: tuple[float, np.ndarray | None],
+                      bootstrap_b: tuple[float, np.ndarray | None]) -> tuple[float, float | None]:
+    """b's statistic minus a's and the standard error of that difference, from the
+    :func:`mederr_bootstrap` of two models on the same objects (paired draws)."""
+    (a, replicates_a), (b, replicates_b) = bootstrap_a, bootstrap_b
+    if replicates_a is None or replicates_b is None:
+        return b - a, None
+    return b - a, replicates_standard_error(replicates_b - replicates_a)
 
 
 def azimuth_bins(azimuth, k: int) -> np.ndarray:

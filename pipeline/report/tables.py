@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from posepipe.evaluation.metrics import ACC, LOWER_IS_BETTER, MEDERR, mederr_difference, mederr_standard_error
+from posepipe.evaluation.metrics import (ACC, LOWER_IS_BETTER, MEDERR, mederr_bootstrap, paired_difference,
+                                        replicates_standard_error)
 from posepipe.pascal3d.layout import CLASSES, SHORT_NAMES
 from posepipe.io.runs import FACTORS
 from posepipe.core.tables import fmt_stat  # noqa: F401  (re-exported: the report formats with it)
@@ -122,15 +123,28 @@ class RankedModel:
     model: str | None = None
     factors: dict = field(default_factory=dict)
     steps: int | None = None
+    _bootstrap: tuple | None = field(default=None, init=False, repr=False, compare=False)
+
+    def bootstrap(self) -> tuple[float, np.ndarray | None]:
+        """:func:`posepipe.evaluation.metrics.mederr_bootstrap` of these errors, computed once (a
+        model is compared with several others, each on the same draws)."""
+        if self._bootstrap is None:
+            self._bootstrap = mederr_bootstrap(self.errors, self.classes)
+        return self._bootstrap
+
+    def standard_error(self) -> float | None:
+        """The bootstrap standard error of this MedErr (posepipe.evaluation.metrics.mederr_standard_error)."""
+        return replicates_standard_error(self.bootstrap()[1])
 
 
 def _difference(better: RankedModel, worse: RankedModel) -> tuple[float, float | None, bool]:
     """MedErr of ``worse`` minus ``better``, its standard error, and whether it was paired (the
-    same objects) or not (the two standard errors in quadrature)."""
+    same objects: posepipe.evaluation.metrics.mederr_difference, from each model's replicates)
+    or not (the two standard errors in quadrature)."""
     if np.array_equal(better.objects, worse.objects) and np.array_equal(better.classes, worse.classes):
-        difference, se = mederr_difference(better.errors, worse.errors, better.classes)
+        difference, se = paired_difference(better.bootstrap(), worse.bootstrap())
         return float(difference), se, True
-    se_a, se_b = mederr_standard_error(better.errors, better.classes), mederr_standard_error(worse.errors, worse.classes)
+    se_a, se_b = better.standard_error(), worse.standard_error()
     return worse.mederr - better.mederr, (None if se_a is None or se_b is None else float(np.hypot(se_a, se_b))), False
 
 
@@ -154,7 +168,7 @@ def ranking(models: list[RankedModel]) -> list[dict]:
     rows = []
     for i, m in enumerate(models):
         row = {"label": m.label, "trials": int(m.errors.shape[0]), MEDERR: m.mederr, ACC: m.acc,
-               "standard_error": mederr_standard_error(m.errors, m.classes)}
+               "standard_error": m.standard_error()}
         if i + 1 < len(models):
             nxt = models[i + 1]
             difference, se, paired = _difference(m, nxt)
