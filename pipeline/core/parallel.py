@@ -108,9 +108,11 @@ def ctrl_c_ignored_while_the_pool_starts():
     where it starts with the default one). A worker started later, in place of one that stopped,
     ignores SIGINT from its first item on (:class:`PoolWorkItem`).
 
-    SIGINT is blocked in this thread meanwhile, so that one coming in that moment is held and
-    delivered, not dropped, once the handler is back (Linux never discards a blocked signal).
-    Outside the main thread, or without ``pthread_sigmask``, it does nothing.
+    SIGINT is blocked in this thread meanwhile, so that one coming in that moment is held (Linux
+    does not discard a blocked signal, ignored or not) and delivered once the handler is back;
+    only a thread of the process that does not block SIGINT (torch's compute threads, say) could
+    take it meanwhile and drop it, and then a second Ctrl-C stops posepipe. Outside the main
+    thread, or without ``pthread_sigmask``, it does nothing.
     """
     if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
         yield
