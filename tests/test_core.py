@@ -300,18 +300,23 @@ def ctrl_c_with_workers(proc: subprocess.Popen, ready) -> str:
     return output
 
 
+def clean_run_squares(tmp_path: Path) -> Path:
+    """squares.h5 of an uninterrupted in-process run of toy-source (20 numbers) and toy-square."""
+    clean = tmp_path / "clean"
+    clean.mkdir()
+    (clean / "input.txt").write_text("hello")
+    execute_stage("toy-source", clean, {"count": 20})
+    execute_stage("toy-square", clean)
+    return clean / "squares.h5"
+
+
 def assert_interrupted_then_rerun_equals_clean_run(proc, output, workdir, tmp_path):
     assert proc.returncode == 130, output
     assert output.strip().splitlines() == [INTERRUPTED], output  # one line: no traceback, no warning
     assert not [p for p in workdir.iterdir() if p.name.startswith(".posepipe-tmp")]
     assert not plan_stage("toy-square", workdir).up_to_date
     assert toy_cli(workdir, "toy-square").wait(60) == 0
-    clean = tmp_path / "clean"
-    clean.mkdir()
-    (clean / "input.txt").write_text("hello")
-    execute_stage("toy-source", clean, {"count": 20})
-    execute_stage("toy-square", clean)
-    assert digest(clean / "squares.h5") == digest(workdir / "squares.h5")
+    assert digest(clean_run_squares(tmp_path)) == digest(workdir / "squares.h5")
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc")
@@ -377,12 +382,7 @@ def test_sigkill_mid_stage_leaves_nothing_valid_then_rerun_equals_clean_run(toy,
     assert not plan.up_to_date  # no partial output is taken as valid
     assert toy_cli(workdir, "toy-square").wait(60) == 0
     assert not [p for p in workdir.iterdir() if p.name.startswith(".posepipe-tmp")]
-    clean = tmp_path / "clean"
-    clean.mkdir()
-    (clean / "input.txt").write_text("hello")
-    execute_stage("toy-source", clean, {"count": 20})
-    execute_stage("toy-square", clean)
-    assert digest(clean / "squares.h5") == digest(workdir / "squares.h5")
+    assert digest(clean_run_squares(tmp_path)) == digest(workdir / "squares.h5")
 
 
 def test_second_command_refuses_the_lock_with_a_clear_message(toy, workdir, tmp_path):
