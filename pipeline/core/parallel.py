@@ -64,12 +64,13 @@ class Runner:
                 return
             import joblib
 
-            if self.backend == "loky":
+            processes = self.backend == "loky"  # worker processes of this machine
+            if processes:
                 fn = PoolWorkItem(fn, os.getpid())
             with self._backend_context() as n_jobs:
                 parallel = joblib.Parallel(n_jobs=n_jobs, return_as="generator", batch_size=batch_size,
                                            pre_dispatch="2*n_jobs")
-                with ctrl_c_ignored_while_the_pool_starts() if self.backend == "loky" else contextlib.nullcontext():
+                with ctrl_c_ignored_while_the_pool_starts() if processes else contextlib.nullcontext():
                     results = parallel(joblib.delayed(fn)(item) for item in items)  # starts the pool
                 for result in results:
                     bar.update(1)
