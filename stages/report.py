@@ -81,48 +81,40 @@ def _load(inputs) -> list[Evaluation]:
     return evaluations
 
 
+def _error_key(convention: str) -> str:
+    return "error" if convention == "camera" else "error_paper"
+
+
 def _errors(evaluation: Evaluation, convention: str) -> np.ndarray | None:
-    path = evaluation.folder / "predictions.h5"
-    key = "error" if convention == "camera" else "error_paper"
-    try:
-        with h5py.File(path, "r") as fh:
-            parts = [fh[k][key][()] for k in sorted(fh) if k.startswith("trial-") and key in fh[k]]
-    except OSError:
-        return None
+    """Every trial's errors in ``convention``, one after the other (for the CDF)."""
+    parts = evaluation.predictions.per_trial(_error_key(convention)) if evaluation.predictions else []
     return np.concatenate(parts) if parts else None
 
 
 def _ranked(evaluation: Evaluation, convention: str) -> RankedModel | None:
     """An evaluation's per-trial errors for the ranking (None without predictions or a MedErr)."""
-    key = "error" if convention == "camera" else "error_paper"
     block = evaluation.block(convention) or {}
     mean = block.get("mean") or {}
     mederr = (mean.get(MEDERR) or {}).get("mean")
-    if mederr is None:
+    predictions = evaluation.predictions
+    if mederr is None or predictions is None:
         return None
-    try:
-        with h5py.File(evaluation.folder / "predictions.h5", "r") as fh:
-            trials = [fh[k][key][()] for k in sorted(fh) if k.startswith("trial-") and key in fh[k]]  # any order: a mean
-            classes = fh["class"][()].astype(str)
-            objects = fh["object"][()]
-    except (OSError, KeyError):
-        return None
+    trials = predictions.per_trial(_error_key(convention))
     if not trials:
         return None
     info = evaluation.metrics.get("run_info") or {}
-    return RankedModel(label=evaluation.label, errors=np.stack(trials), classes=classes, objects=objects,
-                       mederr=float(mederr), acc=(mean.get(ACC) or {}).get("mean"), model=info.get("model"),
-                       factors=info.get("factors") or {}, steps=info.get("steps"))
+    return RankedModel(label=evaluation.label, errors=np.stack(trials), classes=predictions.classes,
+                       objects=predictions.object, mederr=float(mederr), acc=(mean.get(ACC) or {}).get("mean"),
+                       model=info.get("model"), factors=info.get("factors") or {}, steps=info.get("steps"))
 
 
 def _azimuths(evaluation: Evaluation):
-    try:
-        with h5py.File(evaluation.folder / "predictions.h5", "r") as fh:
-            if "true_azimuth" not in fh or "trial-0" not in fh or "azimuth" not in fh["trial-0"]:
-                return None
-            return fh["true_azimuth"][()], fh["trial-0/azimuth"][()]
-    except OSError:
+    """True and trial-0 predicted azimuths (degrees), or None."""
+    predictions = evaluation.predictions
+    if (predictions is None or "true_azimuth" not in predictions.truth or not predictions.trials
+            or "azimuth" not in predictions.trials[0]):
         return None
+    return predictions.truth["true_azimuth"], predictions.trials[0]["azimuth"]
 
 
 def _history_points(path: Path) -> list[tuple[float, float]]:
@@ -250,7 +242,7 @@ def _error_sections(evaluations: list[Evaluation], inputs, dpi: int, blocks: lis
     blocks.append(Heading("Where the errors come from"))
     best = ranked[0]
     if "crops" in inputs.paths:
-        cases = G.gallery_cases(best.folder, inputs.paths["crops"], annotations)
+        cases = G.gallery_cases(best.predictions, inputs.paths["crops"], annotations)
         if cases:
             blocks.append(Text(f"Error gallery of the best evaluation by mean MedErr (camera convention), "
                                f"{best.label}: the worst and the median test object of each class, the CAD "
@@ -259,7 +251,7 @@ def _error_sections(evaluations: list[Evaluation], inputs, dpi: int, blocks: lis
         for cls in dict.fromkeys(c.cls for c in cases):
             figure(f"gallery-{cls}.png", f"Error gallery, {cls} ({best.label})",
                    G.gallery_figure(cases, cls, dpi))
-    predictions = [(e, p) for e in ranked if (p := G._predictions(e.folder)) is not None]
+    predictions = [(e, p) for e in ranked if (p := G.trial_zero(e.predictions)) is not None]
     if annotations is not None and predictions:
         series = [(e.label, p["error"], G.attributes(annotations, p["object"]), p["true_azimuth"])
                   for e, p in predictions]

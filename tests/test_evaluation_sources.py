@@ -88,3 +88,48 @@ def test_predict_all_fills_the_rows_it_is_given_and_leaves_nan_elsewhere():
     assert out.probabilities.dtype == np.float32 and np.allclose(out.probabilities[[0, 3]], 0.5)
     # paper identity = azimuth, elevation, theta 0 = camera Rz(0) Rx(90) Rz(0)
     np.testing.assert_allclose(out.data["rotation"][0], camera_rotation(0.0, 0.0, 0.0), atol=1e-9)
+
+
+def test_an_evaluations_predictions_read_back_as_written_with_trials_in_index_order(tmp_path):
+    rng = np.random.default_rng(5)
+    n, trials_written = 4, 12  # trial-10 and trial-11 sort before trial-2 as text
+    truth = {k: rng.uniform(0, 90, n) for k in S.ANGLE_KEYS}
+    trials = []
+    for t in range(trials_written):
+        trial = {k: rng.uniform(0, 90, n) for k in S.ANGLE_KEYS}
+        trial["rotation"] = camera_rotation(trial["azimuth"], trial["elevation"], trial["theta"])
+        trial["rotation_paper"] = trial["rotation"].transpose(0, 2, 1)
+        trial["error"], trial["error_paper"] = np.full(n, float(t)), np.full(n, 100.0 + t)
+        trial["probabilities"] = rng.uniform(size=(n, 5)).astype(np.float32)
+        trials.append(trial)
+    path = tmp_path / "predictions.h5"
+    S.write_predictions(path, "run", "test", [7, 3, 9, 1], ["car", "bus", "car", "chair"], truth, trials, None)
+
+    read = S.read_evaluated_predictions(path)
+    assert read.object.dtype == np.int64 and read.object.tolist() == [7, 3, 9, 1]
+    assert read.classes.tolist() == ["car", "bus", "car", "chair"]
+    assert sorted(read.truth) == ["true_azimuth", "true_elevation", "true_theta"]
+    for k in S.ANGLE_KEYS:
+        np.testing.assert_array_equal(read.truth[f"true_{k}"], truth[k])
+    assert [float(e[0]) for e in read.per_trial("error")] == [float(t) for t in range(trials_written)]
+    assert [float(e[0]) for e in read.per_trial("error_paper")] == [100.0 + t for t in range(trials_written)]
+    for t, trial in enumerate(read.trials):
+        assert "probabilities" not in trial  # the report needs none of them
+        for k in S.POSE_KEYS:
+            np.testing.assert_array_equal(trial[k], trials[t][k])
+
+    with h5py.File(path, "a") as fh:  # a trial without a dataset: left out of that key's list only
+        del fh["trial-3/error_paper"]
+    read = S.read_evaluated_predictions(path)
+    assert len(read.trials) == trials_written and len(read.per_trial("error_paper")) == trials_written - 1
+    assert "error_paper" not in read.trials[3] and "error" in read.trials[3]
+
+
+def test_reading_an_evaluations_predictions_raises_the_errors_the_report_catches(tmp_path):
+    with pytest.raises(OSError):
+        S.read_evaluated_predictions(tmp_path / "missing.h5")
+    path = tmp_path / "no-class.h5"
+    with h5py.File(path, "w") as fh:
+        fh["object"] = np.arange(3)
+    with pytest.raises(KeyError):
+        S.read_evaluated_predictions(path)

@@ -7,6 +7,7 @@ import cv2
 import h5py
 import numpy as np
 
+from posepipe.evaluation.sources import read_evaluated_predictions
 from posepipe.geometry.camera import Viewpoint
 from posepipe.geometry.render import SceneObject, render
 from posepipe.io.h5 import write_strings
@@ -29,6 +30,11 @@ def _write_predictions(folder, rotations, errors):
         t["error"] = np.asarray(errors, float)
         for name in ("azimuth", "elevation", "theta"):
             t[name] = np.zeros(len(OBJECTS))
+
+
+def _cases(folder, paths):
+    """The gallery of the predictions written in ``folder``, as the report reads them."""
+    return G.gallery_cases(read_evaluated_predictions(folder / "predictions.h5"), paths["crops"], paths["annotations"])
 
 
 def _coverage_in_crop(obj, crops_path, row, mesh):
@@ -62,11 +68,11 @@ def test_outline_follows_the_rendered_silhouette_at_the_true_pose_only(tmp_path)
     mesh = J.car_mesh()
     # predictions equal to the truth: every drawn pixel (both outlines) is on the silhouette's edge
     _write_predictions(tmp_path / "right", true, [1.0, 2.0, 3.0])
-    right = G.gallery_cases(tmp_path / "right", paths["crops"], paths["annotations"])
+    right = _cases(tmp_path / "right", paths)
     # a prediction turned by 90 degrees about the camera axis: the red outline leaves the edge
     turn = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
     _write_predictions(tmp_path / "wrong", turn @ true, [1.0, 2.0, 3.0])
-    wrong = G.gallery_cases(tmp_path / "wrong", paths["crops"], paths["annotations"])
+    wrong = _cases(tmp_path / "wrong", paths)
     assert [c.kind for c in right] == ["worst", "median"]
     assert [c.object for c in right] == [2, 1]  # errors 3 (worst) and 2 (median)
     for a, b in zip(right, wrong):

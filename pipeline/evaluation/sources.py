@@ -377,6 +377,42 @@ def write_predictions(path: Path, name: str, split: str, rows, classes, truth, t
                     g.create_dataset(key, data=np.asarray(pose[key], dtype=np.float64))
 
 
+
+@dataclass
+class EvaluatedPredictions:
+    """An evaluation's own ``predictions.h5`` read back (schema in ``stages/evaluate.py``) for the
+    report: the objects, their classes and true angles, and each trial's poses and errors, without
+    the probabilities and the detections.
+
+    ``truth`` (``true_azimuth``, ...) and each dict of ``trials`` (``rotation``, ``error``, ...) hold
+    only the datasets the file has; ``trials`` in the order of their index.
+
+    Convention: as written by :func:`write_predictions` (camera rotations, angles and errors in
+        degrees).
+    """
+
+    object: np.ndarray  # int64, rows of annotations.h5
+    classes: np.ndarray  # str
+    truth: dict[str, np.ndarray]
+    trials: list[dict[str, np.ndarray]]
+
+    def per_trial(self, key: str) -> list[np.ndarray]:
+        """``key`` of every trial that has it."""
+        return [t[key] for t in self.trials if key in t]
+
+
+def read_evaluated_predictions(path: Path) -> EvaluatedPredictions:
+    """Read ``path`` once for every table and figure of the report; raises ``OSError`` for an
+    unreadable file and ``KeyError`` for one without ``object`` or ``class``."""
+    with h5py.File(path, "r") as fh:
+        names = sorted((k for k in fh if k.startswith("trial-") and k[6:].isdigit()), key=lambda k: int(k[6:]))
+        trials = [{k: fh[name][k][()] for k in POSE_KEYS + ("error", "error_paper") if k in fh[name]}
+                  for name in names]
+        truth = {f"true_{k}": fh[f"true_{k}"][()] for k in ANGLE_KEYS if f"true_{k}" in fh}
+        return EvaluatedPredictions(object=fh["object"][()].astype(np.int64),
+                                    classes=np.asarray(read_strings(fh["class"]), dtype=str),
+                                    truth=truth, trials=trials)
+
 def json_safe(node):
     if isinstance(node, dict):
         return {str(k): json_safe(v) for k, v in node.items()}

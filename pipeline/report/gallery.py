@@ -25,6 +25,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from posepipe.evaluation.sources import EvaluatedPredictions
 from posepipe.io.h5 import read_strings
 from posepipe.pascal3d.layout import CLASSES
 
@@ -50,21 +51,23 @@ def _rows_by_object(values: np.ndarray) -> dict[int, int]:
     return {int(o): i for i, o in enumerate(values)}
 
 
-def _predictions(folder: Path) -> dict | None:
-    try:
-        with h5py.File(folder / "predictions.h5", "r") as fh:
-            if "trial-0" not in fh or "error" not in fh["trial-0"] or "object" not in fh:
-                return None
-            t = fh["trial-0"]
-            out = {"object": fh["object"][()].astype(np.int64), "class": np.asarray(read_strings(fh["class"]), object),
-                   "error": t["error"][()].astype(float), "rotation": t["rotation"][()].astype(float)}
-            for name in ("azimuth", "elevation", "theta"):
-                out[name] = t[name][()].astype(float) if name in t else np.full(len(out["error"]), np.nan)
-                key = f"true_{name}"
-                out[key] = fh[key][()].astype(float) if key in fh else np.full(len(out["error"]), np.nan)
-            return out
-    except (OSError, KeyError):
+def trial_zero(predictions: EvaluatedPredictions | None) -> dict | None:
+    """Trial 0 of an evaluation's predictions as arrays by name (``object``, ``class``, ``error``,
+    ``rotation``, the predicted and ``true_`` angles, NaN where the file lacks them); None without
+    trial 0's errors and rotations."""
+    if predictions is None or not predictions.trials:
         return None
+    t = predictions.trials[0]
+    if "error" not in t or "rotation" not in t:
+        return None
+    n = len(t["error"])
+    out = {"object": predictions.object, "class": predictions.classes, "error": t["error"].astype(float),
+           "rotation": t["rotation"].astype(float)}
+    for name in ("azimuth", "elevation", "theta"):
+        out[name] = t[name].astype(float) if name in t else np.full(n, np.nan)
+        key = f"true_{name}"
+        out[key] = predictions.truth[key].astype(float) if key in predictions.truth else np.full(n, np.nan)
+    return out
 
 
 def attributes(annotations: Path, objects: np.ndarray) -> dict[str, np.ndarray]:
@@ -139,11 +142,11 @@ def _to_crop(uv: np.ndarray, homography: np.ndarray) -> np.ndarray:
     return out
 
 
-def gallery_cases(folder: Path, crops: Path, annotations: Path | None) -> list[Case]:
-    """Worst and median test object per class of the evaluation in ``folder`` (see the module docstring)."""
+def gallery_cases(predictions: EvaluatedPredictions | None, crops: Path, annotations: Path | None) -> list[Case]:
+    """Worst and median test object per class of an evaluation's ``predictions`` (see the module docstring)."""
     import cv2
 
-    pred = _predictions(folder)
+    pred = trial_zero(predictions)
     if pred is None:
         return []
     try:

@@ -12,6 +12,7 @@ import csv
 import io
 import json
 from dataclasses import dataclass, field
+from functools import cached_property
 from importlib import resources
 from pathlib import Path
 
@@ -20,6 +21,8 @@ import numpy as np
 from posepipe.evaluation.metrics import (ACC, LOWER_IS_BETTER, MEDERR, mederr_bootstrap, paired_difference,
                                         replicates_standard_error)
 from posepipe.pascal3d.layout import CLASSES, SHORT_NAMES
+from posepipe.evaluation.sources import EvaluatedPredictions, read_evaluated_predictions
+from posepipe.io.contracts import PREDICTIONS
 from posepipe.io.runs import FACTORS
 from posepipe.core.tables import fmt_stat  # noqa: F401  (re-exported: the report formats with it)
 
@@ -60,6 +63,15 @@ class Evaluation:
 
     def block(self, convention: str) -> dict | None:
         return (self.metrics.get("metrics") or {}).get(convention)
+
+    @cached_property
+    def predictions(self) -> EvaluatedPredictions | None:
+        """The folder's ``predictions.h5``, read once for every table and figure; None when it is
+        missing or unreadable (the report then leaves the evaluation out where it needs them)."""
+        try:
+            return read_evaluated_predictions(self.folder / PREDICTIONS)
+        except (OSError, KeyError):
+            return None
 
 
 def load_evaluation(folder: Path) -> Evaluation:
