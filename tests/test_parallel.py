@@ -36,3 +36,50 @@ def test_a_worker_restarted_for_its_memory_gives_every_result_in_order_and_no_wa
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == str([i * i for i in range(6)])
     assert "A worker stopped" not in done.stderr, done.stderr
+
+
+FAILING_TASK = """
+def fail_at_3(i):
+    if i == 3:
+        raise ValueError("item 3")
+    return i
+"""
+
+# a reused pool stopped by a failed item, and one the caller stops between results: the threads
+# the pool started (loky's queue feeder, whose clean-up of a named semaphore must not be cut off by
+# the process's exit) are gone when map gives control back, also when the feeder takes half a
+# second to end; tqdm's monitor thread belongs to the progress bars
+STOPPED_POOL_SCRIPT = """
+import threading, time
+from joblib.externals.loky.backend.queues import Queue
+from posepipe.core.parallel import Runner
+from failing import fail_at_3
+
+feed = Queue._feed
+Queue._feed = staticmethod(lambda *args: (feed(*args), time.sleep(0.5)))
+
+before = set(threading.enumerate())
+left = lambda: sorted(t.name for t in threading.enumerate() if t not in before and t.name != "tqdm_monitor")
+print("a finished map:", list(Runner(jobs=2, show_progress=False).map(abs, [-1, -2])))  # its pool is reused
+try:
+    list(Runner(jobs=2, show_progress=False).map(fail_at_3, range(40)))
+except ValueError as exc:
+    print("raised", exc)
+print("after a failed item:", left())
+results = Runner(jobs=2, show_progress=False).map(abs, range(-40, 0))
+print("first result", next(results))
+results.close()
+print("after the caller stopped:", left())
+"""
+
+
+def test_a_stopped_pool_leaves_no_thread_of_its_own_running(tmp_path):
+    (tmp_path / "failing.py").write_text(textwrap.dedent(FAILING_TASK))
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])}
+    done = subprocess.run([sys.executable, "-c", STOPPED_POOL_SCRIPT], capture_output=True, text=True, env=env,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.splitlines() == ["a finished map: [1, 2]", "raised item 3", "after a failed item: []",
+                                        "first result 40",
+                                        "after the caller stopped: []"], done.stdout + done.stderr
+    assert done.stderr == "", done.stderr  # no leaked semaphore, no warning about the cancelled items

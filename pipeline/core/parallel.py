@@ -16,6 +16,7 @@ import signal
 import threading
 import time
 import warnings
+import weakref
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Iterator
 
@@ -29,6 +30,10 @@ BACKENDS = ("loky", "threading", "dask")
 # and every result comes back, so its warning about it is noise to a user
 warnings.filterwarnings("ignore", message="A worker stopped while some jobs were given to the executor",
                         category=UserWarning)
+# when posepipe stops a pool before its last result (Ctrl-C, a failed item, a stage that failed
+# between results), joblib warns that the items in the workers were cancelled: posepipe meant it
+warnings.filterwarnings("ignore", message=r"\d+ tasks which were still being processed by the workers have been "
+                        "cancelled", category=UserWarning)
 
 
 @dataclass
@@ -70,11 +75,20 @@ class Runner:
             with self._backend_context() as n_jobs:
                 parallel = joblib.Parallel(n_jobs=n_jobs, return_as="generator", batch_size=batch_size,
                                            pre_dispatch="2*n_jobs")
+                threads_before = set(threading.enumerate())
                 with ctrl_c_ignored_while_the_pool_starts() if processes else contextlib.nullcontext():
                     results = parallel(joblib.delayed(fn)(item) for item in items)  # starts the pool
-                for result in results:
-                    bar.update(1)
-                    yield result
+                if processes:  # a reused pool's threads are in there from the call that started them
+                    POOL_THREADS.update(set(threading.enumerate()) - threads_before)
+                try:
+                    for result in results:
+                        bar.update(1)
+                        yield result
+                except BaseException:  # Ctrl-C, a failed item, or the caller stopped between results
+                    results.close()  # joblib stops the pool, if it has not already
+                    if processes:
+                        wait_for_the_stopped_pools_threads()
+                    raise
 
     @contextlib.contextmanager
     def _backend_context(self):
@@ -125,6 +139,27 @@ def ctrl_c_ignored_while_the_pool_starts():
     finally:
         signal.signal(signal.SIGINT, handler)
         signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+
+
+POOL_THREADS_WAIT_S = 5.0  # the most a stopped pool's threads are waited for, all together
+POOL_THREADS: weakref.WeakSet[threading.Thread] = weakref.WeakSet()  # the threads the process pools started
+
+
+def wait_for_the_stopped_pools_threads(timeout: float = POOL_THREADS_WAIT_S) -> None:
+    """Wait (at most ``timeout`` seconds in all) for the threads the process pools started as they
+    started (:data:`POOL_THREADS`: loky's executor manager and queue feeder) to end, once joblib
+    has stopped the pool.
+
+    Why: a stopped pool's queue feeder is a daemon thread that goes on for a moment, and the last
+    reference it drops can be one of the queue's named semaphores, whose clean-up (unlink, then
+    a message to loky's resource tracker) then runs in it. If posepipe exited meanwhile, the
+    thread stopped between the two, and the resource tracker printed "There appear to be 1
+    leaked semlock objects" and a ``FileNotFoundError`` after posepipe's own line (about one
+    Ctrl-C in a hundred)."""
+    deadline = time.monotonic() + timeout
+    for thread in list(POOL_THREADS):
+        if thread is not threading.current_thread():
+            thread.join(max(0.0, deadline - time.monotonic()))
 
 
 class PoolWorkItem:
