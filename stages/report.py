@@ -19,6 +19,7 @@ import numpy as np
 from posepipe.report import figures as F
 from posepipe.core.errors import InputError, PosepipeError
 from posepipe.evaluation.metrics import ACC, MEDERR, METRICS
+from posepipe.evaluation.sources import error_key
 from posepipe.report.html import Figure, Heading, Text, to_html, to_markdown
 from posepipe.io import contracts as C
 from posepipe.io.runs import trial_dirs
@@ -81,13 +82,9 @@ def _load(inputs) -> list[Evaluation]:
     return evaluations
 
 
-def _error_key(convention: str) -> str:
-    return "error" if convention == "camera" else "error_paper"
-
-
 def _errors(evaluation: Evaluation, convention: str) -> np.ndarray | None:
     """Every trial's errors in ``convention``, one after the other (for the CDF)."""
-    parts = evaluation.predictions.per_trial(_error_key(convention)) if evaluation.predictions else []
+    parts = evaluation.predictions.per_trial(error_key(convention)) if evaluation.predictions else []
     return np.concatenate(parts) if parts else None
 
 
@@ -99,7 +96,7 @@ def _ranked(evaluation: Evaluation, convention: str) -> RankedModel | None:
     predictions = evaluation.predictions
     if mederr is None or predictions is None:
         return None
-    trials = predictions.per_trial(_error_key(convention))
+    trials = predictions.per_trial(error_key(convention))
     if not trials:
         return None
     info = evaluation.metrics.get("run_info") or {}

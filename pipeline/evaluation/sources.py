@@ -40,6 +40,12 @@ ANGLE_KEYS = ("azimuth", "elevation", "theta")
 POSE_KEYS = ("rotation", "rotation_paper") + ANGLE_KEYS
 
 
+def error_key(convention: str) -> str:
+    """The name of a trial's geodesic errors (degrees) in ``convention`` (``camera`` or
+    ``paper``), in ``predictions.h5`` and in the trial records."""
+    return "error" if convention == "camera" else "error_paper"
+
+
 @dataclass
 class PoseEvaluation:
     """Pose errors of one source on the objects of one split (a run or a predictions file).
@@ -358,8 +364,8 @@ def write_predictions(path: Path, name: str, split: str, rows, classes, truth, t
             g = fh.create_group(f"trial-{t}")
             for key in ("rotation", "rotation_paper", "azimuth", "elevation", "theta"):
                 g.create_dataset(key, data=np.asarray(trial[key], dtype=np.float64))
-            g.create_dataset("error", data=trial["error"])
-            g.create_dataset("error_paper", data=trial["error_paper"])
+            for convention in ("camera", "paper"):
+                g.create_dataset(error_key(convention), data=trial[error_key(convention)])
             if trial.get("probabilities") is not None:
                 g.create_dataset("probabilities", data=trial["probabilities"], compression="gzip", compression_opts=1)
         if detection is not None:
@@ -406,7 +412,7 @@ def read_evaluated_predictions(path: Path) -> EvaluatedPredictions:
     unreadable file and ``KeyError`` for one without ``object`` or ``class``."""
     with h5py.File(path, "r") as fh:
         names = sorted((k for k in fh if k.startswith("trial-") and k[6:].isdigit()), key=lambda k: int(k[6:]))
-        trials = [{k: fh[name][k][()] for k in POSE_KEYS + ("error", "error_paper") if k in fh[name]}
+        trials = [{k: fh[name][k][()] for k in POSE_KEYS + (error_key("camera"), error_key("paper")) if k in fh[name]}
                   for name in names]
         truth = {f"true_{k}": fh[f"true_{k}"][()] for k in ANGLE_KEYS if f"true_{k}" in fh}
         return EvaluatedPredictions(object=fh["object"][()].astype(np.int64),
@@ -433,10 +439,9 @@ def json_safe(node):
 
 def _score_trials(trials: list[dict], truth: dict, classes, conventions: list[str]) -> dict:
     for trial in trials:
-        trial["error"] = _errors(trial, truth, "camera")
-        trial["error_paper"] = _errors(trial, truth, "paper")
-    return {c: _score([t["error" if c == "camera" else "error_paper"] for t in trials], classes)
-            for c in conventions}
+        for convention in ("camera", "paper"):
+            trial[error_key(convention)] = _errors(trial, truth, convention)
+    return {c: _score([t[error_key(c)] for t in trials], classes) for c in conventions}
 
 
 def evaluate_run(manifest: dict, paths: dict, load_predictor: Callable, log: Callable[[str], None]) -> PoseEvaluation:
