@@ -68,6 +68,7 @@ except ValueError as exc:
 print("after a failed item:", left())
 results = Runner(jobs=2, show_progress=False).map(abs, range(-40, 0))
 print("first result", next(results))
+time.sleep(1)  # the items given to the workers come back meanwhile, unused: joblib's other warning
 results.close()
 print("after the caller stopped:", left())
 """

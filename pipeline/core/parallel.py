@@ -31,9 +31,10 @@ BACKENDS = ("loky", "threading", "dask")
 warnings.filterwarnings("ignore", message="A worker stopped while some jobs were given to the executor",
                         category=UserWarning)
 # when posepipe stops a pool before its last result (Ctrl-C, a failed item, a stage that failed
-# between results), joblib warns that the items in the workers were cancelled: posepipe meant it
-warnings.filterwarnings("ignore", message=r"\d+ tasks which were still being processed by the workers have been "
-                        "cancelled", category=UserWarning)
+# between results), joblib warns that results came back unused and / or that the items in the
+# workers were cancelled: posepipe meant it
+warnings.filterwarnings("ignore", message=r"\d+ tasks (have been successfully executed +but not used|which were still "
+                        "being processed by the workers have been cancelled)", category=UserWarning)
 
 
 @dataclass
