@@ -76,7 +76,7 @@ class Runner:
             with self._backend_context() as n_jobs:
                 parallel = joblib.Parallel(n_jobs=n_jobs, return_as="generator", batch_size=batch_size,
                                            pre_dispatch="2*n_jobs")
-                threads_before = set(threading.enumerate())
+                threads_before = set(threading.enumerate()) if processes else set()
                 with ctrl_c_ignored_while_the_pool_starts() if processes else contextlib.nullcontext():
                     results = parallel(joblib.delayed(fn)(item) for item in items)  # starts the pool
                 if processes:  # a reused pool's threads are in there from the call that started them

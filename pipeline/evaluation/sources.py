@@ -83,6 +83,10 @@ def conventions_of(choice: str) -> list[str]:
     return ["camera", "paper"] if choice == "both" else [choice]
 
 
+# a trial's datasets in predictions.h5 that the report reads back (not its probabilities)
+TRIAL_KEYS = POSE_KEYS + tuple(error_key(c) for c in conventions_of("both"))
+
+
 # --------------------------------------------------------------------------- ground truth
 
 def read_objects(path: Path) -> dict:
@@ -362,9 +366,9 @@ def write_predictions(path: Path, name: str, split: str, rows, classes, truth, t
             fh.create_dataset(f"true_{key}", data=np.asarray(truth[key], dtype=np.float64))
         for t, trial in enumerate(trials):
             g = fh.create_group(f"trial-{t}")
-            for key in ("rotation", "rotation_paper", "azimuth", "elevation", "theta"):
+            for key in POSE_KEYS:
                 g.create_dataset(key, data=np.asarray(trial[key], dtype=np.float64))
-            for convention in ("camera", "paper"):
+            for convention in conventions_of("both"):
                 g.create_dataset(error_key(convention), data=trial[error_key(convention)])
             if trial.get("probabilities") is not None:
                 g.create_dataset("probabilities", data=trial["probabilities"], compression="gzip", compression_opts=1)
@@ -381,7 +385,6 @@ def write_predictions(path: Path, name: str, split: str, rows, classes, truth, t
                 g = fh.require_group(f"trial-{t}").create_group("detections")
                 for key in ("rotation", "azimuth", "elevation", "theta"):
                     g.create_dataset(key, data=np.asarray(pose[key], dtype=np.float64))
-
 
 
 @dataclass
@@ -412,12 +415,12 @@ def read_evaluated_predictions(path: Path) -> EvaluatedPredictions:
     unreadable file and ``KeyError`` for one without ``object`` or ``class``."""
     with h5py.File(path, "r") as fh:
         names = sorted((k for k in fh if k.startswith("trial-") and k[6:].isdigit()), key=lambda k: int(k[6:]))
-        trials = [{k: fh[name][k][()] for k in POSE_KEYS + (error_key("camera"), error_key("paper")) if k in fh[name]}
-                  for name in names]
+        trials = [{k: fh[name][k][()] for k in TRIAL_KEYS if k in fh[name]} for name in names]
         truth = {f"true_{k}": fh[f"true_{k}"][()] for k in ANGLE_KEYS if f"true_{k}" in fh}
         return EvaluatedPredictions(object=fh["object"][()].astype(np.int64),
                                     classes=np.asarray(read_strings(fh["class"]), dtype=str),
                                     truth=truth, trials=trials)
+
 
 def json_safe(node):
     if isinstance(node, dict):
@@ -439,7 +442,7 @@ def json_safe(node):
 
 def _score_trials(trials: list[dict], truth: dict, classes, conventions: list[str]) -> dict:
     for trial in trials:
-        for convention in ("camera", "paper"):
+        for convention in conventions_of("both"):
             trial[error_key(convention)] = _errors(trial, truth, convention)
     return {c: _score([t[error_key(c)] for t in trials], classes) for c in conventions}
 

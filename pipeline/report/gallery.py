@@ -25,7 +25,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from posepipe.evaluation.sources import EvaluatedPredictions
+from posepipe.evaluation.sources import EvaluatedPredictions, error_key
 from posepipe.io.h5 import read_strings
 from posepipe.pascal3d.layout import CLASSES
 
@@ -57,11 +57,11 @@ def trial_zero(predictions: EvaluatedPredictions | None) -> dict | None:
     trial 0's errors and rotations."""
     if predictions is None or not predictions.trials:
         return None
-    t = predictions.trials[0]
-    if "error" not in t or "rotation" not in t:
+    t, error = predictions.trials[0], error_key("camera")
+    if error not in t or "rotation" not in t:
         return None
-    n = len(t["error"])
-    out = {"object": predictions.object, "class": predictions.classes, "error": t["error"].astype(float),
+    n = len(t[error])
+    out = {"object": predictions.object, "class": predictions.classes, "error": t[error].astype(float),
            "rotation": t["rotation"].astype(float)}
     for name in ("azimuth", "elevation", "theta"):
         out[name] = t[name].astype(float) if name in t else np.full(n, np.nan)
