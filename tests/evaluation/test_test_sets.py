@@ -104,6 +104,9 @@ def test_the_documented_real_release_count_is_the_real_labels(shared_dir):
     per_class = {c: int(n) for c, n in (item.rsplit(" ", 1) for item in items)}
     assert int(stated.group(1)) == len(rows) == sum(per_class.values()) == 2113
     assert per_class == dict(counts)
+    from posepipe.report.tables import REAL_EASY_COUNT  # the count beside the report's published tables
+
+    assert REAL_EASY_COUNT == len(rows)
 
 
 def test_render_for_cnns_2108_objects_are_the_list_without_views_rounding_to_azimuth_and_elevation_0(shared_dir):

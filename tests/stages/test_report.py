@@ -118,16 +118,29 @@ def test_report_sorting_bold_ablation_and_paper(evaluated):
         assert name in figures
 
 
-def test_every_table_of_our_numbers_carries_the_test_set_and_its_count(evaluated):
+def test_every_table_carries_its_test_set_and_count(evaluated):
+    """Beside every table's title: the test set and its object count for ours, the published
+    tables' test objects, and "not a test set" for the dictionaries' and the jitter's."""
+    from posepipe.report.tables import PAPER_COUNT, PUBLISHED_COUNT
+
     md = (evaluated / "report/report.md").read_text()
     lines = md.splitlines()
-    ours = [i for i, line in enumerate(lines) if line.startswith("**") and not line.startswith("**Paper")
-            and not line.startswith(("**Quantization", "**Jitter", "**Published"))]
+    tables = [i for i, line in enumerate(lines) if line.startswith("**")]
+    assert all(lines[i + 2].startswith("| ") or lines[i + 3].startswith("| ") for i in tables)  # titles of tables
+    others = {"**Paper": f"_{PAPER_COUNT}_", "**Published": f"_{PUBLISHED_COUNT}_",
+              "**Quantization": "_not a test set: each dictionary's own training poses (their number: column "
+                                "samples)_",
+              "**Jitter": "_not a test set: jittered training samples against their re-renders_"}
+    ours = [i for i in tables if not lines[i].startswith(tuple(others))]
     assert len(ours) >= 12  # ranking, orderings, conventions, per category, ablations, near-180 shares
-    for i in ours:
-        assert lines[i].endswith("  ") and lines[i + 1] == "_test set voc12val-easy: 5 objects_", lines[i]
+    for i in tables:
+        expected = next((line for start, line in others.items() if lines[i].startswith(start)),
+                        "_test set voc12val-easy: 5 objects_")
+        assert lines[i].endswith("  ") and lines[i + 1] == expected, lines[i]
+    assert {start for start in others if any(lines[i].startswith(start) for i in tables)} == set(others)
     html = (evaluated / "report/index.html").read_text()
     assert html.count('<span class="count">test set voc12val-easy: 5 objects</span>') == len(ours)
+    assert html.count('<span class="count">') == len(tables)
 
 
 def test_report_of_another_test_set_reads_its_folder_and_says_so(evaluated, tmp_path):

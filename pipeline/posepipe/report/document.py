@@ -310,8 +310,11 @@ def _jitter_section(report: Report, config: ReportConfig, paths: dict[str, Path]
     if validations or preview is not None:
         report.add(Heading("3D pose jittering"))
     for name, data in validations:
-        report.add(nested_table(f"Jitter validation ({name}): keypoint error in patch pixels and silhouette IoU "
-                                "of warped samples against true re-renders", data))
+        table = nested_table(f"Jitter validation ({name}): keypoint error in patch pixels and silhouette IoU "
+                             "of warped samples against true re-renders", data)
+        if table is not None:
+            table.count = "not a test set: jittered training samples against their re-renders"
+        report.add(table)
     report.figure("jitter-preview.png", "Jittered samples of one object (offsets in degrees)", preview)
 
 

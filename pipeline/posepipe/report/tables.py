@@ -403,10 +403,21 @@ def _published_rows(table: Table, rows: list[dict], name_key: str, metric: str, 
                       + [""] * len(extra(r)))
 
 
+# the line beside the published tables: their test objects (docs/evaluate.md, "Test sets")
+REAL_EASY_COUNT = 2113  # voc12val-easy on the real release (the real VOC 2012 val labels)
+PAPER_COUNT = ("test objects: the paper's, Pascal VOC 2012 val neither truncated nor occluded (the paper prints "
+               "no count; its released code keeps difficult objects: voc12val-easy-with-difficult); voc12val-easy "
+               f"has {REAL_EASY_COUNT} objects on the real release")
+PUBLISHED_COUNT = ("test objects: per row (column 'test objects'); voc12val-easy has "
+                   f"{REAL_EASY_COUNT} objects on the real release, 2136 with the coarse-only objects "
+                   "(spherical regression), 2108 in Render-for-CNN's reference results")
+
+
 def paper_table(table_name: str, metric: str) -> Table:
     rows = [r for r in paper_results() if r["table"] == table_name and r["metric"] == metric]
     table = Table(title=f"Paper, table '{table_name}': {metric} (real Pascal3D+, paper's rotation form)",
-                  header=["model"] + [SHORT_NAMES[c] for c in CLASSES] + ["mean", "evaluator"])
+                  header=["model"] + [SHORT_NAMES[c] for c in CLASSES] + ["mean", "evaluator"],
+                  count=PAPER_COUNT)
     _published_rows(table, rows, "model", metric, lambda r: [r.get("evaluator") or "-"])
     if any(_spectral(r) for r in rows):
         table.note = SPECTRAL_NOTE
@@ -421,7 +432,8 @@ def published_table(metric: str) -> Table | None:
         return None
     table = Table(title=f"Published results of later methods: {metric} (real Pascal3D+, ground-truth boxes; "
                         "empty: not published per category)",
-                  header=["method"] + [SHORT_NAMES[c] for c in CLASSES] + ["mean", "evaluator", "test objects"])
+                  header=["method"] + [SHORT_NAMES[c] for c in CLASSES] + ["mean", "evaluator", "test objects"],
+                  count=PUBLISHED_COUNT)
     _published_rows(table, rows, "method", metric, lambda r: [r["evaluator"], r["test_set"]])
     sources = "; ".join(f"{r['method']}: {r['source']} (evaluator: {r['evaluator_source']}"
                         + (f"; {r['note']}" if r.get("note") else "") + ")" for r in rows)
@@ -570,7 +582,8 @@ def quantization_table(floors: dict) -> Table | None:
         return None
     metrics = sorted({k for v in floors.values() if isinstance(v, dict) for k in v if k not in ("k", "samples")})
     table = Table(title="Quantization floor of the pose dictionaries (median geodesic error of a perfect "
-                        "classifier, degrees)", header=["group", "K", "samples"] + metrics)
+                        "classifier, degrees)", header=["group", "K", "samples"] + metrics,
+                  count="not a test set: each dictionary's own training poses (their number: column samples)")
     for group, entry in floors.items():
         if not isinstance(entry, dict):
             entry = {"floor": entry}
