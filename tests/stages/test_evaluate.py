@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import h5py
@@ -467,3 +468,15 @@ def test_objects_cut_for_a_test_set_are_the_crops_the_crop_stage_cuts(tmp_path):
         assert fh["object"][()].tolist() == rows.tolist()
         np.testing.assert_array_equal(fh["images"][()], images)
         np.testing.assert_array_equal(fh["rotation"][()], rotation)
+
+
+def test_evaluate_help_lists_every_test_set_and_error_measure():
+    from click.testing import CliRunner
+
+    from posepipe.cli.app import main
+
+    result = CliRunner().invoke(main, ["evaluate", "--help"], terminal_width=400)
+    assert result.exit_code == 0, result.output
+    listed = re.search(r"--test-set \[([^\]]+)\]", result.output)
+    assert listed and listed.group(1).split("|") == list(T.NAMES)
+    assert "--error [geodesic|spectral-norm]" in result.output and "--test-set posecontrast" in result.output
