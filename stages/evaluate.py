@@ -233,13 +233,14 @@ def _crops_recipe(crops: Path) -> tuple[CropSettings, bool, float]:
     return settings, bool(recorded["clip_boxes"]), float(recorded["focal_pixels"])
 
 
-def _scored_rows(config: EvaluateConfig, objects: dict, pose) -> np.ndarray | None:
-    """The objects a detections evaluation counts in ``%Detected``: the pose evaluation's, else
-    the test set's (None for all-crops: the split's fine, untruncated, unoccluded, not difficult ones)."""
+def _scored_rows(config: EvaluateConfig, objects: dict, pose) -> np.ndarray:
+    """The objects a detections evaluation counts in ``%Detected`` (and metrics.json's test set
+    record): the pose evaluation's, else the test set's (all-crops: the split's fine,
+    untruncated, unoccluded, not difficult ones, :func:`posepipe.evaluation.sources.default_scored_rows`)."""
     if pose is not None:
         return pose.rows
     spec = T.named(config.test_set)
-    return T.select(spec, objects, config.split) if spec.is_filter else None
+    return T.select(spec, objects, config.split) if spec.is_filter else S.default_scored_rows(objects, config.split)
 
 
 def run(manifest: dict, inputs) -> dict:
@@ -270,7 +271,7 @@ def run(manifest: dict, inputs) -> dict:
     if config.detections.path:
         detection = S.evaluate_detections(config, paths, objects, inputs.runner, inputs.log,
                                           predictors=pose.predictors if pose else (), scored_rows=scored_rows)
-    scored_classes = None if scored_rows is None else objects["class"][scored_rows]
+    scored_classes = objects["class"][scored_rows]
     result = S.metrics_record(name, config, pose, detection, scored_classes)
     if pose is None:
         rows, classes = np.zeros(0, dtype=np.int64), np.zeros(0, dtype=object)

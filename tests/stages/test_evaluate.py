@@ -236,6 +236,12 @@ def test_detections_csv_with_poses(tmp_path):
     assert bus["AP"] == pytest.approx(0.5) and bus["%Detected"] == pytest.approx(0.5)
     # a class with ground truth but no CSV rows would be 0; classes without ground truth have no AP
     assert m["detection"]["per_convention"]["camera"]["trials"][0]["per_class"]["aeroplane"]["AP"] is None
+    # the test set record counts the objects %Detected counts, with and without a test-set filter
+    assert m["test_set"]["name"] == "voc12val-easy" and m["test_set"]["per_class"] == {"car": 3, "bus": 2}
+    execute_stage("evaluate", workdir, {"detections.path": str(tmp_path / "dets.csv"), "detections.format": "csv",
+                                        "test_set": "all-crops"})
+    every = metrics_of(workdir, "dets", "test-all-crops")
+    assert every["test_set"]["objects"] == 5 and every["test_set"]["per_class"] == {"car": 3, "bus": 2}
 
 
 def test_detections_with_a_run_crop_and_predict(tmp_path, fake_predictor):

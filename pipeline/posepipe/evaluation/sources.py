@@ -365,6 +365,13 @@ def _detection_trials(trials: list[dict], classes: list[str]) -> dict:
     return {"trials": trials, "per_class": agg["per_class"], "mean": agg["mean"], "metrics": names}
 
 
+def default_scored_rows(objects: dict, split: str) -> np.ndarray:
+    """The objects ``%Detected`` counts without a test-set filter (``all-crops`` and no pose
+    evaluation): the split's fine, untruncated, unoccluded, not difficult ones."""
+    return np.flatnonzero((objects["split"] == split) & objects["has_viewpoint"] & ~objects["truncated"]
+                          & ~objects["occluded"] & ~objects["difficult"])
+
+
 def evaluate_detections(config: EvaluateConfig, paths: dict, objects: dict, runner, log: Callable[[str], None],
                         predictors=(), scored_rows: np.ndarray | None = None) -> DetectionEvaluation:
     """Score the detected boxes of ``paths["detections"]`` (``config.detections``) on ``config.split``.
@@ -376,8 +383,7 @@ def evaluate_detections(config: EvaluateConfig, paths: dict, objects: dict, runn
     """
     spec, split = config.detections, config.split
     if scored_rows is None:
-        scored_rows = np.flatnonzero((objects["split"] == split) & objects["has_viewpoint"] & ~objects["truncated"]
-                                     & ~objects["occluded"] & ~objects["difficult"])
+        scored_rows = default_scored_rows(objects, split)
     image_ids = None
     listed = paths.get("image_list")
     if spec.format != "csv" and listed is None:
