@@ -118,6 +118,45 @@ def test_report_sorting_bold_ablation_and_paper(evaluated):
         assert name in figures
 
 
+def test_every_table_carries_its_test_set_and_count(evaluated):
+    """Beside every table's title: the test set and its object count for ours, the published
+    tables' test objects, and "not a test set" for the dictionaries' and the jitter's."""
+    from posepipe.report.tables import PAPER_COUNT, PUBLISHED_COUNT
+
+    md = (evaluated / "report/report.md").read_text()
+    lines = md.splitlines()
+    tables = [i for i, line in enumerate(lines) if line.startswith("**")]
+    assert all(lines[i + 2].startswith("| ") or lines[i + 3].startswith("| ") for i in tables)  # titles of tables
+    others = {"**Paper": f"_{PAPER_COUNT}_", "**Published": f"_{PUBLISHED_COUNT}_",
+              "**Quantization": "_not a test set: each dictionary's own training poses (their number: column "
+                                "samples)_",
+              "**Jitter": "_not a test set: jittered training samples against their re-renders_"}
+    ours = [i for i in tables if not lines[i].startswith(tuple(others))]
+    assert len(ours) >= 12  # ranking, orderings, conventions, per category, ablations, near-180 shares
+    for i in tables:
+        expected = next((line for start, line in others.items() if lines[i].startswith(start)),
+                        "_test set voc12val-easy: 5 objects_")
+        assert lines[i].endswith("  ") and lines[i + 1] == expected, lines[i]
+    assert {start for start in others if any(lines[i].startswith(start) for i in tables)} == set(others)
+    html = (evaluated / "report/index.html").read_text()
+    assert html.count('<span class="count">test set voc12val-easy: 5 objects</span>') == len(ours)
+    assert html.count('<span class="count">') == len(tables)
+
+
+def test_report_of_another_test_set_reads_its_folder_and_says_so(evaluated, tmp_path):
+    workdir = tmp_path / "work"
+    shutil.copytree(evaluated, workdir)
+    with pytest.raises(InputError, match="no evaluations of split 'test', test set posecontrast"):
+        execute_stage("report", workdir, {"test_set": "posecontrast"})
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(evaluate_stage, "PREDICTOR_LOADER", FakePredictor)
+        execute_stage("evaluate", workdir, {"run": "fake", "error": "spectral-norm"})
+    result = execute_stage("report", workdir, {"error": "spectral-norm", "gallery": False, "jitter_preview": 0})
+    md = (result.output / "report.md").read_text()
+    assert "_test set voc12val-easy: 5 objects; spectral-norm evaluator" in md
+    assert "fake-quat" not in md  # only the evaluation of that folder
+
+
 def test_convergence_points_count_steps_across_epochs(evaluated):
     from posepipe.report.readers import convergence as _convergence
 

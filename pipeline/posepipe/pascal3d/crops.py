@@ -107,12 +107,14 @@ def select_rows(objects: h5py.Group, select: CropSelection) -> np.ndarray:
     return np.flatnonzero(keep)
 
 
-def read_crop_objects(path: Path, select: CropSelection, clip_boxes: bool) -> CropObjects:
+def read_crop_objects(path: Path, select: CropSelection | np.ndarray, clip_boxes: bool) -> CropObjects:
     """The objects of ``annotations.h5`` to cut and their columns; an :class:`InputError` naming
-    the file when none matches. ``clip_boxes``: the boxes clipped to the image (``bbox_clipped``)."""
+    the file when none matches. ``select``: a :class:`CropSelection`, or the rows themselves
+    (ascending; ``posepipe evaluate`` cuts the objects of a test set that crops.h5 lacks).
+    ``clip_boxes``: the boxes clipped to the image (``bbox_clipped``)."""
     with C.open_input(path, "annotations", require=("objects/",)) as fh:
         o = fh["objects"]
-        rows = select_rows(o, select)
+        rows = select_rows(o, select) if isinstance(select, CropSelection) else np.asarray(select, dtype=np.int64)
         if len(rows) == 0:
             raise InputError("no object matches the crop selection", path=path,
                              hint="check the manifest's [select] table (splits, classes, include_*)")
