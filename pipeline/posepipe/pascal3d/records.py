@@ -110,9 +110,9 @@ def _plain_h5(obj, root) -> Any:
     if obj.attrs.get("MATLAB_empty", 0):
         return "" if cls == "char" else np.zeros(0)
     data = obj[()]
-    if obj.dtype == h5py.ref_dtype:  # a cell array
+    if obj.dtype == h5py.ref_dtype:  # a cell array; one element is that element, as scipy's squeeze_me
         items = [_plain_h5(root[ref], root) for ref in data.reshape(-1, order="F")]
-        return items
+        return items[0] if len(items) == 1 else items
     if cls == "char":
         return "".join(chr(c) for c in np.asarray(data).T.reshape(-1))
     array = np.asarray(data).T  # MATLAB is column-major: h5py sees the transpose
