@@ -8,7 +8,9 @@ own help (``posepipe crop --help``) starts with the same line.
 
 The rows are in chain order, the order ``posepipe --help`` lists the commands in; ``posepipe run``
 derives its order from the ``upstream`` names each stage declares (:meth:`Registry.chain`), this
-order breaking ties. A new stage: a module defining ``STAGE = Stage(...)`` and a row here.
+order breaking ties. A new stage: a module defining ``STAGE = Stage(...)`` and a row here. The rows with
+``in_chain=False`` (ObjectNet3D's synth and prepare) are run by their commands: `posepipe run` follows
+the Pascal3D+ chain.
 """
 
 from __future__ import annotations
@@ -20,10 +22,14 @@ REGISTRY = Registry((
           "Write a synthetic dataset in the PASCAL3D+ release 1.1 on-disk format."),
     Entry("synth-renderforcnn", "posepipe.stages.synth_renderforcnn", ("synth", "renderforcnn"),
           "Write synthetic rendered images in the Render-for-CNN layout and naming."),
+    Entry("synth-objectnet3d", "posepipe.stages.synth_objectnet3d", ("synth", "objectnet3d"),
+          "Write a synthetic dataset in the ObjectNet3D release layout.", in_chain=False),
     Entry("prepare-pascal3d", "posepipe.stages.prepare_pascal3d", ("prepare", "pascal3d"),
           "Read a PASCAL3D+ release (annotations, CAD models, splits) into annotations.h5."),
     Entry("prepare-renderforcnn", "posepipe.stages.prepare_renderforcnn", ("prepare", "renderforcnn"),
           "Index and resize Render-for-CNN images into rendered.h5."),
+    Entry("prepare-objectnet3d", "posepipe.stages.prepare_objectnet3d", ("prepare", "objectnet3d"),
+          "Read an ObjectNet3D release (annotations, CAD models, splits) into annotations.h5.", in_chain=False),
     Entry("crop", "posepipe.stages.crop", ("crop",),
           "Cut the ground-truth boxes of the selected objects into crops.h5."),
     Entry("jitter", "posepipe.stages.jitter", ("jitter",),

@@ -32,6 +32,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("posepipe.core",),
     ("posepipe.io", "posepipe.geometry"),
     ("posepipe.pascal3d",),
+    ("posepipe.objectnet3d",),  # ObjectNet3D's layout and records (reads them with pascal3d's parsers)
     ("posepipe.shapenet",),  # ShapeNetCore's layouts and files (reads pascal3d's synset list)
     ("posepipe.synth", "posepipe.jitter", "posepipe.dictionary"),
     # the prepared files as torch Datasets + the balanced batches: the public API and train's loader

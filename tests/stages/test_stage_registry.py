@@ -20,10 +20,18 @@ def test_the_default_registry_is_the_application_table():
 
 
 def test_the_chain_is_the_order_of_the_declared_upstream_graph_and_the_rows():
-    graph = {e.name: REGISTRY.load(e.name).upstream for e in REGISTRY}
+    graph = {e.name: REGISTRY.load(e.name).upstream for e in REGISTRY if e.in_chain}
     assert REGISTRY.chain() == chain_order(graph) == CHAIN
-    assert [e.name for e in REGISTRY] == CHAIN  # the rows (the --help listing) are in chain order too
+    assert [e.name for e in REGISTRY if e.in_chain] == CHAIN  # the rows (the --help listing) are in chain order too
     assert REGISTRY.chain("crop") == CHAIN[:CHAIN.index("crop") + 1]
+
+
+def test_the_objectnet3d_stages_are_outside_the_chain_of_posepipe_run():
+    outside = [e.name for e in REGISTRY if not e.in_chain]
+    assert outside == ["synth-objectnet3d", "prepare-objectnet3d"]
+    result = CliRunner().invoke(main, ["run", "--until", "prepare-objectnet3d", "--workdir", "unused"])
+    assert result.exit_code == 2 and "not in the chain of `posepipe run`" in result.output
+    assert "posepipe prepare objectnet3d" in result.output and "Traceback" not in result.output
 
 
 def test_each_row_loads_the_stage_it_names_from_its_module():

@@ -324,7 +324,7 @@ def _in_chain_order(entries: tuple[registry.Entry, ...]) -> list[registry.Entry]
     except ImportError:
         return list(entries)
     by_name = {e.name: e for e in entries}
-    return [by_name[name] for name in order]
+    return [by_name[name] for name in order] + [e for e in entries if e.name not in order]  # then the others
 
 
 @main.command("status")

@@ -40,6 +40,9 @@ class Entry:
     command: tuple[str, ...]  # CLI path, e.g. ("prepare", "pascal3d")
     summary: str  # one line: `posepipe --help` and the first line of the command's help
     stage: Stage | None = field(default=None, compare=False, repr=False)  # an in-memory stage (tests): no import
+    # False: a stage of another data set's chain (e.g. ObjectNet3D's synth and prepare), run by its
+    # own command; `posepipe run` and the chain order leave it out.
+    in_chain: bool = True
 
 
 def chain_order(upstream: Mapping[str, Iterable[str]]) -> list[str]:
@@ -112,11 +115,14 @@ class Registry:
         return {e.name: self.load(e.name).upstream for e in self.entries}
 
     def chain(self, until: str | None = None) -> list[str]:
-        """Stage names in chain order (:func:`chain_order` of the declared upstream names), up to
-        and including ``until``."""
-        if until is not None:
-            self.entry(until)
-        names = chain_order(self.upstream())
+        """Stage names in chain order (:func:`chain_order` of the declared upstream names of the
+        entries ``in_chain``), up to and including ``until``."""
+        if until is not None and not self.entry(until).in_chain:
+            from posepipe.core.errors import InputError
+
+            raise InputError(f"stage {until!r} is not in the chain of `posepipe run`",
+                             hint=f"run it by its command, `posepipe {' '.join(self.entry(until).command)}`")
+        names = chain_order({e.name: self.load(e.name).upstream for e in self.entries if e.in_chain})
         return names if until is None else names[: names.index(until) + 1]
 
     def with_entries(self, *entries: Entry) -> Registry:

@@ -197,7 +197,9 @@ def collect_rows(results: Iterable[RecordObjects], root: Path, table: SplitTable
     return Collected(rows, left_out, skipped_records)
 
 
-def _write_objects(group: h5py.Group, rows: list[dict]) -> None:
+def write_object_columns(group: h5py.Group, rows: list[dict]) -> None:
+    """The ``objects`` columns of docs/contracts.md ("annotations.h5") from ``rows``, and the
+    ``rotation`` of their angles (NaN angles give NaN rows)."""
     n = len(rows)
     for name in STRING_COLUMNS:
         write_strings(group, name, [r[name] for r in rows])
@@ -214,16 +216,19 @@ def _write_objects(group: h5py.Group, rows: list[dict]) -> None:
     group.create_dataset("rotation", data=rotation)
 
 
-def _write_cad(group: h5py.Group, root: Path, classes: list[str], strict: bool, log, notes: Counter) -> None:
-    from posepipe.pascal3d.cad import cad_sources, load_cad_class
-
+def write_cad_models(group: h5py.Group, classes: list[str], sources: Callable[[str], list[Path]],
+                     load: Callable[[str], list], where: Path, strict: bool, log, notes: Counter) -> None:
+    """The ``cad`` group: ``{cls}/{cad_index}`` with ``vertices``, ``faces``, ``keypoints/`` and
+    the ``name`` attribute, for each class whose ``sources(cls)`` are not empty, the models
+    from ``load(cls)``. A class without models is noted and logged; an unreadable one too, or
+    with ``strict`` its :class:`InputError` is raised. ``where``: the CAD folder, for messages."""
     for cls in classes:
-        if not cad_sources(root, cls):
+        if not sources(cls):
             notes[f"classes without CAD models ({cls} ...)"] += 1
-            log(f"warning: no CAD models for class {cls} under {root / 'CAD'}")
+            log(f"warning: no CAD models for class {cls} under {where}")
             continue
         try:
-            models = load_cad_class(root, cls)
+            models = load(cls)
         except InputError as exc:
             if strict:
                 raise
@@ -241,13 +246,20 @@ def _write_cad(group: h5py.Group, root: Path, classes: list[str], strict: bool, 
             g.attrs["name"] = model.name
 
 
+def _write_cad(group: h5py.Group, root: Path, classes: list[str], strict: bool, log, notes: Counter) -> None:
+    from posepipe.pascal3d.cad import cad_sources, load_cad_class
+
+    write_cad_models(group, classes, lambda cls: cad_sources(root, cls), lambda cls: load_cad_class(root, cls),
+                     root / "CAD", strict, log, notes)
+
+
 def write_annotations(path: Path, rows: list[dict], root: Path, strict: bool, log: Callable[[str], None],
                       notes: Counter, attrs: dict) -> None:
     """Write ``annotations.h5``: the ``objects`` columns of ``rows``, then the CAD models of their
     classes from the release ``root`` (a class without readable models is noted and logged, or
     with ``strict`` raises), then the root attributes ``attrs``."""
     with h5py.File(path, "w", track_order=True) as fh:
-        _write_objects(fh.create_group("objects"), rows)
+        write_object_columns(fh.create_group("objects"), rows)
         _write_cad(fh.create_group("cad"), root, sorted({r["class"] for r in rows}, key=CLASSES.index), strict,
                    log, notes)
         for key, value in attrs.items():

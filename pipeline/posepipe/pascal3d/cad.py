@@ -78,9 +78,8 @@ def _read_mat_class(path: Path, cls: str) -> list[CadModel]:
 
     try:
         data = scipy.io.loadmat(path, squeeze_me=True, struct_as_record=False, mat_dtype=True)
-    except NotImplementedError:
-        raise InputError("is a MAT v7.3 file; CAD files must be MAT v5", path=path,
-                         hint="re-save it in MATLAB with save(..., '-v7')") from None
+    except NotImplementedError:  # MAT v7.3 (HDF5): read through h5py
+        return _read_mat73_class(path, cls)
     except Exception as exc:  # scipy raises ValueError, MatReadError, TypeError on corrupt files
         raise InputError(f"not a readable MAT file ({type(exc).__name__}: {exc})", path=path) from None
     if cls not in data:
@@ -114,6 +113,51 @@ def _read_mat_class(path: Path, cls: str) -> list[CadModel]:
     if not models:
         raise InputError(f"variable {cls!r} holds no CAD models", path=path)
     return models
+
+
+def _read_mat73_class(path: Path, cls: str) -> list[CadModel]:
+    """``CAD/{cls}.mat`` saved as MAT v7.3: the same struct array, read through h5py
+    (:func:`posepipe.pascal3d.records.load_mat`); the same models as the v5 reader gives."""
+    from posepipe.pascal3d.records import load_mat
+
+    data = load_mat(path)
+    if cls not in data:
+        found = ", ".join(k for k in data if not k.startswith("__")) or "nothing"
+        raise InputError(f"has no variable {cls!r} (found {found})", path=path)
+    structs = data[cls] if isinstance(data[cls], list) else [data[cls]]
+    models = []
+    for i, s in enumerate(structs):
+        what = f"CAD model {i + 1} of {cls}"
+        if not isinstance(s, dict) or "vertices" not in s or "faces" not in s:
+            raise InputError(f"{what} is not a struct with 'vertices' and 'faces'", path=path)
+        try:
+            vertices = np.asarray(s["vertices"], dtype=np.float64).reshape(-1, 3)
+            faces_1 = np.asarray(s["faces"], dtype=np.float64).reshape(-1, 3)
+        except (ValueError, TypeError):
+            raise InputError(f"{what} has vertices or faces that are not N x 3 numbers", path=path) from None
+        if not np.all(faces_1 == np.round(faces_1)):
+            raise InputError(f"{what} has non-integer faces", path=path)
+        pnames = s.get("pnames", [])
+        keypoints = {}
+        for name in [pnames] if isinstance(pnames, str) else [n for n in pnames if isinstance(n, str) and n]:
+            if name not in s or isinstance(s[name], (str, dict, list)):
+                continue
+            point = np.asarray(s[name], dtype=np.float64).ravel()
+            if point.size == 3:
+                keypoints[name] = point
+            elif point.size != 0:
+                raise InputError(f"{what} keypoint {name!r} has {point.size} values, expected 3", path=path)
+        model = CadModel(vertices, faces_1.astype(np.int64) - 1, keypoints, name=f"{cls}{i + 1:02d}")
+        models.append(_check_model(model, path, what))
+    if not models:
+        raise InputError(f"variable {cls!r} holds no CAD models", path=path)
+    return models
+
+
+def read_cad_mat(path: Path | str, cls: str) -> list[CadModel]:
+    """The models of one class's CAD ``.mat`` file (variable ``cls``, the release's struct array;
+    MAT v5 or v7.3), in ``cad_index`` order."""
+    return _read_mat_class(Path(path), cls)
 
 
 # --------------------------------------------------------------------------- .off
