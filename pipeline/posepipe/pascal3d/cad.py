@@ -12,7 +12,8 @@ Release layout of ``CAD/{cls}.mat``: one variable named after the class, a 1 x K
 array with ``vertices`` (V x 3), ``faces`` (F x 3, 1-based), ``pnames`` (cell of keypoint
 names) and one field per keypoint name holding a 1 x 3 point, empty where the model lacks
 that keypoint (the release also has ``azimuth``, ``elevation``, ``visibility``, which we do
-not need and do not write).
+not need and do not write). MAT v5 files are read with scipy, MAT v7.3 (HDF5) ones with h5py
+(:func:`posepipe.pascal3d.records.load_mat`), to the same models.
 """
 
 from __future__ import annotations
