@@ -17,7 +17,7 @@ def test_registry_is_swapped_and_restored(toy):
         assert registry.chain("toy-source") == ["toy-source"]
         with pytest.raises(InputError, match="did you mean 'toy-square'"):
             registry.entry("toy-squar")
-    assert registry.chain()[:len(registry.default().entries)] == registry.default().chain()
+    assert registry.chain()[:len(registry.default().chain())] == registry.default().chain()
     with pytest.raises(ValueError, match="twice"):
         registry.default().with_entries(registry.default().entries[0])
 
