@@ -16,8 +16,8 @@
    CPU), a finished run expected; then one process more than the node has GPUs, the one-line
    refusal expected (CUDA only).
 
-Prints each part's lines and ``check: PASS`` or ``check: FAIL (...)``; the record goes to
-``bench/results/gpu_check/`` (``gpu_check-cpu`` for ``--device cpu``).
+Prints each part's lines and ``check: PASS`` or ``check: FAIL (...)``, recorded as the
+benchmark ``gpu_check`` (``gpu_check-cpu`` for ``--device cpu``; bench/record.py).
 """
 
 from __future__ import annotations
@@ -49,6 +49,7 @@ from posepipe.training.config import TrainConfig
 from posepipe.training.devices import ddp_options, loader_workers, resolve_device
 from posepipe.training.run import prepare
 
+LAUNCH_SECONDS = 90  # each torchrun launch (bench/gpu_run.sh gives the whole check 270 s)
 SYNC_WORDS = ("synchroniz",)  # torch's warning: "called a synchronizing CUDA operation"
 
 
@@ -141,6 +142,17 @@ def sync_check(work: Path, device: torch.device, backbone: str, size: int, steps
     return lines, ok
 
 
+def launch(command: list[str], env: dict) -> subprocess.CompletedProcess:
+    """``command``'s run, stopped after LAUNCH_SECONDS (then exit 124 and what it printed), so that
+    a hanging process group leaves the rest of the check its time."""
+    try:
+        return subprocess.run(command, env=env, capture_output=True, text=True, timeout=LAUNCH_SECONDS)
+    except subprocess.TimeoutExpired as stopped:
+        text = [x.decode(errors="replace") if isinstance(x, bytes) else (x or "")
+                for x in (stopped.stdout, stopped.stderr)]
+        return subprocess.CompletedProcess(command, 124, text[0], text[1] + f"\nstopped after {LAUNCH_SECONDS} s")
+
+
 def torchrun_check(work: Path, device: torch.device) -> tuple[list[str], bool]:
     lines, ok = [], True
     write_fixture(work, classes=("aeroplane", "car"), size=16)
@@ -154,8 +166,7 @@ def torchrun_check(work: Path, device: torch.device) -> tuple[list[str], bool]:
         tail += ["--set", f"{key}={value}"]
     env = {**os.environ, "POSEPIPE_PROGRESS": "0", "OMP_NUM_THREADS": "1"}
     tic = time.monotonic()
-    done = subprocess.run(base + ["--nproc-per-node", "1"] + tail, env=env, capture_output=True, text=True,
-                          timeout=240)
+    done = launch(base + ["--nproc-per-node", "1"] + tail, env)
     last = [line for line in done.stdout.splitlines() if line.startswith("train: done")]
     want = "nccl" if device.type == "cuda" else "gloo"
     ok &= done.returncode == 0 and any(want in line for line in last)
@@ -166,8 +177,7 @@ def torchrun_check(work: Path, device: torch.device) -> tuple[list[str], bool]:
         lines += [f"  {line}" for line in done.stderr.strip().splitlines()[-8:]]
     if device.type == "cuda":
         n = torch.cuda.device_count() + 1
-        refused = subprocess.run(base + ["--nproc-per-node", str(n)] + tail + ["--force"], env=env,
-                                 capture_output=True, text=True, timeout=240)
+        refused = launch(base + ["--nproc-per-node", str(n)] + tail + ["--force"], env)
         line = [x for x in refused.stderr.splitlines() if x.startswith("posepipe: error: torchrun starts")]
         ok &= refused.returncode != 0 and bool(line)
         lines.append(f"torchrun --nproc-per-node {n}: exit {refused.returncode}; "
