@@ -239,3 +239,71 @@ def test_rows_the_dictionary_leaves_unlabelled_never_reach_a_batch(tmp_path, mon
     car_real = {i for s, i in seen if s == "real" and rows["real"]["class"][i] == "car"}
     assert car_real == set(range(len(rows["real"]["class"]))) - dropped["real"] - \
         {i for i, c in enumerate(rows["real"]["class"]) if c != "car"}
+
+
+def preloaded(workdir):
+    """The MemoryData of an mg+ run on a small fixture (images at 16 px), and its batches' items."""
+    from posepipe.core.registry import load
+    from posepipe.datasets.sampler import epoch_batches
+    from posepipe.training.config import TrainConfig
+    from posepipe.training.data import MemoryData
+    from posepipe.training.run import prepare
+
+    write_fixture(workdir, classes=CLASSES, size=16)
+    manifest = load("train").defaults({"model": "mg+"})
+    manifest["network"].update({"backbone": "small", "image_size": 16, "pretrained": "none"})
+    manifest["loss"].update({"k": 4})
+    manifest.update({"device": "cpu"})
+    config = TrainConfig.from_manifest(manifest)
+    data, _ = prepare(config, {name: workdir / f"{name}.h5" for name in ("rendered", "jitter", "dictionary")},
+                      log=lambda line: None)
+    items = epoch_batches(data, 2, 3, 0, 0, 0, list(range(len(data.classes))))
+    return MemoryData(data, log=lambda line: None), items
+
+
+@pytest.mark.parametrize("spare, where", [(0, "device"), (-4, "pinned")])
+def test_a_preload_goes_onto_the_gpu_when_it_fits_else_into_page_locked_memory(tmp_path, monkeypatch, spare, where):
+    """CUDA mocked (its free memory; copies to the GPU and page locking recorded, the tensors kept
+    on the CPU): a preload of at most a quarter of the GPU's free memory goes onto it, a larger
+    one into page-locked host memory, and a batch holds the same values either way, its
+    categories on the host (where the layout is made)."""
+    from posepipe.training import data as train_data
+
+    memory, items = preloaded(tmp_path)
+    expected = [memory.batch(batch) for batch in items]
+    gpu = torch.device("cuda", 0)
+    moved, pinned = [], []
+    free = 4 * memory.nbytes() + spare  # the preload takes exactly a quarter of it, or a little more
+    assert train_data.DEVICE_SHARE == 0.25
+    monkeypatch.setattr(torch.cuda, "mem_get_info", lambda device: (free, 80 << 30))
+    monkeypatch.setattr(torch.Tensor, "to", lambda self, *args, **kwargs: moved.append(args) or self)
+    monkeypatch.setattr(torch.Tensor, "pin_memory", lambda self: pinned.append(self.shape) or self)
+    monkeypatch.setattr(torch.Tensor, "is_pinned", lambda self: False)
+    made = []  # tensors made for a batch: (where, page-locked)
+
+    def recorded(real):
+        def new(*args, device=None, pin_memory=False, **kwargs):
+            made.append((torch.device(device or "cpu"), pin_memory))
+            return real(*args, **kwargs)
+        return new
+
+    for name in ("empty", "zeros"):
+        monkeypatch.setattr(torch, name, recorded(getattr(torch, name)))
+    lines: list[str] = []
+    memory.place(gpu, log=lines.append)
+    if where == "device":
+        assert (memory.device, memory.pinned) == (gpu, False) and not pinned
+        assert len(moved) == 3 + (memory.soft is not None) and all(args == (gpu,) for args in moved)
+        assert lines[0].startswith("preloaded images on cuda:0")
+    else:
+        assert (memory.device, memory.pinned) == (torch.device("cpu"), True) and not moved
+        assert len(pinned) == 3 + (memory.soft is not None)
+        assert lines[0].startswith("preloaded images in page-locked host memory")
+    for batch, want in zip((memory.batch(batch) for batch in items), expected):
+        assert batch.keys() == want.keys()
+        assert all(torch.equal(batch[key], want[key]) for key in want)
+    columns = len(items) * 4  # image, target, label, soft label; the categories stay on the host
+    if where == "pinned":  # gathered into page-locked memory (or made there: no soft labels)
+        assert made == [(torch.device("cpu"), True)] * columns
+    else:  # gathered on the device by indexing; soft labels, where there are none, made there
+        assert made == [(gpu, False)] * (len(items) if memory.soft is None else 0)
