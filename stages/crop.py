@@ -16,12 +16,14 @@ from posepipe.core.stage import Check, Option, Stage
 from posepipe.core.tables import text_table
 from posepipe.io import contracts as C
 from posepipe.io.h5 import recorded_root, stored_root
+from posepipe.io.handover import handover_for
 from posepipe.io.image_stacks import CODECS
 from posepipe.names import CROP_MODES as MODES
 from posepipe.pascal3d.crops import (
     CropSelection,
     CropSettings,
-    crop_image_objects,
+    crop_images,
+    crop_tasks,
     fill_focal,
     image_jobs,
     read_crop_objects,
@@ -95,9 +97,12 @@ def run(manifest: dict, inputs) -> dict:
     if crop.mode == "perspective":
         fill_focal(objects, manifest["focal_pixels"])
     jobs = image_jobs(objects, root, crop)
-    write_crops(inputs.output, objects, inputs.runner.map(crop_image_objects, jobs, desc="cropping", unit="image"),
-                crop, {"annotations": stored_root(annotations, inputs.workdir),
-                       "root": stored_root(root, inputs.workdir)})
+    attrs = {"annotations": stored_root(annotations, inputs.workdir), "root": stored_root(root, inputs.workdir)}
+    # workers in other processes hand their encoded crops over in ring or shard files, not in the results
+    with handover_for(inputs.output, inputs.runner) as handover:
+        tasks = crop_tasks(jobs, handover)
+        results = inputs.runner.map(crop_images, tasks, desc="cropping", unit="image", sizes=[len(t) for t in tasks])
+        write_crops(inputs.output, objects, results, crop, attrs)
     return {"summary": _summary(objects, len(jobs), crop),
             "attrs": {"crops": len(objects), "size": crop.size, "mode": crop.mode}}
 

@@ -17,7 +17,7 @@ import threading
 import time
 import warnings
 import weakref
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -53,20 +53,32 @@ class Runner:
         if self.backend == "dask" and not self.scheduler:
             raise InputError("--backend dask needs --scheduler tcp://HOST:PORT (a dask.distributed scheduler)")
 
+    @property
+    def in_other_processes(self) -> bool:
+        """Whether :meth:`map` runs the work items in other processes (loky with more than one
+        job, dask): their results then come back pickled through the pool."""
+        return self.backend == "dask" or (self.backend == "loky" and self.jobs > 1)
+
     def map(self, fn: Callable[[Any], Any], items: Iterable[Any], desc: str = "", total: int | None = None,
-            unit: str = "item", batch_size: int | str = "auto") -> Iterator[Any]:
-        """Yield ``fn(item)`` for every item, in order, with a progress bar."""
+            unit: str = "item", batch_size: int | str = "auto", sizes: Sequence[int] | None = None) -> Iterator[Any]:
+        """Yield ``fn(item)`` for every item, in order, with a progress bar.
+
+        ``sizes``: how many ``unit`` each item is (a work item of several images, say); the bar
+        then counts those (``total``: their sum by default)."""
         items = list(items)
-        total = len(items) if total is None else total
+        steps = [1] * len(items) if sizes is None else [int(n) for n in sizes]
+        if len(steps) != len(items):
+            raise ValueError(f"{len(steps)} sizes for {len(items)} items")
+        total = sum(steps) if total is None else total
         sequential = self.jobs == 1 and self.backend != "dask"
         if not sequential and self.backend != "threading":
             check_picklable(fn, items)
         bar = progress(total=total, desc=desc, unit=unit, disable=not self.show_progress)
         with bar:
             if sequential:
-                for item in items:
+                for item, step in zip(items, steps):
                     result = fn(item)
-                    bar.update(1)
+                    bar.update(step)
                     yield result
                 return
             import joblib
@@ -83,8 +95,8 @@ class Runner:
                 if processes:  # a reused pool's threads are in there from the call that started them
                     POOL_THREADS.update(set(threading.enumerate()) - threads_before)
                 try:
-                    for result in results:
-                        bar.update(1)
+                    for result, step in zip(results, steps):
+                        bar.update(step)
                         yield result
                 except BaseException:  # Ctrl-C, a failed item, or the caller stopped between results
                     results.close()  # joblib stops the pool, if it has not already

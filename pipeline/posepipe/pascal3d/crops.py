@@ -2,8 +2,10 @@
 
 :func:`read_crop_objects` selects the objects (:class:`CropSelection`, the ``[select]`` table
 of the crop manifest) and reads what cutting them needs; :func:`image_jobs` groups them by
-image; :func:`crop_image_objects` decodes one image and cuts its objects (in worker
-processes); :func:`write_crops` writes the file of docs/contracts.md ("crops.h5").
+image and :func:`crop_tasks` the images into work items; :func:`crop_image_objects` decodes
+one image and cuts its objects, :func:`crop_images` the images of a work item (in worker
+processes, their encoded crops handed over to the writer by :mod:`posepipe.io.handover`);
+:func:`write_crops` writes the file of docs/contracts.md ("crops.h5").
 
 Convention: units, axis-angle, quaternion order, column vectors (posepipe.geometry); rotations
     object to camera; boxes 1-based (``bbox``), homographies from 0-based source pixels to
@@ -12,6 +14,7 @@ Convention: units, axis-angle, quaternion order, column vectors (posepipe.geomet
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +26,7 @@ from posepipe.core.errors import InputError
 from posepipe.geometry.so3 import rotation_columns, rotmat_to_viewpoint, viewpoint_to_rotmat
 from posepipe.io import contracts as C
 from posepipe.io.h5 import read_strings, write_strings
+from posepipe.io.handover import INLINE, Handed, Handover, Receiver
 from posepipe.io.image_stacks import create_image_stack, encode_chunk, write_chunk
 from posepipe.names import ANGLE_KEYS
 
@@ -137,17 +141,71 @@ def fill_focal(objects: CropObjects, focal_pixels: float) -> None:
 def image_jobs(objects: CropObjects, root: Path, settings: CropSettings) -> list[ImageJob]:
     """One job per image, in order of first appearance, its objects in row order (the objects
     of one image are consecutive rows)."""
+    root_text = os.fspath(root)
+    boxes = np.asarray(objects.boxes, dtype=np.float64)
+    focal = np.asarray(objects.focal, dtype=np.float64).tolist()
+    expected, size, turns = objects.expected.tolist(), objects.size.tolist(), objects.turns.tolist()
     jobs: dict[str, dict] = {}
-    for k in range(len(objects)):
-        path = objects.image[k]
-        if path not in jobs:
-            expected = objects.expected[k]
-            jobs[path] = {"path": str(root / path),
-                          "expected_size": tuple(int(v) for v in expected) if expected.min() > 0 else None,
-                          "quarter_turns": int(objects.turns[k]),
-                          "size": (int(objects.size[k, 0]), int(objects.size[k, 1])), "jobs": []}
-        jobs[path]["jobs"].append((k, objects.boxes[k].astype(np.float64), float(objects.focal[k])))
+    for k, path in enumerate(objects.image.tolist()):
+        job = jobs.get(path)
+        if job is None:
+            job = jobs[path] = {"path": os.path.join(root_text, path),
+                                "expected_size": (int(expected[k][0]), int(expected[k][1])) if min(expected[k]) > 0
+                                else None,
+                                "quarter_turns": int(turns[k]), "size": (int(size[k][0]), int(size[k][1])), "jobs": []}
+        job["jobs"].append((k, boxes[k].copy(), float(focal[k])))
     return [ImageJob(**{**job, "jobs": tuple(job["jobs"])}, settings=settings) for job in jobs.values()]
+
+
+@dataclass(frozen=True)
+class CropTask:
+    """Consecutive images that one call of :func:`crop_images` cuts (``index``: the task's
+    place in the run), and how their encoded crops go to the writer (:mod:`posepipe.io.handover`)."""
+
+    index: int
+    images: tuple[ImageJob, ...]
+    handover: Handover = INLINE
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+
+@dataclass
+class CroppedImages:
+    """What :func:`crop_images` returns: each crop's ``(k, homography, turn)`` in order, and
+    their encoded chunks, in that order, on their way to the writer."""
+
+    crops: list[tuple[int, np.ndarray, np.ndarray]]
+    chunks: Handed
+
+
+TASK_BYTES = 2 << 20  # raw pixels of a work item's crops: a few items in a worker's ring, items enough for the workers
+
+
+def crop_tasks(jobs: list[ImageJob], handover: Handover = INLINE, task_bytes: int = TASK_BYTES) -> list[CropTask]:
+    """The image jobs in order, grouped into tasks of consecutive images whose crops hold at
+    least ``task_bytes`` raw pixels together (the last task may hold fewer; an image is never
+    split), each handing its crops over by ``handover``."""
+    groups: list[list[ImageJob]] = []
+    held = task_bytes
+    for job in jobs:
+        if held >= task_bytes:
+            groups.append([])
+            held = 0
+        groups[-1].append(job)
+        held += len(job.jobs) * job.settings.size ** 2 * 3
+    return [CropTask(i, tuple(group), handover) for i, group in enumerate(groups)]
+
+
+def crop_images(task: CropTask) -> CroppedImages:
+    """Cut the images of ``task`` (:func:`crop_image_objects` each) and hand their encoded crops
+    over. Module-level: runs in worker processes."""
+    crops, chunks = [], []
+    for job in task.images:
+        for k, chunk, homography, turn in crop_image_objects(job):
+            crops.append((k, homography, turn))
+            chunks.append(chunk)
+    return CroppedImages(crops, task.handover.put(chunks, f"{task.index:07d}"))
 
 
 def crop_image_objects(job: ImageJob) -> list[tuple]:
@@ -191,20 +249,22 @@ def _write_targets(group: h5py.Group, rotation: np.ndarray, angles: tuple[np.nda
         group.create_dataset(name, data=columns[name])
 
 
-def write_crops(path: Path, objects: CropObjects, results: Iterable[list[tuple]], settings: CropSettings,
+def write_crops(path: Path, objects: CropObjects, results: Iterable[CroppedImages], settings: CropSettings,
                 attrs: dict) -> None:
-    """Write ``crops.h5``: the crops as they arrive (``results`` of :func:`crop_image_objects`),
+    """Write ``crops.h5``: the crops as they arrive (``results`` of :func:`crop_images`, each
+    chunk stored as it was encoded, in the order of the results),
     then each crop's object row, class, split, targets (turned with the crop for ``perspective``),
     homography, box and turn; ``attrs``: further root attributes (after ``size`` and ``mode``)."""
     n = len(objects)
     homography = np.zeros((n, 3, 3))
     turn = np.zeros((n, 3, 3))
-    with h5py.File(path, "w", track_order=True) as out:
+    with h5py.File(path, "w", track_order=True) as out, Receiver() as receiver:
         images = create_image_stack(out, "images", n, settings.size, settings.codec)
         for result in results:
-            for k, chunk, h, r in result:
-                write_chunk(images, k, chunk)
-                homography[k], turn[k] = h, r
+            with receiver.take(result.chunks) as chunks:
+                for (k, h, r), chunk in zip(result.crops, chunks, strict=True):
+                    write_chunk(images, k, chunk)
+                    homography[k], turn[k] = h, r
         out.create_dataset("object", data=objects.rows.astype(np.int64))
         write_strings(out, "class", list(objects.classes))
         write_strings(out, "split", list(objects.splits))
