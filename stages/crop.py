@@ -101,7 +101,8 @@ def run(manifest: dict, inputs) -> dict:
     # workers in other processes hand their encoded crops over in ring or shard files, not in the results
     with handover_for(inputs.output, inputs.runner) as handover:
         tasks = crop_tasks(jobs, handover)
-        results = inputs.runner.map(crop_images, tasks, desc="cropping", unit="image", sizes=[len(t) for t in tasks])
+        results = inputs.runner.map(crop_images, tasks, desc="cropping", unit="image", sizes=[len(t) for t in tasks],
+                                       pre_dispatch="all")
         write_crops(inputs.output, objects, results, crop, attrs)
     return {"summary": _summary(objects, len(jobs), crop),
             "attrs": {"crops": len(objects), "size": crop.size, "mode": crop.mode}}

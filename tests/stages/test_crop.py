@@ -97,6 +97,21 @@ def test_same_bytes_for_one_and_two_jobs_and_rerun_does_nothing(work, tmp_path):
         assert fh["images"].attrs["codec"] == "lz4" and "32004" in fh["images"]._filters  # the default codec
 
 
+def test_same_bytes_with_work_items_of_one_image_through_small_rings(work, monkeypatch):
+    """Two workers, a work item an image, rings of 8 KiB (a few 32 px crops): the chunks go round
+    the rings many times, the workers wait for the writer, an item too large for a ring goes
+    inline; the file is the one process's, byte for byte, and no handover file is left."""
+    from posepipe.io import handover
+    from posepipe.pascal3d import crops
+
+    first = file_digest(execute_stage("crop", work, values={"size": 32}).output)
+    monkeypatch.setattr(crops, "TASK_BYTES", 1)
+    monkeypatch.setattr(handover, "RING_BYTES", 8192)
+    again = execute_stage("crop", work, values={"size": 32}, force=True, runner=Runner(jobs=2, show_progress=False))
+    assert file_digest(again.output) == first
+    assert not [p for p in work.iterdir() if handover.SUFFIX in p.name]
+
+
 def test_changed_image_reruns(work):
     execute_stage("crop", work, values={"size": 32})
     root = h5py.File(work / "annotations.h5", "r").attrs["root"]

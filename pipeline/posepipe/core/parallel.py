@@ -60,11 +60,15 @@ class Runner:
         return self.backend == "dask" or (self.backend == "loky" and self.jobs > 1)
 
     def map(self, fn: Callable[[Any], Any], items: Iterable[Any], desc: str = "", total: int | None = None,
-            unit: str = "item", batch_size: int | str = "auto", sizes: Sequence[int] | None = None) -> Iterator[Any]:
+            unit: str = "item", batch_size: int | str = "auto", sizes: Sequence[int] | None = None,
+            pre_dispatch: str = "2*n_jobs") -> Iterator[Any]:
         """Yield ``fn(item)`` for every item, in order, with a progress bar.
 
         ``sizes``: how many ``unit`` each item is (a work item of several images, say); the bar
-        then counts those (``total``: their sum by default)."""
+        then counts those (``total``: their sum by default). ``pre_dispatch``: the items sent
+        to the pool ahead of the results taken (joblib's; ``"all"``: every item at once, so that a
+        worker never waits for this process to send it the next one; for small items whose
+        results are small)."""
         items = list(items)
         steps = [1] * len(items) if sizes is None else [int(n) for n in sizes]
         if len(steps) != len(items):
@@ -88,7 +92,7 @@ class Runner:
                 fn = PoolWorkItem(fn, os.getpid())
             with self._backend_context() as n_jobs:
                 parallel = joblib.Parallel(n_jobs=n_jobs, return_as="generator", batch_size=batch_size,
-                                           pre_dispatch="2*n_jobs")
+                                           pre_dispatch=pre_dispatch)
                 threads_before = set(threading.enumerate()) if processes else set()
                 with ctrl_c_ignored_while_the_pool_starts() if processes else contextlib.nullcontext():
                     results = parallel(joblib.delayed(fn)(item) for item in items)  # starts the pool

@@ -118,7 +118,7 @@ def handover_for(output: Path | str, runner) -> Iterator[Handover]:
     folder = Path(f"{os.fspath(output)}{SUFFIX}-{os.urandom(6).hex()}")
     folder.mkdir(parents=True)
     try:
-        yield Handover("shard" if runner.backend == "dask" else "ring", str(folder))
+        yield Handover("shard" if runner.backend == "dask" else "ring", str(folder), RING_BYTES)
     finally:
         shutil.rmtree(folder, ignore_errors=True)
 

@@ -89,11 +89,14 @@ def image_info(path: Path | str) -> ImageInfo:
         raise InputError(f"cannot read image header: {exc}", path=path, hint=_HINT) from None
 
 
-def _decode(path: Path, flags: int) -> np.ndarray:
+def _decode(path: Path, flags: int, bgr: bool = False) -> np.ndarray:
     data = np.fromfile(path, dtype=np.uint8)
     image = cv2.imdecode(data, flags)
     if image is None:
-        return _decode_with_pil(path, apply_exif=not (flags & cv2.IMREAD_IGNORE_ORIENTATION))
+        rgb = _decode_with_pil(path, apply_exif=not (flags & cv2.IMREAD_IGNORE_ORIENTATION))
+        return cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR) if bgr else rgb
+    if bgr:
+        return image
     # BGR to RGB; the same bytes as image[:, :, ::-1], without numpy's slow strided copy of it
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
@@ -120,15 +123,23 @@ def read_image_rgb(path: Path | str, expected_size: tuple[int, int] | None = Non
     ``(width, height)``, ``quarter_turns`` clockwise). Raises :class:`InputError` naming the file
     for a missing, empty, truncated or non-image file.
     """
+    return read_image(path, expected_size, quarter_turns, bgr=False)
+
+
+def read_image(path: Path | str, expected_size: tuple[int, int] | None = None, quarter_turns: int = 0,
+               bgr: bool = False) -> np.ndarray:
+    """:func:`read_image_rgb`, or with ``bgr`` the same pixels in OpenCV's BGR order (the
+    decoder's own: no conversion of the whole image, for a caller that cuts small crops and
+    converts only those)."""
     path = Path(path)
     _check_file(path)
     # IMREAD_COLOR: grayscale, palette and CMYK are converted to 3 channels by the decoder.
-    image = _decode(path, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    image = _decode(path, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION, bgr)
     if expected_size is not None:
         want = (int(expected_size[0]), int(expected_size[1]))
         got = (image.shape[1], image.shape[0])
         if got != want and (got[1], got[0]) == want:
-            oriented = _decode(path, cv2.IMREAD_COLOR)  # the EXIF orientation applied
+            oriented = _decode(path, cv2.IMREAD_COLOR, bgr)  # the EXIF orientation applied
             if (oriented.shape[1], oriented.shape[0]) == want:
                 image = oriented
     turns = int(quarter_turns) % 4

@@ -182,10 +182,11 @@ class CroppedImages:
 TASK_BYTES = 2 << 20  # raw pixels of a work item's crops: a few items in a worker's ring, items enough for the workers
 
 
-def crop_tasks(jobs: list[ImageJob], handover: Handover = INLINE, task_bytes: int = TASK_BYTES) -> list[CropTask]:
+def crop_tasks(jobs: list[ImageJob], handover: Handover = INLINE, task_bytes: int | None = None) -> list[CropTask]:
     """The image jobs in order, grouped into tasks of consecutive images whose crops hold at
-    least ``task_bytes`` raw pixels together (the last task may hold fewer; an image is never
-    split), each handing its crops over by ``handover``."""
+    least ``task_bytes`` (default :data:`TASK_BYTES`) raw pixels together (the last task may
+    hold fewer; an image is never split), each handing its crops over by ``handover``."""
+    task_bytes = TASK_BYTES if task_bytes is None else int(task_bytes)
     groups: list[list[ImageJob]] = []
     held = task_bytes
     for job in jobs:
@@ -216,11 +217,13 @@ def crop_image_objects(job: ImageJob) -> list[tuple]:
     import cv2
 
     from posepipe.geometry.crops import crop_homography, image_centre, letterbox, warp_to_crop
-    from posepipe.io.images import read_image_rgb
+    from posepipe.io.images import read_image
 
     cv2.setNumThreads(1)  # one image per worker process; threads inside would oversubscribe
     settings, (width, height) = job.settings, job.size
-    image = read_image_rgb(job.path, expected_size=job.expected_size, quarter_turns=job.quarter_turns)
+    # decoded in BGR, each crop converted to RGB: a bilinear warp treats the channels alike and the
+    # fill is grey, so the crop's bytes are those of the RGB image's, without converting the photo
+    image = read_image(job.path, expected_size=job.expected_size, quarter_turns=job.quarter_turns, bgr=True)
     if image.shape[:2] != (height, width):
         raise InputError(f"image is {image.shape[1]} x {image.shape[0]} pixels, annotations.h5 says "
                          f"{width} x {height}", path=job.path, hint=C.rerun_hint("annotations"))
@@ -231,7 +234,7 @@ def crop_image_objects(job: ImageJob) -> list[tuple]:
         crop = warp_to_crop(image, homography, settings.size, settings.border, settings.fill)
         if settings.mode == "pad":
             letterbox(crop, box, settings.size, settings.fill)
-        out.append((k, encode_chunk(crop, settings.codec), homography, turn))
+        out.append((k, encode_chunk(cv2.cvtColor(crop, cv2.COLOR_BGR2RGB), settings.codec), homography, turn))
     return out
 
 
