@@ -1,6 +1,7 @@
 """The jitter stage through the executor: outputs, lazy = materialised, validation, preview, bad input."""
 
 import json
+import pickle
 
 import cv2
 import h5py
@@ -108,6 +109,13 @@ def test_lazy_equals_materialised_pixels(work, materialised, tmp_path):
         patch, row = source[i]
         assert np.array_equal(patch, stored[i])
         assert row["index"] == i and row["class"] == "car" and isinstance(row["flip"], bool)
+    # patch(i) alone (as the training datasets call it) reads the sample's columns itself: the same
+    # pixels, here and in a copy sent to another process (the columns are not pickled)
+    copy = pickle.loads(pickle.dumps(source))
+    assert copy._warp == {}
+    for i in (0, 1, 44, 91, 179):
+        assert np.array_equal(source.patch(i), stored[i]) and np.array_equal(copy.patch(i), stored[i])
+    copy.close()
     # a flipped patch (the mirror of its unflipped warp) is the single warp by its stored homography
     image = cv2.cvtColor(cv2.imread(str(work / "dataset" / "Images" / "car_pascal" / "002000.png")), cv2.COLOR_BGR2RGB)
     with h5py.File(lazy.output, "r") as fh:

@@ -78,6 +78,7 @@ class DictionaryLabels:
         self.without_soft: list[str] = []  # "group/subgroup" that label rows but store no soft labels
         self._pid: int | None = None
         self._fh: Any = None  # the h5py.File of this process, opened on first use
+        self._tables: dict[int, h5py.Dataset] = {}  # its soft-label tables looked up, by group
         with _open(self.path, "dictionary.h5") as fh:
             names = ["shared"] if "shared" in fh else [c for c in dict.fromkeys(classes) if c in fh]
             if not names:
@@ -110,7 +111,7 @@ class DictionaryLabels:
                 self.groups.append(name)
 
     def __getstate__(self):
-        return {**self.__dict__, "_pid": None, "_fh": None}
+        return {**self.__dict__, "_pid": None, "_fh": None, "_tables": {}}
 
     def soft_label(self, row: int) -> np.ndarray:
         g = self._soft_group[row]
@@ -118,8 +119,11 @@ class DictionaryLabels:
             return np.zeros(self.k, dtype=np.float32)
         if self._pid != os.getpid():
             self._fh, self._pid = h5py.File(self.path, "r"), os.getpid()
-        return np.asarray(self._fh[self.groups[g]][self.subgroup]["soft_labels"][self._soft_row[row]],
-                          dtype=np.float32)
+            self._tables = {}
+        table = self._tables.get(g)
+        if table is None:  # looked up once in each process (a lookup costs more than the row)
+            table = self._tables[g] = self._fh[self.groups[g]][self.subgroup]["soft_labels"]
+        return np.asarray(table[self._soft_row[row]], dtype=np.float32)
 
     def soft_labels(self, rows) -> np.ndarray:
         """The soft labels of many rows (n, K) float32, as :meth:`soft_label` gives them (each
@@ -152,6 +156,7 @@ class _PoseDataset:
         column = target_column(target, convention)
         self._pid: int | None = None
         self._fh: Any = None  # the h5py.File of this process, opened on first use
+        self._datasets: dict[str, h5py.Dataset] = {}  # its datasets looked up (:meth:`_dataset`)
         with _open(self.path, self.kind) as fh:
             self._validate(fh)
             if "class" not in fh:
@@ -207,12 +212,22 @@ class _PoseDataset:
 
     # -- process-local file handle
     def __getstate__(self):
-        return {**self.__dict__, "_pid": None, "_fh": None}
+        return {**self.__dict__, "_pid": None, "_fh": None, "_datasets": {}}
 
     def _file(self) -> h5py.File:
         if self._pid != os.getpid():  # first use in this process (or a forked worker)
             self._fh, self._pid = h5py.File(self.path, "r"), os.getpid()
+            self._datasets = {}
         return self._fh
+
+    def _dataset(self, name: str) -> h5py.Dataset:
+        """The file's dataset ``name``, looked up once in each process (a lookup by name costs
+        more than reading one 224 px image: the feed reads a row a sample)."""
+        fh = self._file()
+        found = self._datasets.get(name)
+        if found is None:
+            found = self._datasets[name] = fh[name]
+        return found
 
     def __len__(self) -> int:
         return len(self.targets) if self._keep is None else len(self._keep)
@@ -309,10 +324,10 @@ class _ImagesDataset(_PoseDataset):
             raise InputError("has no (N, S, S, 3) 'images' dataset", path=self.path)
 
     def _pixels(self, row):
-        return self._file()["images"][row]
+        return self._dataset("images")[row]
 
     def _stored(self):
-        return self._file()["images"]
+        return self._dataset("images")
 
 
 class CropsDataset(_ImagesDataset):
@@ -343,7 +358,7 @@ class JitterDataset(_PoseDataset):
         return self.source.patch(row)
 
     def _stored(self):
-        return self._file()["patches"] if self.source.stored else None
+        return self._dataset("patches") if self.source.stored else None
 
     def _stored_rows(self, rows):
         return self.source.stored_rows(rows)

@@ -138,6 +138,8 @@ class JitterSource:
         self._cache = None
         self._where = None
         self._patches = None
+        self._warp: dict[str, np.ndarray] = {}
+        self._columns_of: int | None = None  # the process whose _warp columns these are
         with C.open_input(self.jitter_h5, "jitter") as fh:
             for name in ("homography", "object"):
                 if name not in fh:
@@ -170,7 +172,7 @@ class JitterSource:
     def __getstate__(self):
         # open HDF5 handles never cross a process boundary (spawned DataLoader workers)
         state = dict(self.__dict__)
-        state.update(_pid=None, _jitter=None, _cache=None, _where=None, _patches=None)
+        state.update(_pid=None, _jitter=None, _cache=None, _where=None, _patches=None, _warp={}, _columns_of=None)
         return state
 
     def _ensure_open(self) -> None:
@@ -217,11 +219,25 @@ class JitterSource:
             image = self._patches[int(self._where[0][index])]
             # in place: the array is this call's own, so the mirror needs no second allocation
             return cv2.flip(image, 1, dst=image) if self._where[1][index] else image
-        homography = self._jitter["homography"][index] if homography is None else homography
-        obj = int(self._jitter["object"][index]) if obj is None else int(obj)
-        flip = bool(self._jitter["flip"][index]) if flip is None else bool(flip)
+        if homography is None or obj is None or flip is None:
+            columns = self._warp_columns()
+            homography = columns["homography"][index] if homography is None else homography
+            obj = int(columns["object"][index]) if obj is None else int(obj)
+            flip = bool(columns["flip"][index]) if flip is None else bool(flip)
         image = self._cache.get(*self._sources.of(obj))
         return sample_patch(image, homography, flip, self.size)
+
+    def _warp_columns(self) -> dict[str, np.ndarray]:
+        """What warping a sample reads (``homography``, ``object``, ``flip``), every row in memory
+        in this process (81 bytes a sample), read once: reading three values of a row from the
+        file costs more than the warp."""
+        if self._columns_of != self._pid:
+            fh = self._jitter
+            self._warp = {"homography": np.asarray(fh["homography"][()], dtype=np.float64),
+                          "object": np.asarray(fh["object"][()], dtype=np.int64),
+                          "flip": np.asarray(fh["flip"][()], dtype=bool)}
+            self._columns_of = self._pid
+        return self._warp
 
     def stored_rows(self, indices) -> tuple[np.ndarray, np.ndarray]:
         """Rows of ``patches`` that hold samples ``indices`` and whether each is mirrored
