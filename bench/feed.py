@@ -2,7 +2,7 @@
 to the batch a training step takes.
 
     .venv/bin/python bench/feed.py [--workdir DIR] [--per-class 25] [--renders 40] [--batches 40]
-                                   [--workers 1,2] [--model mg+]
+                                   [--workers 1,2] [--model mg+] [--r 4]
 
 The real recipe (the paper's): ResNet-50 at 224 px, batches of 96 drawn by the paper's sampler
 (:func:`posepipe.datasets.sampler.epoch_batches`: for each of the 12 categories 4 rendered then
@@ -122,7 +122,7 @@ def training_data(files: dict[str, Path], jitter: Path, model: str, rendered: Pa
     data = load_training_data(paths, repr=config.repr, convention=config.convention, sources="both",
                               image_size=SIZE, k=config.key_poses, needs_dictionary=config.kind.uses_dictionary,
                               soft_labels=config.soft_labels, gamma=config.loss.gamma, log=lambda line: None)
-    return data, config.data.per_category
+    return data
 
 
 def epoch(data, per_category: int, steps: int, epoch_index: int) -> list:
@@ -224,7 +224,9 @@ def main(argv=None) -> int:
     parser.add_argument("--renders", type=int, default=40, help="synthetic Render-for-CNN images per class")
     parser.add_argument("--batches", type=int, default=40, help="batches of each measurement")
     parser.add_argument("--workers", default="1,2", help="comma list of DataLoader worker counts")
-    parser.add_argument("--model", default="mg+")
+    parser.add_argument("--model", default="mg+", help="the model whose labels and soft labels are read")
+    parser.add_argument("--r", type=int, default=4, help="rendered and real samples a category and batch "
+                                                         "(the paper's 4: 96 a batch)")
     parser.add_argument("--jobs", type=int, default=2, help="processes of the stages that make the data")
     args = parser.parse_args(argv)
     work = Path(args.workdir)
@@ -259,7 +261,7 @@ def _main(args, work: Path) -> int:
                 ("materialised; rendered in lz4", files["materialised"], None, "rendered lz4"),
                 ("lazy; rendered in lz4", files["lazy"], None, "rendered lz4"))
     for label, jitter, cache, rendered in variants:
-        data, per_category = training_data(files, jitter, args.model, files[rendered])
+        data, per_category = training_data(files, jitter, args.model, files[rendered]), args.r
         if cache is not None:
             data.datasets[1].source.cache_bytes = cache  # a cache that keeps one photo only
         batch = per_category * 2 * len(data.classes)
