@@ -16,7 +16,6 @@ from posepipe.core.stage import Check, Option, Stage
 from posepipe.core.tables import text_table
 from posepipe.io import contracts as C
 from posepipe.io.h5 import stored_root
-from posepipe.io.image_stacks import CODECS
 from posepipe.pascal3d.layout import CLASSES, RENDERFORCNN_DIR, SYNSETS
 from posepipe.pascal3d.renderforcnn import index_tree, resize_one, sample, write_rendered
 
@@ -69,8 +68,7 @@ def run(manifest: dict, inputs) -> dict:
     if not entries:
         raise InputError("no Render-for-CNN images ({synset}/{md5}/{synset}_{md5}_a.._e.._t.._d...png)", path=tree,
                          hint="check --root; `posepipe synth renderforcnn` writes a synthetic tree")
-    # a gzip level (0: none) as before, or the codec's name (posepipe.io.image_stacks)
-    level = int(manifest["compression"]) if manifest["codec"] == "gzip" else manifest["codec"]
+    level = int(manifest["compression"])
     items = [(str(tree / e.path), size, level) for e in entries]
     unreadable = []
 
@@ -103,14 +101,11 @@ STAGE = Stage(
         Option(("--size",), "size", "Side of the stored images in pixels (default 224).", metavar="PIXELS"),
         Option(("--seed",), "seed", "Seed of the --per-class sample.", metavar="INT"),
         Option(("--strict",), "strict", "Stop at the first unreadable image (exit status 2).", is_flag=True),
-        Option(("--codec",), "codec", "Lossless codec of the images: gzip (default, at the compression level), "
-               "lz4, zstd or none.", choices=CODECS),
     ),
     checks={
         "per_class": Check(min=0),
         "size": Check(min=8, max=4096),
         "compression": Check(min=0, max=9),
-        "codec": Check(choices=CODECS),
         "classes": Check(types=(list,), choices=CLASSES),
     },
     examples="""

@@ -89,18 +89,6 @@ def test_determinism_jobs_and_rerun(tmp_path, tree):
     assert file_digest(a.output) == file_digest(b.output)
 
 
-@pytest.mark.parametrize("codec", ["lz4", "none"])
-def test_codec_stores_the_same_pixels(tmp_path, tree, codec):
-    values = {"root": str(tree.parent), "size": 16}
-    gzip = execute_stage("prepare-renderforcnn", tmp_path / "gzip", values=values)
-    other = execute_stage("prepare-renderforcnn", tmp_path / codec, values={**values, "codec": codec})
-    with h5py.File(gzip.output, "r") as a, h5py.File(other.output, "r") as b:
-        assert a["images"].compression == "gzip" and a["images"].attrs["codec"] == "gzip"
-        assert b["images"].attrs["codec"] == codec and b["images"].compression != "gzip"
-        assert ("32004" in b["images"]._filters) == (codec == "lz4")
-        assert np.array_equal(a["images"][()], b["images"][()])
-
-
 def test_bad_input(tmp_path, tree):
     with pytest.raises(InputError, match="not found"):
         execute_stage("prepare-renderforcnn", tmp_path / "w", values={"root": str(tmp_path / "none")})

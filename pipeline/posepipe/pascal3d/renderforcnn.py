@@ -103,9 +103,7 @@ def sample(found: dict[str, list], per_class: int, seed: int) -> list[Entry]:
 
 
 def resize_one(item: tuple) -> tuple:
-    """Decode and resize one image; returns ``(chunk bytes, None)`` (the image encoded with the
-    item's codec: a gzip level or a codec name of :mod:`posepipe.io.image_stacks`) or ``(None,
-    error line)``."""
+    """Decode and resize one image; returns ``(gzip chunk bytes, None)`` or ``(None, error line)``."""
     import cv2
 
     from posepipe.geometry.crops import crop_image
@@ -122,7 +120,7 @@ def resize_one(item: tuple) -> tuple:
     return encode_chunk(crop, level), None
 
 
-def write_rendered(path: Path, entries: list[Entry], chunks: Iterable[tuple], size: int, level: int | str, root: str,
+def write_rendered(path: Path, entries: list[Entry], chunks: Iterable[tuple], size: int, level: int, root: str,
                    unreadable: Callable[[int, str], None]) -> list[Entry]:
     """Write ``rendered.h5``: the resized images as they arrive (``chunks``, the results of
     :func:`resize_one` in entry order), then each kept image's class, model, path, angles and
