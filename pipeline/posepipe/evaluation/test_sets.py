@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from posepipe.core.errors import InputError
+from posepipe.io import contracts as C
 from posepipe.pascal3d.layout import CLASSES
 
 FLAGS = ("truncated", "occluded", "difficult")
@@ -85,7 +86,7 @@ def _check_protocol(spec: TestSet, split: str, protocol: dict | None) -> None:
     if protocol is None:
         raise InputError("annotations.h5 has no attribute 'splits' (the protocol that made its splits), so the "
                          f"images of test set {spec.name} ({spec.source}) cannot be found",
-                         hint="rerun `posepipe prepare pascal3d`")
+                         hint=C.rerun_hint("annotations"))
     sources = [str(s).strip() for s in protocol.get(split, [])]
     held = f"{split} = {', '.join(sources)}" if sources else f"the protocol has no split {split!r}"
     if spec.source not in sources:
@@ -115,14 +116,14 @@ def select(spec: TestSet, objects: dict, split: str) -> np.ndarray:
     _check_protocol(spec, split, objects.get("protocol"))
     if "source" not in objects:
         raise InputError("annotations.h5 objects lack 'source' (imagenet or pascal)",
-                         hint="rerun `posepipe prepare pascal3d`")
+                         hint=C.rerun_hint("annotations"))
     keep = (objects["split"] == split) & (objects["source"] == spec.kind) & objects["has_viewpoint"]
     for flag in spec.exclude:
         keep &= ~objects[flag]
     if spec.keypoints:
         if "has_keypoints" not in objects:
             raise InputError(f"annotations.h5 objects lack 'has_keypoints', which test set {spec.name} selects on "
-                             "(written by an older posepipe)", hint="rerun `posepipe prepare pascal3d --force`")
+                             "(written by an older posepipe)", hint=C.rerun_hint("annotations", "--force"))
         keep &= objects["has_keypoints"]
     if spec.not_elevation is not None:
         keep &= objects["elevation"] != spec.not_elevation
