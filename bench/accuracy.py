@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/accuracy.py --workdir bench-accuracy-work        # target <= 90 min on 2 cores
     .venv/bin/python bench/accuracy.py --workdir /tmp/acc --smoke           # a 3-minute dry run
+    .venv/bin/python bench/accuracy.py --workdir /tmp/acc --survey-only     # the survey tier alone (~15 min)
     .venv/bin/python bench/accuracy.py --workdir /scratch/acc-gpu --gpu     # one mg+ run, ResNet-50, GPU
 
 The data: ``synth pascal3d`` with CAD model 6 of every class held out of the training part
@@ -306,6 +307,8 @@ def main() -> int:
     parser.add_argument("--gpu", action="store_true",
                         help="one mg+ run of ResNet-50 at 224 px on the same data instead")
     parser.add_argument("--device", default="", help="the training device (default: cuda with --gpu, else cpu)")
+    parser.add_argument("--survey-only", action="store_true",
+                        help="the survey tier alone (every model, 300 steps, 1 trial): no converged or selected tier")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--results", type=Path, default=None,
                         help="also write the summary to this file (it is always recorded: bench/record.py)")
@@ -313,7 +316,8 @@ def main() -> int:
     cfg = (GPU_SMOKE if args.smoke else GPU) if args.gpu else SMOKE if args.smoke else CONFIG
     if args.device:
         cfg = {**cfg, "train": {**cfg["train"], "device": args.device}}
-    record.variant("-".join(name for name, on in (("gpu", args.gpu), ("smoke", args.smoke)) if on) or "")
+    record.variant("-".join(name for name, on in (("gpu", args.gpu), ("smoke", args.smoke),
+                                                  ("survey", args.survey_only)) if on) or "")
     workdir = args.workdir.absolute()
     runner = Runner(jobs=args.jobs, show_progress=False)
     start = time.monotonic()
@@ -337,9 +341,11 @@ def main() -> int:
         log("selected on val: " + ", ".join(
             f"{m} ({val_mederr(workdir, run_name(tier_run(m, 'survey', cfg))):.1f} deg)" for m in selected)
             + f" at {tiers_of(cfg)['survey'][0]} steps")
-        longer = [tier_run(m, "converged", cfg) for m in HEADLINE if not args.smoke or m in ("rg", "mg+")]
-        longer += [tier_run(m, "converged", cfg, "quaternion") for m in CONVERGED_QUATERNION]
-        longer += [tier_run(m, "selected", cfg) for m in selected]
+        longer = [] if args.survey_only else \
+            [tier_run(m, "converged", cfg) for m in HEADLINE if not args.smoke or m in ("rg", "mg+")]
+        if not args.survey_only:
+            longer += [tier_run(m, "converged", cfg, "quaternion") for m in CONVERGED_QUATERNION]
+            longer += [tier_run(m, "selected", cfg) for m in selected]
         make_dictionaries(longer, cfg, workdir, runner, log)
         trained_now += train_side_by_side(longer, cfg, workdir, runner, log)
         plan = survey + longer
