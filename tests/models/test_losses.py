@@ -40,7 +40,7 @@ def np_loss(model, repr, out, target, label, soft, centers, alpha):
     kind = model_kind(model)
     n = len(target)
     if model == "re":
-        return ((target - out["pose"]) ** 2).sum(-1)
+        return ((target - out["pose"]) ** 2).mean(-1)
     if model == "rg":
         return np_geodesic(repr, target, out["pose"])
     logp = np_log_softmax(out["logits"])
@@ -52,10 +52,13 @@ def np_loss(model, repr, out, target, label, soft, centers, alpha):
     best = out["logits"].argmax(-1)
     rows = np.arange(n)
     if kind.base == "ms":
-        return alpha * (((target - centers[rows, label]) - delta[rows, label]) ** 2).sum(-1) + ce
-    if kind.base == "mle":
-        log_t = (rot(repr, centers[rows, label]).inv() * rot(repr, target)).as_rotvec()
-        return ce + alpha * ((log_t - delta[rows, label]) ** 2).sum(-1)
+        residual = target - centers[rows, label]
+        if kind.per_bin:  # the predicted bin's Delta; alpha on the cross-entropy
+            return alpha * ce + ((residual - delta[rows, best]) ** 2).mean(-1)
+        return alpha * ((residual - delta[rows, label]) ** 2).mean(-1) + ce
+    if kind.base == "mle":  # the residual of the predicted bin
+        log_t = (rot(repr, centers[rows, best]).inv() * rot(repr, target)).as_rotvec()
+        return ce + alpha * ((log_t - delta[rows, best]) ** 2).mean(-1)
     if kind.base in ("mg", "mx"):
         geo = np_geodesic(repr, target, np_compose(repr, centers[rows, best], delta[rows, best]))
     elif kind.base == "mr":
@@ -66,7 +69,7 @@ def np_loss(model, repr, out, target, label, soft, centers, alpha):
                          for k in range(K)] for i in range(n)])
         geo = (p * geo).sum(-1)
     if kind.uses_soft_labels:
-        cls = (soft * (np.log(soft) - logp)).sum(-1)
+        cls = (soft * (np.log(soft) - logp)).mean(-1)  # nn.KLDivLoss(): the mean over the K bins too
     else:
         cls = ce
     return alpha * geo + cls

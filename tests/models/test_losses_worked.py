@@ -5,7 +5,9 @@ Rotations are chosen so the answer is known: about one axis the geodesic angle i
 difference of the angles; ``R_z(a) R_x(b)`` against ``R_z(a) R_x(c)`` is ``|b - c|``; a
 half turn is pi; q and -q are the same rotation. Logits 0 over K = 4 bins give p = 1/4 and a
 cross-entropy of ln 4; logits (0, ln 3, 0, 0) give p = (1/6, 1/2, 1/6, 1/6), argmax bin 1 and
-a cross-entropy of ln 6 for label 0. KL((1/2, 1/2, 0, 0) || uniform) = ln 2.
+a cross-entropy of ln 6 for label 0. KL((1/2, 1/2, 0, 0) || uniform) = ln 2. Squared errors are
+the mean over the 3 coordinates and the KL divergence the mean over the K bins (``nn.MSELoss`` and
+``nn.KLDivLoss`` of the released code, per sample).
 
 Convention: axis-angle vectors in radians, quaternions (w, x, y, z) (posepipe.geometry).
 """
@@ -80,8 +82,8 @@ def test_rg_quaternion_cases():
     assert loss("rg", [1, 0, 0, 0], pose=[0, 1, 0, 0], repr="quaternion") == pytest.approx(PI)
 
 
-def test_re_is_the_squared_euclidean_distance():
-    assert loss("re", [0.1, 0.2, 0.3], pose=Z) == pytest.approx(0.14)
+def test_re_is_the_mean_squared_error_over_the_coordinates():
+    assert loss("re", [0.1, 0.2, 0.3], pose=Z) == pytest.approx(0.14 / 3)
     assert loss("re", [0.1, 0.2, 0.3], pose=[0.1, 0.2, 0.3]) == 0.0
 
 
@@ -123,15 +125,20 @@ def test_mg_quaternion_normalises_z_plus_delta():
     assert value == pytest.approx(ALPHA * 2 * a + LN4)
 
 
-@pytest.mark.parametrize("model", ["ms", "ms+"])
-def test_ms_is_alpha_squared_residual_of_the_true_bin_plus_ce(model):
-    # true bin 1: z = (0.4, 0, 0); target (0.5, 0.1, 0): y - z = (0.1, 0.1, 0)
-    dy = [0.1, 0.0, 0.0]
-    delta = [[dy] * 4] if model.endswith("+") else [dy]
-    assert loss(model, [0.5, 0.1, 0], label=1, delta=delta, centers=CENTERS) == pytest.approx(ALPHA * 0.01 + LN4)
-    exact = [[0.1, 0.1, 0]] * 4 if model.endswith("+") else [0.1, 0.1, 0]
-    assert loss(model, [0.5, 0.1, 0], label=1, delta=[exact] if model.endswith("+") else [exact],
-                centers=CENTERS) == pytest.approx(LN4)
+def test_ms_is_alpha_mean_squared_residual_of_the_true_bin_plus_ce():
+    # true bin 1: z = (0.4, 0, 0); target (0.5, 0.1, 0): y - z = (0.1, 0.1, 0); dy = (0.1, 0, 0)
+    assert loss("ms", [0.5, 0.1, 0], label=1, delta=[[0.1, 0, 0]], centers=CENTERS) == \
+        pytest.approx(ALPHA * 0.01 / 3 + LN4)
+    assert loss("ms", [0.5, 0.1, 0], label=1, delta=[[0.1, 0.1, 0]], centers=CENTERS) == pytest.approx(LN4)
+
+
+def test_ms_plus_regresses_the_true_residual_with_the_predicted_bins_delta_alpha_on_ce():
+    # true bin 1 (z = (0.4, 0, 0)): y - z = (0.1, 0.1, 0); logits (0, 0, ln 3, 0): predicted bin 2, ce ln 6
+    rows = [[9.0, 9.0, 9.0]] * 4  # the other bins' Deltas must not matter
+    rows[2] = [0.1, 0.0, 0.0]
+    logits = (0, 0, math.log(3), 0)
+    assert loss("ms+", [0.5, 0.1, 0], label=1, logits=logits, delta=[rows], centers=CENTERS) == \
+        pytest.approx(ALPHA * LN6 + 0.01 / 3)
 
 
 @pytest.mark.parametrize("model", ["mr", "mr+"])
@@ -146,12 +153,15 @@ def test_mr_composes_on_the_right(model):
 
 
 @pytest.mark.parametrize("model", ["mle", "mle+"])
-def test_mle_regresses_the_log_of_the_residual(model):
-    """log(R(z)^T R*) for z = R_z(pi/2), R* = R_z(pi/2) R_x(0.25) is (0.25, 0, 0); dy = (0.05, 0, 0)."""
-    centers = [[rz_rx(PI / 2, 0)] * 4]
+def test_mle_regresses_the_log_of_the_predicted_bins_residual(model):
+    """log(R(z)^T R*) for z = R_z(pi/2), R* = R_z(pi/2) R_x(0.25) is (0.25, 0, 0); dy = (0.05, 0, 0).
+    The predicted bin 2 has that z; the true bin 0 (the identity) must not matter."""
+    centers = [[Z, Z, rz_rx(PI / 2, 0), Z]]
     dy = [0.05, 0, 0]
-    delta = [[dy] * 4] if model.endswith("+") else [dy]
-    assert loss(model, rz_rx(PI / 2, 0.25), delta=delta, centers=centers) == pytest.approx(ALPHA * 0.04 + LN4)
+    delta = [[[9.0, 9.0, 9.0], [9.0, 9.0, 9.0], dy, [9.0, 9.0, 9.0]]] if model.endswith("+") else [dy]
+    logits = (0, 0, math.log(3), 0)
+    assert loss(model, rz_rx(PI / 2, 0.25), label=0, logits=logits, delta=delta, centers=centers) == \
+        pytest.approx(ALPHA * 0.04 / 3 + LN6)
 
 
 @pytest.mark.parametrize("model", ["mp", "mp+"])
@@ -169,9 +179,9 @@ def test_mp_is_the_expected_geodesic_over_the_softmax(model):
 def test_soft_label_models_use_kl_instead_of_ce(model):
     soft = [[0.5, 0.5, 0.0, 0.0]]
     value = loss(model, Z, label=3, delta=[Z], centers=[[Z] * 4], soft=soft)
-    assert value == pytest.approx(LN2)  # geodesic 0 (every z + dy is the target), KL = ln 2, label unused
+    assert value == pytest.approx(LN2 / 4)  # geodesic 0 (every z + dy is the target), KL / K = ln 2 / 4
     value = loss(model, [0.3, 0, 0], label=3, delta=[Z], centers=[[Z] * 4], soft=soft)
-    assert value == pytest.approx(ALPHA * 0.3 + LN2)
+    assert value == pytest.approx(ALPHA * 0.3 + LN2 / 4)
 
 
 # --------------------------------------------------------------------------- prediction

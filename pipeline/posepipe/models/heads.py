@@ -10,7 +10,7 @@ or categories.
 
 Networks (widths scale with the feature size F of the backbone, ``scaled_widths``):
 - regression: F-1000-500-d, BatchNorm + ReLU after each hidden layer, then ``pi * tanh``
-  (axis-angle, d = 3) or L2 normalisation (quaternion, d = 4);
+  (axis-angle, d = 3) or ``tanh`` and L2 normalisation (quaternion, d = 4; the released code's);
 - classification: F-1000-500-K (logits; the softmax is in the loss);
 - Bin & Delta: a Bin network F-1000-500-K and either one Delta network F-1000-500-d or, for
   the ``+`` models, K Delta networks F-100-d (one per bin; their first layers are one
@@ -190,9 +190,10 @@ class PoseHead(nn.Module):
         out = {}
         if self.pose_net is not None:
             pose = layout.unpad(self.pose_net(block, layout))
+            pose = torch.tanh(pose)
             if self.repr == "axis-angle":
-                pose = math.pi * torch.tanh(pose)
-            else:
+                pose = math.pi * pose
+            else:  # tanh(x) / |tanh(x)|: the released code's quaternion output
                 pose = pose / pose.norm(dim=-1, keepdim=True).clamp(min=1e-12)
             out["pose"] = pose
         if self.bin_net is not None:

@@ -1,9 +1,27 @@
 """The losses of the paper's models, per sample, and the prediction each model makes.
 
 Notation: ``y*`` the target pose, ``z_k`` the K key poses (dictionary centers of
-the sample's category), ``l*`` the true bin, ``p`` the Bin network's softmax, ``l`` its argmax,
-``dy`` the Delta output (one Delta network) or ``dy^k`` the k-th bin's Delta (``+`` models),
-``L_R`` the geodesic loss, ``alpha`` its weight.
+the sample's category), ``l*`` the true bin, ``p`` the Bin network's softmax, ``l`` its argmax
+(the predicted bin, the paper's ``l_n``), ``dy`` the Delta output (one Delta network) or ``dy^k``
+the k-th bin's Delta (``+`` models), ``L_R`` the geodesic loss, ``alpha`` its weight, ``d`` the
+pose's coordinates (3 or 4).
+
+The reductions are those of the paper's released code (PyTorch 0.3 / 0.4, where ``nn.MSELoss()``
+and ``nn.KLDivLoss()`` average over every element of their input), written per sample so that
+the batch mean the training loop takes is the released code's loss of a half-batch
+(docs/train.md, "The losses"):
+
+- squared errors (re, ms, ms+, mle, mle+) are the mean over the ``d`` coordinates, not the sum
+  (``nn.MSELoss`` over N x d);
+- KL(p* || p) (mx, mx+, mxp, mxp+) is divided by K (``nn.KLDivLoss`` over N x K);
+- cross-entropy, ``L_R`` and the expected ``L_R`` of mp / mxp are per sample (their batch means).
+
+Which bin a Delta serves: ms regresses ``y* - z_{l*}`` with its one Delta; ms+ regresses the same
+``y* - z_{l*}`` with the Delta of the predicted bin ``dy^l`` and puts ``alpha`` on its
+cross-entropy (the paper's equation); mle / mle+ regress ``log(R(z_l)^T R*)``, the residual of the
+predicted bin, with ``dy`` / ``dy^l``; mg, mr, mx and their ``+`` models compose the predicted bin's
+key pose with its Delta. ``l`` is an argmax: no gradient flows through the choice of the bin, only
+through the Delta (and the classification term) it selects.
 
 Convention: axis-angle, quaternion order (posepipe.geometry): poses are axis-angle vectors
     (radians, 3 numbers) or quaternions (4 numbers), in the run's target convention, camera or
@@ -69,7 +87,13 @@ def _pick(per_bin: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
 
 
 def _kl(soft: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
-    return F.kl_div(F.log_softmax(logits, -1), soft, reduction="none").sum(-1)
+    """KL(p* || p) / K per sample: ``nn.KLDivLoss()``'s mean over the N x K elements, per sample."""
+    return F.kl_div(F.log_softmax(logits, -1), soft, reduction="none").mean(-1)
+
+
+def _squared(error: torch.Tensor) -> torch.Tensor:
+    """Mean over the coordinates of squared errors (N, d) -> (N,): ``nn.MSELoss()``, per sample."""
+    return (error ** 2).mean(-1)
 
 
 # --------------------------------------------------------------------------- losses
@@ -88,7 +112,7 @@ def per_sample_loss(model: str, repr: str, outputs: dict, target: torch.Tensor, 
     if kind.family == "regression":
         pose = outputs["pose"]
         if model == "re":
-            return ((target - pose) ** 2).sum(-1)
+            return _squared(target - pose)
         return geodesic(repr, target, pose)
     logits = outputs["logits"]
     ce = F.cross_entropy(logits, label, reduction="none")
@@ -96,21 +120,22 @@ def per_sample_loss(model: str, repr: str, outputs: dict, target: torch.Tensor, 
         return ce
     k = logits.shape[-1]
     delta = _delta_per_bin(outputs["delta"], k)
+    best = logits.argmax(-1)  # the predicted bin l: chosen, not differentiated
     base = kind.base
     if base == "ms":
-        z_true = _pick(centers, label)
-        return alpha * (((target - z_true) - _pick(delta, label)) ** 2).sum(-1) + ce
+        residual = target - _pick(centers, label)
+        if kind.per_bin:  # the paper's M_S+: alpha on the classification term, the predicted bin's Delta
+            return alpha * ce + _squared(residual - _pick(delta, best))
+        return alpha * _squared(residual - _pick(delta, label)) + ce
     if base == "mle":
         with torch.no_grad():
-            z_true = _pick(centers, label)
-            log_target = geo.rotmat_to_rotvec(to_rotmat(repr, z_true).transpose(-1, -2)
+            z_best = _pick(centers, best)
+            log_target = geo.rotmat_to_rotvec(to_rotmat(repr, z_best).transpose(-1, -2)
                                               @ to_rotmat(repr, target))
-        return ce + alpha * ((log_target - _pick(delta, label)) ** 2).sum(-1)
+        return ce + alpha * _squared(log_target - _pick(delta, best))
     if base in ("mg", "mx"):
-        best = logits.argmax(-1)
         geodesic_term = geodesic(repr, target, compose(repr, _pick(centers, best), _pick(delta, best)))
     elif base == "mr":
-        best = logits.argmax(-1)
         predicted = to_rotmat(repr, _pick(centers, best)) @ geo.rotvec_to_rotmat(_pick(delta, best))
         geodesic_term = geo.rotmat_geodesic_distance(to_rotmat(repr, target), predicted)
     elif base in ("mp", "mxp"):
