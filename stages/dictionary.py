@@ -17,7 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
+from posepipe.core.cache import StampError, read_stamp
 from posepipe.core.errors import InputError, ManifestError
+from posepipe.core.manifest import default_manifest, diff_keys, lookup
 from posepipe.core.stage import Check, Option, Stage
 from posepipe.core.tables import text_table
 from posepipe.dictionary import kmeans as pdict
@@ -29,6 +31,7 @@ from posepipe.names import CONVENTIONS, REPRS
 from posepipe.pascal3d.layout import CLASSES, SHORT_NAMES
 
 FILES = {name: C.CONTRACTS[name].file for name in ("rendered", "crops", "jitter")}
+MODEL_DICTIONARIES = "dictionaries"  # the folder of the dictionaries made for the models (model_dictionary)
 SOURCES = {"rendered": ("rendered",), "crops": ("crops",), "real": ("crops", "jitter"),
            "all": ("rendered", "crops", "jitter")}
 SWEEP = "dictionary-sweep.h5"
@@ -90,6 +93,42 @@ def _output(manifest: dict) -> str:
     if manifest["output"]:
         return manifest["output"]
     return SWEEP if is_sweep(manifest) else C.DICTIONARY
+
+
+def model_dictionary(k: int, repr: str, convention: str, gamma: float, per_class: bool) -> dict:
+    """This stage's values (dotted keys) for the dictionary a model trains on: ``k``, ``repr``,
+    ``convention``, ``gamma`` (0: the paper's rule), ``per_class``, the other keys this stage's
+    defaults; and its ``output``: ``dictionary.h5`` when these are the defaults (what
+    ``posepipe dictionary`` writes without flags), else a file named after what it holds,
+    ``dictionaries/<repr>-k<K>[-gamma<g>][-per-class][-paper].h5`` (e.g.
+    ``dictionaries/axis-angle-k16.h5``, ``dictionaries/axis-angle-k100-gamma10.h5``). The same
+    values from the command line (``posepipe dictionary --k 16 --output dictionaries/axis-angle-k16.h5``)
+    make the same file with the same cache key."""
+    values = {"k": int(k), "repr": repr, "convention": convention, "gamma": float(gamma), "per_class": bool(per_class)}
+    base, _ = default_manifest(STAGE)
+    if all(base[key] == value for key, value in values.items()):
+        return {**values, "output": ""}
+    name = (f"{repr}-k{int(k)}" + (f"-gamma{float(gamma):g}" if gamma else "") + ("-per-class" if per_class else "")
+            + ("" if convention == "camera" else f"-{convention}"))
+    return {**values, "output": f"{MODEL_DICTIONARIES}/{name}.h5"}
+
+
+def instances(workdir: Path) -> list[dict]:
+    """The values of the default dictionary and of every dictionary made for the models
+    (``dictionaries/*.h5``, read from their stamps), for ``posepipe status``."""
+    out: list[dict] = [{}]
+    base, _ = default_manifest(STAGE)
+    for path in sorted(Path(workdir, MODEL_DICTIONARIES).glob("*.h5")):
+        try:
+            stamp = read_stamp(path, "h5")
+        except StampError:
+            stamp = None
+        made = (stamp or {}).get("manifest") or {}
+        if not made:  # unreadable, or not a posepipe output: its own row says so
+            out.append({"output": f"{MODEL_DICTIONARIES}/{path.name}"})
+            continue
+        out.append({key: lookup(made, key) for key in diff_keys(base, made) if lookup(made, key) is not None})
+    return out
 
 
 def config_of(manifest: dict) -> DictionaryConfig:
@@ -186,6 +225,7 @@ STAGE = Stage(
     output=_output,
     inputs=_inputs,
     upstream=("prepare-renderforcnn", "crop", "jitter"),
+    instances=instances,
     options=(
         Option(("--k",), "k", "Key poses per dictionary; a comma list (16,50,100,200,400) runs a sweep of the "
                "quantization floor into dictionary-sweep.h5.", parse=parse_k, metavar="K|K1,K2,..."),

@@ -7,11 +7,13 @@ Reference (inputs, outputs and every stored field): ``docs/train.md``, section
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 from posepipe.core.errors import InputError, did_you_mean
+from posepipe.core.executor import produced_output
 from posepipe.core.manifest import manifest_dir, merge, read_toml
-from posepipe.core.stage import Argument, Check, Option, Stage
+from posepipe.core.stage import Argument, Check, Option, Producer, Stage
 from posepipe.io import contracts as C
 from posepipe.names import BACKBONES, CONVENTIONS, DEVICES, DICTIONARY_FREE, MODELS, PRECISIONS, REPRS
 from posepipe.training.config import TrainConfig
@@ -93,12 +95,69 @@ def inputs(manifest: dict, workdir: Path) -> dict[str, Path]:
         if _needs_annotations(paths["jitter"]):
             paths["annotations"] = _path(workdir, data["annotations"])
     if manifest["model"] not in DICTIONARY_FREE:
-        paths["dictionary"] = _path(workdir, data["dictionary"])
+        made = producers(manifest)
+        paths["dictionary"] = produced_output(made["dictionary"], workdir) if made else \
+            _path(workdir, data["dictionary"])
     if manifest["network"]["weights"]:
         paths["weights"] = Path(manifest["network"]["weights"]).absolute()
     if manifest["monitor"]["every"] > 0:
         paths["crops"] = _path(workdir, manifest["monitor"]["crops"])
     return paths
+
+
+def producers(manifest: dict) -> dict[str, Producer]:
+    """The pose dictionary the run needs, made by the dictionary stage first when it is missing or
+    stale (``data.dictionary = ""``; a file named there is read as it is): the values of
+    :func:`posepipe.stages.dictionary.model_dictionary` for the run's
+    :attr:`~posepipe.training.config.TrainConfig.dictionary_need`."""
+    if manifest["data"]["dictionary"]:
+        return {}
+    need = TrainConfig.from_manifest(manifest).dictionary_need
+    if need is None:
+        return {}
+    from posepipe.stages.dictionary import model_dictionary
+
+    values = model_dictionary(need.k, need.repr, need.convention, need.gamma, need.per_class)
+    what = f"the pose dictionary {values['output'] or C.DICTIONARY} ({need.describe()})"
+    return {"dictionary": Producer("dictionary", values, what)}
+
+
+def dictionary_line(manifest: dict, workdir: Path) -> str:
+    """Which pose dictionary a run reads and whether it is made first (``--show-manifest``)."""
+    if manifest["model"] in DICTIONARY_FREE:
+        return "pose dictionary: none (a regression model)"
+    made = producers(manifest)
+    if not made:
+        return f"pose dictionary: {manifest['data']['dictionary']} (data.dictionary, read as it is)"
+    from posepipe.core.executor import plan_stage
+
+    producer = made["dictionary"]
+    plan = plan_stage(producer.stage, workdir, producer.values)
+    state = "up to date" if plan.up_to_date else f"made first ({'; '.join(plan.reasons)})"
+    rel = os.path.relpath(produced_output(producer, workdir), Path(workdir).absolute())
+    return f"pose dictionary: {rel}, {producer.what.split(' (', 1)[1][:-1]}: {state}; `{command_of(producer)}` makes it"
+
+
+def command_of(producer: Producer) -> str:
+    """The ``posepipe`` command that sets ``producer``'s values that differ from its stage's defaults."""
+    from posepipe.core.manifest import effective_manifest
+    from posepipe.core.registry import entry, load
+
+    stage = load(producer.stage)
+    base = effective_manifest(stage)
+    words = ["posepipe", *entry(stage.name).command]
+    for option in stage.options:
+        if not isinstance(option, Option) or option.key not in producer.values:
+            continue
+        value = producer.values[option.key]
+        if value == base.get(option.key):
+            continue
+        if "/" in option.flags[0]:
+            words.append(option.flags[0].split("/")[0 if value else 1])
+        else:
+            words += [option.flags[0], ",".join(map(str, value)) if isinstance(value, list) else f"{value:g}"
+                      if isinstance(value, float) else str(value)]
+    return " ".join(words)
 
 
 def _needs_annotations(jitter: Path) -> bool:
@@ -174,8 +233,9 @@ def resume_action(value, manifest: dict, workdir: Path, log) -> Path:
 
 def show_manifest_action(value, manifest: dict, workdir: Path, log) -> Path:
     """``--show-manifest``: print the effective manifest (train.toml, the model's file, --manifest,
-    flags) as JSON and the weights ``pretrained = auto`` resolves to, without training; the last
-    line is the run folder it would write."""
+    flags) as JSON, the weights ``pretrained = auto`` resolves to and the pose dictionary the run
+    reads (:func:`dictionary_line`), without training; the last line is the run folder it would
+    write."""
     from posepipe.models.backbones import resolve_pretrained
 
     net = TrainConfig.from_manifest(manifest).network
@@ -184,6 +244,7 @@ def show_manifest_action(value, manifest: dict, workdir: Path, log) -> Path:
     log(f"feature network: {net.backbone}, "
         + (f"torchvision weights {chosen}" if chosen else
            f"weights from {net.weights}" if net.weights else "random initialisation"))
+    log(dictionary_line(manifest, workdir))
     return Path(workdir) / output(manifest)
 
 
@@ -198,6 +259,7 @@ STAGE = Stage(
     defaults=defaults,
     checks=CHECKS,
     instances=instances,
+    producers=producers,
     neutral={"augment.shift": 0, "augment.brightness": 0.0, "augment.contrast": 0.0, "augment.saturation": 0.0},
     options=(
         Argument("model", "model", "One of " + ", ".join(MODELS) + "."),
@@ -227,9 +289,10 @@ STAGE = Stage(
         Option(("--steps-per-epoch",), "data.steps_per_epoch", "Steps per epoch (0: one pass over real data).",
                metavar="N"),
         Option(("--workers",), "data.workers", "DataLoader worker processes.", metavar="N"),
-        Option(("--dictionary",), "data.dictionary", "Pose dictionary file with the model's K (e.g. "
-               "dictionary-k16.h5 for the + models).", metavar="FILE"),
-        Option(("--k",), "loss.k", "Number of key poses (must match the dictionary).", metavar="K"),
+        Option(("--dictionary",), "data.dictionary", "Pose dictionary file to read as it is (default: the one "
+               "the model needs, made first when missing or stale; --show-manifest names it).", metavar="FILE"),
+        Option(("--k",), "loss.k", "Number of key poses (the model's by default; a --dictionary file must have "
+               "it).", metavar="K"),
         Option(("--alpha",), "loss.alpha", "Weight of the regression term.", metavar="A"),
         Option(("--lr",), "optim.lr", "Learning rate (the cosine schedule's peak).", metavar="LR"),
         Option(("--show-manifest",), "show_manifest", "Print the effective manifest (and the weights it loads) "
@@ -256,10 +319,10 @@ STAGE = Stage(
                action=resume_action),
     ),
     examples="""
-posepipe train mg+                          # the paper's best model, ResNet-50, 2 epochs
+posepipe train mg+                          # the paper's best model, ResNet-50; makes its K = 16 dictionary first
 posepipe train rg --repr quaternion --trials 3
 posepipe train mg --backbone small --image-size 64 --device cpu --epochs 1
-posepipe train mg+ --dictionary dictionary-k16.h5   # the + models use K = 16
+posepipe train mg+ --dictionary my-dictionary.h5    # a dictionary file of your own (K = 16)
 posepipe train mg+ --weights resnet50.pth   # feature network from a saved state_dict
 posepipe train mxp --sources rendered       # data ablation: rendered images only
 posepipe train mg+ --shift 4 --brightness 0.2   # 2D shifts and colour jitter on top of 3D jitter

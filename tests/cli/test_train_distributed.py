@@ -24,7 +24,8 @@ from posepipe.core.executor import execute_stage
 from posepipe.testing.train_fixtures import write_fixture
 
 SETS = {"network.backbone": "small", "network.image_size": 16, "network.head_widths": [32, 16], "epochs": 2,
-        "data.steps_per_epoch": 3, "data.workers": 0, "device": "cpu", "loss.k": 4, "optim.lr": 1e-4}
+        "data.steps_per_epoch": 3, "data.workers": 0, "device": "cpu", "loss.k": 4,
+          "data.dictionary": "dictionary.h5", "optim.lr": 1e-4}
 LR, STEPS = 1e-4, 6
 
 
@@ -121,7 +122,8 @@ def test_launcher_reads_the_train_commands_own_flags_and_sets():
 # momentum-0.1 running averages in NumPy (float64), merged in NumPy.
 BN_SETS = {"network.backbone": "resnet18_s2", "network.pretrained": "none", "network.image_size": 16,
            "network.head_widths": [16, 8], "epochs": 2, "data.steps_per_epoch": 1, "data.workers": 0,
-           "device": "cpu", "loss.k": 4, "optim.lr": 0.0, "precision": "fp32"}
+           "device": "cpu", "loss.k": 4,
+          "data.dictionary": "dictionary.h5", "optim.lr": 0.0, "precision": "fp32"}
 
 
 def batchnorm_oracle(model, manifest, paths, world):

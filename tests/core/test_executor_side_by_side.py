@@ -14,7 +14,7 @@ from helpers.digests import file_digest
 
 SMALL = {"network.backbone": "small", "network.image_size": 16, "network.head_widths": [32, 16],
          "network.bin_delta_width": 8, "epochs": 1, "data.steps_per_epoch": 2, "data.workers": 0,
-         "device": "cpu", "loss.k": 4, "threads": 1}
+         "device": "cpu", "loss.k": 4, "data.dictionary": "dictionary.h5", "threads": 1}
 MODELS = ("rg", "c", "mg")
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py

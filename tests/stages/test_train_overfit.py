@@ -49,6 +49,7 @@ def test_model_fits_its_20_training_samples_under_5_degrees_through_the_cli(dict
     """All 20 under 5 degrees (measured: mp and mxp under 3.5, mg+ under 2.0)."""
     values = {"model": model, "network.backbone": "small", "network.image_size": 32, "epochs": 1,
               "data.steps_per_epoch": STEPS[model], "data.workers": 0, "device": "cpu", "loss.k": 4,
+              "data.dictionary": "dictionary.h5",
               "data.sources": "rendered", "data.per_category": 10, "optim.lr": 3e-3, "seed": 0}
     result = cli(dictionary_workdir, *cli_args("train", values))
     assert result.exit_code == 0, result.output

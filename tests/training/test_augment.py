@@ -101,7 +101,7 @@ def test_every_process_takes_its_categories_rows_of_the_whole_batch():
 
 SMALL = {"network.backbone": "small", "network.image_size": 16, "network.head_widths": [32, 16],
          "network.bin_delta_width": 8, "epochs": 1, "data.steps_per_epoch": 2, "data.workers": 0,
-         "device": "cpu", "loss.k": 4, "model": "mg"}
+         "device": "cpu", "loss.k": 4, "data.dictionary": "dictionary.h5", "model": "mg"}
 AUGMENTED = {"augment.shift": 3, "augment.brightness": 0.3, "augment.contrast": 0.3, "augment.saturation": 0.3}
 
 

@@ -24,7 +24,8 @@ from posepipe.testing.train_fixtures import write_fixture
 
 CLASSES = ("aeroplane", "car", "chair")
 SMALL = {"network.backbone": "small", "network.image_size": 16, "network.head_widths": [16, 8],
-         "network.bin_delta_width": 8, "epochs": 1, "data.workers": 0, "device": "cpu", "loss.k": 4}
+         "network.bin_delta_width": 8, "epochs": 1, "data.workers": 0, "device": "cpu", "loss.k": 4,
+         "data.dictionary": "dictionary.h5"}
 SUB = {"rendered": "rendered", "real": "jitter"}
 IMAGES = {"rendered": "images", "real": "patches"}
 

@@ -16,7 +16,8 @@ from posepipe.testing.train_fixtures import write_fixture
 from helpers.processes import wait_for
 
 VALUES = {"model": "mg", "network.backbone": "small", "network.image_size": 16, "network.head_widths": [32, 16],
-          "epochs": 5, "data.steps_per_epoch": 6, "data.workers": 0, "device": "cpu", "loss.k": 4, "seed": 11,
+          "epochs": 5, "data.steps_per_epoch": 6, "data.workers": 0, "device": "cpu", "loss.k": 4,
+          "data.dictionary": "dictionary.h5", "seed": 11,
           "trials": 1}
 FILES = ("run.json", "trial-0/model.pt", "trial-0/history.json", "trial-0/checkpoint-epoch6.pt",
          "trial-0/checkpoint-epoch1.pt")

@@ -17,7 +17,7 @@ from posepipe.training.predict import load_predictor
 
 SMALL = {"network.backbone": "small", "network.image_size": 16, "network.head_widths": [32, 16],
          "network.bin_delta_width": 8, "epochs": 2, "data.steps_per_epoch": 3, "data.workers": 0,
-         "device": "cpu", "loss.k": 4, "model": "mg", "loss.warmup_epochs": 0}
+         "device": "cpu", "loss.k": 4, "data.dictionary": "dictionary.h5", "model": "mg", "loss.warmup_epochs": 0}
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 

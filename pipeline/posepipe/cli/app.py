@@ -275,6 +275,25 @@ def stage_instances(stage: Stage, workdir: Path) -> list[dict]:
     return [] if required else [{}]
 
 
+def produced_for(stage: Stage, values: dict, workdir: Path) -> list:
+    """``(producer, reader)`` of each input that another stage makes for ``stage``'s output with
+    ``values`` (:attr:`~posepipe.core.stage.Stage.producers`; ``reader``: e.g. ``posepipe train mg+``);
+    none when its manifest cannot be built (its own row says why)."""
+    from posepipe.core.executor import producers_of
+    from posepipe.core.manifest import effective_manifest
+
+    if stage.producers is None:
+        return []
+    try:
+        manifest = effective_manifest(stage, values)
+        producers = producers_of(stage, manifest)
+    except PosepipeError:
+        return []
+    argument = " ".join(str(values[p.key]) for p in stage.options if isinstance(p, Argument) and p.key in values)
+    reader = " ".join(["posepipe", *registry.entry(stage.name).command] + ([argument] if argument else []))
+    return [(producer, reader) for producer in producers.values()]
+
+
 def status_of(stage: Stage, plan, workdir: Path, digests) -> tuple[str, str]:
     """State and reasons of one output. An output made with other manifest keys than the defaults
     (by flags, --manifest or the demo) is up to date if its own recorded manifest still gives the
@@ -348,23 +367,41 @@ def status_command(workdir, verbose):
     digests = DigestCache(workdir)
     rows, roots = [], []
     with reported_errors(verbose, what="status"):
+        stages, instances, made = [], {}, {}
         for entry in _in_chain_order(registry.entries()):
-            label = " ".join(entry.command)
             try:
                 stage = registry.load(entry.name)
             except ImportError as exc:
-                rows.append((label, "-", "not available", str(exc)))
+                rows.append((" ".join(entry.command), "-", "not available", str(exc)))
                 continue
-            instances = stage_instances(stage, workdir)
-            if not instances:
+            stages.append((entry, stage))
+            instances[stage.name] = [(values, "") for values in stage_instances(stage, workdir)]
+            for values in instances[stage.name]:  # the inputs other stages make for these outputs
+                for producer, reader in produced_for(stage, values[0], workdir):
+                    made.setdefault(producer.stage, []).append((producer.values, reader))
+        for entry, stage in stages:
+            label = " ".join(entry.command)
+            todo = made.get(stage.name, []) + instances[stage.name]
+            if not todo:
                 rows.append((label, "-", "no runs yet", ""))
-            for values in instances:
+            planned: dict = {}  # output -> (plan, values, the commands that read it as a made input)
+            for values, reader in todo:
                 try:
                     plan = plan_stage(stage, workdir, values, digests=digests)
+                except PosepipeError as exc:
+                    rows.append((label, "-", "cannot plan", exc.line()))
+                    continue
+                entry_of = planned.setdefault(plan.output, (plan, values, []))
+                if reader and reader not in entry_of[2]:
+                    entry_of[2].append(reader)
+            for plan, values, readers in planned.values():
+                try:
                     state, why = status_of(stage, plan, workdir, digests)
                 except PosepipeError as exc:
                     rows.append((label, "-", "cannot plan", exc.line()))
                     continue
+                if readers:  # an input other stages make first: the commands that read it
+                    why = "for " + ", ".join(f"`{r}`" for r in readers) + (f": {why}" if why else "")
                 rel = os.path.relpath(plan.output, workdir.absolute())
                 name = f"{label} {rel.split(os.sep, 1)[-1]}" if values else label
                 rows.append((name, rel, state, why))

@@ -94,8 +94,8 @@ def demo_plan(s: dict) -> list[tuple[str, dict]]:
                   "optim.schedule": "cosine", "optim.warmup_steps": s["warmup_steps"],
                   "optim.weight_decay": s["weight_decay"], **budget_values(model, s),
                   "monitor.every": s["monitor_every"]}
-        if model not in DICTIONARY_FREE:
-            values["loss.k"] = s["k"]
+        if model not in DICTIONARY_FREE:  # every dictionary model reads the demo's one dictionary (K = k)
+            values.update({"loss.k": s["k"], "data.dictionary": "dictionary.h5"})
         plan.append(("train", values))
         runs.append(model)
     for name in runs:

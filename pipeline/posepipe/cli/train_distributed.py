@@ -73,8 +73,9 @@ def main(argv: list[str] | None = None) -> int:
 def _run(args, values: dict) -> int:
     import torch.distributed as dist
 
-    from posepipe.core.executor import execute_stage, plan_stage
+    from posepipe.core.executor import execute_stage, make_inputs, plan_stage
     from posepipe.core.lock import workdir_lock
+    from posepipe.core.manifest import effective_manifest
     from posepipe.core.registry import load
     from posepipe.training.run import train_all
 
@@ -83,6 +84,7 @@ def _run(args, values: dict) -> int:
     rank = dist.get_rank()
     if rank == 0:
         with workdir_lock(workdir, command="posepipe.cli.train_distributed"):
+            make_inputs(stage, workdir, effective_manifest(stage, values, args.manifest_file), log=print)
             plan = plan_stage(stage, workdir, values, args.manifest_file)
             run_it = args.force or not plan.up_to_date
             box = [(plan.manifest, {k: str(v) for k, v in plan.inputs.items()}, run_it and not plan.missing)]

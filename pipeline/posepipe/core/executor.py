@@ -27,9 +27,9 @@ from posepipe.core.cache import (
     write_stamp,
 )
 from posepipe.core.errors import InputError
-from posepipe.core.manifest import effective_manifest, key_manifest, with_neutral
+from posepipe.core.manifest import effective_manifest, key_manifest, lookup, with_neutral
 from posepipe.core.parallel import Runner
-from posepipe.core.stage import Stage, StageInputs
+from posepipe.core.stage import Argument, Producer, Stage, StageInputs
 
 TMP_PREFIX = ".posepipe-tmp-"
 HOLD_ENV = "POSEPIPE_TEST_HOLD"  # the one test hook of the product: see _test_hold
@@ -86,6 +86,44 @@ def _resolve(stage: Stage | str) -> Stage:
 
 def output_path(stage: Stage, manifest: dict, workdir: Path) -> Path:
     return (Path(workdir) / stage.output_path(manifest)).absolute()
+
+
+def produced_output(producer: Producer, workdir: Path) -> Path:
+    """Where ``producer``'s stage writes with its values: the path of the input it makes."""
+    stage = registry.load(producer.stage)
+    return output_path(stage, effective_manifest(stage, producer.values), Path(workdir))
+
+
+def producers_of(stage: Stage, manifest: dict) -> dict[str, Producer]:
+    """The inputs of ``stage`` (with its effective ``manifest``) that other stages make first."""
+    return stage.producers(manifest) if stage.producers is not None else {}
+
+
+def make_inputs(stage: Stage | str, workdir: Path | str, manifest: dict, runner: Runner | None = None, log=None,
+                verbose: bool = False) -> list[StageResult]:
+    """Run the producers of ``stage``'s inputs (:attr:`Stage.producers`) through the cache, each
+    skipped when its output is up to date; a producer that cannot run is one
+    :class:`InputError` line naming what it makes for whom and what is missing. The caller holds
+    the work-directory lock."""
+    stage = _resolve(stage)
+    workdir = Path(workdir).absolute()
+    log = log or (lambda line: None)
+    reader = " ".join([stage.name] + [str(lookup(manifest, a.key)) for a in stage.options if isinstance(a, Argument)
+                                      and not a.multiple and lookup(manifest, a.key) is not None])
+    results = []
+    for producer in producers_of(stage, manifest).values():
+        start = time.monotonic()
+        try:
+            result = execute_stage(producer.stage, workdir, values=producer.values, runner=runner, log=log,
+                                   verbose=verbose)
+        except InputError as exc:
+            raise InputError(f"cannot make {producer.what}, which {reader} reads: {exc.message}",
+                             path=exc.path, hint=exc.hint) from None
+        if not result.skipped:
+            rel = os.path.relpath(result.output, workdir)
+            log(f"{producer.stage} {rel} (for {reader}): done in {time.monotonic() - start:.1f} s")
+        results.append(result)
+    return results
 
 
 def _producer_hint(stage: Stage, path: Path, workdir: Path) -> str | None:
@@ -185,7 +223,8 @@ def _plan_after_cleaning(stage: Stage, workdir: Path, values: dict | None, manif
 def execute_stage(stage: Stage | str, workdir: Path | str, values: dict | None = None, manifest_file=None,
                   force: bool = False, runner: Runner | None = None, log=None, verbose: bool = False,
                   plan: Plan | None = None) -> StageResult:
-    """Run one stage unless its output is up to date; return what happened.
+    """Run one stage unless its output is up to date; return what happened. The producers of its
+    inputs run first (:func:`make_inputs`), unless ``plan`` is given (the caller made them).
 
     The caller holds the work-directory lock (the CLI does; tests calling this directly
     run one command at a time).
@@ -195,9 +234,14 @@ def execute_stage(stage: Stage | str, workdir: Path | str, values: dict | None =
     workdir.mkdir(parents=True, exist_ok=True)
     log = log or (lambda line: None)
     runner = runner or Runner(jobs=1)
-    digests = DigestCache(workdir)
     if plan is None:
-        plan = _plan_after_cleaning(stage, workdir, values, manifest_file, digests)
+        manifest = effective_manifest(stage, values, manifest_file)
+        make_inputs(stage, workdir, manifest, runner, log, verbose)
+        digests = DigestCache(workdir)
+        _clean_temporaries(output_path(stage, manifest, workdir))
+        plan = plan_stage(stage, workdir, manifest=manifest, digests=digests)
+    else:
+        digests = DigestCache(workdir)
     if plan.missing:
         name = plan.missing[0]
         path = plan.inputs[name]
@@ -358,6 +402,9 @@ def _run_group(group: list[Step], done: int, total: int, workdir, force: bool, r
 
     results: dict[int, StageResult] = {}
     stale = []
+    for step in group:  # the inputs the steps have made first, here: one process makes each once
+        make_inputs(_resolve(step.stage), workdir, effective_manifest(_resolve(step.stage), step.values or None),
+                    runner, log, verbose)
     digests = DigestCache(workdir)
     for step in group:
         if not force:

@@ -67,6 +67,19 @@ class Check:
     max: float | None = None
 
 
+@dataclass(frozen=True)
+class Producer:
+    """An input that a stage has another stage make, when it is missing or stale: ``stage`` (a
+    registry name) run with ``values`` (dotted manifest keys, as flags set them) through the cache,
+    before the stage that reads it is planned (:func:`posepipe.core.executor.make_inputs`).
+    ``what`` names it in messages, e.g. ``"the pose dictionary (K = 16, axis-angle)"``.
+    """
+
+    stage: str
+    values: dict
+    what: str
+
+
 @dataclass
 class StageInputs:
     """Everything a stage's ``run`` gets besides its manifest.
@@ -104,7 +117,7 @@ class Stage:
     of ``posepipe run`` and ``status`` is derived from them).
     ``defaults``: optional ``(cli_values) -> dict`` returning the default manifest; the default
     is ``manifests/<module>.toml``. ``checks``: extra validation per dotted key.
-    ``instances``: see the field's comment. ``run``: ``(manifest, StageInputs) -> dict``; the dict may
+    ``instances``, ``producers``: see the fields' comments. ``run``: ``(manifest, StageInputs) -> dict``; the dict may
     hold ``"summary"`` (text printed before the last line) and ``"attrs"`` (extra HDF5 root
     attributes / stamp entries).
     """
@@ -132,6 +145,11 @@ class Stage:
     # is left out of the cache key (posepipe.core.manifest.key_manifest), so those outputs stay up to
     # date; any other value is part of the key like every other key.
     neutral: dict[str, Any] = field(default_factory=dict)
+    # Inputs made by another stage first, ``(manifest) -> {input name: Producer}`` (e.g. the pose
+    # dictionary a train run needs): the executor runs each producer through the cache before it
+    # plans this stage, and ``posepipe status`` shows their outputs; the input's path in ``inputs``
+    # is the producer's output (:func:`posepipe.core.executor.produced_output`).
+    producers: Callable[[dict], dict[str, Producer]] | None = None
 
     def output_path(self, manifest: dict) -> str:
         return self.output(manifest) if callable(self.output) else self.output

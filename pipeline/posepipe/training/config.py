@@ -37,12 +37,13 @@ class DataConfig:
     workers: int
     preload: str | bool  # auto | True | False
     preload_max_mb: float
+    dictionary_per_class: bool  # the dictionary the run needs: one per class, or one shared by all classes
 
     @classmethod
     def from_table(cls, table: dict) -> DataConfig:
         return cls(sources=table["sources"], classes=tuple(table["classes"]), per_category=table["per_category"],
                    steps_per_epoch=table["steps_per_epoch"], workers=table["workers"], preload=table["preload"],
-                   preload_max_mb=table["preload_max_mb"])
+                   preload_max_mb=table["preload_max_mb"], dictionary_per_class=table["dictionary_per_class"])
 
     def preloads(self, nbytes: int) -> bool:
         """Whether training images of ``nbytes`` are read into memory once (``preload``)."""
@@ -153,6 +154,25 @@ class MonitorConfig:
 
 
 @dataclass(frozen=True)
+class DictionaryNeed:
+    """The pose dictionary a run reads: K key poses of its representation and target convention,
+    soft labels of ``gamma`` (0: the paper's rule ``0.5 / min_{i != j} d(z_i, z_j)^2``, also when the
+    run uses no soft labels), one per class or one shared by all classes."""
+
+    k: int
+    repr: str
+    convention: str
+    gamma: float
+    per_class: bool
+
+    def describe(self) -> str:
+        """``K = 16, axis-angle, camera convention, gamma by the paper's rule, shared by all classes``."""
+        gamma = f"gamma {self.gamma:g}" if self.gamma else "gamma by the paper's rule"
+        return (f"K = {self.k}, {self.repr}, {self.convention} convention, {gamma}, "
+                + ("one per class" if self.per_class else "shared by all classes"))
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """Every setting of one train run; ``recorded_json`` is the effective manifest it was built
     from, as JSON text (what the run writes of its settings)."""
@@ -208,6 +228,19 @@ class TrainConfig:
         """Whether a loss of the run (the model's or its warm-up model's) uses soft labels."""
         warm = self.loss.warmup_model
         return self.kind.uses_soft_labels or (bool(warm) and model_kind(warm).uses_soft_labels)
+
+    @property
+    def dictionary_need(self) -> DictionaryNeed | None:
+        """The pose dictionary of the run (None for re, rg): ``loss.k``, the run's representation and
+        convention, the gamma of its soft labels where a loss of the run uses them
+        (:attr:`soft_labels`; ``loss.gamma = "dictionary"`` is the rule, 0), and
+        ``data.dictionary_per_class``."""
+        if not self.kind.uses_dictionary:
+            return None
+        gamma = self.loss.gamma
+        soft_gamma = 0.0 if not self.soft_labels or gamma == RULE_GAMMA else float(gamma)
+        return DictionaryNeed(k=self.loss.k, repr=self.repr, convention=self.convention, gamma=soft_gamma,
+                              per_class=self.data.dictionary_per_class)
 
     def check(self) -> None:
         """The rules between keys, each an :class:`InputError` line naming the manifest."""
