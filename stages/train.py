@@ -41,6 +41,7 @@ CHECKS = {
     "network.image_size": Check(min=0),
     "network.head_widths": Check(types=(list,)),
     "network.bin_delta_width": Check(min=0),
+    "network.batch_statistics": Check(choices=("source", "batch", "category")),
     "loss.k": Check(min=0),
     "loss.alpha": Check(min=0),
     "loss.gamma": Check(types=(float, int, str), min=0),  # a number, or "dictionary" (the paper's rule)
@@ -250,7 +251,7 @@ def show_manifest_action(value, manifest: dict, workdir: Path, log) -> Path:
 
 STAGE = Stage(
     name="train",
-    version=1,
+    version=2,  # 2: the released code's loss reductions and bins (posepipe.models.losses), BatchNorm per source
     run=run,
     output=output,
     output_kind="dir",
@@ -282,6 +283,10 @@ STAGE = Stage(
         Option(("--weights",), "network.weights", "state_dict file of the feature network.", metavar="FILE"),
         Option(("--freeze/--no-freeze",), "network.freeze", "Keep the feature network fixed."),
         Option(("--image-size",), "network.image_size", "Input size (0: the backbone's).", metavar="PX"),
+        Option(("--batch-statistics",), "network.batch_statistics", "What BatchNorm normalises over in training: "
+               "each image source's half of the batch, every category's network over all of it (source, the released "
+               "code's), the whole batch (batch) or each category's own samples (category).",
+               choices=("source", "batch", "category")),
         Option(("--sources",), "data.sources", "Training images: both, rendered only or real only.",
                choices=("both", "rendered", "real")),
         Option(("--per-category",), "data.per_category", "r: images of each source per category and batch.",

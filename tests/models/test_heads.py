@@ -126,3 +126,60 @@ def test_widths_scale_with_feature_size():
     assert head.bin_net.linears[0].weight.shape == (2, 2048, 1000)
     assert head.bin_net.linears[2].weight.shape == (2, 500, 16)
     assert head.delta_net.first.weight.shape == (2, 2048, 16 * 100)
+
+
+def test_whole_batch_statistics_are_the_released_codes_per_category_networks():
+    """The released code applies every category's network to the whole batch of a forward (each
+    BatchNorm normalising over all its samples) and keeps each sample's own category's output:
+    the oracle does exactly that with plain layers; the head with ``batch_statistics = "batch"``
+    must give its outputs, gradients and running statistics."""
+    torch.manual_seed(3)
+    head = PoseHead("bin-delta", "axis-angle", 3, 6, k=4, per_bin=False, widths=[5, 4],
+                    batch_statistics="batch").double().train()
+    perturb(head)
+    bins = {g: oracle_mlp(head.bin_net, g).train() for g in range(3)}
+    deltas = {g: oracle_mlp(head.delta_net, g).train() for g in range(3)}
+    category = torch.tensor([2, 0, 1, 1, 0, 2, 2, 0])
+    x = torch.randn(len(category), 6, dtype=torch.float64, requires_grad=True)
+    got = head(x, category)
+    x_oracle = x.detach().clone().requires_grad_(True)
+    every_bin = torch.stack([bins[g](x_oracle) for g in range(3)])  # (C, N, K): each network on all samples
+    every_delta = torch.stack([deltas[g](x_oracle) for g in range(3)])
+    rows = torch.arange(len(category))
+    want_logits, want_delta = every_bin[category, rows], every_delta[category, rows]
+    torch.testing.assert_close(got["logits"], want_logits)
+    torch.testing.assert_close(got["delta"], want_delta)
+    (got["logits"].sum() + (got["delta"] ** 2).sum()).backward()
+    (want_logits.sum() + (want_delta ** 2).sum()).backward()
+    torch.testing.assert_close(x.grad, x_oracle.grad)
+    for g in range(3):
+        torch.testing.assert_close(head.bin_net.norms[0].running_mean[g], bins[g][1].running_mean)
+        torch.testing.assert_close(head.bin_net.norms[1].running_var[g], bins[g][4].running_var)
+    per_category = PoseHead("bin-delta", "axis-angle", 3, 6, k=4, widths=[5, 4]).double().train()
+    per_category.load_state_dict(head.state_dict())
+    assert not torch.allclose(per_category(x.detach(), category)["logits"], got["logits"].detach())
+    head.eval()
+    per_category.eval()  # evaluation: running statistics, the same either way
+    torch.testing.assert_close(head(x.detach(), category)["logits"], per_category(x.detach(), category)["logits"])
+
+
+def test_forward_passes_have_their_own_statistics():
+    """``passes``: the network's output is that of one forward per pass (the released code's real and
+    rendered half-batches), put back in the batch's order."""
+    from posepipe.models.network import PoseNetwork
+
+    torch.manual_seed(4)
+    config = {"backbone": "small", "image_size": 16, "family": "bin-delta", "repr": "axis-angle",
+              "classes": ["car", "bus"], "k": 3, "per_bin": True, "head_widths": [8, 4], "bin_delta_width": 4,
+              "batch_statistics": "batch"}
+    net = PoseNetwork(config).double().train()
+    images = torch.randn(6, 3, 16, 16, dtype=torch.float64)
+    category = torch.tensor([0, 0, 1, 1, 0, 1])
+    halves = [torch.tensor([0, 2, 4]), torch.tensor([1, 3, 5])]
+    state = {k: v.clone() for k, v in net.state_dict().items()}
+    got = net(images, category, halves)
+    for rows in halves:
+        net.load_state_dict(state)  # the same running statistics before each pass, as in one call
+        part = net(images[rows], category[rows])
+        torch.testing.assert_close(got["delta"][rows], part["delta"])
+    assert not torch.allclose(net(images, category)["logits"], got["logits"])

@@ -6,7 +6,10 @@ categories present and M the most samples of one category; each layer is then on
 matrix product (``torch.baddbmm``) over the categories present, BatchNorm uses masked
 per-category statistics, and the result is scattered back to the input order. Balanced
 batches (the training sampler's) have no padding at all. There is no Python loop over samples
-or categories.
+or categories. With ``batch_statistics = "batch"`` a training forward instead runs every
+category's network on every sample (:class:`WholeBatch`), so that each category's BatchNorm
+normalises over the whole batch, as the released code's per-category networks do; evaluation
+(running statistics) is the same either way.
 
 Networks (widths scale with the feature size F of the backbone, ``scaled_widths``):
 - regression: F-1000-500-d, BatchNorm + ReLU after each hidden layer, then ``pi * tanh``
@@ -63,6 +66,39 @@ class GroupLayout:
 
     def select(self, param: torch.Tensor) -> torch.Tensor:
         """The rows of a per-group parameter (G, ...) for the groups present (no copy if all are)."""
+        return param if self.all_present else param[self.present]
+
+
+class WholeBatch:
+    """The layout of a training forward in which every category's network sees every sample (the
+    released code's per-category networks: each is applied to the whole batch of a forward pass,
+    its BatchNorm normalising over all of it, and each sample keeps its own category's output).
+
+    A (U, N, ...) block, U the categories present and N the samples, the features repeated for
+    every category (no padding); ``unpad`` takes each sample's row of its own category. Built
+    from the batch's :class:`GroupLayout`; used by :class:`PoseHead` with
+    ``batch_statistics = "batch"`` in training (evaluation uses the running statistics, which do
+    not depend on the other samples, through the per-category layout).
+    """
+
+    def __init__(self, layout: GroupLayout):
+        self.present, self.all_present, self.n = layout.present, layout.all_present, layout.n
+        u = len(layout.present)
+        self.mask = torch.ones(u, self.n, dtype=torch.bool, device=layout.mask.device)
+        self.counts = torch.full((u,), self.n, dtype=layout.counts.dtype, device=layout.counts.device)
+        self.own = torch.empty_like(layout.slot)
+        self.own[layout.order] = layout.slot  # each sample's row among the categories present
+        self.rows = torch.arange(self.n, device=layout.slot.device)
+
+    def pad(self, x: torch.Tensor) -> torch.Tensor:
+        """(N, ...) -> (U, N, ...): every sample for every category present."""
+        return x.unsqueeze(0).expand(len(self.present), *x.shape)
+
+    def unpad(self, block: torch.Tensor) -> torch.Tensor:
+        """(U, N, ...) -> (N, ...): each sample's output of its own category."""
+        return block[self.own, self.rows]
+
+    def select(self, param: torch.Tensor) -> torch.Tensor:
         return param if self.all_present else param[self.present]
 
 
@@ -164,11 +200,15 @@ class PoseHead(nn.Module):
     """
 
     def __init__(self, family: str, repr: str, categories: int, feature_dim: int, k: int = 0,
-                 per_bin: bool = False, widths: list[int] | None = None, bin_delta_width: int | None = None):
+                 per_bin: bool = False, widths: list[int] | None = None, bin_delta_width: int | None = None,
+                 batch_statistics: str = "category"):
         super().__init__()
         from posepipe.models.losses import POSE_DIM
 
         self.family, self.repr, self.categories = family, repr, categories
+        # what a category network's BatchNorm normalises over in training: "batch", every sample of the
+        # forward (each category's network sees them all, the released code's); "category", its own samples
+        self.batch_statistics = batch_statistics
         d = POSE_DIM[repr]
         widths = list(widths or scaled_widths(feature_dim))
         self.bin_net = self.delta_net = self.pose_net = None
@@ -185,7 +225,9 @@ class PoseHead(nn.Module):
                 self.delta_net = GroupedMLP(categories, [feature_dim, *widths, d])
 
     def forward(self, features: torch.Tensor, category: torch.Tensor) -> dict:
-        layout = GroupLayout(category, self.categories)
+        layout: GroupLayout | WholeBatch = GroupLayout(category, self.categories)
+        if self.training and self.batch_statistics == "batch":
+            layout = WholeBatch(layout)
         block = layout.pad(features)
         out = {}
         if self.pose_net is not None:

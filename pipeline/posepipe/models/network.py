@@ -30,9 +30,11 @@ class PoseNetwork(nn.Module):
                                                   freeze=freeze, image_size=config["image_size"])
         self.frozen = freeze
         self.config["image_size"] = self.spec.image_size
+        statistics = config.get("batch_statistics", "category")  # models saved before the key: "category"
         self.head = PoseHead(config["family"], config["repr"], len(config["classes"]), self.spec.feature_dim,
                              k=config["k"], per_bin=config["per_bin"], widths=config["head_widths"] or None,
-                             bin_delta_width=config["bin_delta_width"] or None)
+                             bin_delta_width=config["bin_delta_width"] or None,
+                             batch_statistics="category" if statistics == "category" else "batch")
         d = POSE_DIM[config["repr"]]
         self.register_buffer("centers", torch.zeros(len(config["classes"]), config["k"], d, dtype=torch.float32))
         self.register_buffer("mean", torch.tensor(self.spec.mean, dtype=torch.float32).view(1, 3, 1, 1))
@@ -60,5 +62,15 @@ class PoseNetwork(nn.Module):
         """Float RGB in [0, 1], (N, 3, S, S) -> the network's input (mean / std per channel)."""
         return (images_unit - self.mean) / self.std
 
-    def forward(self, images: torch.Tensor, category: torch.Tensor) -> dict:
-        return self.head(self.backbone(images), category)
+    def forward(self, images: torch.Tensor, category: torch.Tensor, passes: list[torch.Tensor] | None = None) -> dict:
+        """The head's dict for ``images`` (N, 3, S, S) of ``category`` (N,). ``passes``: index tensors
+        that split the batch into forward passes of their own (feature network and pose networks,
+        each with its own BatchNorm statistics in training), as the released code forwards the
+        real and the rendered half of a batch; None or one: a single pass."""
+        if not passes or len(passes) == 1:
+            return self.head(self.backbone(images), category)
+        parts = [self.head(self.backbone(images[rows]), category[rows]) for rows in passes]
+        order = torch.cat(passes)
+        inverse = torch.empty_like(order)
+        inverse[order] = torch.arange(len(order), device=order.device)
+        return {key: torch.cat([part[key] for part in parts])[inverse] for key in parts[0]}

@@ -63,12 +63,13 @@ class NetworkConfig:
     image_size: int  # 0: the backbone's (:attr:`input_size`)
     head_widths: tuple[int, ...]
     bin_delta_width: int
+    batch_statistics: str  # source | batch | category (manifests/train.toml)
 
     @classmethod
     def from_table(cls, table: dict) -> NetworkConfig:
         return cls(backbone=table["backbone"], pretrained=table["pretrained"], weights=table["weights"],
                    freeze=table["freeze"], image_size=table["image_size"], head_widths=tuple(table["head_widths"]),
-                   bin_delta_width=table["bin_delta_width"])
+                   bin_delta_width=table["bin_delta_width"], batch_statistics=table["batch_statistics"])
 
     @property
     def input_size(self) -> int:

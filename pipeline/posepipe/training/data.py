@@ -204,7 +204,8 @@ class TrainDataset:
     """``dataset[(source, row)] -> dict`` of numpy arrays: ``image`` uint8 (S, S, 3) at the
     network's size, ``category``, ``target`` (d,), ``label``, ``soft_label`` (K,) (zeros when
     unused): :meth:`TrainingData.sample`, i.e. the ``posepipe.datasets`` dataset's
-    ``sample(row)``. Files are opened lazily in each process (h5py handles do not survive fork)."""
+    ``sample(row)``; and ``source`` (the training loop's forward passes). Files are opened
+    lazily in each process (h5py handles do not survive fork)."""
 
     def __init__(self, data: TrainingData):
         self.data = data
@@ -214,7 +215,7 @@ class TrainDataset:
 
     def __getitem__(self, key: tuple[int, int]) -> dict:
         source, row = key
-        return self.data.sample(source, row)
+        return {**self.data.sample(source, row), "source": np.int64(source)}
 
 
 # --------------------------------------------------------------------------- in-memory batches
@@ -279,4 +280,5 @@ class MemoryData:
         idx = self.index(items)
         soft = self.soft[idx] if self.soft is not None else torch.zeros(len(idx), self.k)
         return {"image": self.images[idx], "category": self.category[idx], "target": self.target[idx],
-                "label": self.label[idx], "soft_label": soft}
+                "label": self.label[idx], "soft_label": soft,
+                "source": torch.tensor([source for source, _ in items], dtype=torch.int64)}

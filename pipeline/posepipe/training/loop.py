@@ -24,7 +24,7 @@ import torch
 
 from posepipe.core.files import write_bytes_atomically
 from posepipe.core.progress import progress
-from posepipe.datasets.sampler import epoch_batches, rank_categories, steps_per_epoch
+from posepipe.datasets.sampler import REAL, RENDERED, epoch_batches, rank_categories, steps_per_epoch
 from posepipe.io.contracts import MODEL_FILE
 from posepipe.io.runs import HISTORY_FILE, TRIAL_MANIFEST
 from posepipe.models.heads import GroupedBatchNorm1d
@@ -491,7 +491,7 @@ class _Trial:
         category = batch["category"].to(device)
         target = batch["target"].to(device)
         with self.autocast():
-            outputs = self.train_model(images, category)
+            outputs = self.train_model(images, category, self.passes(batch["source"]))
         # losses, geodesic distances and log / exp maps in float32 whatever the precision
         outputs = {key: v.float() for key, v in outputs.items()}
         sample_centers = self.centers[category] if self.centers.shape[1] else None
@@ -511,6 +511,15 @@ class _Trial:
 
             dist.all_reduce(total_loss)
         return float(total_loss) / self.global_batch, error
+
+    def passes(self, source: torch.Tensor) -> list[torch.Tensor] | None:
+        """The forward passes of a batch (``network.batch_statistics``): with ``source`` one a
+        training source present (rendered, then real; index tensors made on the host from the
+        batch's ``source``), else None (one pass)."""
+        if self.config.network.batch_statistics != "source":
+            return None
+        rows = [torch.nonzero(source == value).squeeze(1) for value in (RENDERED, REAL)]
+        return [r.to(self.setup.device, non_blocking=True) for r in rows if len(r)]
 
     def images(self, batch: dict, epoch: int, step: int) -> torch.Tensor:
         """The batch's images as the network's input: augmented (``[augment]``) in [0, 1], then

@@ -27,6 +27,7 @@ def network_config(config: TrainConfig, classes: list[str], k: int) -> dict:
         "family": kind.family, "per_bin": kind.per_bin, "classes": list(classes), "k": int(k),
         "backbone": net.backbone, "image_size": net.input_size,
         "head_widths": list(net.head_widths), "bin_delta_width": int(net.bin_delta_width),
+        "batch_statistics": net.batch_statistics,
     }
 
 
