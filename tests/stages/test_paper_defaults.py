@@ -49,6 +49,17 @@ def test_dictionary_default_is_one_shared_dictionary_with_the_rule_gamma(workdir
         assert sorted(k for k in fh if not k.startswith("_")) == ["aeroplane", "car"]
 
 
+def test_a_shared_dictionary_of_the_papers_size_is_fit_by_full_k_means():
+    """The released code's KMeans on every rendered target (Render-for-CNN: ~2.4 M): no
+    MiniBatchKMeans below that by default, whatever the stage's other defaults."""
+    from posepipe.core.manifest import effective_manifest
+    from posepipe.stages.dictionary import STAGE, config_of
+
+    config = config_of(effective_manifest(STAGE))
+    assert not config.per_class and config.metric == "euclidean"
+    assert config.kmeans.minibatch_above >= 2_400_000
+
+
 def test_mx_defaults_are_the_papers():
     from posepipe.stages.train import defaults
 

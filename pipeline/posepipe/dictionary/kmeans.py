@@ -260,7 +260,7 @@ class KMeansSettings:
     n_init: int = 4
     max_iter: int = 300
     tol: float = 1e-4
-    minibatch_above: int = 50000
+    minibatch_above: int = 10_000_000  # above the Render-for-CNN set (2.4 M): full K-Means, the released code's
     batch_size: int = 4096
 
 
