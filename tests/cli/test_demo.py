@@ -88,7 +88,8 @@ def test_bad_warmup_models_are_one_error_line_before_any_stage(tmp_path, table, 
 
 def test_a_manifest_file_replaces_the_warmup_models_table(tmp_path):
     """``warmup_models`` in a ``--manifest`` file is the whole table: it can name any model, or
-    none (``{}``: rg from scratch), instead of merging into the default's ``rg = "re"``."""
+    none (``{}``: the model files' warm-ups only, rg's own re epoch among them), instead of merging
+    into the default's ``rg = "re"``."""
     from posepipe.cli import demo
 
     def rg_warmup(text):
@@ -99,8 +100,8 @@ def test_a_manifest_file_replaces_the_warmup_models_table(tmp_path):
         return settings["warmup_models"], trains["rg"]["loss.warmup_epochs"], trains["mg+"].get("loss.warmup_model")
 
     assert rg_warmup("seed = 0") == ({"rg": "re"}, 1, "ms+")
-    assert rg_warmup("warmup_models = {}") == ({}, 0, "ms+")
-    assert rg_warmup('warmup_models = { "mg+" = "ms+", rg = "" }') == ({"mg+": "ms+", "rg": ""}, 0, "ms+")
+    assert rg_warmup("warmup_models = {}") == ({}, 1, "ms+")  # rg.toml: one epoch of re first
+    assert rg_warmup('warmup_models = { "mg+" = "ms+", rg = "" }') == ({"mg+": "ms+", "rg": ""}, 1, "ms+")
 
 
 def test_model_warmup_spends_half_the_budget_on_the_warmup_loss(tmp_path):

@@ -67,9 +67,14 @@ def test_mx_defaults_are_the_papers():
     assert mx["loss"]["gamma"] == "dictionary" and mx["loss"]["k"] == 16
     assert defaults({"model": "mx+"})["loss"]["gamma"] == "dictionary"
     assert mxp["loss"]["gamma"] == 10.0 and mxp["loss"]["k"] == 100
-    for model, warm in (("mx", "ms"), ("mx+", "ms+"), ("mxp", "ms"), ("mxp+", "ms+"), ("mg+", "ms+")):
+    for model, warm in (("mx", "ms"), ("mx+", "ms+"), ("mg+", "ms+")):
         m = defaults({"model": model})
         assert (m["loss"]["warmup_model"], m["loss"]["warmup_epochs"], m["loss"]["warmup_alpha"]) == (warm, 1, 1.0)
+    for model in ("mxp", "mxp+"):  # the released code's M_XP scripts have no warm-up
+        assert defaults({"model": model})["loss"]["warmup_model"] == ""
+    rg = defaults({"model": "rg"})["loss"]  # learnGeodesicRegressionModel.py: one MSE epoch first
+    assert (rg["warmup_model"], rg["warmup_epochs"]) == ("re", 1)
+    assert defaults({"model": "mg+"})["epochs"] == 3  # the released scripts' num_epochs
     assert mg["loss"]["alpha"] == 10.0 and mg["optim"]["restart_per_phase"] is False
 
 

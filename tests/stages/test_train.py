@@ -46,7 +46,7 @@ def test_every_model_trains_and_writes_its_run(workdir, model):
     assert info["model"] == model and info["convention"] == "camera" and info["classes"] == ["aeroplane", "car"]
     assert info["image_size"] == 16 and info["backbone"] == "small"
     history = json.loads((run / "trial-0" / "history.json").read_text())["epochs"]
-    warm = {"mg": "ms", "mg+": "ms+", "mr": "ms", "mr+": "ms+", "mx": "ms", "mx+": "ms+", "mxp": "ms", "mxp+": "ms+"}
+    warm = {"rg": "re", "mg": "ms", "mg+": "ms+", "mr": "ms", "mr+": "ms+", "mx": "ms", "mx+": "ms+"}
     assert [e["model"] for e in history] == ([warm[model]] if model in warm else []) + [model]
     assert all(np.isfinite(e["loss"]) for e in history)
     # one Adam, one schedule across warm-up and the model's epochs (the released code)

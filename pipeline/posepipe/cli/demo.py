@@ -41,8 +41,8 @@ def model_budget(model: str, s: dict) -> tuple[str, int, int]:
     """(warm-up model, warm-up epochs, steps an epoch) of ``model`` in the demo's budget of
     ``epochs x steps_per_epoch`` steps. With ``model_warmup`` a model starts from the warm-up of
     ``warmup_models`` (model -> warm-up model, one epoch: re before rg) or else of its model file
-    (``manifests/models/<model>.toml``: one epoch of ms / ms+ for mg, mg+, mr, mr+, mx, mx+, mxp,
-    mxp+, as the paper), and the epochs are shortened to fit the warm-up in the same budget; else,
+    (``manifests/models/<model>.toml``: one epoch of ms / ms+ for mg, mg+, mr, mr+, mx, mx+, as the paper, re for rg,
+    as the released code), and the epochs are shortened to fit the warm-up in the same budget; else,
     or without either, no warm-up ("", 0, the whole budget)."""
     warm_model, warm = "", 0
     if s["model_warmup"]:
