@@ -362,3 +362,18 @@ def test_training_batch_error_is_the_median_geodesic_angle_in_degrees():
     expected = np.degrees(np.median((Rotation.from_rotvec(centers[best].numpy()).inv() * true).magnitude()))
     per_sample = centers[None].expand(9, 4, 3)  # each sample's class's centres, as the loop passes them
     assert train_error_deg("mg", "axis-angle", outputs, target, per_sample) == pytest.approx(expected, abs=1e-9)
+
+
+def test_batch_statistics_reach_the_training_forward(workdir):
+    """``network.batch_statistics``: one forward per source (the default), one pass with every
+    category's network on the whole batch, or one pass with each category's own samples: each is
+    another BatchNorm normalisation, so the first step's loss differs between the three."""
+    from posepipe.stages.train import defaults
+
+    assert defaults({"model": "mg"})["network"]["batch_statistics"] == "source"
+    first = {}
+    for mode in ("source", "batch", "category"):
+        v = values("mg", loss__warmup_epochs=0, network__batch_statistics=mode, name=mode)
+        run = Path(execute_stage("train", workdir, values=v).output)
+        first[mode] = json.loads((run / "trial-0" / "history.json").read_text())["epochs"][0]["step_losses"][0]
+    assert len(set(first.values())) == 3, first
