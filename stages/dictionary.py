@@ -267,7 +267,7 @@ STAGE = Stage(
         "gamma": Check(min=0.0),
     },
     examples="""\
-posepipe dictionary                          # K = 200 per class on rendered.h5; labels rendered + jitter
+posepipe dictionary                          # K = 200 shared by all classes on rendered.h5; labels rendered + jitter
 posepipe dictionary --label ""               # rendered.h5 only
 posepipe dictionary --repr quaternion --metric geodesic --label crops,jitter
 posepipe dictionary --source real --shared --k 100
