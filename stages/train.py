@@ -284,8 +284,8 @@ STAGE = Stage(
         Option(("--freeze/--no-freeze",), "network.freeze", "Keep the feature network fixed."),
         Option(("--image-size",), "network.image_size", "Input size (0: the backbone's).", metavar="PX"),
         Option(("--batch-statistics",), "network.batch_statistics", "What BatchNorm normalises over in training: "
-               "each image source's half of the batch, every category's network over all of it (source, the released "
-               "code's), the whole batch (batch) or each category's own samples (category).",
+               "the whole batch, every category's network over all of it (batch, the default), each image source's "
+               "half, one pass each (source, the released scripts' passes) or each category's own samples (category).",
                choices=("source", "batch", "category")),
         Option(("--sources",), "data.sources", "Training images: both, rendered only or real only.",
                choices=("both", "rendered", "real")),

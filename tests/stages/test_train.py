@@ -365,12 +365,12 @@ def test_training_batch_error_is_the_median_geodesic_angle_in_degrees():
 
 
 def test_batch_statistics_reach_the_training_forward(workdir):
-    """``network.batch_statistics``: one forward per source (the default), one pass with every
-    category's network on the whole batch, or one pass with each category's own samples: each is
+    """``network.batch_statistics``: one pass with every category's network on the whole batch (the
+    default), one forward per source, or one pass with each category's own samples: each is
     another BatchNorm normalisation, so the first step's loss differs between the three."""
     from posepipe.stages.train import defaults
 
-    assert defaults({"model": "mg"})["network"]["batch_statistics"] == "source"
+    assert defaults({"model": "mg"})["network"]["batch_statistics"] == "batch"
     first = {}
     for mode in ("source", "batch", "category"):
         v = values("mg", loss__warmup_epochs=0, network__batch_statistics=mode, name=mode)

@@ -37,7 +37,8 @@ def manifest(model: str = "mg+", **dotted) -> dict:
 # a valid value other than the default for each string setting of mg+
 OTHER_TEXT = {"repr": "quaternion", "convention": "paper", "name": "again", "device": "cpu", "precision": "fp32",
               "data.sources": "real", "network.backbone": "small", "network.pretrained": "none",
-              "network.weights": "w.pt", "loss.gamma": "dictionary", "loss.warmup_model": "mg+",
+              "network.weights": "w.pt", "network.batch_statistics": "category", "loss.gamma": "dictionary",
+              "loss.warmup_model": "mg+",
               "optim.name": "adamw", "optim.schedule": "cosine"}
 OTHER_LIST = {"data.classes": ["car"], "network.head_widths": [8, 4], "monitor.splits": ["train"]}
 

@@ -178,7 +178,8 @@ def test_train_stage_batches_are_the_public_samplers_items(tmp_path, monkeypatch
     monkeypatch.setattr(loop, "epoch_batches", recording_batches)
     monkeypatch.setattr(PoseNetwork, "unit_float", recording_unit_float)
     execute_stage("train", tmp_path, values={"model": "mxp", **SMALL, "seed": seed, "data.per_category": r,
-                                             "data.steps_per_epoch": steps, "data.preload": preload})
+                                             "data.steps_per_epoch": steps, "data.preload": preload,
+                                             "loss.warmup_model": "ms", "loss.warmup_epochs": 1})
     assert len(drawn) == 2 and len(calls) == len(images) == 2 * steps  # ms warm-up epoch, then mxp
 
     wd = open_workdir(tmp_path, dictionary="dictionary.h5", image_size=16)
