@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/demo_levers.py --workdir /tmp/demo-levers
     .venv/bin/python bench/demo_levers.py --workdir /tmp/demo-levers-r600 --rendered 600 --levers plain
+    .venv/bin/python bench/demo_levers.py --workdir W --models re,ms+,mx+ --levers plain --steps 300
 
 The demo's settings (``manifests/demo.toml``, table ``full``, without its ``model_warmup``: the
 base every lever here, that one included, was measured from) with two changes to its data, so
@@ -9,7 +10,8 @@ that nothing here is the demo's own test: another seed of the synthetic data (``
 default 1: other procedural CAD models, other photos, other renders) and a larger val split
 (``--val-fraction`` of the Pascal part goes to val instead of the demo's 0.1: with 0.5, 60 val
 images a class, 883 objects; the rest is a test split nothing here reads). Trains each of
-``--models`` (default mg and mg+, the pair the demo cannot tell apart) with each lever of
+``--models`` (default mg and mg+, the pair the demo cannot tell apart; any of the 17 models, each
+on the demo's one K = 16 dictionary) with each lever of
 ``--levers`` on the demo's recipe, side by side (``--at-once`` trainings at a time, 1 torch
 thread each, as the demo), with the held-out monitor on val only, then scores every run with
 ``evaluate --split val``. Levers (the train stage's ``[augment]`` table; 1 trial each):
@@ -90,11 +92,15 @@ def main() -> int:
     parser.add_argument("--val-fraction", type=float, default=0.5, help="share of the Pascal part in val")
     parser.add_argument("--rendered", type=int, default=0, help="renders a class (0: the demo's)")
     parser.add_argument("--at-once", type=int, default=4, help="trainings at a time")
+    parser.add_argument("--steps", type=int, default=0, help="steps of each training (0: the demo's 600)")
     args = parser.parse_args()
     levers = args.levers
     settings = dict(demo_settings(quick=False))
+    settings["models"] = args.models.split(",")  # any of the models, not only the demo's five
     settings["model_warmup"] = False  # the base the levers were measured from; ms-warmup is the demo's model_warmup
     settings["pascal_val_fraction"] = 1.0 - args.val_fraction  # the demo.toml key is the test share
+    if args.steps:
+        settings["steps_per_epoch"] = args.steps
     if args.rendered:
         settings["rendered_per_class"] = args.rendered
     plan = demo_plan(settings)
