@@ -18,7 +18,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 
 SMALL = {"network.backbone": "small", "network.image_size": 16, "network.head_widths": [32, 16],
          "network.bin_delta_width": 8, "epochs": 1, "data.steps_per_epoch": 2, "data.workers": 0,
-         "device": "cpu", "loss.k": 4}
+         "device": "cpu", "loss.k": 4, "data.dictionary": "dictionary.h5"}
 
 
 @pytest.fixture
@@ -49,6 +49,17 @@ def test_dictionary_default_is_one_shared_dictionary_with_the_rule_gamma(workdir
         assert sorted(k for k in fh if not k.startswith("_")) == ["aeroplane", "car"]
 
 
+def test_a_shared_dictionary_of_the_papers_size_is_fit_by_full_k_means():
+    """The released code's KMeans on every rendered target (Render-for-CNN: ~2.4 M): no
+    MiniBatchKMeans below that by default, whatever the stage's other defaults."""
+    from posepipe.core.manifest import effective_manifest
+    from posepipe.stages.dictionary import STAGE, config_of
+
+    config = config_of(effective_manifest(STAGE))
+    assert not config.per_class and config.metric == "euclidean"
+    assert config.kmeans.minibatch_above >= 2_400_000
+
+
 def test_mx_defaults_are_the_papers():
     from posepipe.stages.train import defaults
 
@@ -56,9 +67,14 @@ def test_mx_defaults_are_the_papers():
     assert mx["loss"]["gamma"] == "dictionary" and mx["loss"]["k"] == 16
     assert defaults({"model": "mx+"})["loss"]["gamma"] == "dictionary"
     assert mxp["loss"]["gamma"] == 10.0 and mxp["loss"]["k"] == 100
-    for model, warm in (("mx", "ms"), ("mx+", "ms+"), ("mxp", "ms"), ("mxp+", "ms+"), ("mg+", "ms+")):
+    for model, warm in (("mx", "ms"), ("mx+", "ms+"), ("mg+", "ms+")):
         m = defaults({"model": model})
         assert (m["loss"]["warmup_model"], m["loss"]["warmup_epochs"], m["loss"]["warmup_alpha"]) == (warm, 1, 1.0)
+    for model in ("mxp", "mxp+"):  # the released code's M_XP scripts have no warm-up
+        assert defaults({"model": model})["loss"]["warmup_model"] == ""
+    rg = defaults({"model": "rg"})["loss"]  # learnGeodesicRegressionModel.py: one MSE epoch first
+    assert (rg["warmup_model"], rg["warmup_epochs"]) == ("re", 1)
+    assert defaults({"model": "mg+"})["epochs"] == 3  # the released scripts' num_epochs
     assert mg["loss"]["alpha"] == 10.0 and mg["optim"]["restart_per_phase"] is False
 
 

@@ -17,7 +17,7 @@ from posepipe.testing.train_fixtures import write_fixture
 
 SMALL = {"network.backbone": "small", "network.image_size": 16, "network.head_widths": [32, 16],
          "network.bin_delta_width": 8, "epochs": 1, "data.steps_per_epoch": 2, "data.workers": 0,
-         "device": "cpu", "loss.k": 4}
+         "device": "cpu", "loss.k": 4, "data.dictionary": "dictionary.h5"}
 
 
 def values(model, **extra):
@@ -46,7 +46,7 @@ def test_every_model_trains_and_writes_its_run(workdir, model):
     assert info["model"] == model and info["convention"] == "camera" and info["classes"] == ["aeroplane", "car"]
     assert info["image_size"] == 16 and info["backbone"] == "small"
     history = json.loads((run / "trial-0" / "history.json").read_text())["epochs"]
-    warm = {"mg": "ms", "mg+": "ms+", "mr": "ms", "mr+": "ms+", "mx": "ms", "mx+": "ms+", "mxp": "ms", "mxp+": "ms+"}
+    warm = {"rg": "re", "mg": "ms", "mg+": "ms+", "mr": "ms", "mr+": "ms+", "mx": "ms", "mx+": "ms+"}
     assert [e["model"] for e in history] == ([warm[model]] if model in warm else []) + [model]
     assert all(np.isfinite(e["loss"]) for e in history)
     # one Adam, one schedule across warm-up and the model's epochs (the released code)
@@ -362,3 +362,18 @@ def test_training_batch_error_is_the_median_geodesic_angle_in_degrees():
     expected = np.degrees(np.median((Rotation.from_rotvec(centers[best].numpy()).inv() * true).magnitude()))
     per_sample = centers[None].expand(9, 4, 3)  # each sample's class's centres, as the loop passes them
     assert train_error_deg("mg", "axis-angle", outputs, target, per_sample) == pytest.approx(expected, abs=1e-9)
+
+
+def test_batch_statistics_reach_the_training_forward(workdir):
+    """``network.batch_statistics``: one pass with every category's network on the whole batch (the
+    default), one forward per source, or one pass with each category's own samples: each is
+    another BatchNorm normalisation, so the first step's loss differs between the three."""
+    from posepipe.stages.train import defaults
+
+    assert defaults({"model": "mg"})["network"]["batch_statistics"] == "batch"
+    first = {}
+    for mode in ("source", "batch", "category"):
+        v = values("mg", loss__warmup_epochs=0, network__batch_statistics=mode, name=mode)
+        run = Path(execute_stage("train", workdir, values=v).output)
+        first[mode] = json.loads((run / "trial-0" / "history.json").read_text())["epochs"][0]["step_losses"][0]
+    assert len(set(first.values())) == 3, first

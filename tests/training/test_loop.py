@@ -19,7 +19,7 @@ from helpers.device_reads import DeviceRead, DeviceTensor, on_device
 
 SMALL = {"model": "mg+", "network.backbone": "small", "network.image_size": 16, "network.head_widths": [16, 8],
          "network.bin_delta_width": 4, "epochs": 2, "data.steps_per_epoch": 3, "data.workers": 0,
-         "device": "cpu", "loss.k": 4, "loss.warmup_epochs": 0, "seed": 3}
+         "device": "cpu", "loss.k": 4, "data.dictionary": "dictionary.h5", "loss.warmup_epochs": 0, "seed": 3}
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 

@@ -204,7 +204,8 @@ class TrainDataset:
     """``dataset[(source, row)] -> dict`` of numpy arrays: ``image`` uint8 (S, S, 3) at the
     network's size, ``category``, ``target`` (d,), ``label``, ``soft_label`` (K,) (zeros when
     unused): :meth:`TrainingData.sample`, i.e. the ``posepipe.datasets`` dataset's
-    ``sample(row)``. Files are opened lazily in each process (h5py handles do not survive fork)."""
+    ``sample(row)``; and ``source`` (the training loop's forward passes). Files are opened
+    lazily in each process (h5py handles do not survive fork)."""
 
     def __init__(self, data: TrainingData):
         self.data = data
@@ -214,7 +215,7 @@ class TrainDataset:
 
     def __getitem__(self, key: tuple[int, int]) -> dict:
         source, row = key
-        return self.data.sample(source, row)
+        return {**self.data.sample(source, row), "source": np.int64(source)}
 
 
 # --------------------------------------------------------------------------- in-memory batches
@@ -329,7 +330,8 @@ class MemoryData:
         else:
             soft = torch.zeros(len(idx), self.k, device=self.device, pin_memory=self.pinned)
         return {"image": gather(self.images), "category": self.category[idx], "target": gather(self.target),
-                "label": gather(self.label), "soft_label": soft}
+                "label": gather(self.label), "soft_label": soft,
+                "source": torch.tensor([source for source, _ in items], dtype=torch.int64)}
 
 
 def _gather_pinned(source, idx):
