@@ -16,18 +16,14 @@ from posepipe.core.stage import Check, Option, Stage
 from posepipe.core.tables import text_table
 from posepipe.io import contracts as C
 from posepipe.io.h5 import recorded_root, stored_root
-from posepipe.io.handover import handover_for
 from posepipe.io.image_stacks import CODECS
 from posepipe.names import CROP_MODES as MODES
 from posepipe.pascal3d.crops import (
     CropSelection,
     CropSettings,
-    crop_images,
-    crop_tasks,
+    cut_crops,
     fill_focal,
-    image_jobs,
     read_crop_objects,
-    write_crops,
 )
 from posepipe.pascal3d.layout import CLASSES
 
@@ -96,15 +92,9 @@ def run(manifest: dict, inputs) -> dict:
     objects = read_crop_objects(annotations, selection(manifest), clip_boxes=bool(manifest["clip_boxes"]))
     if crop.mode == "perspective":
         fill_focal(objects, manifest["focal_pixels"])
-    jobs = image_jobs(objects, root, crop)
     attrs = {"annotations": stored_root(annotations, inputs.workdir), "root": stored_root(root, inputs.workdir)}
-    # workers in other processes hand their encoded crops over in ring or shard files, not in the results
-    with handover_for(inputs.output, inputs.runner) as handover:
-        tasks = crop_tasks(jobs, handover)
-        results = inputs.runner.map(crop_images, tasks, desc="cropping", unit="image", sizes=[len(t) for t in tasks],
-                                       pre_dispatch="all")
-        write_crops(inputs.output, objects, results, crop, attrs)
-    return {"summary": _summary(objects, len(jobs), crop),
+    images = cut_crops(objects, root, crop, inputs.runner, inputs.output, attrs)
+    return {"summary": _summary(objects, images, crop),
             "attrs": {"crops": len(objects), "size": crop.size, "mode": crop.mode}}
 
 

@@ -632,9 +632,7 @@ def cut_crops(annotations: Path, rows: np.ndarray, out: Path, root: Path | None,
     objects = cropping.read_crop_objects(annotations, np.sort(rows), clip_boxes=clip_boxes)
     if settings.mode == "perspective":
         cropping.fill_focal(objects, focal_pixels)
-    jobs = cropping.image_jobs(objects, Path(root), settings)
-    results = runner.map(cropping.crop_image_objects, jobs, desc="cutting test-set crops", unit="image")
-    cropping.write_crops(out, objects, results, settings, {})
+    cropping.cut_crops(objects, Path(root), settings, runner, out, {}, desc="cutting test-set crops")
     return out
 
 

@@ -26,7 +26,7 @@ from posepipe.core.errors import InputError
 from posepipe.geometry.so3 import rotation_columns, rotmat_to_viewpoint, viewpoint_to_rotmat
 from posepipe.io import contracts as C
 from posepipe.io.h5 import read_strings, write_strings
-from posepipe.io.handover import INLINE, Handed, Handover, Receiver
+from posepipe.io.handover import INLINE, Handed, Handover, Receiver, handover_for
 from posepipe.io.image_stacks import create_image_stack, encode_chunk, write_chunk
 from posepipe.names import ANGLE_KEYS
 
@@ -238,6 +238,22 @@ def crop_image_objects(job: ImageJob) -> list[tuple]:
             letterbox(crop, box, settings.size, settings.fill)
         out.append((k, encode_chunk(cv2.cvtColor(crop, cv2.COLOR_BGR2RGB), settings.codec), homography, turn))
     return out
+
+
+def cut_crops(objects: CropObjects, root: Path, settings: CropSettings, runner, output: Path, attrs: dict,
+              desc: str = "cropping") -> int:
+    """Cut ``objects`` from their images under ``root`` into the crops-format file ``output``
+    (root attributes ``attrs``) on ``runner`` (:class:`posepipe.core.parallel.Runner`), and
+    return the number of images read: workers in other processes hand their encoded crops over
+    in ring or shard files (:mod:`posepipe.io.handover`), not in the results; the file's bytes
+    do not depend on the runner."""
+    jobs = image_jobs(objects, root, settings)
+    with handover_for(output, runner) as handover:
+        tasks = crop_tasks(jobs, handover)
+        results = runner.map(crop_images, tasks, desc=desc, unit="image", sizes=[len(t) for t in tasks],
+                             pre_dispatch="all")
+        write_crops(output, objects, results, settings, attrs)
+    return len(jobs)
 
 
 def _write_targets(group: h5py.Group, rotation: np.ndarray, angles: tuple[np.ndarray, np.ndarray, np.ndarray],
