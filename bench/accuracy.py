@@ -283,9 +283,9 @@ def prepare_data(cfg: dict, workdir: Path, runner: Runner, log) -> None:
                                           "heldout_cad": d["heldout_cad"], "pascal_heldout_only": True,
                                           "pascal_fraction": d["pascal_fraction"],
                                           "pascal_val_fraction": d["pascal_val_fraction"]}, runner)
+    step(log, "prepare-pascal3d", workdir, {}, runner)  # synth renderforcnn's views: annotations.h5's training objects
     step(log, "synth-renderforcnn", workdir, {"classes": CLASSES, "per_class": d["rendered_per_class"],
                                               "seed": d["seed"], "heldout_cad": d["heldout_cad"]}, runner)
-    step(log, "prepare-pascal3d", workdir, {}, runner)
     step(log, "prepare-renderforcnn", workdir, {"size": d["size"]}, runner)
     step(log, "crop", workdir, {"size": d["size"]}, runner)
     step(log, "jitter", workdir, {"size": d["size"], "materialize": cfg.get("materialize", True)}, runner)

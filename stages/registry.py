@@ -18,10 +18,10 @@ from posepipe.core.registry import Entry, Registry
 REGISTRY = Registry((
     Entry("synth-pascal3d", "posepipe.stages.synth_pascal3d", ("synth", "pascal3d"),
           "Write a synthetic dataset in the PASCAL3D+ release 1.1 on-disk format."),
-    Entry("synth-renderforcnn", "posepipe.stages.synth_renderforcnn", ("synth", "renderforcnn"),
-          "Write synthetic rendered images in the Render-for-CNN layout and naming."),
     Entry("prepare-pascal3d", "posepipe.stages.prepare_pascal3d", ("prepare", "pascal3d"),
           "Read a PASCAL3D+ release (annotations, CAD models, splits) into annotations.h5."),
+    Entry("synth-renderforcnn", "posepipe.stages.synth_renderforcnn", ("synth", "renderforcnn"),
+          "Render Render-for-CNN's training images (ShapeNet or built-in models) in its layout and naming."),
     Entry("prepare-renderforcnn", "posepipe.stages.prepare_renderforcnn", ("prepare", "renderforcnn"),
           "Index and resize Render-for-CNN images into rendered.h5."),
     Entry("crop", "posepipe.stages.crop", ("crop",),

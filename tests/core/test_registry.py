@@ -23,7 +23,7 @@ def test_registry_is_swapped_and_restored(toy):
 
 
 def test_default_registry_is_the_chain_of_the_ten_stages():
-    assert registry.default().chain() == ["synth-pascal3d", "synth-renderforcnn", "prepare-pascal3d",
+    assert registry.default().chain() == ["synth-pascal3d", "prepare-pascal3d", "synth-renderforcnn",
                                         "prepare-renderforcnn", "crop", "jitter", "dictionary", "train",
                                         "evaluate", "report"]
     assert registry.current() is registry.default()

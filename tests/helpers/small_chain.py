@@ -29,8 +29,8 @@ RUN = f"{MODEL}-axis-angle"
 # The chain of `posepipe demo --quick` with one model: every stage, small and fast.
 CHAIN: list[tuple[str, dict]] = [
     ("synth-pascal3d", {"per_class": 8, "classes": CLASSES, "seed": 0}),
-    ("synth-renderforcnn", {"per_class": 24, "classes": CLASSES, "seed": 0}),
     ("prepare-pascal3d", {}),
+    ("synth-renderforcnn", {"per_class": 24, "classes": CLASSES, "seed": 0, "resolution_percentage": 12}),
     ("prepare-renderforcnn", {"size": SIZE}),
     ("crop", {"size": SIZE}),
     ("jitter", {"size": SIZE}),

@@ -11,7 +11,7 @@ from posepipe.core.registry import chain_order
 from posepipe.stages.registry import REGISTRY
 
 # the order `posepipe run` and `posepipe status` follow, written out: the oracle for the derived one
-CHAIN = ["synth-pascal3d", "synth-renderforcnn", "prepare-pascal3d", "prepare-renderforcnn", "crop", "jitter",
+CHAIN = ["synth-pascal3d", "prepare-pascal3d", "synth-renderforcnn", "prepare-renderforcnn", "crop", "jitter",
          "dictionary", "train", "evaluate", "report"]
 
 

@@ -316,6 +316,21 @@ def _dataset_root_of(stage: Stage, plan, workdir: Path) -> Path | None:
     return stage.dataset_root(plan.manifest, workdir)
 
 
+def _interrupted(stage: Stage, plan, workdir: Path) -> str:
+    """A stage's note on the work an interrupted run kept (``Stage.progress``): the run with the
+    planned settings, else the latest one with other settings (flags, a --manifest file)."""
+    from posepipe.core.executor import scratch_folder
+
+    assert stage.progress is not None
+    own = scratch_folder(stage, workdir.absolute(), plan.key) if plan.key else None
+    if own is not None and own.is_dir():
+        return stage.progress(own) or ""
+    others = sorted(scratch_folder(stage, workdir.absolute(), "").parent.glob(f"{stage.name}-*"),
+                    key=lambda p: p.stat().st_mtime)
+    note = stage.progress(others[-1]) if others else None
+    return f"{note} (an interrupted run with other settings)" if note else ""
+
+
 def _in_chain_order(entries: tuple[registry.Entry, ...]) -> list[registry.Entry]:
     """The entries in chain order; in the registry's order when a stage cannot be imported (status
     then names it on its row)."""
@@ -362,6 +377,8 @@ def status_command(workdir, verbose):
                 try:
                     plan = plan_stage(stage, workdir, values, digests=digests)
                     state, why = status_of(stage, plan, workdir, digests)
+                    if stage.progress is not None and state != "up to date":
+                        why = "; ".join(part for part in (why, _interrupted(stage, plan, workdir)) if part)
                 except PosepipeError as exc:
                     rows.append((label, "-", "cannot plan", exc.line()))
                     continue

@@ -73,8 +73,10 @@ def demo_plan(s: dict) -> list[tuple[str, dict]]:
         ("synth-pascal3d", {"per_class": s["pascal_per_class"], "classes": classes, "seed": s["seed"],
                             "pascal_fraction": s["pascal_fraction"], "pascal_val_fraction": s["pascal_val_fraction"],
                             "pascal_heldout_only": s["heldout_only"]}),
-        ("synth-renderforcnn", {"per_class": s["rendered_per_class"], "classes": classes, "seed": s["seed"]}),
+        # after prepare pascal3d: synth renderforcnn draws its views from annotations.h5's training objects
         ("prepare-pascal3d", {}),
+        ("synth-renderforcnn", {"per_class": s["rendered_per_class"], "classes": classes, "seed": s["seed"],
+                                "resolution_percentage": s["rendered_resolution_percentage"]}),
         ("prepare-renderforcnn", {"size": s["size"]}),
         ("crop", {"size": s["size"]}),
         ("jitter", {"size": s["size"], "materialize": True, "grid.theta": list(s["jitter_theta"])}),

@@ -133,6 +133,11 @@ def plan_stage(stage: Stage | str, workdir: Path, values: dict | None = None, ma
     return plan
 
 
+def scratch_folder(stage: Stage, workdir: Path, key: str) -> Path:
+    """The folder that survives an interrupted run of ``stage`` with cache key ``key``."""
+    return Path(workdir) / ".posepipe" / "scratch" / f"{stage.name}-{key[:16]}"
+
+
 def _remove(path: Path) -> None:
     if path.is_dir() and not path.is_symlink():
         shutil.rmtree(path, ignore_errors=True)
@@ -215,7 +220,7 @@ def execute_stage(stage: Stage | str, workdir: Path | str, values: dict | None =
     tmp = output.parent / f"{TMP_PREFIX}{output.name}-{os.getpid()}"
     if stage.output_kind == "dir":
         tmp.mkdir()
-    scratch = workdir / ".posepipe" / "scratch" / f"{stage.name}-{plan.key[:16]}"
+    scratch = scratch_folder(stage, workdir, plan.key)
     inputs = StageInputs(paths=plan.inputs, output=tmp, final_output=output, workdir=workdir, scratch=scratch,
                          runner=runner, log=log, key=plan.key, verbose=verbose)
     start = time.monotonic()

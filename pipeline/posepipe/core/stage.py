@@ -132,6 +132,9 @@ class Stage:
     # is left out of the cache key (posepipe.core.manifest.key_manifest), so those outputs stay up to
     # date; any other value is part of the key like every other key.
     neutral: dict[str, Any] = field(default_factory=dict)
+    # For a stage whose interrupted runs keep their finished work in the scratch folder: a note on
+    # that work for `posepipe status` (how much is done), ``(scratch folder) -> str | None``.
+    progress: Callable[[Path], str | None] | None = None
 
     def output_path(self, manifest: dict) -> str:
         return self.output(manifest) if callable(self.output) else self.output
