@@ -8,7 +8,6 @@ Convention: degrees for angles; rotations act on column vectors (object to camer
 
 from __future__ import annotations
 
-from collections import Counter
 from pathlib import Path
 
 from posepipe.core.errors import InputError
@@ -17,7 +16,7 @@ from posepipe.core.tables import text_table
 from posepipe.io import contracts as C
 from posepipe.io.h5 import stored_root
 from posepipe.pascal3d.layout import CLASSES, RENDERFORCNN_DIR, SYNSETS
-from posepipe.pascal3d.renderforcnn import index_tree, resize_one, sample, write_rendered
+from posepipe.pascal3d.renderforcnn import TreeIndex, index_tree, plan_batches, resize_batch, write_rendered
 
 SHOWN_BAD_NAMES = 20  # badly named files listed one a line; the rest are counted
 
@@ -36,23 +35,22 @@ def _inputs(manifest: dict, workdir: Path) -> dict[str, Path]:
     return {"images": image_tree(manifest, workdir)}
 
 
-def _log_bad_names(bad: list[tuple[str, str]], tree: Path, log) -> None:
-    for rel, why in bad[:SHOWN_BAD_NAMES]:
-        log(f"warning: skipped {tree / rel}: {why}")
-    if len(bad) > SHOWN_BAD_NAMES:
-        log(f"warning: ... and {len(bad) - SHOWN_BAD_NAMES} more badly named files")
+def _log_bad_names(index: TreeIndex, log) -> None:
+    for rel, why in index.bad[:SHOWN_BAD_NAMES]:
+        log(f"warning: skipped {index.tree / rel}: {why}")
+    if index.bad_count > SHOWN_BAD_NAMES:
+        log(f"warning: ... and {index.bad_count - SHOWN_BAD_NAMES} more badly named files")
 
 
-def _summary(kept, found: dict[str, list], classes: list[str], size: int, bad: list, unreadable: int) -> str:
-    counts = Counter(e.cls for e in kept)
-    available = {c: len(v) for c, v in found.items()}
-    lines = [f"{len(kept)} rendered images, {size} x {size}", ""]
-    lines += text_table(["class", "found", "kept"], [[c, available[c], counts[c]] for c in classes if available[c]],
+def _summary(written: dict[str, int], index: TreeIndex, classes: list[str], size: int, unreadable: int) -> str:
+    lines = [f"{sum(written.values())} rendered images, {size} x {size}", ""]
+    lines += text_table(["class", "found", "kept"], [[c, index.count(c), written.get(c, 0)] for c in classes
+                                                     if index.count(c)],
                         min_widths=[max(len(c) for c in classes), 8, 8])
-    if bad or unreadable:
+    if index.bad_count or unreadable:
         lines += ["", "left out:"]
-        if bad:
-            lines.append(f"  {len(bad):6d}  badly named files")
+        if index.bad_count:
+            lines.append(f"  {index.bad_count:6d}  badly named files")
         if unreadable:
             lines.append(f"  {unreadable:6d}  unreadable images")
     return "\n".join(lines)
@@ -62,28 +60,28 @@ def run(manifest: dict, inputs) -> dict:
     tree = inputs.paths["images"]
     classes = [c for c in CLASSES if c in (manifest["classes"] or CLASSES)]
     size = int(manifest["size"])
-    found, bad = index_tree(tree, classes)
-    _log_bad_names(bad, tree, inputs.log)
-    entries = sample(found, int(manifest["per_class"]), int(manifest["seed"]))
-    if not entries:
+    index = index_tree(tree, classes)
+    _log_bad_names(index, inputs.log)
+    level = int(manifest["compression"])
+    batches, kept = plan_batches(index, int(manifest["per_class"]), int(manifest["seed"]), size, level)
+    if not batches:
         raise InputError("no Render-for-CNN images ({synset}/{md5}/{synset}_{md5}_a.._e.._t.._d...png)", path=tree,
                          hint="check --root; `posepipe synth renderforcnn` writes a synthetic tree")
-    level = int(manifest["compression"])
-    items = [(str(tree / e.path), size, level) for e in entries]
     unreadable = []
 
-    def skip(k: int, error: str) -> None:
+    def skip(error: str) -> None:
         if manifest["strict"]:
-            raise InputError(error.split(": ", 1)[-1], path=items[k][0])
+            raise InputError(error)
         inputs.log(f"warning: skipped {error}")
-        unreadable.append(k)
+        unreadable.append(error)
 
-    kept = write_rendered(inputs.output, entries, inputs.runner.map(resize_one, items, desc="resizing", unit="image"),
-                          size, level, stored_root(tree, inputs.workdir), skip)
-    if not kept:
+    results = inputs.runner.map(resize_batch, batches, desc="resizing", unit="batch")
+    written = write_rendered(inputs.output, batches, results, sum(kept.values()), size, level,
+                             stored_root(tree, inputs.workdir), skip)
+    if not sum(written.values()):
         raise InputError("no readable Render-for-CNN image", path=tree)
-    return {"summary": _summary(kept, found, classes, size, bad, len(unreadable)),
-            "attrs": {"images": len(kept), "bad_names": len(bad)}}
+    return {"summary": _summary(written, index, classes, size, len(unreadable)),
+            "attrs": {"images": sum(written.values()), "bad_names": index.bad_count}}
 
 
 STAGE = Stage(

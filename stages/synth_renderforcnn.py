@@ -325,6 +325,8 @@ STAGE = Stage(
                "the annotations (kde) or to the box itself (none)", choices=("kde", "none")),
         Option(("--backgrounds",), "backgrounds", "cluttered backgrounds from a folder of JPEG/PNG images, e.g. "
                "SUN2012's JPEGImages (default: posepipe's procedural ones)", metavar="DIR"),
+        Option(("--resolution-percentage",), "resolution_percentage", "render at PCT % of 1920 x 1080 (Render-for-CNN: "
+               "50, 960 x 540)", parse=int, metavar="PCT"),
         Option(("--strict",), "strict", "stop at the first model that fails to load instead of skipping it",
                is_flag=True),
         Option(("--builtin",), "builtin", "without --shapenet / --cad-root: the built-in models as a ShapeNet "

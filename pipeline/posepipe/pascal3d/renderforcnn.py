@@ -1,9 +1,18 @@
 """A Render-for-CNN image tree (``syn_images_cropped_bkg_overlaid``) indexed and resized into ``rendered.h5``.
 
-:func:`index_tree` finds the images of the 12 classes by their synset folders and parses their
-file names (:func:`parse_name`); :func:`sample` draws a seeded sample a class;
-:func:`resize_one` decodes and resizes one image (in worker processes); :func:`write_rendered`
-writes the file of docs/contracts.md ("rendered.h5").
+Built for the paper's 2.4 million images with bounded memory: nothing holds a list of the images.
+
+1. :func:`index_tree` walks the tree once (synset folders of the 12 classes, then every folder
+   below them, sorted; the images of a folder sorted by name) and keeps per folder only its
+   path and how many images in it have a Render-for-CNN name (:func:`parse_name`); badly named
+   files are counted (the first few kept for the log).
+2. :func:`plan_batches` draws the seeded ``--per-class`` sample as positions in each class's
+   image order and cuts every folder into work items of at most :data:`BATCH` images
+   (:class:`Batch`: the folder and the positions of its images to keep).
+3. :func:`resize_batch` (in the worker processes) lists its folder again, the same way, and
+   decodes, resizes and encodes its images.
+4. :class:`RenderedWriter` writes ``rendered.h5`` (docs/contracts.md) as the batches arrive:
+   each image's chunk and its row of every column (class, model, path, angles, rotations).
 
 Convention: degrees for angles; ``theta = wrap(-tilt)`` to (-180, 180]; rotations act on
     column vectors (object to camera), ``rotation`` camera and ``rotation_paper`` paper
@@ -12,9 +21,11 @@ Convention: degrees for angles; ``theta = wrap(-tilt)`` to (-180, 180]; rotation
 
 from __future__ import annotations
 
+import os
 import re
-from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 
 import h5py
@@ -22,7 +33,7 @@ import numpy as np
 
 from posepipe.core.errors import InputError
 from posepipe.geometry.so3 import rotation_columns, viewpoint_to_rotmat, wrap_degrees
-from posepipe.io.h5 import write_strings
+from posepipe.io.h5 import STR
 from posepipe.io.image_stacks import create_image_stack, encode_chunk, write_chunk
 from posepipe.names import ANGLE_KEYS, CONVENTIONS
 from posepipe.pascal3d.layout import CLASS_OF_SYNSET, CLASSES
@@ -31,15 +42,9 @@ NAME = re.compile(r"^(?P<synset>\d{8})_(?P<model>[0-9A-Za-z]+)_a(?P<a>-?\d+)_e(?
                   r"_d(?P<d>-?\d+)\.(?P<ext>png|jpg|jpeg|PNG|JPG|JPEG)$")
 EXTENSIONS = {".png", ".jpg", ".jpeg"}
 NUMBER_COLUMNS = ANGLE_KEYS + ("distance", "tilt")
-
-
-@dataclass(frozen=True)
-class Entry:
-    """One image kept for ``rendered.h5``: its class, path relative to the tree and name fields."""
-
-    cls: str
-    path: str
-    fields: dict
+BATCH = 256            # images a work item, at most (a folder of more is cut into several)
+ROWS_A_CHUNK = 16384   # HDF5 chunk of the columns, in rows
+SHOWN_BAD = 20         # badly named files kept for the log; the rest are counted
 
 
 def parse_name(name: str) -> dict | None:
@@ -56,97 +61,223 @@ def parse_name(name: str) -> dict | None:
             "distance": float(m.group("d"))}
 
 
-def _why_refused(rel: str, folder: str, cls: str | None, fields: dict | None) -> str | None:
-    """Why an image file of ``folder`` is left out, or None when it is kept."""
-    parts = Path(rel).parts
+def _why_refused(rel: str, synset: str, cls: str | None, fields: dict | None) -> str | None:
+    """Why an image file of the synset folder ``synset`` is left out, or None when it is kept."""
+    parts = rel.split("/")
     if fields is None:
         return "name is not {synset}_{md5}_a{az}_e{el}_t{tilt}_d{dist}.{png|jpg}"
     if cls is None:
-        return f"folder {folder} is not the synset of one of the 12 classes"
-    if fields["synset"] != folder or (len(parts) == 3 and fields["model"] != parts[1]):
+        return f"folder {synset} is not the synset of one of the 12 classes"
+    if fields["synset"] != synset or (len(parts) == 3 and fields["model"] != parts[1]):
         return "synset or model id in the name disagrees with its folders"
     return None
 
 
-def index_tree(tree: Path, classes: list[str]) -> tuple[dict[str, list[tuple[str, dict]]], list[tuple[str, str]]]:
-    """``({class: [(relative path, fields), ...] in path order}, [(relative path, why), ...] bad)``."""
-    found: dict[str, list] = {c: [] for c in classes}
-    bad: list[tuple[str, str]] = []
-    for synset_dir in sorted(p for p in tree.iterdir() if p.is_dir()):
+@lru_cache(maxsize=4)
+def folder_images(tree: str, folder: str) -> tuple[tuple[tuple[str, dict], ...], tuple[tuple[str, str], ...]]:
+    """The image files directly in ``tree/folder`` sorted by name: ``(kept (rel, fields), bad (rel, why))``.
+    The same function lists a folder for the index and for the workers, so both see one order."""
+    top = folder.split("/")[0]
+    cls = CLASS_OF_SYNSET.get(top)
+    kept, bad = [], []
+    with os.scandir(os.path.join(tree, folder)) as entries:
+        names = sorted(e.name for e in entries if e.is_file() and os.path.splitext(e.name)[1].lower() in EXTENSIONS)
+    for name in names:
+        rel = f"{folder}/{name}"
+        fields = parse_name(name)
+        why = _why_refused(rel, top, cls, fields)
+        if why is None:
+            kept.append((rel, fields))
+        else:
+            bad.append((rel, why))
+    return tuple(kept), tuple(bad)
+
+
+@dataclass
+class TreeIndex:
+    """What the walk keeps: per class its folders (relative) and their image counts, in walk
+    order; the badly named files (first :data:`SHOWN_BAD`, and how many in all)."""
+
+    tree: Path
+    folders: dict[str, list[tuple[str, int]]]
+    bad: list[tuple[str, str]] = field(default_factory=list)
+    bad_count: int = 0
+
+    def count(self, cls: str) -> int:
+        return sum(n for _, n in self.folders[cls])
+
+
+def _walk(tree: Path, synset: str):
+    """Folders below ``tree/synset`` (itself included), relative, top-down, sorted."""
+    for root, dirs, _ in os.walk(tree / synset):
+        dirs.sort()
+        yield Path(root).relative_to(tree).as_posix()
+
+
+def index_tree(tree: Path, classes: list[str]) -> TreeIndex:
+    """Walk the tree (see the module docstring, step 1); folders of synsets that are not one of the
+    12 classes count as badly named."""
+    index = TreeIndex(Path(tree), {c: [] for c in classes})
+    for synset_dir in sorted(p for p in Path(tree).iterdir() if p.is_dir()):
         cls = CLASS_OF_SYNSET.get(synset_dir.name)
         if cls is not None and cls not in classes:
             continue
-        for path in sorted(p for p in synset_dir.rglob("*") if p.is_file()):
-            if path.suffix.lower() not in EXTENSIONS:
-                continue  # e.g. a README or a .txt list beside the images
-            rel = path.relative_to(tree).as_posix()
-            fields = parse_name(path.name)
-            why = _why_refused(rel, synset_dir.name, cls, fields)
-            if why is None:
-                found[cls].append((rel, fields))
-            else:
-                bad.append((rel, why))
-    return found, bad
+        for folder in _walk(Path(tree), synset_dir.name):
+            kept, bad = folder_images(str(tree), folder)
+            folder_images.cache_clear()  # the walk reads each folder once; keep no listing
+            if bad:
+                index.bad += list(bad[:max(0, SHOWN_BAD - len(index.bad))])
+                index.bad_count += len(bad)
+            if kept and cls is not None:
+                index.folders[cls].append((folder, len(kept)))
+    return index
 
 
-def sample(found: dict[str, list], per_class: int, seed: int) -> list[Entry]:
-    """The kept images in class then path order; ``per_class > 0``: a sample of that many a class,
-    seeded per class."""
-    out = []
-    for cls, entries in found.items():
-        if per_class > 0 and len(entries) > per_class:
+@dataclass(frozen=True)
+class Batch:
+    """One work item: up to :data:`BATCH` images of one folder, by their positions in its sorted
+    listing, with the class, the size to resize to and the codec."""
+
+    tree: str
+    folder: str
+    positions: tuple[int, ...]
+    cls: str
+    size: int
+    codec: object
+
+
+def plan_batches(index: TreeIndex, per_class: int, seed: int, size: int, codec) -> tuple[list[Batch], dict[str, int]]:
+    """The work items in class, then folder, then name order, and the images kept a class.
+    ``per_class > 0``: a seeded sample of that many images a class (its positions drawn with
+    ``default_rng([seed, class index])`` among the class's images in index order)."""
+    batches, kept = [], {}
+    for cls, folders in index.folders.items():
+        total = sum(n for _, n in folders)
+        chosen = None
+        if per_class > 0 and total > per_class:
             rng = np.random.default_rng([int(seed), CLASSES.index(cls)])
-            chosen = np.sort(rng.choice(len(entries), size=per_class, replace=False))
-            entries = [entries[i] for i in chosen]
-        out += [Entry(cls, rel, fields) for rel, fields in entries]
-    return out
+            chosen = np.sort(rng.choice(total, size=per_class, replace=False))
+        kept[cls] = total if chosen is None else len(chosen)
+        start = 0
+        for folder, count in folders:
+            if chosen is None:
+                positions = np.arange(count)
+            else:
+                lo, hi = np.searchsorted(chosen, [start, start + count])
+                positions = chosen[lo:hi] - start
+            start += count
+            for k in range(0, len(positions), BATCH):
+                batches.append(Batch(str(index.tree), folder, tuple(int(p) for p in positions[k:k + BATCH]), cls,
+                                     size, codec))
+    return batches, kept
 
 
-def resize_one(item: tuple) -> tuple:
-    """Decode and resize one image; returns ``(gzip chunk bytes, None)`` or ``(None, error line)``."""
+@dataclass(frozen=True)
+class BatchResult:
+    """Per image of a batch: ``(relative path, fields, chunk bytes or None, error line or None)``."""
+
+    cls: str
+    rows: tuple[tuple[str, dict, bytes | None, str | None], ...]
+    changed: str | None = None
+
+
+def resize_batch(batch: Batch) -> BatchResult:
+    """Decode and resize the images of one batch (a worker process)."""
     import cv2
 
     from posepipe.geometry.crops import crop_image
     from posepipe.io.images import read_image_rgb
 
     cv2.setNumThreads(1)
-    path, size, level = item
-    try:
-        image = read_image_rgb(path)
-    except InputError as exc:
-        return None, exc.line()
-    h, w = image.shape[:2]
-    crop = crop_image(image, [1, 1, w, h], size, "stretch")
-    return encode_chunk(crop, level), None
+    kept, _ = folder_images(batch.tree, batch.folder)
+    if batch.positions and batch.positions[-1] >= len(kept):
+        return BatchResult(batch.cls, (), changed=f"{os.path.join(batch.tree, batch.folder)}: the folder has fewer "
+                                                  "images than when the tree was indexed")
+    rows = []
+    for position in batch.positions:
+        rel, fields = kept[position]
+        try:
+            image = read_image_rgb(os.path.join(batch.tree, rel))
+        except InputError as exc:
+            rows.append((rel, fields, None, exc.line()))
+            continue
+        h, w = image.shape[:2]
+        crop = crop_image(image, [1, 1, w, h], batch.size, "stretch")
+        rows.append((rel, fields, encode_chunk(crop, batch.codec), None))
+    return BatchResult(batch.cls, tuple(rows))
 
 
-def write_rendered(path: Path, entries: list[Entry], chunks: Iterable[tuple], size: int, level: int, root: str,
-                   unreadable: Callable[[int, str], None]) -> list[Entry]:
-    """Write ``rendered.h5``: the resized images as they arrive (``chunks``, the results of
-    :func:`resize_one` in entry order), then each kept image's class, model, path, angles and
-    rotations; ``root``: the stored ``root`` attr. ``unreadable(k, error line)`` is told of
-    each entry whose image could not be read (it may raise); returns the kept entries."""
-    kept: list[Entry] = []
-    with h5py.File(path, "w", track_order=True) as out:
-        images = create_image_stack(out, "images", len(entries), size, level)
-        for k, (chunk, error) in enumerate(chunks):
-            if chunk is None:
-                unreadable(k, error)
-                continue
-            write_chunk(images, len(kept), chunk)
-            kept.append(entries[k])
-        if len(kept) < len(entries):
-            images.resize(len(kept), axis=0)
-        write_strings(out, "class", [e.cls for e in kept])
-        write_strings(out, "model", [e.fields["model"] for e in kept])
-        write_strings(out, "path", [e.path for e in kept])
-        columns = {k: np.array([e.fields[k] for e in kept], dtype=np.float64) for k in NUMBER_COLUMNS}
+class RenderedWriter:
+    """``rendered.h5`` written as the batches arrive (see the module docstring): ``count`` rows
+    at most, shrunk to the rows written by :meth:`close`."""
+
+    def __init__(self, path: Path, count: int, size: int, codec, root: str):
+        self.file = h5py.File(path, "w", track_order=True)
+        self.count = 0
+        self.images = create_image_stack(self.file, "images", count, size, codec)
+        rows = max(1, min(count, ROWS_A_CHUNK))
+        self.strings = {name: self.file.create_dataset(name, shape=(count,), dtype=STR, chunks=(rows,))
+                        for name in ("class", "model", "path")}
+        self.numbers = {name: self.file.create_dataset(name, shape=(count,), dtype=np.float64, chunks=(rows,))
+                        for name in NUMBER_COLUMNS}
+        self.rotations: dict[str, h5py.Dataset] = {}
+        self.file.attrs["root"] = root
+        self.file.attrs["size"] = size
+        self._rows = max(1, min(count, ROWS_A_CHUNK // 8))
+        self._capacity = count
+
+    def add(self, cls: str, rows: list[tuple[str, dict, bytes]]) -> None:
+        """Append the rows of one batch: ``(relative path, fields, chunk)``."""
+        if not rows:
+            return
+        a, b = self.count, self.count + len(rows)
+        for k, (_, _, chunk) in enumerate(rows):
+            write_chunk(self.images, a + k, chunk)
+        self.strings["class"][a:b] = np.array([cls] * len(rows), dtype=object)
+        self.strings["model"][a:b] = np.array([f["model"] for _, f, _ in rows], dtype=object)
+        self.strings["path"][a:b] = np.array([rel for rel, _, _ in rows], dtype=object)
+        columns = {k: np.array([f[k] for _, f, _ in rows], dtype=np.float64) for k in NUMBER_COLUMNS}
         for name, values in columns.items():
-            out.create_dataset(name, data=values)
+            self.numbers[name][a:b] = values
         angles = [columns[k] for k in ANGLE_KEYS]
         camera, paper = (viewpoint_to_rotmat(*angles, c).reshape(-1, 3, 3) for c in CONVENTIONS)
         for name, values in rotation_columns(camera, paper).items():
-            out.create_dataset(name, data=values)
-        out.attrs["root"] = root
-        out.attrs["size"] = size
-    return kept
+            if name not in self.rotations:
+                self.rotations[name] = self.file.create_dataset(
+                    name, shape=(self._capacity,) + values.shape[1:], dtype=values.dtype,
+                    chunks=(self._rows,) + values.shape[1:])
+            self.rotations[name][a:b] = values
+        self.count = b
+
+    def close(self) -> int:
+        """Shrink every dataset to the rows written, close; returns the row count."""
+        for ds in [self.images, *self.strings.values(), *self.numbers.values(), *self.rotations.values()]:
+            if ds.shape[0] != self.count:
+                ds.resize(self.count, axis=0)
+        self.file.close()
+        return self.count
+
+
+def write_rendered(path: Path, batches: list[Batch], results, count: int, size: int, codec, root: str,
+                   unreadable: Callable[[str], None]) -> dict[str, int]:
+    """Write ``rendered.h5`` from ``results`` (:func:`resize_batch` of ``batches``, in order);
+    ``unreadable(error line)`` is told of each image that could not be read (it may raise).
+    Returns the images written a class."""
+    writer = RenderedWriter(path, count, size, codec, root)
+    written: dict[str, int] = {}
+    try:
+        for result in results:
+            if result.changed:
+                raise InputError(f"{result.changed}; nothing was written",
+                                 hint="do not change the tree while it is being prepared")
+            rows = []
+            for rel, fields, chunk, error in result.rows:
+                if chunk is None:
+                    unreadable(error)
+                    continue
+                rows.append((rel, fields, chunk))
+            writer.add(result.cls, rows)
+            written[result.cls] = written.get(result.cls, 0) + len(rows)
+    finally:
+        writer.close()
+    return written

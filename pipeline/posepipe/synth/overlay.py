@@ -80,9 +80,17 @@ def crop(rgba: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
 def composite(rgba: np.ndarray, background: np.ndarray | float) -> np.ndarray:
     """``uint8(rgb .* a + background .* (1 - a))``, ``a = alpha / 255``; ``background`` (H, W, 3)
     or a scalar grey (float)."""
-    mask = rgba[:, :, 3:4].astype(np.float64) / 255.0
-    mixed = rgba[:, :, :3].astype(np.float64) * mask + np.asarray(background, dtype=np.float64) * (1.0 - mask)
-    return np.clip(matlab_round(mixed), 0, 255).astype(np.uint8)
+    alpha = rgba[:, :, 3]
+    back = np.broadcast_to(np.asarray(background, dtype=np.float64), rgba.shape[:2] + (3,))
+    out = np.clip(np.floor(back + 0.5), 0, 255).astype(np.uint8)  # alpha 0: the background, rounded
+    solid = alpha == 255
+    out[solid] = rgba[:, :, :3][solid]
+    edge = (alpha > 0) & ~solid  # only these need the blend (values >= 0: rounding is floor(x + 0.5))
+    if edge.any():
+        a = alpha[edge].astype(np.float64)[:, None] / 255.0
+        mixed = rgba[:, :, :3][edge].astype(np.float64) * a + back[edge] * (1.0 - a)
+        out[edge] = np.clip(np.floor(mixed + 0.5), 0, 255).astype(np.uint8)
+    return out
 
 
 # --------------------------------------------------------------------------- the background folder
