@@ -141,7 +141,10 @@ def write_tree(root: Path, files: int) -> Path:
     tree = root / "syn_images_cropped_bkg_overlaid"
     tree.mkdir(parents=True)
     source = root / "source.jpg"
-    cv2.imwrite(str(source), (np.random.default_rng(0).random((64, 64, 3)) * 255).astype(np.uint8))
+    ramp = np.linspace(0, 255, 64, dtype=np.float64)
+    image = np.dstack([ramp[None, :] * np.ones((64, 1)), ramp[:, None] * np.ones((1, 64)), np.full((64, 64), 90.0)])
+    cv2.circle(image, (30, 34), 14, (20, 200, 240), -1)  # a smooth image with an edge: compresses like a render
+    cv2.imwrite(str(source), image.astype(np.uint8))
     synsets = list(SYNSETS.values())
     for i in range(files):
         synset = synsets[i % 12]

@@ -21,7 +21,7 @@ REGISTRY = Registry((
     Entry("prepare-pascal3d", "posepipe.stages.prepare_pascal3d", ("prepare", "pascal3d"),
           "Read a PASCAL3D+ release (annotations, CAD models, splits) into annotations.h5."),
     Entry("synth-renderforcnn", "posepipe.stages.synth_renderforcnn", ("synth", "renderforcnn"),
-          "Render Render-for-CNN's training images (ShapeNet or built-in models) in its layout and naming."),
+          "Rebuild Render-for-CNN's rendered training set from ShapeNet (or built-in) models, in its layout."),
     Entry("prepare-renderforcnn", "posepipe.stages.prepare_renderforcnn", ("prepare", "renderforcnn"),
           "Index and resize Render-for-CNN images into rendered.h5."),
     Entry("crop", "posepipe.stages.crop", ("crop",),
