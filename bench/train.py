@@ -46,17 +46,19 @@ from posepipe.datasets.sampler import epoch_batches
 from posepipe.models.losses import per_sample_loss
 from posepipe.pascal3d.layout import CLASSES
 from posepipe.testing.train_fixtures import write_fixture
+from posepipe.training.config import TrainConfig
 from posepipe.training.data import MemoryData
 from posepipe.training.loop import (
+    TrainSetup,
     bf16_native,
     build_network,
-    derive_seed,
     make_optimizer,
     resolve_device,
     resolve_precision,
     train_trial,
 )
 from posepipe.training.run import prepare
+from posepipe.training.seeds import derive_seed
 
 # the [augment] table of bench/demo_levers.py's shift-colour lever
 AUGMENTED = {key.split(".", 1)[1]: value for key, value in LEVERS["shift-colour"].items()}
@@ -74,9 +76,9 @@ def manifest_for(backbone: str, size: int, precision: str, steps: int, device: s
     return m
 
 
-def loop_rate(manifest: dict, workdir: Path, data, config, run: int, device: torch.device) -> float:
+def loop_rate(config: TrainConfig, workdir: Path, data, network: dict, run: int, device: torch.device) -> float:
     lines = []
-    train_trial(manifest, config, data, run, workdir / f"loop-{run}", device, log=lines.append)
+    train_trial(TrainSetup(config, data, network, device, log=lines.append), run, workdir / f"loop-{run}")
     line = [x for x in lines if "samples/s" in x][-1]
     return float(line.rsplit(",", 1)[1].split()[0])
 
@@ -86,13 +88,13 @@ def _synchronize(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def bare_rate(manifest: dict, data, config, memory: MemoryData, device: torch.device) -> float:
-    precision = resolve_precision(manifest["precision"], device, config["backbone"])
-    model = build_network(manifest, config, data, derive_seed(0, 99))
+def bare_rate(config: TrainConfig, data, network: dict, memory: MemoryData, device: torch.device) -> float:
+    precision = resolve_precision(config.precision, device, network["backbone"])
+    model = build_network(config.network, network, data, derive_seed(0, 99))
     fmt = torch.channels_last if precision == "bf16" else torch.contiguous_format
     model = model.to(device, memory_format=fmt).train()
-    opt = make_optimizer(model, manifest)
-    steps = manifest["data"]["steps_per_epoch"]
+    opt = make_optimizer(model, config.optim)
+    steps = config.data.steps_per_epoch
     batches = [memory.batch(items) for items in epoch_batches(data, 3, steps, 0, 0, 0, list(range(len(data.classes))))]
     batches = [{k: v.to(device) if torch.is_tensor(v) else v for k, v in b.items()} for b in batches]
     inputs = [(model.normalise(b["image"]).contiguous(memory_format=fmt), b) for b in batches]
@@ -158,17 +160,18 @@ def main(argv=None) -> int:
             work = Path(tmp) / f"{backbone}-{size}-{precision}"
             write_fixture(work, classes=tuple(CLASSES), rendered_per_class=60, real_per_class=60, size=size, k=16)
             manifest = manifest_for(backbone, size, precision, steps, device.type)
+            config = TrainConfig.from_manifest(manifest)
             paths = {name: work / f"{name}.h5" for name in ("rendered", "jitter", "dictionary")}
-            data, config = prepare(manifest, paths, log=lambda line: None)
+            data, network = prepare(config, paths, log=lambda line: None)
             memory = MemoryData(data, log=lambda line: None)
             picked = resolve_precision(precision, device, backbone)
-            augmented_manifest = {**manifest, "augment": AUGMENTED}
+            augmented_config = TrainConfig.from_manifest({**manifest, "augment": AUGMENTED})
             loops, bares, augmented = [], [], []
             for run in range(args.repeats):
-                loops.append(loop_rate(manifest, work, data, config, run, device))
-                bares.append(bare_rate(manifest, data, config, memory, device))
+                loops.append(loop_rate(config, work, data, network, run, device))
+                bares.append(bare_rate(config, data, network, memory, device))
                 if args.augment:
-                    augmented.append(loop_rate(augmented_manifest, work, data, config, 100 + run, device))
+                    augmented.append(loop_rate(augmented_config, work, data, network, 100 + run, device))
             loop, bare = max(loops), max(bares)
             label = precision if precision == picked else f"{precision}>{picked}"
             tail = f" {max(augmented):9.1f} {max(augmented) / bare:9.2f}" if augmented else ""

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import h5py
 import numpy as np
@@ -18,9 +19,9 @@ from posepipe.core.errors import InputError
 from posepipe.io import contracts as C
 from posepipe.io.h5 import read_strings
 from posepipe.io.images import mirror_where, resize_images
+from posepipe.names import CONVENTIONS, convention_suffix
 
 TARGETS = ("rotation", "axis-angle", "quaternion")
-CONVENTIONS = ("camera", "paper")
 _DIM = {"rotation": (3, 3), "axis-angle": (3,), "quaternion": (4,)}
 
 
@@ -31,7 +32,7 @@ def target_column(target: str, convention: str) -> str:
     if convention not in CONVENTIONS:
         raise InputError(f"unknown convention {convention!r}", hint="camera or paper")
     base = {"rotation": "rotation", "axis-angle": "rotvec", "quaternion": "quat"}[target]
-    return base + ("_paper" if convention == "paper" else "")
+    return base + convention_suffix(convention)
 
 
 def _open(path: Path, what: str) -> h5py.File:
@@ -75,7 +76,8 @@ class DictionaryLabels:
         self._soft_row = np.full(rows, -1, dtype=np.int64)
         self.groups: list[str] = []
         self.without_soft: list[str] = []  # "group/subgroup" that label rows but store no soft labels
-        self._pid, self._fh = None, None
+        self._pid: int | None = None
+        self._fh: Any = None  # the h5py.File of this process, opened on first use
         with _open(self.path, "dictionary.h5") as fh:
             names = ["shared"] if "shared" in fh else [c for c in dict.fromkeys(classes) if c in fh]
             if not names:
@@ -148,7 +150,8 @@ class _PoseDataset:
         self.transform = transform
         self.image_size = None if image_size is None else int(image_size)
         column = target_column(target, convention)
-        self._pid, self._fh = None, None
+        self._pid: int | None = None
+        self._fh: Any = None  # the h5py.File of this process, opened on first use
         with _open(self.path, self.kind) as fh:
             self._validate(fh)
             if "class" not in fh:
