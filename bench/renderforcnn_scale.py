@@ -131,8 +131,11 @@ def render_part(images: int, base: Path) -> list[str]:
 
 # --------------------------------------------------------------------------- 2. prepare
 
+LINKS_A_FILE = 50_000  # under ext4's 65,000 hard links an inode
+
+
 def write_tree(root: Path, files: int) -> Path:
-    """``files`` hard links to one 64 x 64 JPEG in the Render-for-CNN layout."""
+    """``files`` hard links to a few 64 x 64 JPEGs in the Render-for-CNN layout."""
     import cv2
     import numpy as np
 
@@ -140,13 +143,16 @@ def write_tree(root: Path, files: int) -> Path:
 
     tree = root / "syn_images_cropped_bkg_overlaid"
     tree.mkdir(parents=True)
-    source = root / "source.jpg"
     ramp = np.linspace(0, 255, 64, dtype=np.float64)
     image = np.dstack([ramp[None, :] * np.ones((64, 1)), ramp[:, None] * np.ones((1, 64)), np.full((64, 64), 90.0)])
     cv2.circle(image, (30, 34), 14, (20, 200, 240), -1)  # a smooth image with an edge: compresses like a render
-    cv2.imwrite(str(source), image.astype(np.uint8))
+    sources = []
+    for k in range(files // LINKS_A_FILE + 1):
+        sources.append(root / f"source{k}.jpg")
+        cv2.imwrite(str(sources[-1]), np.roll(image, k, axis=1).astype(np.uint8))
     synsets = list(SYNSETS.values())
     for i in range(files):
+        source = sources[i // LINKS_A_FILE]
         synset = synsets[i % 12]
         k = i // 12
         model = f"{k // 30:032x}"
@@ -183,6 +189,7 @@ def prepare_part(sizes: list[int], base: Path) -> list[str]:
         rows.append((files, planning, got))
         lines.append(f"| {files:,} | {planning['wall']:.1f} | {planning['peak_main_mib']:.0f} | {got['wall']:.1f} | "
                      f"{got['cpu']:.1f} | {got['peak_main_mib']:.0f} | {got['peak_tree_mib']:.0f} | {size_mib:.0f} |")
+        print(f"(measured {files:,} files: {got['wall']:.0f} s)", file=sys.stderr, flush=True)
         shutil.rmtree(folder)
     xs = [r[0] for r in rows]
     wall_a, wall_b = slope(xs, [r[2]["wall"] for r in rows])

@@ -20,10 +20,11 @@ from posepipe.core.stage import Check, Option, Stage
 from posepipe.core.tables import text_table
 from posepipe.io import contracts as C
 from posepipe.pascal3d.layout import CLASSES, SYNSETS
+from posepipe.shapenet import read_views
 from posepipe.stages.synth_pascal3d import cad_root_path, parse_classes, parse_int_list, selected_classes
 from posepipe.stages.synth_pascal3d import stage_inputs as cad_inputs
 from posepipe.synth import models as M
-from posepipe.synth.kde import DensitySettings, View, class_distributions, read_statistics
+from posepipe.synth.kde import DensitySettings, class_distributions, read_statistics
 from posepipe.synth.overlay import index_backgrounds
 from posepipe.synth.release import write_file
 from posepipe.synth.renderforcnn import RecipeSettings, Shard, images_per_model, render_shard
@@ -107,30 +108,6 @@ def stage_inputs(manifest: dict, workdir: Path) -> dict[str, Path]:
 
 # --------------------------------------------------------------------------- typed configuration
 
-def read_views(path: Path) -> tuple[View, ...]:
-    """Render-for-CNN's view file: ``azimuth elevation theta distance`` a line (blank lines
-    skipped). A bad line is one error naming the file and the line."""
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read the views file: {exc}", path=path) from None
-    views = []
-    for number, line in enumerate(text.splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            values = [float(v) for v in line.split()]
-        except ValueError:
-            values = []
-        if len(values) != 4 or not all(abs(v) < 1e9 for v in values):
-            raise InputError(f"line {number}: expected 'azimuth elevation theta distance' (4 numbers), "
-                             f"got {line.strip()!r}", path=path)
-        views.append(View(*values))
-    if not views:
-        raise InputError("the views file has no view", path=path)
-    return tuple(views)
-
-
 def density_settings(manifest: dict) -> DensitySettings:
     rule = manifest["bandwidth"]
     if isinstance(rule, str) and rule not in ("render-for-cnn", "scott"):
@@ -147,7 +124,8 @@ def recipe_settings(manifest: dict, backgrounds_digest: str) -> RecipeSettings:
     return RecipeSettings(seed=manifest["seed"], resolution_percentage=manifest["resolution_percentage"],
                           truncation=manifest["truncation"], cluttered_ratio=manifest["cluttered_ratio"],
                           backgrounds=folder, backgrounds_digest=backgrounds_digest,
-                          jpeg_quality=manifest["jpeg_quality"], max_faces=manifest["max_faces"])
+                          jpeg_quality=manifest["jpeg_quality"], max_faces=manifest["max_faces"],
+                          supersample=manifest["supersample"])
 
 
 @dataclass(frozen=True)
@@ -209,7 +187,7 @@ def plan_run(manifest: dict, workdir: Path, work: Path) -> Run:
         digest = index.digest
         bg_facts = {"images": len(index), "grey_left_out": index.grey}
     settings = recipe_settings(manifest, digest)
-    views = read_views(_absolute(manifest["views"])) if manifest["views"] else None
+    views = tuple(read_views(_absolute(manifest["views"]))) if manifest["views"] else None
     shards = []
     for cls in classes:
         counts = images_per_model(manifest["per_class"], len(models[cls]))
@@ -353,6 +331,7 @@ STAGE = Stage(
         "resolution_percentage": Check(min=1, max=100),
         "jpeg_quality": Check(min=10, max=100),
         "max_faces": Check(min=1),
+        "supersample": Check(min=1, max=8),
     },
     examples="""  posepipe synth renderforcnn                      # 12 classes x 500 images from the built-in models
   posepipe synth renderforcnn --shapenet ~/ShapeNetCore.v1 --backgrounds ~/SUN2012/JPEGImages --per-class 200000

@@ -18,8 +18,7 @@ from posepipe.core.errors import InputError
 from posepipe.core.executor import execute_stage
 from posepipe.core.parallel import Runner
 from posepipe.pascal3d.layout import RENDERFORCNN_DIR, SYNSETS
-from posepipe.synth.models import model_md5
-from posepipe.synth.procedural_cad import procedural_model
+from posepipe.synth.models import write_builtin_folder
 
 from helpers.digests import output_digests
 from helpers.processes import run_posepipe, start, wait_for
@@ -60,11 +59,13 @@ def test_layout_names_and_the_builtin_shapenet_folder(rendered):
         image = cv2.imread(str(root / RENDERFORCNN_DIR / rel))
         assert image.ndim == 3 and image.shape[2] == 3 and min(image.shape[:2]) >= 8
     # the models: posepipe's ShapeNet folder of the procedural models, without the held-out sixth
-    car = {model_md5(procedural_model("car", i)) for i in range(5)}  # the sixth is held out
+    car = set(write_builtin_folder(root.parent / "again", ["car"], 6, [6])["car"])
+    assert len(car) == 5
     assert {p.name for p in (root / RENDERFORCNN_DIR / SYNSETS["car"]).iterdir()} <= car
     assert {p.name for p in (root / "shapenet" / SYNSETS["car"]).iterdir()} == car
-    assert all((p / "model.obj").is_file() and (p / "model.mtl").is_file()
+    assert all((p / "model.obj").is_file() and (p / "model.mtl").is_file() and any((p / "images").iterdir())
                for p in (root / "shapenet" / SYNSETS["car"]).iterdir())
+    assert set(synth_json(root)["models"]["car"]) == car
     info = synth_json(root)
     assert info["classes"]["car"]["images"] == 8 and info["classes"]["car"]["models"] == 5
     assert info["skipped_models"] == 0 and info["source"] == "builtin" and info["views"] == "prior"
@@ -195,7 +196,7 @@ def test_bad_input_is_one_line_naming_the_file(tmp_path):
     write_shapenet(root, {"car": 1, "sofa": 1})
     texture = next((root / SYNSETS["car"]).iterdir()) / "images" / "texture0.jpg"
     texture.write_bytes(b"broken")
-    assert str(texture) in refused({"shapenet": str(root), "strict": True}, "unreadable texture")
+    assert str(texture) in refused({"shapenet": str(root), "strict": True}, "texture image cannot be decoded")
     refused({"shapenet": str(root), "classes": ["bus"]}, r"no folder 02924116 \(bus\)")
     refused({"bandwidth": "wide"}, "bandwidth must be")
     refused({"classes": ["cars"]}, "classes")

@@ -12,7 +12,6 @@ from posepipe.synth.models import (
     ModelError,
     find_shapenet_models,
     load_mesh,
-    model_md5,
     obj_frame,
     procedural_refs,
     select,
@@ -42,47 +41,49 @@ def test_a_folder_that_is_not_shapenet_is_one_line_naming_it(tmp_path):
 
 
 def test_models_that_cannot_be_rendered_raise_a_model_error_naming_the_file(tmp_path):
+    """The reader's errors (posepipe.shapenet, tested there) reach the recipe as ModelError lines."""
     root = tmp_path / SYNSETS["car"]
-    write_model(root / "textureless")
     write_model(root / "badtexture")
-    (root / "badtexture" / "images" / "texture0.jpg").write_bytes(b"not an image")
-    write_model(root / "notexture")
-    (root / "notexture" / "images" / "texture0.jpg").unlink()
+    texture = root / "badtexture" / "images" / "texture0.jpg"
+    texture.write_bytes(b"not an image")
     (root / "nofaces").mkdir()
     (root / "nofaces" / "model.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
-    (root / "noobj").mkdir()
     refs = {r.model_id: r for r in find_shapenet_models(tmp_path, ["car"])["car"]}
-    assert load_mesh(refs["textureless"], 100).faces.shape == (12, 3)
-    for mid, why in (("badtexture", "texture0.jpg: unreadable texture"), ("notexture", "texture0.jpg: unreadable"),
-                     ("nofaces", "model.obj: the OBJ has no faces"), ("noobj", "noobj: model has no OBJ")):
-        with pytest.raises(ModelError, match=why):
+    for mid, path in (("badtexture", texture), ("nofaces", root / "nofaces" / "model.obj")):
+        with pytest.raises(ModelError) as info:
             load_mesh(refs[mid], 100)
-    with pytest.raises(ModelError, match="12 faces, more than max_faces = 11"):
-        load_mesh(refs["textureless"], 11)
+        assert str(path) in info.value.line()
+    write_model(root / "big")
+    with pytest.raises(ModelError, match="11"):
+        load_mesh(find_shapenet_models(tmp_path, ["car"])["car"][0], 11)
 
 
 def test_the_builtin_folder_holds_the_procedural_models_but_the_held_out_ones(tmp_path):
     ids = write_builtin_folder(tmp_path, ["car", "bus"], 4, heldout=[2])
-    car = [model_md5(procedural_model("car", i)) for i in (0, 2, 3)]
-    assert ids["car"] == car
+    assert len(ids["car"]) == 3 and len(set(ids["car"])) == 3
     found = find_shapenet_models(tmp_path, ["car", "bus"])
-    assert sorted(r.model_id for r in found["car"]) == sorted(car)
-    ref = next(r for r in found["car"] if r.model_id == car[1])
-    mesh = load_mesh(ref, 100000)
-    model = procedural_model("car", 2)
+    assert sorted(r.model_id for r in found["car"]) == sorted(ids["car"])
+    # model order: procedural models 1, 3, 4 (the second held out), in ShapeNet's aligned frame
+    for model_id, index in zip(ids["car"], (0, 2, 3)):
+        ref = next(r for r in found["car"] if r.model_id == model_id)
+        mesh = load_mesh(ref, 100000)
+        model = procedural_model("car", index)
+        assert len(mesh.faces) == len(model.faces)
+        np.testing.assert_allclose(np.sort(mesh.vertices, axis=0), np.sort(obj_frame(model.vertices), axis=0),
+                                   atol=2e-6)  # the OBJ holds %.6f
+        assert any(m.texture is not None for m in mesh.materials)
+    assert write_builtin_folder(tmp_path / "again", ["car", "bus"], 4, heldout=[2]) == ids  # the same bytes, ids
+    assert len(procedural_refs("car", 4, [2])) == 3
 
-    def triangles(vertices, faces):  # every triangle's corners, in a canonical order (the reader may reorder)
-        return np.array(sorted(map(tuple, np.round(vertices[faces].reshape(len(faces), 9), 5))))
 
-    np.testing.assert_allclose(triangles(mesh.vertices, mesh.faces), triangles(obj_frame(model.vertices), model.faces),
-                               atol=2e-5)  # the OBJ holds %.6f
-    assert [r.model_id for r in procedural_refs("car", 4, [2])] == car
-
-
-def test_obj_frame_is_blenders_import_of_the_pascal3d_frame():
+def test_obj_frame_is_shapenets_aligned_frame_of_the_pascal3d_frame_centred_at_unit_diagonal():
     # Pascal3D+ front (-y) -> OBJ +x, up (+z) -> OBJ +y, right (+x) -> OBJ -z
-    np.testing.assert_allclose(obj_frame(np.array([[0, -1.0, 0], [0, 0, 1.0], [1.0, 0, 0]])),
-                               [[1, 0, 0], [0, 1, 0], [0, 0, -1]])
+    box = np.array([[x, y, z] for x in (-1.0, 3.0) for y in (-2.0, 0.0) for z in (0.0, 1.0)])
+    out = obj_frame(box)
+    assert np.linalg.norm(out.max(0) - out.min(0)) == pytest.approx(1.0)
+    np.testing.assert_allclose((out.max(0) + out.min(0)) / 2, 0, atol=1e-12)
+    scale = np.sqrt(16 + 4 + 1)
+    np.testing.assert_allclose(out.max(0) - out.min(0), np.array([2.0, 1.0, 4.0]) / scale)  # (-y, z, -x) extents
 
 
 def test_the_sample_of_models_is_seeded_and_in_id_order(tmp_path):

@@ -9,14 +9,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from posepipe.geometry.camera import Viewpoint
+from posepipe.geometry.render import RayScene
+from posepipe.geometry.shading import Lighting
 from posepipe.geometry.so3 import viewpoint_to_rotmat
-from posepipe.synth.kde import DensitySettings, View, class_distributions
+from posepipe.geometry.textured_mesh import TexturedMesh
+from posepipe.pascal3d.cad import CadModel
+from posepipe.shapenet import View
+from posepipe.synth.kde import DensitySettings, class_distributions
 from posepipe.synth.models import ModelRef, load_mesh, model_md5, obj_frame
 from posepipe.synth.procedural_cad import procedural_model
 from posepipe.synth.renderforcnn import (
-    LENS_MM,
-    SENSOR_MM,
-    Lighting,
     RecipeSettings,
     Shard,
     image_name,
@@ -28,6 +30,8 @@ from posepipe.synth.renderforcnn import (
     theta_of_tilt,
 )
 from posepipe.synth.scene import render_object
+
+from helpers.paths import SHARED
 
 MD5 = "ab" * 16
 
@@ -51,11 +55,11 @@ def test_tilt_is_minus_theta_mod_360_and_inverts(theta):
 
 def test_lights_are_drawn_in_the_ranges_of_global_variables():
     draws = [sample_lighting(np.random.default_rng(i)) for i in range(3000)]
-    counts = np.bincount([len(d.lights) for d in draws], minlength=8)
+    counts = np.bincount([len(d.points) for d in draws], minlength=8)
     assert counts[7] == 0 and np.all(counts[:7] > 300)  # 0 to 6, both included
-    environment = np.array([d.environment_energy for d in draws])
+    environment = np.array([d.environment for d in draws])
     assert environment.min() >= 0 and environment.max() <= 1 and abs(environment.mean() - 0.5) < 0.02
-    lights = [light for d in draws for light in d.lights]
+    lights = [light for d in draws for light in d.points]
     positions = np.array([light.position for light in lights])
     distance = np.linalg.norm(positions, axis=1)
     assert distance.min() >= 8 and distance.max() <= 20
@@ -75,23 +79,31 @@ def test_resolution_is_blenders_percentage():
     assert resolution(50) == (960, 540) and resolution(100) == (1920, 1080) and resolution(12) == (230, 129)
 
 
-def test_the_obj_frame_renders_the_pascal3d_view_of_the_cad_frame():
-    """A procedural model (Pascal3D+ CAD frame) turned into the OBJ frame and rendered at a view
-    has the silhouette of the model rendered with the Pascal3D+ camera of the same angles: the
-    angles of Render-for-CNN's names are the Pascal3D+ angles of the CAD models."""
+def test_a_view_renders_the_pascal3d_view_of_the_cad_frame():
+    """A procedural model (Pascal3D+ CAD frame) in the OBJ frame, rendered at a View, has the
+    silhouette of the model rendered with the Pascal3D+ camera at the same angles (the official
+    camera, an independent oracle): the angles of the names are the Pascal3D+ angles of the CAD
+    models, and a name's tilt is minus the image's theta (prepare renderforcnn reads it so)."""
     model = procedural_model("car", 0)
-    from posepipe.synth.models import Mesh
-
-    mesh = Mesh(obj_frame(model.vertices), model.faces, np.full((len(model.faces), 3), 0.5))
+    vertices = obj_frame(model.vertices)
+    # the same model centred and scaled as the OBJ frame's (a signed permutation keeps the box's diagonal)
+    centre = (model.vertices.max(0) + model.vertices.min(0)) / 2
+    centred = CadModel((model.vertices - centre) / np.linalg.norm(np.ptp(model.vertices, axis=0)), model.faces)
+    scene = RayScene(TexturedMesh.plain(vertices, model.faces))
     width, height = 240, 160
-    focal = LENS_MM / SENSOR_MM * width
-    for az, el, th in [(0, 10, 0), (90, 20, 5), (215, -5, -10)]:
-        rgba = render_rgba(mesh, View(az, el, th, 2.5), Lighting(0.5, ()), width, height)
-        vp = Viewpoint(az, el, th, 2.5, focal=focal / 3000.0, viewport=3000.0, px=width / 2 + 0.5, py=height / 2 + 0.5)
-        ref = render_object(model, np.full((len(model.faces), 3), 0.5), vp, width, height, np.array([0, 0, 1.0]), 0.5)
+    focal = 35.0 / 32.0 * width  # blank.blend's 35 mm lens on its 32 mm sensor
+    ious = []
+    for az, el, th in [(0, 10, 0), (90, 20, 8), (215, -5, -12)]:
+        rgba = render_rgba(scene, View(az, el, th, 2.5), Lighting(0.5), width, height)
+        vp = Viewpoint(az, el, th, 2.5, focal=focal / 3000.0, viewport=3000.0, px=(width + 1) / 2, py=(height + 1) / 2)
+        ref = render_object(centred, np.full((len(model.faces), 3), 0.5), vp, width, height, np.array([0, 0, 1.0]),
+                            0.5)
         ours = rgba[:, :, 3] > 0
-        iou = (ours & ref.mask).sum() / (ours | ref.mask).sum()
-        assert iou > 0.98, (az, el, th, iou)
+        ious.append((ours & ref.mask).sum() / (ours | ref.mask).sum())
+    assert min(ious) > 0.98, ious
+    # the other sign of theta is another image
+    flipped = render_rgba(scene, View(215, -5, 12, 2.5), Lighting(0.5), width, height)[:, :, 3] > 0
+    assert (flipped & ours).sum() / (flipped | ours).sum() < 0.95
 
 
 @pytest.fixture(scope="module")
@@ -127,3 +139,30 @@ def test_a_model_that_fails_to_load_renders_nothing_and_says_why(shard, tmp_path
     assert result.files == () and "no faces" in result.error and str(tmp_path / "model.obj") in result.error
     with pytest.raises(Exception, match="no faces"):
         load_mesh(ref, 100)
+
+
+DEMO = SHARED / "renderforcnn" / "demo_render"
+
+
+@pytest.mark.skipif(not (DEMO / "sample_model" / "model.obj").is_file(), reason="../shared/renderforcnn is absent")
+def test_the_view_line_of_the_reference_render_gives_its_silhouette():
+    """Render-for-CNN's demo render is the line '120 40 3 2.5' of its sample_viewpoints.txt, made by
+    the script that made the published set: the recipe's View of that line, on its ShapeNet chair,
+    has the reference's silhouette (and the line read with the other sign of theta does not)."""
+    import cv2
+
+    from posepipe.shapenet import ModelRef as ShapeNetRef
+    from posepipe.shapenet import load_model
+
+    alpha = cv2.imread(str(DEMO / "ref_output" / "demo_images" / "chair001" / "demo_img.png"), cv2.IMREAD_UNCHANGED)
+    reference = alpha[:, :, 3] >= 128
+    obj = DEMO / "sample_model" / "model.obj"
+    mesh = load_model(ShapeNetRef("chair", "03001627", "21bfb150cfc23accb01c58badc8bbc39", obj))
+    scene = RayScene(mesh)
+
+    def iou(view: View) -> float:
+        ours = render_rgba(scene, view, Lighting(1.0), 960, 540)[:, :, 3] >= 128
+        return (ours & reference).sum() / (ours | reference).sum()
+
+    assert iou(View(120, 40, 3, 2.5)) > 0.99
+    assert iou(View(120, 40, -3, 2.5)) < 0.8

@@ -47,6 +47,7 @@ from posepipe.core.errors import InputError
 from posepipe.geometry.camera import Viewpoint, project_points
 from posepipe.io import contracts as C
 from posepipe.io.h5 import read_strings
+from posepipe.shapenet import View
 from posepipe.synth.scene import pose_prior, sample_pose
 
 # sample_viewpoints.m / sample_truncations.m / run_sampling.m
@@ -60,17 +61,6 @@ TRUNCATION_STD = 0.1          # the replacement / outlier truncations: N(0, 0.1)
 TRUNCATION_LIMIT = 0.5
 MIN_DISTANCE = 0.01           # render_helper.py: max(0.01, distance)
 MAX_REDRAWS = 1000            # draws of a distance within DISTANCE_RANGE before giving up
-
-
-@dataclass(frozen=True)
-class View:
-    """One view of Render-for-CNN's format (a line of its view files): degrees and the camera
-    distance in the model's units."""
-
-    azimuth: float
-    elevation: float
-    theta: float
-    distance: float
 
 
 def bandwidth(points: np.ndarray, rule: str | float) -> np.ndarray:

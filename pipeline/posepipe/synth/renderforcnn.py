@@ -28,7 +28,8 @@ For each image, as Render-for-CNN's ``render_model_views.py``, ``crop_gray.m`` a
 
 Convention: views in degrees (Pascal3D+ azimuth, elevation, theta) and the camera distance in
     the model's units; point lights at ``obj_centened_camera_pos(distance, azimuth,
-    elevation)`` in Blender's world frame (z up, the model at the origin).
+    elevation)`` (:func:`posepipe.geometry.blender_camera.camera_location`) in Blender's world
+    frame (z up, the model at the origin).
 """
 
 from __future__ import annotations
@@ -39,11 +40,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from posepipe.core.errors import InputError
-from posepipe.geometry.render import SceneObject, render
-from posepipe.geometry.so3 import viewpoint_to_rotmat
-from posepipe.pascal3d.layout import CLASSES, SYNSETS
+from posepipe.geometry.blender_camera import camera_location, camera_pose
+from posepipe.geometry.render import RayScene, render_view
+from posepipe.geometry.shading import Lighting, PointLight
+from posepipe.geometry.textured_mesh import TexturedMesh
+from posepipe.pascal3d.layout import CLASSES
+from posepipe.shapenet import ModelError
 from posepipe.synth.kde import ClassDistribution, View, sample_truncation, sample_view
-from posepipe.synth.models import Mesh, ModelError, ModelRef, load_mesh, paint
+from posepipe.synth.models import ModelRef, load_mesh, paint
 from posepipe.synth.overlay import crop, crop_box, index_backgrounds, overlay
 from posepipe.synth.scene import background, encode_jpeg
 
@@ -55,34 +59,10 @@ LIGHT_DISTANCE = (8.0, 20.0)
 LIGHT_ENERGY = (2.0, 2.0)            # mean, standard deviation
 ENVIRONMENT_ENERGY = (0.0, 1.0)
 FULL_RESOLUTION = (1920, 1080)       # blank.blend's render size, rendered at its percentage
-LENS_MM, SENSOR_MM = 35.0, 32.0      # Blender's default camera (blank.blend's)
 MAX_NAME_DRAWS = 100                 # redraws of a sampled view whose name a model already has
 
 # what each of an image's generators draws
 VIEW, LIGHTS, COLOURS, TRUNCATION, BACKGROUND = range(5)
-
-
-@dataclass(frozen=True)
-class PointLight:
-    """A point light: position in Blender's world frame (the model at the origin), energy."""
-
-    position: tuple[float, float, float]
-    energy: float
-
-
-@dataclass(frozen=True)
-class Lighting:
-    """The lights of one render: environment light energy and the point lights."""
-
-    environment_energy: float
-    lights: tuple[PointLight, ...]
-
-
-def obj_centened_camera_pos(distance: float, azimuth: float, elevation: float) -> tuple[float, float, float]:
-    """Render-for-CNN's placement (its function's name) in Blender's world frame: degrees."""
-    a, e = np.radians(azimuth), np.radians(elevation)
-    return (float(distance * np.cos(a) * np.cos(e)), float(distance * np.sin(a) * np.cos(e)),
-            float(distance * np.sin(e)))
 
 
 def sample_lighting(rng: np.random.Generator) -> Lighting:
@@ -94,7 +74,8 @@ def sample_lighting(rng: np.random.Generator) -> Lighting:
         azimuth, elevation = rng.uniform(*LIGHT_AZIMUTH), rng.uniform(*LIGHT_ELEVATION)
         distance = rng.uniform(*LIGHT_DISTANCE)
         energy = float(rng.normal(*LIGHT_ENERGY))
-        lights.append(PointLight(obj_centened_camera_pos(distance, azimuth, elevation), energy))
+        x, y, z = camera_location(azimuth, elevation, distance)  # obj_centened_camera_pos
+        lights.append(PointLight((float(x), float(y), float(z)), energy))
     return Lighting(environment, tuple(lights))
 
 
@@ -103,35 +84,24 @@ def resolution(percentage: int) -> tuple[int, int]:
     return FULL_RESOLUTION[0] * int(percentage) // 100, FULL_RESOLUTION[1] * int(percentage) // 100
 
 
-def render_rgba(mesh: Mesh, view: View, lighting: Lighting, width: int, height: int) -> np.ndarray:
-    """The one call to the renderer: ``mesh`` (OBJ frame) seen from ``view`` by Render-for-CNN's
-    camera, ``height x width`` RGBA uint8 (alpha 255 on the silhouette, 0 and black elsewhere).
+def render_rgba(scene: RayScene, view: View, lighting: Lighting, width: int, height: int,
+                supersample: int = 1) -> np.ndarray:
+    """The one call to the renderer: the mesh of ``scene`` seen from ``view`` by Render-for-CNN's
+    camera (:func:`posepipe.geometry.blender_camera.camera_pose`, rolled by ``-theta``), shaded by
+    ``lighting``, ``height x width`` RGBA uint8 (alpha the covered fraction of each pixel).
 
-    Until the textured renderer lands this uses posepipe's ray caster with the Pascal3D+ camera
-    of the same view (the OBJ frame turned back to the CAD frame), Blender's default focal length
-    (35 mm on a 32 mm sensor), the principal point at the centre, one Lambert light (the
-    strongest point light's direction) and an ambient term of the environment energy.
+    Convention: ``view`` holds Pascal3D+ angles: the image shows the model at (azimuth, elevation,
+    theta), which Render-for-CNN's camera gives at ``(azimuth, elevation, -theta)``
+    (``OBJ_FROM_PASCAL3D``); the script that made the published set rolled its camera by
+    ``-theta`` for the view line ``theta`` (its 2016 change rolls by ``+theta``), so a name's tilt
+    ``(-theta) mod 360`` is minus the image's theta, as its README says of the published set.
+    A camera on the vertical axis has no defined roll: an empty image (left out as an empty render).
     """
-    p = np.asarray(mesh.vertices, dtype=np.float64)
-    cad = np.stack([-p[:, 2], -p[:, 0], p[:, 1]], axis=1)  # OBJ frame -> Pascal3D+ CAD frame
-    rotation = viewpoint_to_rotmat(view.azimuth, view.elevation, view.theta, "camera")
-    translation = np.array([0.0, 0.0, view.distance])
-    direction = np.array([0.3, -0.5, 1.0])
-    brightest = max(lighting.lights, key=lambda light: light.energy, default=None)
-    if brightest is not None and brightest.energy > 0:
-        bx, by, bz = brightest.position
-        direction = -(rotation @ np.array([by, -bx, bz]) + translation)  # Blender -> CAD -> camera frame
-    ambient = float(np.clip(0.25 + 0.5 * lighting.environment_energy, 0.0, 1.0))
-    focal = LENS_MM / SENSOR_MM * width
-    out = np.zeros((height, width, 4), dtype=np.uint8)
     try:
-        result = render([SceneObject(cad, mesh.faces, rotation, translation, face_colors=mesh.face_color)], width,
-                        height, focal, (width / 2.0 - 0.5, height / 2.0 - 0.5), light=direction, ambient=ambient)
-    except InputError:  # the camera inside the model's extent: nothing Render-for-CNN would keep
-        return out
-    out[:, :, :3] = np.clip(np.round(result.color * 255.0), 0, 255).astype(np.uint8)
-    out[:, :, 3] = np.where(result.mask, 255, 0).astype(np.uint8)
-    return out
+        pose = camera_pose(view.azimuth, view.elevation, -view.theta, view.distance)
+    except InputError:
+        return np.zeros((height, width, 4), dtype=np.uint8)
+    return render_view(scene, pose, lighting, width, height, supersample=supersample)
 
 
 # --------------------------------------------------------------------------- names and generators
@@ -167,7 +137,7 @@ class RecipeSettings:
     1920 x 1080; ``truncation`` ``"kde"`` or ``"none"``; ``cluttered_ratio``; ``backgrounds`` the
     absolute background folder ("" for posepipe's procedural backgrounds) and the digest of its
     index (workers check that they see the same images); ``max_faces``: larger models are
-    refused."""
+    refused; ``supersample``: rays a pixel side (Blender renders 8 anti-aliasing samples)."""
 
     seed: int
     resolution_percentage: int = 50
@@ -176,7 +146,8 @@ class RecipeSettings:
     backgrounds: str = ""
     backgrounds_digest: str = ""
     jpeg_quality: int = 75
-    max_faces: int = 500000
+    max_faces: int = 1_000_000
+    supersample: int = 1
 
 
 @dataclass(frozen=True)
@@ -237,11 +208,18 @@ def _view(shard: Shard, index: int, used: set[str]) -> tuple[View, str] | None:
                      "names the model already has; render fewer images a model")
 
 
+def _scene(ref: ModelRef, mesh: TexturedMesh, rng: np.random.Generator, shared: RayScene | None) -> RayScene:
+    """The ray scene of one image: the model's own (built once) or, for a model painted anew each
+    image, a scene of that image's colours."""
+    return shared if shared is not None else RayScene(paint(ref, mesh, rng))
+
+
 def render_shard(shard: Shard) -> ShardResult:
     """Render every image of one model (see the module docstring)."""
     ref, settings = shard.model, shard.settings
     try:
         mesh = load_mesh(ref, settings.max_faces)
+        shared = RayScene(mesh) if ref.kind == "shapenet" else None
     except ModelError as exc:
         return ShardResult(ref, shard.planned, error=exc.line())
     backgrounds = _backgrounds(settings)
@@ -260,7 +238,8 @@ def render_shard(shard: Shard) -> ShardResult:
         def rng(what: int, index: int = index) -> np.random.Generator:
             return image_rng(settings.seed, ref.cls, ref.model_id, index, what)
 
-        rgba = render_rgba(paint(ref, mesh, rng(COLOURS)), view, sample_lighting(rng(LIGHTS)), width, height)
+        rgba = render_rgba(_scene(ref, mesh, rng(COLOURS), shared), view, sample_lighting(rng(LIGHTS)), width, height,
+                           settings.supersample)
         cut = sample_truncation(shard.distribution, rng(TRUNCATION)) if settings.truncation == "kde" \
             else (0.0, 0.0, 0.0, 0.0)
         box = crop_box(rgba[:, :, 3], cut)
@@ -280,6 +259,3 @@ def images_per_model(total: int, models: int) -> list[int]:
     base, extra = divmod(int(total), int(models))
     return [base + (1 if i < extra else 0) for i in range(models)]
 
-
-__all__ = ["SYNSETS", "Lighting", "PointLight", "RecipeSettings", "Shard", "ShardResult", "View", "image_name",
-           "images_per_model", "render_rgba", "render_shard", "resolution", "sample_lighting", "theta_of_tilt"]
