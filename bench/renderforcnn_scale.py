@@ -99,7 +99,7 @@ def shared_chair_root(base: Path) -> Path | None:
 
 
 def render_part(images: int, base: Path) -> list[str]:
-    cases = [("built-in models (6 car + 6 chair, untextured OBJ)", ["--classes", "car,chair"], images, 2)]
+    cases = [("built-in ShapeNet-layout models (5 car + 5 chair, textured)", ["--classes", "car,chair"], images, 2)]
     chair = shared_chair_root(base)
     if chair is not None:
         cases.append(("Render-for-CNN's ShapeNet chair, SUN2012 backgrounds",
