@@ -33,6 +33,7 @@ import argparse
 import json
 import os
 import shutil
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -123,6 +124,14 @@ def summary(workdirs: dict[str, Path], steps: int, cfg: dict, seconds: float) ->
     return "\n".join(lines) + "\n"
 
 
+def train_arm(arm: str, workdir: Path, cfg: dict, runner: Runner, log) -> None:
+    """One arm's dictionary, its 3 trials (in turn, one core) and their evaluation."""
+    plan = [run_of(arm)]
+    A.make_dictionaries(plan, cfg, workdir, runner, log)
+    A.train_side_by_side(plan, cfg, workdir, runner, log)
+    A.step(log, "evaluate", workdir, {"run": A.run_name(plan[0])}, runner)
+
+
 def run_of(arm: str) -> dict:
     return {"model": "mg+", "repr": "axis-angle", "sources": "both", "name": f"{arm}-rendered", "tier": "evidence"}
 
@@ -132,7 +141,8 @@ def main() -> int:
     parser.add_argument("--workdir", type=Path, default=Path("bench-evidence-work"))
     parser.add_argument("--steps", type=int, default=1000, help="training steps of each trial")
     parser.add_argument("--smoke", action="store_true", help="tiny data, a few steps: checks the script")
-    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--jobs", type=int, default=2, help="2 or more: the two arms train side by side")
+    parser.add_argument("--train-arm", choices=list(ARMS), help=argparse.SUPPRESS)  # the side-by-side children
     args = parser.parse_args()
     record.variant("smoke" if args.smoke else "")
     data = SMOKE_DATA if args.smoke else DATA
@@ -147,15 +157,32 @@ def main() -> int:
 
     root = args.workdir.absolute()
     workdirs = {arm: root / arm for arm in ARMS}
+    if args.train_arm:
+        train_arm(args.train_arm, workdirs[args.train_arm], cfg, Runner(jobs=1, show_progress=False), log)
+        return 0
     first = workdirs["textured"]
     real_data(data, first, runner, log, materialize=not args.smoke)
     share_real_data(first, workdirs["untextured"])
     for arm, workdir in workdirs.items():
         rendered_data(arm, data, workdir, runner, log)
-        plan = [run_of(arm)]
-        A.make_dictionaries(plan, cfg, workdir, runner, log)
-        A.train_side_by_side(plan, cfg, workdir, runner, log)
-        A.step(log, "evaluate", workdir, {"run": A.run_name(plan[0])}, runner)
+    if args.jobs >= 2:
+        # the two arms train at the same time, one process (one core) each, their trials in turn
+        children = {}
+        for arm, workdir in workdirs.items():
+            out = (workdir / "train.log").open("w")
+            children[arm] = (subprocess.Popen([sys.executable, __file__, *sys.argv[1:], "--train-arm", arm],
+                                              stdout=out, stderr=subprocess.STDOUT,
+                                              env={**os.environ, "POSEPIPE_BENCH_RECORD": "0"}), out)
+            log(f"training {arm} in process {children[arm][0].pid} (log: {workdir / 'train.log'})")
+        for arm, (child, out) in children.items():
+            code = child.wait()
+            out.close()
+            log(f"training {arm}: exit {code}")
+            if code:
+                raise SystemExit(f"training {arm} failed: see {workdirs[arm] / 'train.log'}")
+    else:
+        for arm, workdir in workdirs.items():
+            train_arm(arm, workdir, cfg, runner, log)
     text = summary(workdirs, steps, data, time.monotonic() - start)
     print(text)
     record.results(text)
