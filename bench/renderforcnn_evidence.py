@@ -140,12 +140,14 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--workdir", type=Path, default=Path("bench-evidence-work"))
     parser.add_argument("--steps", type=int, default=1000, help="training steps of each trial")
+    parser.add_argument("--rendered-per-class", type=int, default=DATA["rendered_per_class"],
+                        help="renders a class in each arm")
     parser.add_argument("--smoke", action="store_true", help="tiny data, a few steps: checks the script")
     parser.add_argument("--jobs", type=int, default=2, help="2 or more: the two arms train side by side")
     parser.add_argument("--train-arm", choices=list(ARMS), help=argparse.SUPPRESS)  # the side-by-side children
     args = parser.parse_args()
     record.variant("smoke" if args.smoke else "")
-    data = SMOKE_DATA if args.smoke else DATA
+    data = SMOKE_DATA if args.smoke else {**DATA, "rendered_per_class": args.rendered_per_class}
     steps = 4 if args.smoke else args.steps
     base = {**(A.SMOKE if args.smoke else A.CONFIG), "data": data}
     cfg = {**base, "tiers": {"evidence": (steps, TRIALS, max(1, steps // 5), "")}}
