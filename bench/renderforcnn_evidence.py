@@ -1,7 +1,11 @@
 """Does Render-for-CNN's recipe on many textured models help? mg+ trained on two rendered sets.
 
     .venv/bin/python bench/renderforcnn_evidence.py --workdir bench-evidence-work      # about 1 h of CPU
+    .venv/bin/python bench/renderforcnn_evidence.py --workdir bench-evidence-work --steps 300 --rendered-per-class 300
     .venv/bin/python bench/renderforcnn_evidence.py --workdir /scratch/ev --smoke        # a dry run
+
+``--steps`` and ``--rendered-per-class`` size it to the machine (the same for both arms; the
+record's command line says which were used).
 
 The data are bench/accuracy.py's synthetic benchmark (fewer images, see :data:`DATA`): ``synth
 pascal3d`` with CAD model 6 of every class held out of the training part and the test part
@@ -18,7 +22,8 @@ background overlay, 12 % of 1920 x 1080) and the same number of images a class:
   recipe had ShapeNet (the models, not the old renderer).
 
 Both train mg+ (rendered + real jittered crops, the CPU recipe of bench/accuracy.py: small_flat
-at 48 px, AdamW, warm-up + cosine, no ms+ warm-up) for the same step budget, 3 trials each. The
+at 48 px, AdamW, warm-up + cosine, no ms+ warm-up) for the same step budget, 3 trials each (with
+``--jobs 2`` the two arms side by side, one process each). The
 step budget is fixed before the runs (``--steps``), nothing is selected on test: the val MedErr
 of the held-out monitor is shown beside the test figures. The table gives each arm's test
 MedErr and Acc_pi/6 (mean over classes; mean +- std over the 3 trials) and whether the
@@ -43,6 +48,7 @@ import record
 
 os.environ.setdefault("POSEPIPE_PROGRESS", "0")
 
+from posepipe.core.executor import Step, run_chain
 from posepipe.core.parallel import Runner
 
 TEXTURED_MODELS = 60
@@ -92,18 +98,17 @@ def summary(workdirs: dict[str, Path], steps: int, cfg: dict, seconds: float) ->
 
     rows, trials = [], {}
     for arm, workdir in workdirs.items():
-        name = A.run_name(run_of(arm))
-        m = A.metrics_of(workdir, name)
-        per_trial = m["metrics"]["camera"]["trials"]
-        trials[arm] = (np.array([t["mean"]["MedErr"] for t in per_trial]),
-                       np.array([t["mean"]["Acc_pi/6"] for t in per_trial]))
-        med, med_sd = A.mean_std(m, "MedErr")
-        acc, acc_sd = A.mean_std(m, "Acc_pi/6")
+        names = [A.run_name(run_of(arm, trial)) for trial in range(TRIALS)]
+        means = [A.metrics_of(workdir, name)["metrics"]["camera"]["mean"] for name in names]
+        trials[arm] = (np.array([m["MedErr"]["mean"] for m in means]), np.array([m["Acc_pi/6"]["mean"] for m in means]))
+        med, med_sd = float(trials[arm][0].mean()), float(trials[arm][0].std(ddof=1))
+        acc, acc_sd = float(trials[arm][1].mean()), float(trials[arm][1].std(ddof=1))
+        val = float(np.mean([A.val_mederr(workdir, name) for name in names]))
         info = json.loads((workdir / "data" / "renderforcnn" / "synth.json").read_text())
         models = sum(c["models"] for c in info["classes"].values()) // len(info["classes"])
         images = sum(c["images"] for c in info["classes"].values())
         rows.append(f"| {arm} | {models} | {images} | {med:.1f} ± {med_sd:.1f} | {acc:.3f} ± {acc_sd:.3f} | "
-                    f"{A.val_mederr(workdir, name):.1f} | {', '.join(f'{v:.1f}' for v in trials[arm][0])} |")
+                    f"{val:.1f} | {', '.join(f'{v:.1f}' for v in trials[arm][0])} |")
     lines = [f"# mg+ on two rendered sets: {TEXTURED_MODELS - 1} textured ShapeNet-format models a class against "
              f"{UNTEXTURED_MODELS - 1} untextured ones", "",
              f"Data: bench/accuracy.py's synthetic benchmark, {len(A.CLASSES)} classes ({', '.join(A.CLASSES)}), "
@@ -124,16 +129,25 @@ def summary(workdirs: dict[str, Path], steps: int, cfg: dict, seconds: float) ->
     return "\n".join(lines) + "\n"
 
 
-def train_arm(arm: str, workdir: Path, cfg: dict, runner: Runner, log) -> None:
-    """One arm's dictionary, its 3 trials (in turn, one core) and their evaluation."""
-    plan = [run_of(arm)]
-    A.make_dictionaries(plan, cfg, workdir, runner, log)
-    A.train_side_by_side(plan, cfg, workdir, runner, log)
-    A.step(log, "evaluate", workdir, {"run": A.run_name(plan[0])}, runner)
+def train_arm(arm: str, workdir: Path, cfg: dict, log) -> None:
+    """One arm's dictionary, its :data:`TRIALS` trials side by side (one run of one trial each,
+    seeds 0, 1, 2: one process a trial) and their evaluation."""
+    plan = [run_of(arm, trial) for trial in range(TRIALS)]
+    runner = Runner(jobs=TRIALS, show_progress=False)
+    A.make_dictionaries(plan[:1], cfg, workdir, runner, log)
+    steps = []
+    for trial, r in enumerate(plan):
+        base = A.training_step(r, cfg)
+        steps.append(Step("train", {**base.values, "seed": trial}, group="train", group_jobs=TRIALS,
+                          label=f"{base.label}, seed {trial}"))
+    run_chain(steps, workdir, runner=runner, log=log, announce=True)
+    for r in plan:
+        A.step(log, "evaluate", workdir, {"run": A.run_name(r)}, runner)
 
 
-def run_of(arm: str) -> dict:
-    return {"model": "mg+", "repr": "axis-angle", "sources": "both", "name": f"{arm}-rendered", "tier": "evidence"}
+def run_of(arm: str, trial: int) -> dict:
+    return {"model": "mg+", "repr": "axis-angle", "sources": "both", "name": f"{arm}-rendered-seed{trial}",
+            "tier": "evidence"}
 
 
 def main() -> int:
@@ -150,7 +164,7 @@ def main() -> int:
     data = SMOKE_DATA if args.smoke else {**DATA, "rendered_per_class": args.rendered_per_class}
     steps = 4 if args.smoke else args.steps
     base = {**(A.SMOKE if args.smoke else A.CONFIG), "data": data}
-    cfg = {**base, "tiers": {"evidence": (steps, TRIALS, max(1, steps // 5), "")}}
+    cfg = {**base, "tiers": {"evidence": (steps, 1, max(1, steps // 5), "")}}
     runner = Runner(jobs=args.jobs, show_progress=False)
     start = time.monotonic()
 
@@ -160,7 +174,7 @@ def main() -> int:
     root = args.workdir.absolute()
     workdirs = {arm: root / arm for arm in ARMS}
     if args.train_arm:
-        train_arm(args.train_arm, workdirs[args.train_arm], cfg, Runner(jobs=1, show_progress=False), log)
+        train_arm(args.train_arm, workdirs[args.train_arm], cfg, log)
         return 0
     first = workdirs["textured"]
     real_data(data, first, runner, log, materialize=not args.smoke)
@@ -168,7 +182,7 @@ def main() -> int:
     for arm, workdir in workdirs.items():
         rendered_data(arm, data, workdir, runner, log)
     if args.jobs >= 2:
-        # the two arms train at the same time, one process (one core) each, their trials in turn
+        # the two arms train at the same time, one process each, which trains its trials side by side
         children = {}
         for arm, workdir in workdirs.items():
             out = (workdir / "train.log").open("w")
@@ -184,7 +198,7 @@ def main() -> int:
                 raise SystemExit(f"training {arm} failed: see {workdirs[arm] / 'train.log'}")
     else:
         for arm, workdir in workdirs.items():
-            train_arm(arm, workdir, cfg, runner, log)
+            train_arm(arm, workdir, cfg, log)
     text = summary(workdirs, steps, data, time.monotonic() - start)
     print(text)
     record.results(text)
