@@ -150,6 +150,9 @@ class Stage:
     # plans this stage, and ``posepipe status`` shows their outputs; the input's path in ``inputs``
     # is the producer's output (:func:`posepipe.core.executor.produced_output`).
     producers: Callable[[dict], dict[str, Producer]] | None = None
+    # For a stage whose interrupted runs keep their finished work in the scratch folder: a note on
+    # that work for `posepipe status` (how much is done), ``(scratch folder) -> str | None``.
+    progress: Callable[[Path], str | None] | None = None
 
     def output_path(self, manifest: dict) -> str:
         return self.output(manifest) if callable(self.output) else self.output
