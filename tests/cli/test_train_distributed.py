@@ -7,6 +7,11 @@ differ by up to 2 * lr per step: we allow 2 * lr * steps on parameters and 1e-4 
 the losses (measured: ~1e-6). ``ms`` has a continuous loss (no argmax), so rounding cannot
 flip a bin choice. At lr 1e-3 this tiny model is chaotic enough that even one process with 1
 or 2 threads drifts by 0.1% in loss after 6 steps, so the test uses lr 1e-4.
+
+BatchNorm: ``network.batch_statistics = "category"``, each category's statistics over its own
+samples, which one rank holds whole; under the default ``batch`` every category's network
+normalises over the rank's share of the batch, which no longer equals one process's batch
+(docs/train.md, "What training does").
 """
 
 import json
@@ -25,7 +30,7 @@ from posepipe.testing.train_fixtures import write_crops, write_fixture
 
 SETS = {"network.backbone": "small", "network.image_size": 16, "network.head_widths": [32, 16], "epochs": 2,
         "data.steps_per_epoch": 3, "data.workers": 0, "device": "cpu", "loss.k": 4,
-          "data.dictionary": "dictionary.h5", "optim.lr": 1e-4}
+        "data.dictionary": "dictionary.h5", "optim.lr": 1e-4, "network.batch_statistics": "category"}
 LR, STEPS = 1e-4, 6
 # the monitor's MedErr (degrees), 2 processes against 1, measured on this 2-core machine: 6e-4
 # (float rounding); measured before the ranks' BatchNorm statistics are merged (the bug): 0.29
