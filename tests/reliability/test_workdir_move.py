@@ -22,7 +22,7 @@ from posepipe.core.executor import execute_stage, plan_stage
 from helpers.digests import output_digests, tree_digests
 from helpers.small_chain import VALUES, assert_one_error_line, cli, cli_args, quiet_runner
 
-STEPS = ["synth-pascal3d", "synth-renderforcnn", "prepare-pascal3d", "prepare-renderforcnn", "crop", "jitter"]
+STEPS = ["synth-pascal3d", "prepare-pascal3d", "synth-renderforcnn", "prepare-renderforcnn", "crop", "jitter"]
 MATERIALIZED = {**VALUES["jitter"], "materialize": True}
 
 
