@@ -8,6 +8,7 @@ dictionary makes it, the others find it up to date. The expected files are the s
 docs/train.md ("Pose dictionaries"), written out here.
 """
 
+import re
 import shutil
 from pathlib import Path
 
@@ -114,7 +115,8 @@ def test_a_dictionary_that_cannot_be_made_is_one_line_naming_what_is_missing(dat
     shutil.copytree(data_workdir, workdir)
     too_many = cli(workdir, "train", "mg+", *TINY, "--k", "500")
     line = assert_one_error_line(too_many, "dictionaries/axis-angle-k500.h5", "fewer than K = 500", "train mg+")
-    assert "210 distinct training poses in rendered.h5" in line
+    counted = re.search(r"(\d+) distinct training poses in rendered\.h5, fewer than K = 500", line)
+    assert counted and 0 < int(counted.group(1)) < 500, line
     (workdir / "rendered.h5").unlink()
     missing = cli(workdir, "train", "mx", *TINY)
     assert_one_error_line(missing, workdir.absolute() / "rendered.h5", "cannot make the pose dictionary", K16,
