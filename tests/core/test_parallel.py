@@ -107,9 +107,14 @@ def test_a_pool_work_item_ignores_ctrl_c_in_its_worker(tmp_path):
     first item on; in the parent process the item leaves SIGINT alone."""
     from posepipe.core.parallel import PoolWorkItem
 
-    assert signal.getsignal(signal.SIGINT) is not signal.SIG_IGN
-    PoolWorkItem(abs, os.getpid())(-1)  # in the parent: fn alone
-    assert signal.getsignal(signal.SIGINT) is not signal.SIG_IGN
+    # Python's own handler first, whatever this process inherited (a shell without job control
+    # starts its background commands with SIGINT ignored)
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        PoolWorkItem(abs, os.getpid())(-1)  # in the parent: fn alone
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, inherited)
     code = ("import os, signal; from posepipe.core.parallel import PoolWorkItem; "
             "before = signal.getsignal(signal.SIGINT); "
             "after = PoolWorkItem(lambda x: signal.getsignal(signal.SIGINT), os.getppid())(0); "
