@@ -93,27 +93,34 @@ def _read_mat_class(path: Path, cls: str) -> list[CadModel]:
         fields = getattr(s, "_fieldnames", None)
         if fields is None or "vertices" not in fields or "faces" not in fields:
             raise InputError(f"{what} is not a struct with 'vertices' and 'faces'", path=path)
-        try:
-            vertices = np.asarray(s.vertices, dtype=np.float64).reshape(-1, 3)
-            faces_1 = np.asarray(s.faces, dtype=np.float64).reshape(-1, 3)
-        except (ValueError, TypeError):
-            raise InputError(f"{what} has vertices or faces that are not N x 3 numbers", path=path) from None
-        if not np.all(faces_1 == np.round(faces_1)):
-            raise InputError(f"{what} has non-integer faces", path=path)
-        keypoints = {}
-        for name in _names(getattr(s, "pnames", [])) if "pnames" in fields else []:
-            if name not in fields:
-                continue
-            point = np.asarray(getattr(s, name), dtype=np.float64).ravel()
-            if point.size == 3:
-                keypoints[name] = point
-            elif point.size != 0:
-                raise InputError(f"{what} keypoint {name!r} has {point.size} values, expected 3", path=path)
-        model = CadModel(vertices, faces_1.astype(np.int64) - 1, keypoints, name=f"{cls}{i + 1:02d}")
-        models.append(_check_model(model, path, what))
+        names = _names(getattr(s, "pnames", [])) if "pnames" in fields else []
+        points = [(name, getattr(s, name)) for name in names if name in fields]
+        models.append(_cad_model(s.vertices, s.faces, points, cls, i, path))
     if not models:
         raise InputError(f"variable {cls!r} holds no CAD models", path=path)
     return models
+
+
+def _cad_model(vertices, faces, points, cls: str, i: int, path: Path) -> CadModel:
+    """CAD model ``i`` of class ``cls`` from a struct's ``vertices``, 1-based ``faces`` and its
+    keypoints ``points`` ((name, value) pairs), validated; read the same from MAT v5 and v7.3."""
+    what = f"CAD model {i + 1} of {cls}"
+    try:
+        vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+        faces_1 = np.asarray(faces, dtype=np.float64).reshape(-1, 3)
+    except (ValueError, TypeError):
+        raise InputError(f"{what} has vertices or faces that are not N x 3 numbers", path=path) from None
+    if not np.all(faces_1 == np.round(faces_1)):
+        raise InputError(f"{what} has non-integer faces", path=path)
+    keypoints = {}
+    for name, value in points:
+        point = np.asarray(value, dtype=np.float64).ravel()
+        if point.size == 3:
+            keypoints[name] = point
+        elif point.size != 0:
+            raise InputError(f"{what} keypoint {name!r} has {point.size} values, expected 3", path=path)
+    model = CadModel(vertices, faces_1.astype(np.int64) - 1, keypoints, name=f"{cls}{i + 1:02d}")
+    return _check_model(model, path, what)
 
 
 def _read_mat73_class(path: Path, cls: str) -> list[CadModel]:
@@ -131,25 +138,10 @@ def _read_mat73_class(path: Path, cls: str) -> list[CadModel]:
         what = f"CAD model {i + 1} of {cls}"
         if not isinstance(s, dict) or "vertices" not in s or "faces" not in s:
             raise InputError(f"{what} is not a struct with 'vertices' and 'faces'", path=path)
-        try:
-            vertices = np.asarray(s["vertices"], dtype=np.float64).reshape(-1, 3)
-            faces_1 = np.asarray(s["faces"], dtype=np.float64).reshape(-1, 3)
-        except (ValueError, TypeError):
-            raise InputError(f"{what} has vertices or faces that are not N x 3 numbers", path=path) from None
-        if not np.all(faces_1 == np.round(faces_1)):
-            raise InputError(f"{what} has non-integer faces", path=path)
         pnames = s.get("pnames", [])
-        keypoints = {}
-        for name in [pnames] if isinstance(pnames, str) else [n for n in pnames if isinstance(n, str) and n]:
-            if name not in s or isinstance(s[name], (str, dict, list)):
-                continue
-            point = np.asarray(s[name], dtype=np.float64).ravel()
-            if point.size == 3:
-                keypoints[name] = point
-            elif point.size != 0:
-                raise InputError(f"{what} keypoint {name!r} has {point.size} values, expected 3", path=path)
-        model = CadModel(vertices, faces_1.astype(np.int64) - 1, keypoints, name=f"{cls}{i + 1:02d}")
-        models.append(_check_model(model, path, what))
+        names = [pnames] if isinstance(pnames, str) else [n for n in pnames if isinstance(n, str) and n]
+        points = [(name, s[name]) for name in names if name in s and not isinstance(s[name], (str, dict, list))]
+        models.append(_cad_model(s["vertices"], s["faces"], points, cls, i, path))
     if not models:
         raise InputError(f"variable {cls!r} holds no CAD models", path=path)
     return models
