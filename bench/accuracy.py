@@ -1,8 +1,8 @@
 """Does the paper's story hold on synthetic data? Every model, the headline ones to convergence.
 
     .venv/bin/python bench/accuracy.py --workdir bench-accuracy-work        # target <= 90 min on 2 cores
-    .venv/bin/python bench/accuracy.py --workdir /tmp/acc --smoke           # a 3-minute dry run
-    .venv/bin/python bench/accuracy.py --workdir /tmp/acc --survey-only     # the survey tier alone (~15 min)
+    .venv/bin/python bench/accuracy.py --workdir bench-accuracy-work --smoke           # a 3-minute dry run
+    .venv/bin/python bench/accuracy.py --workdir bench-accuracy-work --survey-only     # the survey tier alone (~15 min)
     .venv/bin/python bench/accuracy.py --workdir /scratch/acc-gpu --gpu     # one mg+ run, ResNet-50, GPU
 
 The data: ``synth pascal3d`` with CAD model 6 of every class held out of the training part

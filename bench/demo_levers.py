@@ -1,7 +1,7 @@
 """Levers of the demo measured on val only, on another draw of the demo's synthetic data.
 
-    .venv/bin/python bench/demo_levers.py --workdir /tmp/demo-levers
-    .venv/bin/python bench/demo_levers.py --workdir /tmp/demo-levers-r600 --rendered 600 --levers plain
+    .venv/bin/python bench/demo_levers.py --workdir bench-levers-work
+    .venv/bin/python bench/demo_levers.py --workdir bench-levers-r600-work --rendered 600 --levers plain
     .venv/bin/python bench/demo_levers.py --workdir W --models re,ms+,mx+ --levers plain --steps 300
 
 The demo's settings (``manifests/demo.toml``, table ``full``, without its ``model_warmup``: the
