@@ -77,3 +77,31 @@ def test_resnet18_s2_has_a_3x3_stride_2_stem_and_no_maxpool():
     assert net(torch.randn(2, 3, 64, 64)).shape == (2, 512)
     with pytest.raises(InputError, match="no torchvision weights"):
         build_backbone("resnet18_s2", pretrained="DEFAULT")
+
+
+def test_small_cnn_pools_before_relu_bit_for_bit_as_relu_then_pool():
+    """The blocks' pool-then-ReLU order gives the outputs and gradients of conv - GroupNorm - ReLU -
+    pool exactly (max and ReLU commute; a tie of negatives has zero gradient either way)."""
+    import copy
+
+    import torch
+
+    from posepipe.models.backbones import small_cnn
+
+    torch.manual_seed(0)
+    ours = small_cnn(8)
+    assert [type(m) for m in ours][:4] == [torch.nn.Conv2d, torch.nn.GroupNorm, torch.nn.MaxPool2d, torch.nn.ReLU]
+    layers = list(copy.deepcopy(ours))
+    for i in range(len(layers) - 1):  # the reference order: ReLU, then MaxPool2d
+        if isinstance(layers[i], torch.nn.MaxPool2d) and isinstance(layers[i + 1], torch.nn.ReLU):
+            layers[i], layers[i + 1] = layers[i + 1], layers[i]
+    reference = torch.nn.Sequential(*layers)
+    assert [type(m) for m in reference][:4] == [torch.nn.Conv2d, torch.nn.GroupNorm, torch.nn.ReLU,
+                                                torch.nn.MaxPool2d]
+    x = torch.randn(6, 3, 32, 32)
+    out_ours, out_reference = ours(x), reference(x)
+    assert torch.equal(out_ours, out_reference)
+    out_ours.square().sum().backward()
+    out_reference.square().sum().backward()
+    for a, b in zip(ours.parameters(), reference.parameters()):
+        assert torch.equal(a.grad, b.grad)

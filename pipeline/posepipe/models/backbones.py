@@ -58,12 +58,15 @@ def small_cnn(width: int = 32) -> nn.Sequential:
 
     GroupNorm, not BatchNorm: its output does not depend on the other samples of the batch, so
     sharding a batch across processes (torch.distributed) gives the single-process result.
+    Each block pools before its ReLU: max and ReLU commute, so the outputs and gradients are
+    bit for bit those of ReLU then pool (tested), with the ReLU and its backward on a quarter of
+    the values.
     """
     layers: list[nn.Module] = []
     channels = [3, width, 2 * width, 4 * width, 4 * width]
     for a, b in zip(channels[:-1], channels[1:]):
-        layers += [nn.Conv2d(a, b, 3, padding=1, bias=False), nn.GroupNorm(8, b), nn.ReLU(inplace=True),
-                   nn.MaxPool2d(2)]
+        layers += [nn.Conv2d(a, b, 3, padding=1, bias=False), nn.GroupNorm(8, b), nn.MaxPool2d(2),
+                   nn.ReLU(inplace=True)]
     layers += [nn.AdaptiveAvgPool2d(1), nn.Flatten()]
     return nn.Sequential(*layers)
 
