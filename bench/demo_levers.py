@@ -24,7 +24,14 @@ thread each, as the demo), with the held-out monitor on val only, then scores ev
 - ``ms-warmup``: the paper's start for mg, mg+, mr, mr+ (their model files' ``ms`` / ``ms+``
   warm-up) within the demo's 600 steps: 300 steps of the warm-up loss, then 300 of the model's,
   one optimiser and one cosine schedule across the two (kept: the demo's ``model_warmup``);
-- ``re-warmup`` (rg only): the same split with re's Euclidean loss before rg's geodesic loss.
+- ``re-warmup`` (rg only): the same split with re's Euclidean loss before rg's geodesic loss;
+- ``demo``: the demo's recipe as ``manifests/demo.toml`` sets it (``model_warmup`` with its
+  ``warmup_models``: ``ms-warmup`` for mg and mg+, ``re-warmup`` for rg, ``plain`` for the rest).
+
+Beside the levers: ``--builtin procedural`` renders the built-in models untextured (``synth
+renderforcnn --builtin``; the default is the demo's ``shapenet``, textured), ``--set KEY=VALUE``
+(repeatable; a TOML value) sets a train-stage key on every training, and ``--tag NAME`` names
+those runs apart (``<model>-axis-angle-<lever>-<tag>``).
 """
 
 from __future__ import annotations
@@ -48,7 +55,7 @@ from posepipe.core.parallel import Runner
 COLOUR = {"augment.brightness": 0.4, "augment.contrast": 0.4, "augment.saturation": 0.4}
 # ms-warmup: the model file's warm-up loss first, inside the same budget (lever_values)
 LEVERS = {"plain": {}, "shift": {"augment.shift": 4}, "colour": COLOUR, "shift-colour": {"augment.shift": 4, **COLOUR},
-          "ms-warmup": {}, "re-warmup": {}}
+          "ms-warmup": {}, "re-warmup": {}, "demo": {}}
 
 
 def lever_values(lever: str, model: str, steps: int) -> dict:
@@ -59,9 +66,10 @@ def lever_values(lever: str, model: str, steps: int) -> dict:
     values = dict(LEVERS[lever])
     if not lever_applies(lever, model):
         raise ValueError(f"the {lever} lever is rg's (the Euclidean loss before the geodesic), not {model}'s")
-    if lever in ("ms-warmup", "re-warmup"):
-        budget = {"model_warmup": True, "steps_per_epoch": steps, "epochs": 1,
-                  "warmup_models": {"rg": "re"} if lever == "re-warmup" else {}}
+    if lever in ("ms-warmup", "re-warmup", "demo"):
+        warmups = dict(demo_settings(quick=False)["warmup_models"]) if lever == "demo" else \
+            {"rg": "re"} if lever == "re-warmup" else {}
+        budget = {"model_warmup": True, "steps_per_epoch": steps, "epochs": 1, "warmup_models": warmups}
         values.update(budget_values(model, budget))
     return values
 
@@ -81,6 +89,18 @@ def parse_levers(text: str) -> list[str]:
     return levers
 
 
+def parse_setting(text: str) -> tuple[str, object]:
+    """``--set KEY=VALUE``: a dotted train key and its TOML value."""
+    import tomllib
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"{text!r} is not KEY=VALUE")
+    try:
+        return key, tomllib.loads(f"v = {value}")["v"]
+    except tomllib.TOMLDecodeError:
+        return key, value  # a bare word: a string
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--workdir", type=Path, required=True)
@@ -93,6 +113,11 @@ def main() -> int:
     parser.add_argument("--rendered", type=int, default=0, help="renders a class (0: the demo's)")
     parser.add_argument("--at-once", type=int, default=4, help="trainings at a time")
     parser.add_argument("--steps", type=int, default=0, help="steps of each training (0: the demo's 600)")
+    parser.add_argument("--builtin", choices=("shapenet", "procedural"), default="shapenet",
+                        help="synth renderforcnn --builtin (the demo's: shapenet, textured)")
+    parser.add_argument("--set", dest="train_values", type=parse_setting, action="append", default=[],
+                        metavar="KEY=VALUE", help="a train-stage key set on every training (a TOML value)")
+    parser.add_argument("--tag", default="", help="suffix of the run names")
     args = parser.parse_args()
     levers = args.levers
     settings = dict(demo_settings(quick=False))
@@ -114,12 +139,15 @@ def main() -> int:
     steps, runs = [], []
     for name, values in plan:
         if name.startswith("synth-"):
-            steps.append(Step(name, {**values, "seed": args.data_seed}, label=name))
+            builtin = {"builtin": args.builtin} if name == "synth-renderforcnn" else {}
+            steps.append(Step(name, {**values, "seed": args.data_seed, **builtin}, label=name))
         elif name == "train" and values["model"] in args.models.split(","):
             for lever in (lever for lever in levers if lever_applies(lever, values["model"])):
                 # one run folder a training seed: the seeds of a lever sit side by side
                 name = lever if args.seed == 0 else f"{lever}-seed{args.seed}"
+                name += f"-{args.tag}" if args.tag else ""
                 v = {**values, **lever_values(lever, values["model"], settings["steps_per_epoch"]),
+                     **dict(args.train_values),
                      "seed": args.seed, "name": name, "monitor.splits": ["val"]}
                 runs.append((values["model"], lever, f"{values['model']}-axis-angle-{name}"))
                 steps.append(Step("train", v, label=f"train {runs[-1][2]}", group="train", group_jobs=args.at_once))
@@ -127,7 +155,8 @@ def main() -> int:
             steps.append(Step(name, values, label=name))
     run_chain(steps, workdir, runner=runner, log=log, announce=True)
     print(f"\nval split, camera convention (data seed {args.data_seed}, training seed {args.seed}, "
-          f"{settings['rendered_per_class']} renders a class, {settings['steps_per_epoch']} steps):")
+          f"{settings['rendered_per_class']} renders a class, {settings['steps_per_epoch']} steps, "
+          f"builtin {args.builtin}, set {dict(args.train_values) or 'nothing'}):")
     print("| model | lever | val MedErr (deg) | val Acc_pi/6 | monitor (step: val MedErr) |")
     print("| --- | --- | ---: | ---: | --- |")
     for model, lever, name in runs:
