@@ -23,6 +23,10 @@ times the loop with the train stage's 2D augmentation on (``[augment]``: shifts 
 pixels, brightness, contrast and saturation 0.4), alternately with the other two, and prints its
 rate and ratio to bare as well. Run it on an
 idle machine: the ratio is robust to steady load, not to load that changes between runs.
+``--compile`` also times the bare step through ``torch.compile`` (the train stage's
+``compile = true``: the feature network's forward and backward) against the eager bare step,
+alternately, each after one untimed step (``eager*``, ``compiled*``, their ratio), and the first
+compiled step (the compile, with torch's compile cache cold in the first run only).
 ``--device cuda`` measures both on the GPU (the paper's ResNet-50 at 224 px in bf16 and fp32
 with the ``--config`` lines above; a CUDA step is timed to its last kernel).
 """
@@ -92,11 +96,17 @@ def _synchronize(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def bare_rate(config: TrainConfig, data, network: dict, memory: MemoryData, device: torch.device) -> float:
+def bare_step_rate(config: TrainConfig, data, network: dict, memory: MemoryData, device: torch.device,
+                   compiled: bool = False, skip_first: bool = False) -> tuple[float, float]:
+    """(samples/s of the bare step, seconds of its first step). ``compiled``: the feature network
+    through ``torch.compile`` (:meth:`~posepipe.models.network.PoseNetwork.compile_features`);
+    ``skip_first``: the rate leaves the first step out (where a compile happens)."""
     precision = resolve_precision(config.precision, device, network["backbone"])
     model = build_network(config.network, network, data, derive_seed(0, 99))
     fmt = torch.channels_last if precision == "bf16" else torch.contiguous_format
     model = model.to(device, memory_format=fmt).train()
+    if compiled:
+        model.compile_features()
     opt = make_optimizer(model, config.optim)
     steps, r = config.data.steps_per_epoch, config.data.per_category
     batches = [memory.batch(items) for items in epoch_batches(data, r, steps, 0, 0, 0, list(range(len(data.classes))))]
@@ -119,11 +129,21 @@ def bare_rate(config: TrainConfig, data, network: dict, memory: MemoryData, devi
         opt.step()
 
     _synchronize(device)
-    tic = time.monotonic()  # the first step (allocations) counts, as in the loop's rate
-    for x, b, layout in inputs:
+    tic = time.monotonic()  # the first step (allocations) counts, as in the loop's rate, unless skip_first
+    step(*inputs[0])
+    _synchronize(device)
+    first = time.monotonic() - tic
+    timed = inputs[1:] if skip_first else inputs
+    if skip_first:
+        tic = time.monotonic()
+    for x, b, layout in inputs[1:]:
         step(x, b, layout)
     _synchronize(device)
-    return len(inputs) * len(inputs[0][0]) / (time.monotonic() - tic)
+    return len(timed) * len(inputs[0][0]) / (time.monotonic() - tic), first
+
+
+def bare_rate(config: TrainConfig, data, network: dict, memory: MemoryData, device: torch.device) -> float:
+    return bare_step_rate(config, data, network, memory, device)[0]
 
 
 def parse_config(text: str) -> tuple[str, int, str]:
@@ -147,6 +167,9 @@ def main(argv=None) -> int:
     parser.add_argument("--per-category", type=int, default=3,
                         help="r: images of each source per category and step (3: 72 a step; 4: 96)")
     parser.add_argument("--augment", action="store_true", help="also time the loop with [augment] on")
+    parser.add_argument("--compile", action="store_true",
+                        help="also time the bare step through torch.compile against the eager one, each after "
+                             "one untimed step, and the first compiled step (the compile)")
     args = parser.parse_args(argv)
     record.variant("-".join(name for name, on in (("gpu", args.device != "cpu"), ("quick", args.quick)) if on))
     torch.set_num_threads(args.threads)
@@ -161,6 +184,7 @@ def main(argv=None) -> int:
     print(f"torch {torch.__version__}, {where}, {steps} steps of 12 x ({r} + {r}) = {24 * r} images, "
           f"best of {args.repeats}")
     extra = f" {'augmented':>9} {'aug/bare':>9}" if args.augment else ""
+    extra += f" {'eager*':>9} {'compiled*':>9} {'ratio':>6} {'compile s':>9}" if args.compile else ""
     print(f"{'backbone':>12} {'px':>3} {'precision':>9} {'loop':>9} {'bare':>9} {'loop/bare':>9}" + extra)
     with tempfile.TemporaryDirectory() as tmp:
         for backbone, size, precision in configs:
@@ -176,15 +200,24 @@ def main(argv=None) -> int:
             memory = MemoryData(data, log=lambda line: None)
             picked = resolve_precision(precision, device, backbone)
             augmented_config = TrainConfig.from_manifest({**manifest, "augment": AUGMENTED})
-            loops, bares, augmented = [], [], []
+            loops, bares, augmented, eager, compiled, compile_s = [], [], [], [], [], []
             for run in range(args.repeats):
                 loops.append(loop_rate(config, work, data, network, run, device))
                 bares.append(bare_rate(config, data, network, memory, device))
                 if args.augment:
                     augmented.append(loop_rate(augmented_config, work, data, network, 100 + run, device))
+                if args.compile:
+                    eager.append(bare_step_rate(config, data, network, memory, device, skip_first=True)[0])
+                    rate, first = bare_step_rate(config, data, network, memory, device, compiled=True,
+                                                 skip_first=True)
+                    compiled.append(rate)
+                    compile_s.append(first)
             loop, bare = max(loops), max(bares)
             label = precision if precision == picked else f"{precision}>{picked}"
             tail = f" {max(augmented):9.1f} {max(augmented) / bare:9.2f}" if augmented else ""
+            if compiled:  # compile_s: the first run's (later ones find torch's compile cache)
+                tail += (f" {max(eager):9.1f} {max(compiled):9.1f} {max(compiled) / max(eager):6.2f} "
+                         f"{compile_s[0]:9.1f}")
             print(f"{backbone:>12} {size:>3} {label:>9} {loop:9.1f} {bare:9.1f} {loop / bare:9.2f}" + tail, flush=True)
     return 0
 

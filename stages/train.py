@@ -26,6 +26,7 @@ CHECKS = {
     "trials": Check(min=1),
     "threads": Check(min=1),
     "precision": Check(choices=PRECISIONS),
+    "compile": Check(types=(str, bool), choices=("auto", True, False)),
     "data.preload": Check(types=(str, bool), choices=("auto", True, False)),
     "data.preload_max_mb": Check(min=0),
     "optim.name": Check(choices=("adam", "adamw")),
@@ -277,6 +278,8 @@ STAGE = Stage(
                metavar="N"),
         Option(("--precision",), "precision", "fp32, bf16 (autocast, fp32 master weights) or auto "
                "(bf16 where native and useful).", choices=PRECISIONS),
+        Option(("--compile/--no-compile",), "compile", "torch.compile the feature network's training step "
+               "(the manifest's auto: off, docs/train.md)."),
         Option(("--seed",), "seed", "Base seed of the trials.", metavar="N"),
         Option(("--backbone",), "network.backbone", "Feature network.", choices=BACKBONES),
         Option(("--pretrained",), "network.pretrained", "torchvision weights: auto (ImageNet IMAGENET1K_V1 for "

@@ -44,6 +44,17 @@ class PoseNetwork(nn.Module):
     def image_size(self) -> int:
         return self.spec.image_size
 
+    def compile_features(self) -> None:
+        """Train through ``torch.compile`` of the feature network (its forward and backward): the
+        training forwards only, whose batch shape is fixed; evaluation stays eager (its last batch
+        is smaller, which would compile again). The compiled callable is kept outside the module's
+        children, so the state dict and its keys do not change."""
+        self.__dict__["_compiled_backbone"] = torch.compile(self.backbone, dynamic=False)
+
+    def features(self, images: torch.Tensor) -> torch.Tensor:
+        compiled = self.__dict__.get("_compiled_backbone")
+        return compiled(images) if compiled is not None and self.training else self.backbone(images)
+
     def train(self, mode: bool = True):
         super().train(mode)
         if self.frozen:
@@ -72,8 +83,8 @@ class PoseNetwork(nn.Module):
         statistics in training), as the released code forwards the real and the rendered half of a
         batch; None or one: a single pass (each pass builds its own layout, from device tensors)."""
         if not passes or len(passes) == 1:
-            return self.head(self.backbone(images), category, layout)
-        parts = [self.head(self.backbone(images[rows]), category[rows]) for rows in passes]
+            return self.head(self.features(images), category, layout)
+        parts = [self.head(self.features(images[rows]), category[rows]) for rows in passes]
         order = torch.cat(passes)
         inverse = torch.empty_like(order)
         inverse[order] = torch.arange(len(order), device=order.device)

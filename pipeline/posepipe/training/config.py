@@ -193,6 +193,7 @@ class TrainConfig:
     device: str
     precision: str
     threads: int
+    compile: bool | str  # true, false or "auto" (posepipe.training.loop.resolve_compile)
     data: DataConfig
     network: NetworkConfig
     loss: LossConfig
@@ -207,7 +208,8 @@ class TrainConfig:
         config = cls(model=manifest["model"], repr=manifest["repr"], convention=manifest["convention"],
                      name=manifest["name"], seed=manifest["seed"], trials=manifest["trials"],
                      epochs=manifest["epochs"], device=manifest["device"], precision=manifest["precision"],
-                     threads=manifest["threads"], data=DataConfig.from_table(manifest["data"]),
+                     threads=manifest["threads"], compile=manifest["compile"],
+                     data=DataConfig.from_table(manifest["data"]),
                      network=NetworkConfig.from_table(manifest["network"]),
                      loss=LossConfig.from_table(manifest["loss"]), optim=OptimConfig.from_table(manifest["optim"]),
                      augment=AugmentConfig.from_table(manifest["augment"]),

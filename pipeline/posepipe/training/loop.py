@@ -92,6 +92,14 @@ def resolve_precision(name: str, device: torch.device, backbone: str) -> str:
     return "bf16" if native and backbone not in FP32_BY_DEFAULT else "fp32"
 
 
+def resolve_compile(setting: bool | str) -> bool:
+    """Whether the training step runs through ``torch.compile`` (``compile`` of the manifest):
+    ``auto`` is off. Measured (bench/train.py --compile, docs/train.md): on the CPU recipe the
+    compiled step gains less than the 1.2x that would pay for a compile of tens of seconds in each
+    training process, and no GPU has measured it yet."""
+    return setting is True
+
+
 def learning_rate(optim: OptimConfig, span: Phase, epoch: int, step: int, steps: int) -> float:
     """The learning rate of ``step`` (0-based) of global ``epoch`` (0-based), for a schedule that
     runs over ``span`` (its ``start`` epoch and ``epochs``: a phase, or the whole trial; see
@@ -422,6 +430,8 @@ class _Trial:
         self.memory_format = torch.channels_last if self.channels_last else torch.contiguous_format
         if self.channels_last:
             self.model = self.model.to(memory_format=torch.channels_last)
+        if resolve_compile(config.compile):
+            self.model.compile_features()
         self.steps, self.global_batch = setup.steps, setup.global_batch
         self.history: list[dict] = []
         self.start = 0
