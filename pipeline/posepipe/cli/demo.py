@@ -76,7 +76,8 @@ def demo_plan(s: dict) -> list[tuple[str, dict]]:
         # after prepare pascal3d: synth renderforcnn draws its views from annotations.h5's training objects
         ("prepare-pascal3d", {}),
         ("synth-renderforcnn", {"per_class": s["rendered_per_class"], "classes": classes, "seed": s["seed"],
-                                "resolution_percentage": s["rendered_resolution_percentage"]}),
+                                "resolution_percentage": s["rendered_resolution_percentage"],
+                                "builtin": s["rendered_builtin"]}),
         ("prepare-renderforcnn", {"size": s["size"]}),
         ("crop", {"size": s["size"]}),
         ("jitter", {"size": s["size"], "materialize": True, "grid.theta": list(s["jitter_theta"])}),
