@@ -160,7 +160,9 @@ def main() -> int:
     print("| model | lever | val MedErr (deg) | val Acc_pi/6 | monitor (step: val MedErr) |")
     print("| --- | --- | ---: | ---: | --- |")
     for model, lever, name in runs:
-        execute_stage("evaluate", workdir, values={"run": name, "split": "val", "convention": "camera"},
+        # every val crop: the named test sets are drawn from the test split
+        execute_stage("evaluate", workdir, values={"run": name, "split": "val", "convention": "camera",
+                                                   "test_set": "all-crops"},
                       runner=runner)
         metrics = bench.metrics_of(workdir, name, split="val")
         med, acc = bench.mean_std(metrics, "MedErr")[0], bench.mean_std(metrics, "Acc_pi/6")[0]
