@@ -25,7 +25,7 @@ from posepipe.pascal3d.crops import (
     fill_focal,
     read_crop_objects,
 )
-from posepipe.pascal3d.layout import CLASSES
+from posepipe.pascal3d.layout import class_order
 
 SPLIT_CHOICES = ("train", "val", "test", "none")
 
@@ -76,7 +76,7 @@ def settings(manifest: dict) -> CropSettings:
 
 def _summary(objects, n_images: int, crop: CropSettings) -> str:
     counts = Counter(zip(objects.classes, objects.splits))
-    class_list = [c for c in CLASSES if any(c == k[0] for k in counts)]
+    class_list = class_order(objects.classes, objects.dataset_classes)
     split_list = [s for s in ("train", "val", "test", "") if any(s == k[1] for k in counts)]
     lines = [f"{len(objects)} crops of {n_images} images, {crop.size} x {crop.size}, mode {crop.mode}", ""]
     lines += text_table(["class"] + [s or "none" for s in split_list],
@@ -93,6 +93,7 @@ def run(manifest: dict, inputs) -> dict:
     if crop.mode == "perspective":
         fill_focal(objects, manifest["focal_pixels"])
     attrs = {"annotations": stored_root(annotations, inputs.workdir), "root": stored_root(root, inputs.workdir)}
+    attrs |= objects.carried  # the data set's name and class list travel on (Pascal3D+'s files name none)
     images = cut_crops(objects, root, crop, inputs.runner, inputs.output, attrs)
     return {"summary": _summary(objects, images, crop),
             "attrs": {"crops": len(objects), "size": crop.size, "mode": crop.mode}}
@@ -131,7 +132,7 @@ STAGE = Stage(
         "codec": Check(choices=CODECS),
         "focal_pixels": Check(min=1e-6),
         "select.splits": Check(types=(list,), choices=SPLIT_CHOICES),
-        "select.classes": Check(types=(list,), choices=CLASSES),
+        "select.classes": Check(types=(list,)),  # checked against annotations.h5's class list
     },
     examples="""
 posepipe crop                                  # 224 x 224 stretched boxes, the paper's selection

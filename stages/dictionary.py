@@ -23,12 +23,20 @@ from posepipe.core.manifest import default_manifest, diff_keys, lookup
 from posepipe.core.stage import Check, Option, Stage
 from posepipe.core.tables import text_table
 from posepipe.dictionary import kmeans as pdict
-from posepipe.dictionary.fitting import DictionaryConfig, check_groups, files_text, fit_group, fit_items, group_names
+from posepipe.dictionary.fitting import (
+    DictionaryConfig,
+    check_groups,
+    class_list,
+    files_text,
+    fit_group,
+    fit_items,
+    group_names,
+)
 from posepipe.dictionary.samples import read_all
 from posepipe.dictionary.writer import Sweep, sweep_table, write_dictionary, write_sweep
 from posepipe.io import contracts as C
 from posepipe.names import CONVENTIONS, REPRS
-from posepipe.pascal3d.layout import CLASSES, SHORT_NAMES
+from posepipe.pascal3d.layout import check_classes, short_name
 
 FILES = {name: C.CONTRACTS[name].file for name in ("rendered", "crops", "jitter")}
 MODEL_DICTIONARIES = "dictionaries"  # the folder of the dictionaries made for the models (model_dictionary)
@@ -159,7 +167,7 @@ def table(headers: list[str], rows: list[list]) -> str:
 
 
 def _label(group: str) -> str:
-    return SHORT_NAMES.get(group, group)
+    return short_name(group)
 
 
 def _floor_summary(config: DictionaryConfig, floors: dict[str, dict]) -> str:
@@ -199,6 +207,7 @@ def _run(manifest: dict, inputs) -> dict:
     samples = read_all(inputs.paths, config.label_files, config.repr, config.convention, config.train_splits,
                        config.classes)
     fits = config.fit_files
+    check_classes(config.classes, class_list(samples), samples[fits[0]].path)
     if sum(len(samples[f].index) for f in fits) == 0:
         raise InputError(f"no training samples in {files_text(fits)}"
                          + (f" for classes {', '.join(manifest['classes'])}" if manifest["classes"] else ""),
@@ -257,7 +266,7 @@ STAGE = Stage(
         "metric": Check(choices=pdict.METRICS),
         "source": Check(choices=tuple(SOURCES)),
         "label": Check(types=(list,), choices=tuple(FILES)),
-        "classes": Check(types=(list,), choices=CLASSES),
+        "classes": Check(types=(list,)),  # checked against the files' class list
         "seed": Check(min=0),
         "n_init": Check(min=1, max=100),
         "max_iter": Check(min=1),

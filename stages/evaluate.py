@@ -272,7 +272,7 @@ def run(manifest: dict, inputs) -> dict:
         detection = S.evaluate_detections(config, paths, objects, inputs.runner, inputs.log,
                                           predictors=pose.predictors if pose else (), scored_rows=scored_rows)
     scored_classes = objects["class"][scored_rows]
-    result = S.metrics_record(name, config, pose, detection, scored_classes)
+    result = S.metrics_record(name, config, pose, detection, scored_classes) | objects["dataset"]
     if pose is None:
         rows, classes = np.zeros(0, dtype=np.int64), np.zeros(0, dtype=object)
         truth, trials = {k: np.zeros(0) for k in ANGLE_KEYS}, []

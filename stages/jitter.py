@@ -28,6 +28,7 @@ from posepipe.jitter.selection import select_crops
 from posepipe.jitter.validate import format_table, summarise, validate_item, validation_attrs, validation_jobs
 from posepipe.jitter.worker import JitterParams, jitter_item
 from posepipe.jitter.writer import JitterWriter
+from posepipe.pascal3d.layout import carried_attrs
 
 OUTPUT = C.JITTER
 
@@ -123,6 +124,10 @@ def run(manifest: dict, inputs) -> dict:
                              path=inputs.paths["crops"], hint="see docs/jitter.md: guards and visible points")
         writer.set_attrs(_root_attrs(manifest, params, writer.count, len(jittered), skipped,
                                      selection.without_viewpoint))
+        with C.open_input(inputs.paths["crops"], "crops") as crops:
+            carried = carried_attrs(crops.attrs)
+        if carried:  # the data set's name and class list travel on (Pascal3D+'s files name none)
+            writer.set_attrs(carried)
         lines = [f"{writer.count} samples of {len(jittered)} objects ({per_object} an object, "
                  f"{'materialised' if params.materialize else 'lazy'}, {params.size} px); skipped: "
                  f"{_skipped_text(skipped, selection.without_viewpoint)}"]

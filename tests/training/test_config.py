@@ -93,7 +93,6 @@ def test_the_recorded_manifest_is_the_effective_one_and_the_config_is_frozen():
                                           r"bin-delta-per-bin one"),
     ("mx", {"loss__gamma": "rule"}, r"loss.gamma must be a number or \"dictionary\".*got 'rule'"),
     ("mg", {"network__head_widths": [16, 0]}, r"network.head_widths must be positive integers, got \[16, 0\]"),
-    ("mg", {"data__classes": ["cars"]}, r"data.classes: unknown class 'cars'"),
     ("mg", {"monitor__splits": ["dev"]}, r"monitor.splits: unknown split 'dev'"),
     ("mg", {"loss__k": 1}, r"model mg needs loss.k >= 2 key poses"),
 ])

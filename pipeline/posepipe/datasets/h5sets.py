@@ -52,6 +52,20 @@ def file_classes(path, what: str) -> list[str]:
         return read_strings(fh["class"])
 
 
+def default_classes(paths: dict[str, Path]) -> list[str]:
+    """The classes present in every file of ``paths`` (name in the error line -> path), in the
+    files' data set's order (:func:`posepipe.pascal3d.layout.common_dataset_classes`)."""
+    from posepipe.pascal3d.layout import class_order, common_dataset_classes, dataset_classes
+
+    held, lists = [], []
+    for what, path in paths.items():
+        held.append(set(file_classes(path, what)))
+        with _open(Path(path), what) as fh:
+            lists.append(dataset_classes(fh.attrs))
+    common = set.intersection(*held) if held else set()
+    return class_order(common, common_dataset_classes(lists))
+
+
 def _column(fh: h5py.File, name: str, path: Path, n: int | None, shape: tuple, dtype=np.float32,
             note: str = "") -> np.ndarray:
     if name not in fh:
@@ -171,10 +185,10 @@ class _PoseDataset:
             self.splits = np.asarray(read_strings(fh["split"]) if "split" in fh else ["train"] * n, dtype=str)
             self.objects = (np.asarray(fh["object"][()], dtype=np.int64) if "object" in fh
                             else np.full(n, -1, dtype=np.int64))
-        from posepipe.pascal3d.layout import CLASSES
+            from posepipe.pascal3d.layout import class_order, dataset_classes
 
-        present = set(names)
-        self.classes = list(classes) if classes is not None else [c for c in CLASSES if c in present]
+            order = dataset_classes(fh.attrs)
+        self.classes = list(classes) if classes is not None else class_order(names, order)
         index_of = {c: i for i, c in enumerate(self.classes)}
         self.class_names = np.asarray(names, dtype=str)
         self.categories = np.array([index_of.get(c, -1) for c in names], dtype=np.int64)

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from posepipe.core.errors import InputError
-from posepipe.datasets.h5sets import CropsDataset, JitterDataset, RenderedDataset, file_classes, target_column
+from posepipe.datasets.h5sets import CropsDataset, JitterDataset, RenderedDataset, default_classes, target_column
 from posepipe.io import contracts as C
 
 
@@ -58,7 +58,7 @@ def open_workdir(path, *, target: str = "axis-angle", convention: str = "camera"
 
     ``dictionary``: a file name in the work directory or a path (``"dictionary.h5"``), or None
     for no labels. ``classes``: the classes (and their order) of ``category``; default: the
-    classes present in every file, in posepipe's ``CLASSES`` order. Files are checked when
+    classes present in every training file, in their data set's order. Files are checked when
     opened: a missing column or a wrong shape is one :class:`InputError` naming the file.
     """
     path = Path(path)
@@ -85,12 +85,10 @@ def open_workdir(path, *, target: str = "axis-angle", convention: str = "camera"
     common = dict(target=target, convention=convention, transform=transform, image_size=image_size,
                   dictionary=dict_path)
     if classes is None:
-        from posepipe.pascal3d.layout import CLASSES
-
         # the training sources decide the classes
-        seen = [set(file_classes(present[kind], f"{kind}.h5")) for kind in ("rendered", "jitter") if kind in present]
-        if seen:
-            classes = [c for c in CLASSES if all(c in s for s in seen)]
+        sources = {f"{kind}.h5": present[kind] for kind in ("rendered", "jitter") if kind in present}
+        if sources:
+            classes = default_classes(sources)
     common["classes"] = classes
     crops = CropsDataset(present["crops"], **common) if "crops" in present else None
     rendered = RenderedDataset(present["rendered"], **common) if "rendered" in present else None

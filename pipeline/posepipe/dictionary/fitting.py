@@ -17,7 +17,7 @@ from posepipe.core.errors import InputError
 from posepipe.dictionary import kmeans as pdict
 from posepipe.dictionary.samples import Samples
 from posepipe.io import contracts as C
-from posepipe.pascal3d.layout import CLASSES
+from posepipe.pascal3d.layout import CLASSES, class_order, common_dataset_classes
 
 SHARED = "shared"  # the group of a dictionary shared by all classes
 
@@ -72,7 +72,16 @@ def group_names(config: DictionaryConfig, samples: dict[str, Samples]) -> list[s
     present = set()
     for name in config.fit_files:
         present |= set(samples[name].classes)
-    return [c for c in CLASSES if c in present]
+    return class_order(present, class_list(samples))
+
+
+def class_list(samples: dict[str, Samples]) -> tuple[str, ...]:
+    """The data set's class list that orders and numbers the dictionaries: that of the sample
+    files that name their own (``crops.h5`` / ``jitter.h5`` of ObjectNet3D), else Pascal3D+'s,
+    followed by any class of the files it lacks (alphabetically)."""
+    order = common_dataset_classes(s.dataset_classes for s in samples.values())
+    held = set().union(*(set(s.classes) for s in samples.values())) if samples else set()
+    return tuple(class_order(set(order) | held, order))
 
 
 def group_mask(group: str, s: Samples) -> np.ndarray:
@@ -80,8 +89,10 @@ def group_mask(group: str, s: Samples) -> np.ndarray:
     return np.ones(len(s.classes), dtype=bool) if group == SHARED else s.classes == group
 
 
-def group_seed(seed: int, group: str) -> int:
-    position = len(CLASSES) if group == SHARED else CLASSES.index(group)
+def group_seed(seed: int, group: str, classes: tuple[str, ...] = CLASSES) -> int:
+    """The K-Means seed of a group: ``seed`` and the group's position in the data set's class
+    list ``classes`` (:data:`SHARED` after them)."""
+    position = len(classes) if group == SHARED else classes.index(group)
     return pdict._sub_seed(seed, position)
 
 
@@ -114,7 +125,7 @@ def check_groups(config: DictionaryConfig, samples: dict[str, Samples], groups: 
     if not config.per_class:
         return
     for name in config.label_files:
-        missing = sorted(set(samples[name].classes) - set(groups), key=CLASSES.index)
+        missing = class_order(set(samples[name].classes) - set(groups), class_list(samples))
         if missing:
             raise InputError(f"class {missing[0]!r} has training samples here but none in the fit source "
                              f"{config.source!r}, so it has no dictionary", path=samples[name].path,
@@ -125,10 +136,11 @@ def fit_items(config: DictionaryConfig, samples: dict[str, Samples], groups: lis
               log: Callable[[str], None]) -> list[FitItem]:
     """One fit a group: the targets of its samples in the fit files, its seed and its K."""
     items = []
+    classes = class_list(samples)
     for group in groups:
         targets = np.concatenate([samples[f].targets[group_mask(group, samples[f])] for f in config.fit_files])
         used = plan_ks(config, group, targets, log)
-        items.append(FitItem(group, group_seed(config.seed, group), targets, tuple(used), config.repr,
+        items.append(FitItem(group, group_seed(config.seed, group, classes), targets, tuple(used), config.repr,
                              tuple(config.metrics), config.kmeans))
     return items
 

@@ -23,7 +23,7 @@ from posepipe.geometry import so3 as geometry
 from posepipe.io import contracts as C
 from posepipe.io.h5 import read_strings
 from posepipe.names import convention_suffix
-from posepipe.pascal3d.layout import CLASSES
+from posepipe.pascal3d.layout import CLASSES, dataset_classes
 
 CONSISTENCY_RAD = 1e-5
 
@@ -38,10 +38,11 @@ class Samples:
     classes: np.ndarray  # object array of class names
     targets: np.ndarray  # (n, D) canonical targets
     rotations: np.ndarray  # (n, 3, 3)
+    dataset_classes: tuple[str, ...] = CLASSES  # the file's data set's class list (layout.dataset_classes)
 
     def take(self, mask: np.ndarray) -> Samples:
         return Samples(self.name, self.path, self.index[mask], self.classes[mask], self.targets[mask],
-                       self.rotations[mask])
+                       self.rotations[mask], self.dataset_classes)
 
 
 def target_columns(repr: str, convention: str) -> tuple[str, str]:
@@ -77,9 +78,10 @@ def _training_rows(fh, name: str, path: Path, n: int, train_splits, crop_is_trai
 
 
 def _check_values(name: str, path: Path, index: np.ndarray, classes: np.ndarray, columns: dict[str, np.ndarray],
-                  target_col: str, repr: str) -> None:
-    """Known classes, finite targets and rotations, no zero quaternion (rows named by ``index``)."""
-    unknown = sorted(set(classes) - set(CLASSES))
+                  target_col: str, repr: str, known: tuple[str, ...] = CLASSES) -> None:
+    """Known classes (of the data set's list ``known``), finite targets and rotations, no zero
+    quaternion (rows named by ``index``)."""
+    unknown = sorted(set(classes) - set(known))
     if unknown:
         raise InputError(f"unknown class {unknown[0]!r} in 'class'", path=path)
     for column, values in columns.items():
@@ -119,6 +121,7 @@ def read_samples(name: str, path: Path, repr: str, convention: str, train_splits
         targets = np.asarray(C.dataset(fh, target_col, path, name)[()], dtype=np.float64)
         rotations = np.asarray(C.dataset(fh, rotation_col, path, name)[()], dtype=np.float64)
         keep = _training_rows(fh, name, path, n, train_splits, crop_is_train)
+        known = dataset_classes(fh.attrs)
     dim = pdict.dimension(repr)
     if targets.shape != (n, dim):
         raise InputError(f"{target_col!r} has shape {targets.shape}, expected ({n}, {dim})", path=path)
@@ -126,10 +129,11 @@ def read_samples(name: str, path: Path, repr: str, convention: str, train_splits
         raise InputError(f"{rotation_col!r} has shape {rotations.shape}, expected ({n}, 3, 3)", path=path)
     index = np.flatnonzero(keep).astype(np.int64)
     classes, targets, rotations = classes[index], targets[index], rotations[index]
-    _check_values(name, path, index, classes, {target_col: targets, rotation_col: rotations}, target_col, repr)
+    _check_values(name, path, index, classes, {target_col: targets, rotation_col: rotations}, target_col, repr,
+                  known)
     targets = pdict.canonical_targets(targets, repr)
     _check_consistent(name, path, index, targets, rotations, repr, target_col, rotation_col)
-    return Samples(name, path, index, classes, targets, rotations)
+    return Samples(name, path, index, classes, targets, rotations, known)
 
 
 def read_all(paths: dict[str, Path], names, repr: str, convention: str, train_splits,

@@ -35,7 +35,7 @@ import numpy as np
 
 from posepipe.core.errors import InputError
 from posepipe.geometry.so3 import rotmat_geodesic_distance
-from posepipe.pascal3d.layout import CLASSES
+from posepipe.pascal3d.layout import class_order as dataset_order
 
 ACC_THRESHOLD_DEG = 30.0
 MEDERR = "MedErr"
@@ -82,18 +82,20 @@ def summarize_errors(errors) -> dict:
             ACC: float(np.mean(e < ACC_THRESHOLD_DEG)), "n": int(e.size)}
 
 
-def class_metrics(errors, classes: Sequence[str], class_order: Iterable[str] = CLASSES) -> dict:
+def class_metrics(errors, classes: Sequence[str], class_order: Iterable[str] | None = None) -> dict:
     """Per-class MedErr and Acc_pi/6 and their mean over the classes present.
 
     ``errors`` (N,) degrees, ``classes`` (N,) class names. Returns ``{"per_class": {cls: summary},
     "mean": {"MedErr", "Acc_pi/6"}, "classes": [classes with objects]}``; ``mean`` averages the
     per-class values over the classes that have objects (all 12 in the paper's protocol).
+    ``class_order``: the data set's class list (a class outside it is an error); default: the
+    classes of ``classes`` in the data set's order (:func:`posepipe.pascal3d.layout.class_order`).
     """
     errors = np.asarray(errors, dtype=np.float64).ravel()
     classes = np.asarray(list(classes), dtype=object)
     if classes.shape != errors.shape:
         raise InputError(f"{errors.size} errors but {classes.size} class names")
-    known = list(class_order)
+    known = list(class_order) if class_order is not None else dataset_order(classes.tolist())
     unknown = sorted(set(classes.tolist()) - set(known))
     if unknown:
         raise InputError(f"unknown class names {unknown}", hint=f"classes: {', '.join(known)}")

@@ -37,7 +37,7 @@ from posepipe.io.h5 import read_strings, recorded_root, write_strings
 from posepipe.io.runs import run_info, trial_dirs
 from posepipe.names import ANGLE_KEYS, CONVENTIONS, convention_suffix, conventions_of
 from posepipe.pascal3d import detections as detmod
-from posepipe.pascal3d.layout import CLASSES
+from posepipe.pascal3d.layout import DATASET_ATTR, DATASET_CLASSES_ATTR, carried_attrs, class_order, dataset_classes
 from posepipe.training.predict import TrialPredictions, predict_all
 
 
@@ -113,7 +113,20 @@ def read_objects(path: Path) -> dict:
             out["has_keypoints"] = g["has_keypoints"][()].astype(bool)
         out["root"] = recorded_root(path, fh, must_exist=False)
         out["protocol"] = _protocol(fh.attrs.get("splits"))
+        out["dataset"] = dataset_record(fh.attrs)
     out["count"] = len(out["class"])
+    return out
+
+
+def dataset_record(attrs) -> dict:
+    """``metrics.json``'s ``dataset`` and ``dataset_classes`` from ``annotations.h5``'s root
+    attributes; empty for Pascal3D+ (its files name no data set)."""
+    carried = carried_attrs(attrs)
+    out: dict = {}
+    if DATASET_ATTR in carried:
+        out["dataset"] = carried[DATASET_ATTR]
+    if DATASET_CLASSES_ATTR in carried:
+        out["dataset_classes"] = list(dataset_classes(attrs))
     return out
 
 
@@ -277,7 +290,7 @@ def _score_detections(bins: list[int], det, match, gt, objects, poses, scored_ro
     gt_fine = objects["has_viewpoint"][gt.object]
     scored_gt = _scored_ground_truth(gt, objects, scored_rows)
     scored_cls = objects["class"][scored_rows]
-    classes = [c for c in CLASSES if c in det.classes]
+    classes = class_order(det.classes)
     out = {}
     for convention in conventions:
         trials = []
@@ -403,7 +416,7 @@ def evaluate_detections(config: EvaluateConfig, paths: dict, objects: dict, runn
         log("detections carry no poses and no RUN predicts them: AP only")
     section = {"format": spec.format, "path": str(paths["detections"]), "iou": spec.iou,
                "detections": len(det), "true_positives": int(match.true_positive.sum()),
-               "ground_truth": {c: gt.count(c) for c in CLASSES if c in det.classes},
+               "ground_truth": {c: gt.count(c) for c in class_order(det.classes)},
                "per_convention": _score_detections(list(spec.avp_bins), det, match, gt, objects, poses, scored_rows,
                                                    config.conventions, det_rank, config.error)}
     return DetectionEvaluation(section, det, match, gt, poses)
@@ -557,7 +570,7 @@ def evaluate_run(config: EvaluateConfig, paths: dict, objects: dict, load_predic
         in_set = np.isin(crops["object"], wanted)
     else:
         wanted, wanted_classes, in_set = crops["object"], crops["class"], np.ones(len(crops["rows"]), bool)
-    skipped = sorted(set(wanted_classes.tolist()) - known, key=CLASSES.index)
+    skipped = class_order(set(wanted_classes.tolist()) - known)
     if skipped:
         log(f"the run does not predict {', '.join(skipped)}: left out")
     keep = in_set & np.isin(crops["class"], sorted(known))

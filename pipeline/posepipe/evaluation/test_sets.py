@@ -22,7 +22,7 @@ import numpy as np
 
 from posepipe.core.errors import InputError
 from posepipe.io import contracts as C
-from posepipe.pascal3d.layout import CLASSES
+from posepipe.pascal3d.layout import class_order
 
 FLAGS = ("truncated", "occluded", "difficult")
 
@@ -134,7 +134,7 @@ def record(spec: TestSet, classes) -> dict:
     """``metrics.json``'s ``test_set``: its name, definition, the number of objects scored and
     their count per class (in the release's class order)."""
     classes = np.asarray(list(classes), dtype=object)
-    per_class = {c: int(np.sum(classes == c)) for c in CLASSES if np.any(classes == c)}
+    per_class = {c: int(np.sum(classes == c)) for c in class_order(classes.tolist())}
     return {"name": spec.name, "definition": spec.definition, "objects": int(len(classes)), "per_class": per_class}
 
 

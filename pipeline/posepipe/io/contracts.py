@@ -90,14 +90,34 @@ def command(stage: str) -> str:
     return "posepipe " + " ".join(registry.entry(stage).command)
 
 
-def producer_command(which: str | Contract) -> str:
-    """``posepipe <command>`` of the stage that writes the contract's file."""
-    return command(contract(which).producer)
+def producer_of(which: str | Contract, attrs=None) -> str:
+    """The registry stage that wrote a file of contract ``which``: ``annotations.h5`` is written
+    by the prepare stage of its data set (``prepare-<dataset>``, from the root attributes
+    ``attrs`` of the file: ``dataset``; a file without it is ``prepare pascal3d``'s)."""
+    c = contract(which)
+    dataset = attrs.get("dataset") if (attrs is not None and c.key == "annotations") else None
+    if dataset is None:
+        return c.producer
+    from posepipe.core import registry
+
+    name = f"prepare-{dataset.decode() if isinstance(dataset, bytes) else dataset}"
+    try:
+        registry.entry(name)
+    except InputError:  # a data set without a prepare stage of its own
+        return c.producer
+    return name
 
 
-def rerun_hint(which: str | Contract, args: str = "", suffix: str = "") -> str:
-    """``rerun `posepipe <command>[ args]`[suffix]`` for the producer of ``which``."""
-    return f"rerun `{producer_command(which)}{' ' + args if args else ''}`{suffix}"
+def producer_command(which: str | Contract, attrs=None) -> str:
+    """``posepipe <command>`` of the stage that writes the contract's file (``attrs``: the
+    file's root attributes, where it is open: :func:`producer_of`)."""
+    return command(producer_of(which, attrs))
+
+
+def rerun_hint(which: str | Contract, args: str = "", suffix: str = "", attrs=None) -> str:
+    """``rerun `posepipe <command>[ args]`[suffix]`` for the producer of ``which`` (of the file
+    with root attributes ``attrs``, where it is open)."""
+    return f"rerun `{producer_command(which, attrs)}{' ' + args if args else ''}`{suffix}"
 
 
 def first_hint(which: str | Contract, args: str = "") -> str:
@@ -141,7 +161,13 @@ def require_datasets(node, names, path, which: str | Contract, where: str = "") 
         ok = isinstance(item, h5py.Group) if group else isinstance(item, h5py.Dataset)
         if not ok:
             raise InputError(f"{where}has no {'group' if group else 'dataset'} {key!r}", path=Path(path),
-                             hint=rerun_hint(which))
+                             hint=rerun_hint(which, attrs=_root_attrs(node)))
+
+
+def _root_attrs(node):
+    """The root attributes of the file of an HDF5 node, None when it has none (a plain mapping)."""
+    file = getattr(node, "file", None)
+    return file.attrs if file is not None else None
 
 
 def dataset(node, name: str, path, which: str | Contract) -> h5py.Dataset:

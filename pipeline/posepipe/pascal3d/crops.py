@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import h5py
@@ -29,6 +29,7 @@ from posepipe.io.h5 import read_strings, write_strings
 from posepipe.io.handover import INLINE, Handed, Handover, Receiver, handover_for
 from posepipe.io.image_stacks import create_image_stack, encode_chunk, write_chunk
 from posepipe.names import ANGLE_KEYS
+from posepipe.pascal3d.layout import CLASSES, carried_attrs, check_classes, dataset_classes
 
 
 @dataclass(frozen=True)
@@ -73,6 +74,8 @@ class CropObjects:
     turns: np.ndarray  # quarter turns clockwise
     angles: tuple[np.ndarray, np.ndarray, np.ndarray]
     rotation: np.ndarray  # (n, 3, 3) camera
+    dataset_classes: tuple[str, ...] = CLASSES  # the data set's class list (annotations.h5's, layout.dataset_classes)
+    carried: dict = field(default_factory=dict)  # the attrs naming the data set, for crops.h5 (layout.carried_attrs)
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -117,6 +120,9 @@ def read_crop_objects(path: Path, select: CropSelection | np.ndarray, clip_boxes
     (ascending; ``posepipe evaluate`` cuts the objects of a test set that crops.h5 lacks).
     ``clip_boxes``: the boxes clipped to the image (``bbox_clipped``)."""
     with C.open_input(path, "annotations", require=("objects/",)) as fh:
+        known = dataset_classes(fh.attrs)
+        if isinstance(select, CropSelection):
+            check_classes(select.classes, known, path)
         o = fh["objects"]
         rows = select_rows(o, select) if isinstance(select, CropSelection) else np.asarray(select, dtype=np.int64)
         if len(rows) == 0:
@@ -131,7 +137,8 @@ def read_crop_objects(path: Path, select: CropSelection | np.ndarray, clip_boxes
             size=np.stack([o["width"][()][rows], o["height"][()][rows]], -1),
             expected=np.stack([o["record_width"][()], o["record_height"][()]], -1)[rows],
             turns=o["quarter_turns"][()][rows], angles=tuple(o[k][()][rows] for k in ANGLE_KEYS),
-            rotation=o["rotation"][()][rows])
+            rotation=o["rotation"][()][rows], dataset_classes=known,
+            carried=carried_attrs(fh.attrs))
 
 
 def fill_focal(objects: CropObjects, focal_pixels: float) -> None:

@@ -24,7 +24,7 @@ from posepipe.core.errors import InputError, PosepipeError
 from posepipe.evaluation.metrics import ACC, MEDERR, METRICS
 from posepipe.evaluation.sources import error_key
 from posepipe.io import contracts as C
-from posepipe.pascal3d.layout import CLASSES, SHORT_NAMES
+from posepipe.pascal3d.layout import class_order, short_name
 from posepipe.report import figures as F
 from posepipe.report import readers as R
 from posepipe.report.config import ReportConfig
@@ -51,6 +51,7 @@ from posepipe.report.tables import (
     ranking,
     ranking_table,
     side_by_side_conventions,
+    split_table,
 )
 
 EVALUATION, HISTORY = "evaluation-", "history-"  # prefixes of the stage's input names
@@ -77,7 +78,7 @@ class Report:
         for table in tables:
             if table is not None:
                 table.count = count_note(evaluations)
-                self.blocks.append(table)
+                self.blocks += split_table(table)
 
     def figure(self, name: str, caption: str, png: bytes | None) -> None:
         if png is not None:
@@ -273,9 +274,10 @@ def _error_sections(report: Report, paths: dict[str, Path], dpi: int) -> None:
     shares = [(e.label, G.near_180_shares(p["error"], p["class"])) for e, p in predictions]
     shares = [(label, s) for label, s in shares if s]
     if shares:
-        classes = [c for c in CLASSES if any(c in s for _, s in shares)]
+        classes = class_order({c for _, s in shares for c in s if c != "mean"})
         table = Table(f"Share of near-180-degree errors (> {G.NEAR_180_DEG:.0f} degrees, camera convention, "
-                      "trial 0) per class", ["run"] + [SHORT_NAMES[c] for c in classes] + ["mean"])
+                      "trial 0) per class", ["run"] + [short_name(c) for c in classes] + ["mean"],
+                      class_columns=(1, 1 + len(classes)))
         for label, s in shares:
             table.add([label] + [f"{s[c]:.2f}" if c in s else "" for c in classes] + [f"{s['mean']:.3f}"])
         report.measured([e for e, _ in predictions], table)

@@ -15,7 +15,7 @@ import io
 
 import numpy as np
 
-from posepipe.pascal3d.layout import CLASSES, SHORT_NAMES
+from posepipe.pascal3d.layout import class_order, short_name
 
 
 def _pyplot():
@@ -85,7 +85,7 @@ def category_bars(series: list[tuple[str, dict]], metric: str, convention: str, 
     if not series:
         return None
     plt = _pyplot()
-    classes = [c for c in CLASSES if any(c in (b.get("per_class") or {}) for _, b in series)]
+    classes = class_order({c for _, b in series for c in (b.get("per_class") or {})})
     x = np.arange(len(classes) + 1)
     width = 0.8 / len(series)
     fig, ax = plt.subplots(figsize=(max(6.0, 0.6 * len(x) * max(1, len(series)) ** 0.5 + 2), 3.6))
@@ -96,7 +96,7 @@ def category_bars(series: list[tuple[str, dict]], metric: str, convention: str, 
         stds = [s.get("std") if s.get("std") is not None else 0.0 for s in stats]
         ax.bar(x + (i - (len(series) - 1) / 2) * width, means, width, yerr=stds, capsize=2, label=label,
                **style)
-    ax.set_xticks(x, [SHORT_NAMES[c] for c in classes] + ["mean"], rotation=45, ha="right")
+    ax.set_xticks(x, [short_name(c) for c in classes] + ["mean"], rotation=45, ha="right")
     ax.set_ylabel(metric + (" (degrees)" if metric == "MedErr" else ""))
     ax.set_title(f"{metric} per category ({convention} convention), error bars: std over trials")
     _legend(ax, len(series), ncol=min(4, len(series)))

@@ -28,7 +28,7 @@ import numpy as np
 from posepipe.evaluation.sources import EvaluatedPredictions, error_key
 from posepipe.io.h5 import read_strings
 from posepipe.names import ANGLE_KEYS
-from posepipe.pascal3d.layout import CLASSES
+from posepipe.pascal3d.layout import class_order, short_name
 
 NEAR_180_DEG = 150.0  # an error above this is counted as a front/back (near-180-degree) confusion
 TRUE_COLOR, PRED_COLOR = (40, 200, 40), (230, 30, 30)
@@ -166,7 +166,7 @@ def gallery_cases(predictions: EvaluatedPredictions | None, crops: Path, annotat
         splits = read_strings(cfh["split"]) if "split" in cfh else None
         if splits is not None:  # the row of the evaluated split when an object has crops in several
             crop_row = {int(o): i for i, o in enumerate(cfh["object"][()]) if splits[i] == "test"} or crop_row
-        for cls in CLASSES:
+        for cls in class_order(pred["class"].tolist()):
             idx = np.flatnonzero((pred["class"] == cls) & np.isfinite(pred["error"]))
             idx = [i for i in idx if int(pred["object"][i]) in crop_row]
             if not idx:
@@ -274,7 +274,7 @@ def attribute_figure(series: list[tuple[str, np.ndarray, dict, np.ndarray]], dpi
 def near_180_shares(pred_errors: np.ndarray, classes: np.ndarray) -> dict[str, float]:
     """Fraction of errors above :data:`NEAR_180_DEG` per class (and ``mean`` over classes)."""
     out = {}
-    for cls in CLASSES:
+    for cls in class_order(np.asarray(classes).tolist()):
         e = pred_errors[(classes == cls) & np.isfinite(pred_errors)]
         if e.size:
             out[cls] = float(np.mean(e > NEAR_180_DEG))
@@ -285,21 +285,20 @@ def near_180_shares(pred_errors: np.ndarray, classes: np.ndarray) -> dict[str, f
 
 def near_180_figure(series: list[tuple[str, dict[str, float]]], dpi: int = 100) -> bytes | None:
     """Grouped bars of the near-180-degree share per class, one bar per model."""
-    from posepipe.pascal3d.layout import SHORT_NAMES
     from posepipe.report.figures import _bar_styles, _legend, _png, _pyplot
 
     series = [(label, s) for label, s in series if s]
     if not series:
         return None
     plt = _pyplot()
-    classes = [c for c in CLASSES if any(c in s for _, s in series)]
+    classes = class_order({c for _, s in series for c in s if c != "mean"})
     x = np.arange(len(classes) + 1)
     width = 0.8 / len(series)
     fig, ax = plt.subplots(figsize=(max(6.0, 0.6 * len(x) * max(1, len(series)) ** 0.5 + 2), 3.6))
     for i, ((label, s), style) in enumerate(zip(series, _bar_styles(len(series)))):
         ax.bar(x + (i - (len(series) - 1) / 2) * width, [s.get(c, np.nan) for c in classes] + [s["mean"]], width,
                label=label, **style)
-    ax.set_xticks(x, [SHORT_NAMES[c] for c in classes] + ["mean"], rotation=45, ha="right")
+    ax.set_xticks(x, [short_name(c) for c in classes] + ["mean"], rotation=45, ha="right")
     ax.set_ylabel(f"share of errors > {NEAR_180_DEG:.0f} deg")
     ax.set_title("Near-180-degree errors (front/back confusions) per class, trial 0")
     _legend(ax, len(series), ncol=min(4, len(series)))

@@ -34,10 +34,12 @@ from posepipe.evaluation.test_sets import count_line
 from posepipe.io.contracts import PREDICTIONS
 from posepipe.io.runs import FACTORS
 from posepipe.names import CONVENTIONS
-from posepipe.pascal3d.layout import CLASSES, SHORT_NAMES
+from posepipe.pascal3d.layout import CLASSES, PASCAL3D, SHORT_NAMES, class_order, common_dataset_classes, short_name
 
 DIGITS = {MEDERR: 1, ACC: 2}
 MEAN_DIGITS = {MEDERR: 2, ACC: 3}
+# A per-class table of more classes is split into parts of this many class columns (the paper's 12)
+MAX_CLASS_COLUMNS = 12
 
 
 @dataclass
@@ -48,10 +50,55 @@ class Table:
     bold: list[list[bool]] = field(default_factory=list)
     note: str = ""
     count: str = ""  # the test set and its number of objects, shown beside the title (:func:`count_note`)
+    # (first, end) of the per-class columns of the header: :func:`split_table` splits many of them
+    class_columns: tuple[int, int] | None = None
 
     def add(self, cells: list[str], bold: list[bool] | None = None) -> None:
         self.rows.append([str(c) for c in cells])
         self.bold.append(bold or [False] * len(cells))
+
+
+def split_table(table: Table, width: int = MAX_CLASS_COLUMNS) -> list[Table]:
+    """``table``, or, where it has more than ``width`` per-class columns (ObjectNet3D's 100), its
+    parts of ``width`` class columns each: every part keeps the leading columns, the last also the
+    trailing ones (the mean), titled "(classes i-j of n)"."""
+    if table.class_columns is None or table.class_columns[1] - table.class_columns[0] <= width:
+        return [table]
+    first, end = table.class_columns
+    n = end - first
+    parts = []
+    for start in range(first, end, width):
+        stop = min(start + width, end)
+        keep = list(range(first)) + list(range(start, stop)) + (list(range(end, len(table.header))) if stop == end
+                                                               else [])
+        part = Table(f"{table.title} (classes {start - first + 1}-{stop - first} of {n})",
+                     [table.header[i] for i in keep], note=table.note if stop == end else "", count=table.count)
+        for cells, bold in zip(table.rows, table.bold):
+            part.add([cells[i] for i in keep], [bold[i] for i in keep])
+        parts.append(part)
+    return parts
+
+
+def is_pascal3d(evaluation: Evaluation) -> bool:
+    """Whether an evaluation is of Pascal3D+ (its ``metrics.json`` names no other data set)."""
+    return evaluation.metrics.get("dataset", PASCAL3D) == PASCAL3D
+
+
+def table_classes(evaluations: list[Evaluation]) -> list[str]:
+    """The class columns of a per-class table of ``evaluations``: Pascal3D+'s 12 (the paper's
+    columns) where every evaluation is of Pascal3D+, else the classes they score, in their data
+    set's order (``metrics.json``'s ``dataset_classes``)."""
+    if all(is_pascal3d(e) for e in evaluations):
+        return list(CLASSES)
+    held = set()
+    for e in evaluations:
+        for block in (e.metrics.get("metrics") or {}).values():
+            held |= set((block or {}).get("per_class") or {})
+        detection = e.metrics.get("detection") or {}
+        for block in (detection.get("per_convention") or {}).values():
+            held |= set((block or {}).get("per_class") or {})
+    return class_order(held, common_dataset_classes(tuple(e.metrics.get("dataset_classes") or CLASSES)
+                                                    for e in evaluations))
 
 
 def fmt_value(value, digits: int) -> str:
@@ -135,18 +182,20 @@ def category_table(evaluations: list[Evaluation], convention: str, metric: str) 
     rows.sort(key=lambda eb: (_mean_of(eb[1], metric) is None,
                               (_mean_of(eb[1], metric) or 0.0) * (1 if lower else -1), eb[0].name))
     unit = "degrees, lower is better" if metric == MEDERR else "fraction under 30 degrees, higher is better"
+    classes = table_classes([e for e, _ in rows])
     table = Table(title=f"{metric} per category ({convention} convention; {unit}; mean ± std over trials)",
-                  header=["model", "trials"] + [SHORT_NAMES[c] for c in CLASSES] + ["mean"])
+                  header=["model", "trials"] + [short_name(c) for c in classes] + ["mean"],
+                  class_columns=(2, 2 + len(classes)))
     columns = []
     for _, block in rows:
         per_class = block.get("per_class") or {}
-        columns.append([(per_class.get(c) or {}).get(metric) for c in CLASSES]
+        columns.append([(per_class.get(c) or {}).get(metric) for c in classes]
                        + [(block.get("mean") or {}).get(metric)])
-    best = [_best([col[i]["mean"] if col[i] else None for col in columns], lower) for i in range(len(CLASSES) + 1)]
+    best = [_best([col[i]["mean"] if col[i] else None for col in columns], lower) for i in range(len(classes) + 1)]
     for (e, _block), col in zip(rows, columns):
         cells, bold = [e.label, str(e.metrics.get("trials", ""))], [False, False]
         for i, stat in enumerate(col):
-            digits = MEAN_DIGITS[metric] if i == len(CLASSES) else DIGITS[metric]
+            digits = MEAN_DIGITS[metric] if i == len(classes) else DIGITS[metric]
             cells.append(fmt_stat(stat, digits))
             bold.append(stat is not None and stat.get("mean") is not None and stat["mean"] == best[i]
                         and len(rows) > 1)
@@ -465,7 +514,7 @@ def conventions_table(evaluations: list[Evaluation], metric: str) -> Table | Non
             cells.append(fmt_stat((block.get("mean") or {}).get(metric), MEAN_DIGITS[metric]) if block
                          else "not evaluated")
         label = (e.metrics.get("run_info") or {}).get("label")
-        row = paper_row(label, metric) if label else None
+        row = paper_row(label, metric) if label and is_pascal3d(e) else None
         cells.append(fmt_value(row["mean"], MEAN_DIGITS[metric]) if row else "-")
         table.add(cells)
     return table
@@ -477,7 +526,8 @@ def side_by_side_conventions(evaluations: list[Evaluation], metric: str) -> Tabl
     pairs = []
     for e in evaluations:
         label = (e.metrics.get("run_info") or {}).get("label")
-        row = paper_row(label, metric) if label and (e.block("camera") or e.block("paper")) else None
+        row = (paper_row(label, metric) if label and is_pascal3d(e) and (e.block("camera") or e.block("paper"))
+               else None)
         if row is not None:
             pairs.append((e, row))
     if not pairs:
@@ -533,19 +583,21 @@ def ablation_table(factor: str, evaluations: list[Evaluation], convention: str, 
     if len(rows) < 2:
         return None
     lower = LOWER_IS_BETTER[metric]
+    classes = table_classes([e for e, _ in rows])
     table = Table(title=f"Ablation of {factor} for {model}: {metric} ({convention} convention)",
-                  header=[factor, "run"] + [SHORT_NAMES[c] for c in CLASSES] + ["mean"])
-    cols = [[((b.get("per_class") or {}).get(c) or {}).get(metric) for c in CLASSES]
+                  header=[factor, "run"] + [short_name(c) for c in classes] + ["mean"],
+                  class_columns=(2, 2 + len(classes)))
+    cols = [[((b.get("per_class") or {}).get(c) or {}).get(metric) for c in classes]
             + [(b.get("mean") or {}).get(metric)]
             for _, b in rows]
-    best = [_best([c[i]["mean"] if c[i] else None for c in cols], lower) for i in range(len(CLASSES) + 1)]
+    best = [_best([c[i]["mean"] if c[i] else None for c in cols], lower) for i in range(len(classes) + 1)]
     order = sorted(range(len(rows)), key=lambda i: str((rows[i][0].metrics["run_info"]["factors"] or {}).get(factor)))
     for i in order:
         e, _ = rows[i]
         value = (e.metrics["run_info"].get("factors") or {}).get(factor)
         cells, bold = [str(value), e.name], [False, False]
         for j, stat in enumerate(cols[i]):
-            cells.append(fmt_stat(stat, MEAN_DIGITS[metric] if j == len(CLASSES) else DIGITS[metric]))
+            cells.append(fmt_stat(stat, MEAN_DIGITS[metric] if j == len(classes) else DIGITS[metric]))
             bold.append(bool(stat and stat.get("mean") is not None and stat["mean"] == best[j]))
         table.add(cells, bold)
     return table
@@ -560,10 +612,11 @@ def detection_table(evaluation: Evaluation, convention: str) -> Table | None:
     block = (det.get("per_convention") or {}).get(convention)
     if not block:
         return None
-    classes = [c for c in CLASSES if c in (block.get("per_class") or {})]
+    classes = class_order(block.get("per_class") or {}, tuple(evaluation.metrics.get("dataset_classes") or CLASSES))
     table = Table(title=f"Detections of {evaluation.label} ({det['format']}, {det['detections']} boxes, IoU >= "
                         f"{det['iou']}; {convention} convention; mean ± std over trials)",
-                  header=["metric"] + [SHORT_NAMES[c] for c in classes] + ["mean"],
+                  header=["metric"] + [short_name(c) for c in classes] + ["mean"],
+                  class_columns=(1, 1 + len(classes)),
                   note="AP, ARP and AVP as the Pascal3D+ toolkit computes them (fractions); %Detected: the "
                        "ground-truth-box objects a true positive took; %Correct and MedErr (degrees) over those.")
     for name in block.get("metrics", []):

@@ -267,12 +267,7 @@ class TrainConfig:
         widths = self.network.head_widths
         if not all(isinstance(w, int) and not isinstance(w, bool) and w > 0 for w in widths):
             raise InputError(f"network.head_widths must be positive integers, got {list(widths)!r}", path="manifest")
-        from posepipe.pascal3d.layout import CLASSES
-
-        for cls in self.data.classes:
-            if cls not in CLASSES:
-                raise InputError(f"data.classes: unknown class {cls!r}", path="manifest",
-                                 hint=f"classes: {', '.join(CLASSES)}")
+        # data.classes are checked against the training files' classes (posepipe.training.data)
         for split in self.monitor.splits:
             if split not in MONITOR_SPLITS:
                 raise InputError(f"monitor.splits: unknown split {split!r}", path="manifest", hint="train, val or test")

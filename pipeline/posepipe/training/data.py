@@ -35,11 +35,10 @@ from pathlib import Path
 
 import numpy as np
 
-from posepipe.core.errors import InputError
-from posepipe.datasets.h5sets import JitterDataset, RenderedDataset, file_classes
+from posepipe.core.errors import InputError, did_you_mean
+from posepipe.datasets.h5sets import JitterDataset, RenderedDataset, default_classes, file_classes
 from posepipe.datasets.sampler import REAL, RENDERED, category_pools
 from posepipe.io import contracts as C
-from posepipe.pascal3d.layout import CLASSES
 from posepipe.training.config import RULE_GAMMA
 
 
@@ -186,8 +185,12 @@ def _classes_to_train(file_of: dict[int, str], sources: tuple[int, ...], classes
         path = file_of[source]
         C.open_input(path, KIND_OF[source]).close()  # not found / unreadable: the contract's error line
         classes_of[source] = file_classes(path, f"{KIND_OF[source]}.h5")
-    present = [set(classes_of[s]) for s in sources]
-    wanted = list(classes) or [c for c in CLASSES if all(c in p for p in present)]
+    held = sorted(set().union(*(set(c) for c in classes_of.values())))
+    for cls in classes:
+        if cls not in held:
+            raise InputError(f"data.classes: unknown class {cls!r}", path=file_of[sources[0]],
+                             hint=did_you_mean(cls, held, f"classes of the training files: {', '.join(held)}"))
+    wanted = list(classes) or default_classes({f"{KIND_OF[s]}.h5": file_of[s] for s in sources})
     for source in sources:
         missing = [c for c in wanted if c not in set(classes_of[source])]
         if missing:
