@@ -113,6 +113,11 @@ def select(spec: TestSet, objects: dict, split: str) -> np.ndarray:
     split does not hold the set's images or a column it needs is missing."""
     if not spec.is_filter:
         raise ValueError("all-crops selects crops, not annotation rows")
+    dataset = (objects.get("dataset") or {}).get("dataset")
+    if dataset is not None:  # the named sets are drawn from Pascal3D+'s lists
+        raise InputError(f"test set {spec.name} is one of Pascal3D+'s; annotations.h5 holds {dataset}",
+                         hint=f"--test-set all-crops scores every crop of split {split!r} (prepare {dataset} puts "
+                              "its evaluation list there)")
     _check_protocol(spec, split, objects.get("protocol"))
     if "source" not in objects:
         raise InputError("annotations.h5 objects lack 'source' (imagenet or pascal)",

@@ -40,6 +40,7 @@ from posepipe.report.tables import (
     conventions_table,
     count_note,
     detection_table,
+    is_pascal3d,
     load_evaluation,
     nested_table,
     paper_claims,
@@ -52,6 +53,7 @@ from posepipe.report.tables import (
     ranking_table,
     side_by_side_conventions,
     split_table,
+    table_classes,
 )
 
 EVALUATION, HISTORY = "evaluation-", "history-"  # prefixes of the stage's input names
@@ -167,6 +169,7 @@ def build_report(config: ReportConfig, evaluations: list[Evaluation], paths: dic
                     + ", ".join(e.label for e in evaluations)
                     + ". Our numbers are measured on this work directory's data; the paper's numbers "
                       "(where shown) were measured on the real Pascal3D+ test set."))
+    report.add(_dataset_text(evaluations))
     _ranking_section(report, present)
     _ground_truth_sections(report, config, present)
     _detection_section(report, config)
@@ -190,6 +193,20 @@ def build_report(config: ReportConfig, evaluations: list[Evaluation], paths: dic
     if config.paper:
         _paper_section(report)
     return report
+
+
+def _dataset_text(evaluations: list[Evaluation]) -> Text | None:
+    """The data set of evaluations that are not Pascal3D+'s and their classes (the columns of
+    the per-class tables); None where all are Pascal3D+'s."""
+    others = [e for e in evaluations if not is_pascal3d(e)]
+    if not others:
+        return None
+    names = sorted({str(e.metrics.get("dataset")) for e in others})
+    classes = table_classes(evaluations)
+    listed = max(len(e.metrics.get("dataset_classes") or []) for e in others)
+    return Text(f"Data set: {', '.join(names)}; the per-class tables show the {len(classes)} classes these runs "
+                f"score (of {listed} in its class list): {', '.join(classes)}. The paper's published numbers are "
+                "Pascal3D+'s and are not set beside these runs.")
 
 
 def _ranking_section(report: Report, present: list[str]) -> None:
