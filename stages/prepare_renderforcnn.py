@@ -15,7 +15,8 @@ from posepipe.core.stage import Check, Option, Stage
 from posepipe.core.tables import text_table
 from posepipe.io import contracts as C
 from posepipe.io.h5 import stored_root
-from posepipe.pascal3d.layout import CLASSES, RENDERFORCNN_DIR, SYNSETS
+from posepipe.objectnet3d.layout import render_class_number, synset_table
+from posepipe.pascal3d.layout import RENDERFORCNN_DIR
 from posepipe.pascal3d.renderforcnn import TreeIndex, index_tree, plan_batches, resize_batch, write_rendered
 
 SHOWN_BAD_NAMES = 20  # badly named files listed one a line; the rest are counted
@@ -26,7 +27,7 @@ def image_tree(manifest: dict, workdir: Path) -> Path:
     ``WORKDIR/data/renderforcnn``), or ``root`` itself when it is that folder."""
     root = (Path(manifest["root"]) if manifest["root"] else Path(workdir) / "data" / "renderforcnn").absolute()
     if root.name != RENDERFORCNN_DIR and not (root / RENDERFORCNN_DIR).is_dir() and \
-            any((root / s).is_dir() for s in SYNSETS.values()):
+            any((root / s).is_dir() for s in synset_table().values()):
         return root
     return root if root.name == RENDERFORCNN_DIR else root / RENDERFORCNN_DIR
 
@@ -58,12 +59,14 @@ def _summary(written: dict[str, int], index: TreeIndex, classes: list[str], size
 
 def run(manifest: dict, inputs) -> dict:
     tree = inputs.paths["images"]
-    classes = [c for c in CLASSES if c in (manifest["classes"] or CLASSES)]
+    table = synset_table()  # Pascal3D+'s 12, then ObjectNet3D's classes with a ShapeNet synset
+    classes = [c for c in table if c in (manifest["classes"] or table)]
     size = int(manifest["size"])
-    index = index_tree(tree, classes)
+    index = index_tree(tree, classes, {synset: cls for cls, synset in table.items()})
     _log_bad_names(index, inputs.log)
     level = int(manifest["compression"])
-    batches, kept = plan_batches(index, int(manifest["per_class"]), int(manifest["seed"]), size, level)
+    batches, kept = plan_batches(index, int(manifest["per_class"]), int(manifest["seed"]), size, level,
+                                 render_class_number)
     if not batches:
         raise InputError("no Render-for-CNN images ({synset}/{md5}/{synset}_{md5}_a.._e.._t.._d...png)", path=tree,
                          hint="check --root; `posepipe synth renderforcnn` writes a synthetic tree")
@@ -104,7 +107,7 @@ STAGE = Stage(
         "per_class": Check(min=0),
         "size": Check(min=8, max=4096),
         "compression": Check(min=0, max=9),
-        "classes": Check(types=(list,), choices=CLASSES),
+        "classes": Check(types=(list,), choices=tuple(synset_table())),
     },
     examples="""
 posepipe prepare renderforcnn                  # WORKDIR/data/renderforcnn

@@ -19,9 +19,11 @@ from posepipe.core.errors import InputError
 from posepipe.core.stage import Check, Option, Stage
 from posepipe.core.tables import text_table
 from posepipe.io import contracts as C
-from posepipe.pascal3d.layout import CLASSES, SYNSETS
+from posepipe.objectnet3d.layout import synset_table
+from posepipe.pascal3d.layout import CLASSES
 from posepipe.shapenet import read_views
-from posepipe.stages.synth_pascal3d import cad_root_path, parse_classes, parse_int_list, selected_classes
+from posepipe.shapenet.layout import check_rendered_class
+from posepipe.stages.synth_pascal3d import cad_root_path, parse_int_list
 from posepipe.stages.synth_pascal3d import stage_inputs as cad_inputs
 from posepipe.synth import models as M
 from posepipe.synth.kde import DensitySettings, class_distributions, read_statistics
@@ -58,17 +60,33 @@ def source_of(manifest: dict) -> str:
     return "builtin" if manifest["builtin"] == "shapenet" else "procedural"
 
 
+def parse_classes(text: str) -> list[str]:
+    """``--classes``: comma-separated classes, each with a ShapeNet synset."""
+    return [check_rendered_class(name.strip()) for name in text.split(",") if name.strip()]
+
+
+def selected_classes(manifest: dict) -> list[str]:
+    """The manifest's classes (default Pascal3D+'s 12), each one with a ShapeNet synset
+    (:func:`posepipe.objectnet3d.layout.synset_table`: ObjectNet3D's classes too, drawn by the
+    built-in models of their stand-in class)."""
+    classes = manifest["classes"] or list(CLASSES)
+    for c in classes:
+        check_rendered_class(c)
+    return classes
+
+
 def shapenet_root(manifest: dict, classes: list[str]) -> Path:
     """The ``--shapenet`` root, checked: a folder with the synset folder of every class."""
     root = _absolute(manifest["shapenet"])
     if not root.is_dir():
         raise InputError("ShapeNet folder not found", path=root, hint="--shapenet takes a ShapeNetCore v1 or v2 root")
-    missing = [c for c in classes if not (root / SYNSETS[c]).is_dir()]
-    if len(missing) == len(classes) and not any((root / s).is_dir() for s in SYNSETS.values()):
+    synsets = synset_table()
+    missing = [c for c in classes if not (root / synsets[c]).is_dir()]
+    if len(missing) == len(classes) and not any((root / s).is_dir() for s in synsets.values()):
         raise InputError("not a ShapeNetCore folder: no synset folder of the 12 classes (e.g. 02958343 for car)",
                          path=root, hint="--shapenet takes the folder that holds the synset folders")
     if missing:
-        raise InputError(f"no folder {SYNSETS[missing[0]]} ({missing[0]}) in the ShapeNet folder", path=root,
+        raise InputError(f"no folder {synsets[missing[0]]} ({missing[0]}) in the ShapeNet folder", path=root,
                          hint="choose the classes it has with --classes")
     return root
 
@@ -93,7 +111,7 @@ def stage_inputs(manifest: dict, workdir: Path) -> dict[str, Path]:
     out: dict[str, Path] = {}
     if source == "shapenet":
         root = shapenet_root(manifest, classes)
-        out.update({f"shapenet/{SYNSETS[c]}": root / SYNSETS[c] for c in classes})
+        out.update({f"shapenet/{synset_table()[c]}": root / synset_table()[c] for c in classes})
     elif source == "cad":
         out.update(cad_inputs(manifest, workdir))
     if manifest["backgrounds"]:
@@ -167,7 +185,8 @@ def class_models(manifest: dict, classes: list[str], work: Path) -> dict[str, li
         found = {c: M.cad_refs(cad_root_path(manifest), c, heldout) for c in classes}
     for cls in classes:
         if not found[cls] and source == "shapenet":
-            raise InputError(f"no model of {cls} in folder {SYNSETS[cls]}", path=_absolute(manifest["shapenet"]))
+            raise InputError(f"no model of {cls} in folder {synset_table()[cls]}",
+                             path=_absolute(manifest["shapenet"]))
         if not found[cls]:
             raise InputError(f"heldout_cad {heldout} holds out every {source} model of {cls!r}",
                              hint="hold out fewer CAD indices")
@@ -239,7 +258,7 @@ def finish(manifest: dict, inputs, plan: Run, store: ShardStore, work: Path) -> 
     if (work / BUILTIN_FOLDER).is_dir():
         shutil.move(str(work / BUILTIN_FOLDER), str(out / BUILTIN_FOLDER))
     by_class: dict[str, Counter] = {c: Counter() for c in plan.classes}
-    cls_of = {SYNSETS[c]: c for c in plan.classes}
+    cls_of = {synset_table()[c]: c for c in plan.classes}
     skipped = []
     for key in sorted(entries):
         e = entries[key]
@@ -316,7 +335,7 @@ STAGE = Stage(
     ),
     checks={
         "per_class": Check(min=1, max=10000000),
-        "classes": Check(types=(list,), choices=CLASSES),
+        "classes": Check(types=(list,), choices=tuple(synset_table())),
         "models_per_class": Check(min=0),
         "builtin": Check(choices=("shapenet", "procedural")),
         "builtin_models": Check(min=1, max=1000),

@@ -477,18 +477,23 @@ for _param in common_options():
 
 @main.command("demo")
 @click.option("--quick", is_flag=True, help="A smaller chain (3 classes, 2 models, 1 epoch), for a first look.")
+@click.option("--dataset", type=click.Choice(["pascal3d", "objectnet3d"]), default="pascal3d", show_default=True,
+              help="The built-in synthetic data set the chain starts from (one a work directory).")
 @click.pass_context
-def demo_command(ctx, quick, **common):
+def demo_command(ctx, quick, dataset, **common):
     """The whole chain on the built-in synthetic Pascal3D+: synth, prepare, crop, jitter,
     dictionary, train (re, rg, c, mg, mg+ on the small CNN), evaluate and report.
 
     Rerunning does nothing (every stage is cached). --manifest FILE overrides keys of the
-    [full] / [quick] tables of manifests/demo.toml.
+    [full] / [quick] tables of manifests/demo.toml (manifests/demo_objectnet3d.toml with
+    --dataset objectnet3d: synth objectnet3d and prepare objectnet3d first, 5 classes, evaluated
+    on every crop of its test split).
 
     \b
     Examples:
       posepipe demo
       posepipe demo --quick --workdir demo-work
+      posepipe demo --dataset objectnet3d --quick --workdir objectnet3d-demo
     """
     from posepipe.cli.demo import run_demo
     from posepipe.core.lock import workdir_lock
@@ -499,7 +504,7 @@ def demo_command(ctx, quick, **common):
         runner = Runner(jobs=common["jobs"], backend=common["backend"], scheduler=common["scheduler"])
         with workdir_lock(workdir, command="posepipe demo", log=echo):
             report = run_demo(workdir, quick, runner, echo, force=common["force"], verbose=common["verbose"],
-                              manifest_file=common["manifest_file"])
+                              manifest_file=common["manifest_file"], dataset=dataset)
         echo(str(report / "index.html"))
 
 

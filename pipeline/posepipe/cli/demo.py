@@ -16,9 +16,19 @@ from posepipe.core.manifest import manifest_dir, merge, read_toml
 from posepipe.core.parallel import Runner
 from posepipe.names import DICTIONARY_FREE, MODELS
 
+# the demo's data sets and their settings files (manifests/)
+DATASETS = {"pascal3d": "demo.toml", "objectnet3d": "demo_objectnet3d.toml"}
 
-def demo_settings(quick: bool, manifest_file: Path | None = None) -> dict:
-    path = manifest_dir() / "demo.toml"
+
+def demo_file(dataset: str = "pascal3d") -> Path:
+    """The settings file of the demo on ``dataset`` (:data:`DATASETS`)."""
+    if dataset not in DATASETS:
+        raise InputError(f"unknown demo data set {dataset!r}", hint=f"one of {', '.join(DATASETS)}")
+    return manifest_dir() / DATASETS[dataset]
+
+
+def demo_settings(quick: bool, manifest_file: Path | None = None, dataset: str = "pascal3d") -> dict:
+    path = demo_file(dataset)
     table = read_toml(path)
     mode = "quick" if quick else "full"
     settings = table[mode]
@@ -34,6 +44,8 @@ def demo_settings(quick: bool, manifest_file: Path | None = None) -> dict:
                 raise InputError(f"warmup_models must be a table (model = \"warm-up model\"), got {warmups!r}",
                                  path=manifest_file)
             settings["warmup_models"] = warmups
+    if dataset != "pascal3d":
+        settings["dataset"] = dataset
     return settings
 
 
@@ -69,12 +81,21 @@ def budget_values(model: str, s: dict) -> dict:
 def demo_plan(s: dict) -> list[tuple[str, dict]]:
     """The stages to run, in order, each with its manifest values (dotted keys)."""
     classes = list(s["classes"])
-    plan: list[tuple[str, dict]] = [
-        ("synth-pascal3d", {"per_class": s["pascal_per_class"], "classes": classes, "seed": s["seed"],
-                            "pascal_fraction": s["pascal_fraction"], "pascal_val_fraction": s["pascal_val_fraction"],
-                            "pascal_heldout_only": s["heldout_only"]}),
-        # after prepare pascal3d: synth renderforcnn draws its views from annotations.h5's training objects
-        ("prepare-pascal3d", {}),
+    if s.get("dataset") == "objectnet3d":
+        plan: list[tuple[str, dict]] = [
+            ("synth-objectnet3d", {"images": s["images"], "classes": classes, "seed": s["seed"]}),
+            ("prepare-objectnet3d", {}),
+        ]
+    else:
+        plan = [
+            ("synth-pascal3d", {"per_class": s["pascal_per_class"], "classes": classes, "seed": s["seed"],
+                                "pascal_fraction": s["pascal_fraction"],
+                                "pascal_val_fraction": s["pascal_val_fraction"],
+                                "pascal_heldout_only": s["heldout_only"]}),
+            # after prepare pascal3d: synth renderforcnn draws its views from annotations.h5's training objects
+            ("prepare-pascal3d", {}),
+        ]
+    plan += [
         ("synth-renderforcnn", {"per_class": s["rendered_per_class"], "classes": classes, "seed": s["seed"],
                                 "resolution_percentage": s["rendered_resolution_percentage"]}),
         ("prepare-renderforcnn", {"size": s["size"]}),
@@ -100,9 +121,11 @@ def demo_plan(s: dict) -> list[tuple[str, dict]]:
             values.update({"loss.k": s["k"], "data.dictionary": "dictionary.h5"})
         plan.append(("train", values))
         runs.append(model)
+    # a data set of its own is scored on every crop of its test split (s["test_set"])
+    test_set = {"test_set": s["test_set"]} if "test_set" in s else {}
     for name in runs:
-        plan.append(("evaluate", {"run": f"{name}-axis-angle"}))
-    plan.append(("report", {"runs": [f"{name}-axis-angle" for name in runs]}))
+        plan.append(("evaluate", {"run": f"{name}-axis-angle", **test_set}))
+    plan.append(("report", {"runs": [f"{name}-axis-angle" for name in runs], **test_set}))
     return plan
 
 
@@ -124,9 +147,9 @@ def check_settings(s: dict, source: Path) -> None:
 
 
 def run_demo(workdir: Path, quick: bool, runner: Runner, log, force: bool = False, verbose: bool = False,
-             manifest_file: Path | None = None) -> Path:
-    settings = demo_settings(quick, manifest_file)
-    check_settings(settings, manifest_file or manifest_dir() / "demo.toml")
+             manifest_file: Path | None = None, dataset: str = "pascal3d") -> Path:
+    settings = demo_settings(quick, manifest_file, dataset)
+    check_settings(settings, manifest_file or demo_file(dataset))
     plan = demo_plan(settings)
     start = time.monotonic()
     # the trainings read only the data stages' outputs: side by side, one a worker process (each

@@ -23,7 +23,7 @@ from posepipe.geometry import so3 as geometry
 from posepipe.io import contracts as C
 from posepipe.io.h5 import read_strings
 from posepipe.names import convention_suffix
-from posepipe.pascal3d.layout import CLASSES, dataset_classes
+from posepipe.pascal3d.layout import CLASSES, DATASET_CLASSES_ATTR, common_dataset_classes, dataset_classes
 
 CONSISTENCY_RAD = 1e-5
 
@@ -111,8 +111,9 @@ def _check_consistent(name: str, path: Path, index: np.ndarray, targets: np.ndar
 
 
 def read_samples(name: str, path: Path, repr: str, convention: str, train_splits,
-                 crop_is_train: np.ndarray | None) -> Samples:
-    """Training samples of one source file (contract ``name``), in row order, validated."""
+                 crop_is_train: np.ndarray | None, known: tuple[str, ...] | None = None) -> Samples:
+    """Training samples of one source file (contract ``name``), in row order, validated: its
+    classes those of its own class list, else of ``known`` (default Pascal3D+'s 12)."""
     path = Path(path)
     target_col, rotation_col = target_columns(repr, convention)
     with C.open_input(path, name) as fh:
@@ -121,7 +122,8 @@ def read_samples(name: str, path: Path, repr: str, convention: str, train_splits
         targets = np.asarray(C.dataset(fh, target_col, path, name)[()], dtype=np.float64)
         rotations = np.asarray(C.dataset(fh, rotation_col, path, name)[()], dtype=np.float64)
         keep = _training_rows(fh, name, path, n, train_splits, crop_is_train)
-        known = dataset_classes(fh.attrs)
+        if DATASET_CLASSES_ATTR in fh.attrs or known is None:
+            known = dataset_classes(fh.attrs)
     dim = pdict.dimension(repr)
     if targets.shape != (n, dim):
         raise InputError(f"{target_col!r} has shape {targets.shape}, expected ({n}, {dim})", path=path)
@@ -136,14 +138,21 @@ def read_samples(name: str, path: Path, repr: str, convention: str, train_splits
     return Samples(name, path, index, classes, targets, rotations, known)
 
 
+def _own_classes(path: Path, name: str) -> tuple[str, ...]:
+    with C.open_input(path, name) as fh:
+        return dataset_classes(fh.attrs)
+
+
 def read_all(paths: dict[str, Path], names, repr: str, convention: str, train_splits,
              classes=()) -> dict[str, Samples]:
     """The samples of each file of ``names`` (in that order), only of ``classes`` when given; a
     jitter.h5 sample is a training sample when its crop (``paths["crops"]``) is."""
     crop_is_train = read_split(paths["crops"], train_splits) if "jitter" in paths else None
+    # the work directory's class list: that of the real data's files (rendered.h5 names none)
+    known = common_dataset_classes(_own_classes(paths[name], name) for name in names)
     out = {}
     for name in names:
-        samples = read_samples(name, paths[name], repr, convention, train_splits, crop_is_train)
+        samples = read_samples(name, paths[name], repr, convention, train_splits, crop_is_train, known)
         if classes:
             samples = samples.take(np.isin(samples.classes, list(classes)))
         out[name] = samples

@@ -78,3 +78,31 @@ def check_classes(names, known: tuple[str, ...], path: Path | str | None = None)
                              hint=did_you_mean(name, known, f"{len(known)} classes in {CLASSES_FILE}"))
     wanted = set(names)
     return [c for c in known if c in wanted]
+
+
+# ShapeNetCore synsets (WordNet offsets of ShapeNetCore v2's taxonomy) of ObjectNet3D classes that
+# are not Pascal3D+'s: the folders a rendered set names them by, as Render-for-CNN names Pascal3D+'s
+# 12 (:data:`posepipe.pascal3d.layout.SYNSETS`). The records' ``shapenet`` field names the synset of
+# the classes the release aligned with ShapeNet; a class without one here is not rendered.
+SHAPENET_SYNSETS: dict[str, str] = {
+    "bed": "02818832", "bench": "02828884", "can": "02946921", "cup": "03797390", "desk_lamp": "03636649",
+    "jar": "03593526", "laptop": "03642806", "trash_bin": "02747177",
+}
+
+
+def synset_table() -> dict[str, str]:
+    """Class -> ShapeNetCore synset of every class a rendered set can hold: Pascal3D+'s 12, then
+    ObjectNet3D's :data:`SHAPENET_SYNSETS`."""
+    from posepipe.pascal3d.layout import SYNSETS
+
+    return {**SYNSETS, **SHAPENET_SYNSETS}
+
+
+def render_class_number(cls: str) -> int:
+    """A class's number in the rendered set's seeds: its position in Pascal3D+'s 12 (as
+    Render-for-CNN's recipe always drew them), then 12 + its position in :data:`SHAPENET_SYNSETS`."""
+    from posepipe.pascal3d.layout import CLASSES
+
+    if cls in CLASSES:
+        return CLASSES.index(cls)
+    return len(CLASSES) + list(SHAPENET_SYNSETS).index(cls)

@@ -74,11 +74,13 @@ def _why_refused(rel: str, synset: str, cls: str | None, fields: dict | None) ->
 
 
 @lru_cache(maxsize=4)
-def folder_images(tree: str, folder: str) -> tuple[tuple[tuple[str, dict], ...], tuple[tuple[str, str], ...]]:
+def folder_images(tree: str, folder: str, known: bool = True) -> tuple[tuple[tuple[str, dict], ...],
+                                                                       tuple[tuple[str, str], ...]]:
     """The image files directly in ``tree/folder`` sorted by name: ``(kept (rel, fields), bad (rel, why))``.
-    The same function lists a folder for the index and for the workers, so both see one order."""
+    The same function lists a folder for the index and for the workers, so both see one order.
+    ``known``: whether the folder's synset is one of a class (else every file is refused)."""
     top = folder.split("/")[0]
-    cls = CLASS_OF_SYNSET.get(top)
+    cls = top if known else None
     kept, bad = [], []
     with os.scandir(os.path.join(tree, folder)) as entries:
         names = sorted(e.name for e in entries if e.is_file() and os.path.splitext(e.name)[1].lower() in EXTENSIONS)
@@ -114,16 +116,16 @@ def _walk(tree: Path, synset: str):
         yield Path(root).relative_to(tree).as_posix()
 
 
-def index_tree(tree: Path, classes: list[str]) -> TreeIndex:
+def index_tree(tree: Path, classes: list[str], class_of_synset: dict[str, str] = CLASS_OF_SYNSET) -> TreeIndex:
     """Walk the tree (see the module docstring, step 1); folders of synsets that are not one of the
-    12 classes count as badly named."""
+    classes of ``class_of_synset`` (synset -> class; default Pascal3D+'s 12) count as badly named."""
     index = TreeIndex(Path(tree), {c: [] for c in classes})
     for synset_dir in sorted(p for p in Path(tree).iterdir() if p.is_dir()):
-        cls = CLASS_OF_SYNSET.get(synset_dir.name)
+        cls = class_of_synset.get(synset_dir.name)
         if cls is not None and cls not in classes:
             continue
         for folder in _walk(Path(tree), synset_dir.name):
-            kept, bad = folder_images(str(tree), folder)
+            kept, bad = folder_images(str(tree), folder, cls is not None)
             folder_images.cache_clear()  # the walk reads each folder once; keep no listing
             if bad:
                 index.bad += list(bad[:max(0, SHOWN_BAD - len(index.bad))])
@@ -146,16 +148,18 @@ class Batch:
     codec: object
 
 
-def plan_batches(index: TreeIndex, per_class: int, seed: int, size: int, codec) -> tuple[list[Batch], dict[str, int]]:
+def plan_batches(index: TreeIndex, per_class: int, seed: int, size: int, codec,
+                 number: Callable[[str], int] = CLASSES.index) -> tuple[list[Batch], dict[str, int]]:
     """The work items in class, then folder, then name order, and the images kept a class.
     ``per_class > 0``: a seeded sample of that many images a class (its positions drawn with
-    ``default_rng([seed, class index])`` among the class's images in index order)."""
+    ``default_rng([seed, number(class)])`` among the class's images in index order; ``number``:
+    the class's index in Pascal3D+'s 12 by default)."""
     batches, kept = [], {}
     for cls, folders in index.folders.items():
         total = sum(n for _, n in folders)
         chosen = None
         if per_class > 0 and total > per_class:
-            rng = np.random.default_rng([int(seed), CLASSES.index(cls)])
+            rng = np.random.default_rng([int(seed), number(cls)])
             chosen = np.sort(rng.choice(total, size=per_class, replace=False))
         kept[cls] = total if chosen is None else len(chosen)
         start = 0

@@ -31,9 +31,9 @@ import numpy as np
 from posepipe.core.errors import InputError
 from posepipe.core.files import write_bytes_atomically
 from posepipe.geometry.blender_camera import OBJ_FROM_PASCAL3D
+from posepipe.objectnet3d.layout import render_class_number, synset_table
 from posepipe.pascal3d.cad import CadModel
-from posepipe.pascal3d.layout import CLASSES, SYNSETS, check_class
-from posepipe.shapenet.layout import ModelRef
+from posepipe.shapenet.layout import ModelRef, check_rendered_class
 
 UNTEXTURED_PARTS = (3, 4)  # posepipe.synth.procedural_cad's DARK and GLASS: Kd colours only
 TEXELS_PER_UNIT = 2.0
@@ -138,19 +138,20 @@ def write_shapenet_folder(root: Path | str, models: Mapping[str, Sequence[CadMod
     if texture_size < 2:
         raise InputError(f"texture size must be at least 2 pixels, got {texture_size}")
     written: dict[str, list[ModelRef]] = {}
+    synsets = synset_table()
     for cls, cad_models in models.items():
-        check_class(cls)
+        check_rendered_class(cls)
         refs = []
         for index, model in enumerate(cad_models):
-            rng = np.random.default_rng([int(seed), CLASSES.index(cls), index])
+            rng = np.random.default_rng([int(seed), render_class_number(cls), index])
             obj, mtl, textures = _model_files(model, rng, int(texture_size))
             model_id = shapenet_model_id(obj, mtl, *textures)
-            folder = root / SYNSETS[cls] / model_id
+            folder = root / synsets[cls] / model_id
             (folder / "images").mkdir(parents=True, exist_ok=True)
             for k, data in enumerate(textures):
                 write_bytes_atomically(folder / "images" / f"texture{k}.png", data)
             write_bytes_atomically(folder / "model.mtl", mtl)
             write_bytes_atomically(folder / "model.obj", obj)
-            refs.append(ModelRef(cls, SYNSETS[cls], model_id, folder / "model.obj"))
+            refs.append(ModelRef(cls, synsets[cls], model_id, folder / "model.obj"))
         written[cls] = refs
     return written

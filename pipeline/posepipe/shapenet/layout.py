@@ -11,8 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from posepipe.core.errors import InputError
+from posepipe.core.errors import InputError, did_you_mean
 from posepipe.geometry.textured_mesh import TexturedMesh
+from posepipe.objectnet3d.layout import synset_table
 from posepipe.pascal3d.layout import CLASSES, SYNSETS, check_class
 from posepipe.shapenet.obj import DEFAULT_MAX_FACES, ModelError, read_obj
 
@@ -35,7 +36,19 @@ class ModelRef:
 
 
 def _is_shapenet(root: Path) -> bool:
-    return any((root / s).is_dir() for s in SYNSETS.values())
+    return any((root / s).is_dir() for s in synset_table().values())
+
+
+def check_rendered_class(name: str) -> str:
+    """``name``, a class with a ShapeNet synset (:func:`posepipe.objectnet3d.layout.synset_table`),
+    or the one-line :class:`InputError`."""
+    if name in CLASSES:
+        return check_class(name)
+    known = list(synset_table())
+    if name not in known:
+        raise InputError(f"unknown class {name!r} (no ShapeNet synset)",
+                         hint=did_you_mean(name, known, f"classes: {', '.join(known)}"))
+    return name
 
 
 def find_models(root: Path | str, classes=CLASSES) -> dict[str, list[ModelRef]]:
@@ -55,15 +68,16 @@ def find_models(root: Path | str, classes=CLASSES) -> dict[str, list[ModelRef]]:
         raise InputError("not a ShapeNetCore folder: none of Render-for-CNN's 12 synset folders is in it",
                          path=root, hint=hint)
     found: dict[str, list[ModelRef]] = {}
+    synsets = synset_table()
     for cls in classes:
-        check_class(cls)
-        folder = root / SYNSETS[cls]
+        check_rendered_class(cls)
+        folder = root / synsets[cls]
         refs = []
         if folder.is_dir():
             for model_dir in sorted(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith(".")):
                 v2 = model_dir / V2_OBJ
                 obj = v2 if v2.is_file() and not (model_dir / V1_OBJ).is_file() else model_dir / V1_OBJ
-                refs.append(ModelRef(cls, SYNSETS[cls], model_dir.name, obj))
+                refs.append(ModelRef(cls, synsets[cls], model_dir.name, obj))
         found[cls] = refs
     return found
 

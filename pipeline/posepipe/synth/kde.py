@@ -48,6 +48,7 @@ from posepipe.geometry.camera import Viewpoint, project_points
 from posepipe.io import contracts as C
 from posepipe.io.h5 import read_strings
 from posepipe.shapenet import View
+from posepipe.synth.objectnet3d import drawn_as
 from posepipe.synth.scene import pose_prior, sample_pose
 
 # sample_viewpoints.m / sample_truncations.m / run_sampling.m
@@ -181,7 +182,7 @@ def _kernel_view(dist: ClassDistribution, rng: np.random.Generator) -> np.ndarra
 
 
 def _prior_view(dist: ClassDistribution, rng: np.random.Generator) -> np.ndarray:
-    azimuth, elevation, theta = sample_pose(rng, dist.cls)
+    azimuth, elevation, theta = sample_pose(rng, drawn_as(dist.cls))  # a stand-in class: its model's prior
     return np.array([azimuth, elevation, theta, rng.uniform(*dist.prior_distance)])
 
 

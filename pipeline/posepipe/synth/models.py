@@ -32,10 +32,11 @@ import numpy as np
 from posepipe.core.errors import InputError
 from posepipe.geometry.blender_camera import OBJ_FROM_PASCAL3D
 from posepipe.geometry.textured_mesh import Material, TexturedMesh
+from posepipe.objectnet3d.layout import render_class_number, synset_table
 from posepipe.pascal3d.cad import CadModel
-from posepipe.pascal3d.layout import CLASSES, SYNSETS
 from posepipe.shapenet import ModelError, find_models, load_model, write_shapenet_folder
 from posepipe.shapenet import ModelRef as ShapeNetRef
+from posepipe.synth.objectnet3d import drawn_as
 from posepipe.synth.procedural_cad import PARTS, procedural_model
 from posepipe.synth.scene import class_models, part_palette
 
@@ -61,7 +62,7 @@ class ModelRef:
 
     @property
     def synset(self) -> str:
-        return SYNSETS[self.cls]
+        return synset_table()[self.cls]
 
 
 def model_md5(model: CadModel) -> str:
@@ -94,7 +95,7 @@ def find_shapenet_models(root: Path, classes: list[str]) -> dict[str, list[Model
 
 def builtin_models(cls: str, count: int, heldout: list[int]) -> list[tuple[int, CadModel]]:
     """The procedural models ``0..count-1`` of ``cls`` but the 1-based ``heldout`` ones."""
-    return [(i, procedural_model(cls, i)) for i in range(count) if i + 1 not in set(heldout)]
+    return [(i, procedural_model(drawn_as(cls), i)) for i in range(count) if i + 1 not in set(heldout)]
 
 
 def procedural_refs(cls: str, count: int, heldout: list[int]) -> list[ModelRef]:
@@ -113,7 +114,8 @@ def select(models: list[ModelRef], count: int, seed: int) -> list[ModelRef]:
     if count <= 0 or count >= len(models):
         return list(models)
     cls = models[0].cls
-    chosen = np.random.default_rng([int(seed), CLASSES.index(cls), 7]).choice(len(models), size=count, replace=False)
+    chosen = np.random.default_rng([int(seed), render_class_number(cls), 7]).choice(len(models), size=count,
+                                                                                    replace=False)
     return [models[i] for i in sorted(chosen.tolist())]
 
 
@@ -135,7 +137,7 @@ def load_mesh(ref: ModelRef, max_faces: int) -> TexturedMesh:
         return load_model(ShapeNetRef(ref.cls, ref.synset, ref.model_id, Path(ref.path)), max_faces=max_faces)
     if ref.kind not in ("procedural", "cad"):
         raise InputError(f"unknown model source {ref.kind!r}")
-    model = procedural_model(ref.cls, ref.index) if ref.kind == "procedural" else \
+    model = procedural_model(drawn_as(ref.cls), ref.index) if ref.kind == "procedural" else \
         class_models(ref.path, ref.cls, 0)[ref.index][0]
     parts = model.face_part if ref.kind == "procedural" and model.face_part is not None else \
         np.zeros(len(model.faces), dtype=np.int64)

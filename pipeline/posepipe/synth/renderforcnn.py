@@ -44,7 +44,7 @@ from posepipe.geometry.blender_camera import camera_location, camera_pose
 from posepipe.geometry.render import RayScene, render_view
 from posepipe.geometry.shading import Lighting, PointLight
 from posepipe.geometry.textured_mesh import TexturedMesh
-from posepipe.pascal3d.layout import CLASSES
+from posepipe.objectnet3d.layout import render_class_number
 from posepipe.shapenet import ModelError
 from posepipe.synth.kde import ClassDistribution, View, sample_truncation, sample_view
 from posepipe.synth.models import ModelRef, load_mesh, paint
@@ -126,7 +126,8 @@ def model_key(model_id: str) -> int:
 
 def image_rng(seed: int, cls: str, model_id: str, index: int, what: int, attempt: int = 0) -> np.random.Generator:
     """The generator of draw ``what`` (:data:`VIEW`, ...) of image ``index`` of a model."""
-    return np.random.default_rng([int(seed), CLASSES.index(cls), model_key(model_id), int(index), what, attempt])
+    return np.random.default_rng([int(seed), render_class_number(cls), model_key(model_id), int(index), what,
+                                  attempt])
 
 
 # --------------------------------------------------------------------------- one model
