@@ -136,3 +136,29 @@ def test_materialised_jitter_items_are_the_lazy_warps_one_image_a_flip_pair(tmp_
         assert np.array_equal(ds.images(rows, block=4), expected[rows])
         for row in rows:
             assert np.array_equal(ds.image(int(row)), expected[row])
+
+
+def test_default_classes_follow_the_files_data_set(tmp_path):
+    """The classes of a data file and of a work directory's training files come from the files
+    (their own list's order where they name one), not from Pascal3D+'s 12."""
+    import json
+
+    from posepipe.datasets.h5sets import default_classes
+
+    own = ["zebra", "cup", "can"]  # a list that is not alphabetical: its order decides
+    _write_crops_like(tmp_path / "jitter.h5", ["can", "zebra", "cup", "can"], own)
+    _write_crops_like(tmp_path / "rendered.h5", ["cup", "zebra", "can", "mug"], None)
+    assert default_classes({"jitter.h5": tmp_path / "jitter.h5", "rendered.h5": tmp_path / "rendered.h5"}) == own
+    with h5py.File(tmp_path / "jitter.h5", "r") as fh:
+        assert json.loads(fh.attrs["dataset_classes"]) == own
+
+
+def _write_crops_like(path, classes, own):
+    import json
+
+    from posepipe.io.h5 import write_strings
+
+    with h5py.File(path, "w") as fh:
+        write_strings(fh, "class", classes)
+        if own is not None:
+            fh.attrs["dataset_classes"] = json.dumps(own)

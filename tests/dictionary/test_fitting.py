@@ -62,3 +62,22 @@ def test_each_group_fits_the_targets_of_its_own_class_with_a_seed_of_its_own():
     assert np.array_equal(items[0].targets, poses(5)[[0, 2, 3, 4]])
     shared = fit_items(replace(CONFIG, ks=(2,), per_class=False), found, [SHARED], print)
     assert len(shared[0].targets) == 5 and shared[0].seed != items[0].seed
+
+
+def test_groups_are_ordered_and_seeded_by_the_files_own_class_list():
+    """A data set's list (crops.h5 / jitter.h5 of ObjectNet3D) orders and numbers the groups: the
+    seed of a class is its position there, the shared dictionary's the length of the list."""
+    from posepipe.dictionary.fitting import class_list, group_seed
+    from posepipe.dictionary.kmeans import _sub_seed
+
+    own = ("can", "car", "cup", "mug")
+    rendered = samples("rendered", ["cup", "car", "can", "cup"], poses(4))  # rendered.h5 names no list
+    jitter = replace(samples("jitter", ["cup", "can"], poses(2)), dataset_classes=own)
+    found = {"rendered": rendered, "jitter": jitter}
+    assert class_list(found) == own
+    assert group_names(CONFIG, found) == ["can", "car", "cup"]
+    assert group_seed(0, "cup", own) == _sub_seed(0, 2) and group_seed(0, SHARED, own) == _sub_seed(0, 4)
+    seeds = {i.group: i.seed for i in fit_items(replace(CONFIG, ks=(1,), reduce_k=True), found, ["can", "cup"], print)}
+    assert seeds == {"can": _sub_seed(0, 0), "cup": _sub_seed(0, 2)}
+    # Pascal3D+'s files: the 12, as always
+    assert group_seed(0, "car") == _sub_seed(0, 5) and group_seed(0, SHARED) == _sub_seed(0, 12)

@@ -84,8 +84,8 @@ def test_class_mean_is_mean_of_class_values():
     assert out["per_class"]["car"]["MedErr"] == 2.0 and out["per_class"]["bus"]["MedErr"] == 100.0
     assert out["mean"]["MedErr"] == 51.0  # not the median over objects (3.0 would be that)
     assert out["mean"]["Acc_pi/6"] == 0.5
-    with pytest.raises(InputError, match="unknown class"):
-        M.class_metrics([1.0], ["person"])
+    with pytest.raises(InputError, match="unknown class"):  # outside the data set's list given
+        M.class_metrics([1.0], ["person"], class_order=("bus", "car"))
 
 
 def test_trials_mean_and_sample_std():
@@ -249,3 +249,13 @@ def test_standard_error_none_when_a_class_cannot_be_resampled_and_mismatch_is_an
     assert M.mederr_standard_error([1.0, np.nan, 2.0, 3.0], ["car"] * 4) is None  # a missing prediction
     with pytest.raises(InputError, match="same objects"):
         M.mederr_difference(errors, errors[:2], ["car"] * 3)
+
+
+def test_class_metrics_of_another_data_sets_classes():
+    """ObjectNet3D's classes are scored (in the data set's order), not refused as unknown; a
+    class list given refuses the others."""
+    out = M.class_metrics([10.0, 20.0, 40.0, 50.0], ["cup", "can", "cup", "washing_machine"])
+    assert out["classes"] == ["can", "cup", "washing_machine"]
+    assert out["per_class"]["cup"]["MedErr"] == 25.0 and out["mean"]["MedErr"] == pytest.approx((20 + 25 + 50) / 3)
+    with pytest.raises(InputError, match="unknown class names"):
+        M.class_metrics([1.0], ["cup"], class_order=["can"])

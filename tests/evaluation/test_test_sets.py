@@ -127,3 +127,15 @@ def test_render_for_cnns_2108_objects_are_the_list_without_views_rounding_to_azi
                                     "train", "tv")):
         n = kept[cls]
         assert round(acc[short] * n) / n == pytest.approx(acc[short], abs=5e-7), cls
+
+
+def test_pascal3ds_named_sets_are_refused_on_another_data_sets_annotations():
+    other = objects() | {"dataset": {"dataset": "objectnet3d"}}
+    with pytest.raises(InputError, match="test set voc12val-easy is one of Pascal3D\\+'s; annotations.h5 holds "
+                                         "objectnet3d") as err:
+        T.select(T.named("voc12val-easy"), other, "test")
+    assert "all-crops" in err.value.hint
+
+
+def test_the_record_counts_classes_outside_pascal3ds_in_order():
+    assert T.record(T.named("all-crops"), ["cup", "can", "cup", "car"])["per_class"] == {"can": 1, "car": 1, "cup": 2}

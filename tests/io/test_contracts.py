@@ -86,3 +86,16 @@ def test_no_hand_written_rerun_hints():
             if re.search(r"run `posepipe [a-z]", line):
                 offenders.append(f"{path.relative_to(ROOT)}:{no}")
     assert not offenders, offenders
+
+
+def test_the_annotations_hint_names_the_prepare_stage_of_the_files_data_set(tmp_path):
+    path = tmp_path / "annotations.h5"
+    with h5py.File(path, "w") as fh:
+        fh.attrs["dataset"] = "objectnet3d"
+        assert C.rerun_hint("annotations", attrs=fh.attrs) == "rerun `posepipe prepare objectnet3d`"
+        fh.attrs["dataset"] = "nosuchset"  # no prepare stage of its own: the contract's producer
+        assert C.rerun_hint("annotations", attrs=fh.attrs) == "rerun `posepipe prepare pascal3d`"
+        fh.attrs["dataset"] = "objectnet3d"
+    with pytest.raises(InputError) as err:
+        C.open_input(path, "annotations", require=("objects/",))
+    assert err.value.hint == "rerun `posepipe prepare objectnet3d`"

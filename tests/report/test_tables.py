@@ -185,3 +185,41 @@ def test_published_accuracies_imply_the_documented_object_counts(method, counts)
         assert round(round(row[key] * n) / n, places) == pytest.approx(row[key], abs=10 ** -places / 2), key
     if row["mean_over"] == "objects":
         assert sum(row[k] * n for k, n in zip(KEYS, counts)) / sum(counts) == pytest.approx(row["mean"], abs=1e-4)
+
+
+def _objectnet3d_evaluation(name: str, classes: list[str], dataset_classes: list[str]):
+    from posepipe.report.tables import Evaluation
+
+    per_class = {c: {"MedErr": {"mean": 10.0 + i, "std": None}} for i, c in enumerate(classes)}
+    block = {"per_class": per_class, "mean": {"MedErr": {"mean": 20.0, "std": None}}}
+    return Evaluation(name, Path("."), {"trials": 1, "metrics": {"camera": block}, "dataset": "objectnet3d",
+                                        "dataset_classes": dataset_classes})
+
+
+def test_category_table_of_another_data_set_has_its_classes_as_columns():
+    """Columns from the runs' classes in their data set's order (not Pascal3D+'s 12), short names
+    falling back to the class name; the paper's published column is not set beside them."""
+    from posepipe.report.tables import category_table, conventions_table, table_classes
+
+    listed = ["bottle", "can", "car", "chair", "cup", "diningtable"]
+    e = _objectnet3d_evaluation("a", ["cup", "can", "diningtable"], listed)
+    assert table_classes([e]) == ["can", "cup", "diningtable"]
+    table = category_table([e], "camera", "MedErr")
+    assert table.header == ["model", "trials", "can", "cup", "dtable", "mean"]
+    assert dict(zip(table.header, table.rows[0]))["can"] == "11.0"
+    conventions = conventions_table([e], "MedErr")
+    assert conventions.rows[0][-1] == "-"
+
+
+def test_a_table_of_many_classes_is_split_into_parts_of_twelve():
+    from posepipe.report.tables import category_table, split_table
+
+    classes = [f"class{i:03d}" for i in range(30)]
+    table = category_table([_objectnet3d_evaluation("a", classes, classes)], "camera", "MedErr")
+    parts = split_table(table)
+    assert [len(p.header) for p in parts] == [2 + 12, 2 + 12, 2 + 6 + 1]
+    assert [p.header[2] for p in parts] == ["class000", "class012", "class024"] and parts[-1].header[-1] == "mean"
+    assert parts[0].title.endswith("(classes 1-12 of 30)") and parts[2].title.endswith("(classes 25-30 of 30)")
+    assert parts[1].rows[0][:3] == ["a", "1", "22.0"] and parts[2].rows[0][-1] == "20.00"
+    assert len(split_table(category_table([_objectnet3d_evaluation("b", classes[:12], classes)], "camera",
+                                          "MedErr"))) == 1

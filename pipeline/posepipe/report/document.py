@@ -190,7 +190,7 @@ def build_report(config: ReportConfig, evaluations: list[Evaluation], paths: dic
             report.add(Heading("Pose dictionaries"), table)
     if "jitter" in paths:
         _jitter_section(report, config, paths, log)
-    if config.paper:
+    if config.paper and any(is_pascal3d(e) for e in evaluations):  # the paper's tables are Pascal3D+'s
         _paper_section(report)
     return report
 
@@ -206,7 +206,7 @@ def _dataset_text(evaluations: list[Evaluation]) -> Text | None:
     listed = max(len(e.metrics.get("dataset_classes") or []) for e in others)
     return Text(f"Data set: {', '.join(names)}; the per-class tables show the {len(classes)} classes these runs "
                 f"score (of {listed} in its class list): {', '.join(classes)}. The paper's published numbers are "
-                "Pascal3D+'s and are not set beside these runs.")
+                "Pascal3D+'s: they are neither set beside these runs nor shown.")
 
 
 def _ranking_section(report: Report, present: list[str]) -> None:
