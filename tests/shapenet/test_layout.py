@@ -121,3 +121,18 @@ def test_the_written_bytes_and_ids_are_deterministic(written, tmp_path):
                                                    (a.model_dir / "model.mtl").read_bytes(), *textures)
     other = write_shapenet_folder(tmp_path / "other", models, seed=4)
     assert other["car"][0].model_id != refs["car"][0].model_id
+
+
+def test_objectnet3d_classes_have_their_shapenet_synset_folders(tmp_path):
+    """The synset table beside Pascal3D+'s 12: ObjectNet3D's can is ShapeNetCore's 02946921 (a
+    folder of the written and the found models); a class without a synset is one line."""
+    from posepipe.objectnet3d.layout import synset_table
+    from posepipe.synth.objectnet3d import class_models
+
+    assert synset_table()["can"] == "02946921" and synset_table()["car"] == SYNSETS["car"]
+    written = write_shapenet_folder(tmp_path, {"can": list(class_models("can", 2))}, texture_size=4)
+    assert [r.synset for r in written["can"]] == ["02946921"] * 2
+    found = find_models(tmp_path, ["can", "car"])
+    assert sorted(r.model_id for r in found["can"]) == sorted(r.model_id for r in written["can"])
+    with pytest.raises(InputError, match="unknown class 'spoon' \\(no ShapeNet synset\\)"):
+        find_models(tmp_path, ["spoon"])

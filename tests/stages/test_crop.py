@@ -187,3 +187,23 @@ def test_exif_rotated_image_follows_the_record(tmp_path):
     turned = read_image_rgb(root / "Images" / "car_imagenet" / "n1.JPEG", expected_size=(30, 40))
     assert turned.shape == (40, 30, 3)
     assert np.array_equal(c["images"][0], crop_image(turned, [1, 1, 30, 40], 8))
+
+
+def test_classes_come_from_the_annotations_files_list(work):
+    """``--classes`` are checked against annotations.h5's own list (ObjectNet3D's where it names
+    one), the summary lists every class cropped, and crops.h5 carries the data set's attrs."""
+    import json
+
+    with h5py.File(work / "annotations.h5", "a") as fh:
+        classes = sorted(set(read_strings(fh["objects"]["class"])))
+        own = [*classes, "washing_machine"]
+        fh.attrs["dataset"] = "objectnet3d"
+        fh.attrs["dataset_classes"] = json.dumps(own)
+    with pytest.raises(InputError, match="unknown class 'washing_machin'"):
+        execute_stage("crop", work, values={"select.classes": ["washing_machin"]})
+    with pytest.raises(InputError, match="no object"):  # in the list, no object of it
+        execute_stage("crop", work, values={"select.classes": ["washing_machine"]})
+    result = execute_stage("crop", work, force=True)
+    with h5py.File(result.output, "r") as fh:
+        assert fh.attrs["dataset"] == "objectnet3d" and json.loads(fh.attrs["dataset_classes"]) == own
+    assert all(c in result.summary for c in classes)

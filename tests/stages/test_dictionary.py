@@ -288,12 +288,18 @@ def test_jitter_rows_must_point_at_crops(workdir):
     ({"k": [8, 1]}, "must be >= 2"),
     ({"repr": "euler"}, "must be one of axis-angle, quaternion"),
     ({"label": ["crop"]}, "did you mean 'crops'"),
-    ({"classes": ["cat"]}, "must be one of"),
     ({"metric": "chordal"}, "must be one of euclidean, geodesic"),
 ])
 def test_bad_manifest_values(workdir, values, message):
     with pytest.raises(ManifestError, match=message):
         execute_stage("dictionary", workdir, values)
+
+
+def test_classes_are_checked_against_the_files_class_list(workdir):
+    """``classes`` are the data's (Pascal3D+'s 12 where the files name no list of their own): an
+    unknown one is one line naming the file, with the nearest class."""
+    with pytest.raises(InputError, match=r"unknown class 'cars'.*did you mean 'car'"):
+        execute_stage("dictionary", workdir, {**FAST, "classes": ["cars"]})
 
 
 def test_output_key_keeps_dictionaries_of_several_k_side_by_side(workdir):
