@@ -309,3 +309,20 @@ def test_a_preload_goes_onto_the_gpu_when_it_fits_else_into_page_locked_memory(t
         assert made == [(torch.device("cpu"), True)] * columns
     else:  # gathered on the device by indexing; soft labels, where there are none, made there
         assert made == [(gpu, False)] * (len(items) if memory.soft is None else 0)
+
+
+def test_the_classes_to_train_are_the_files_own(tmp_path):
+    """Classes outside Pascal3D+'s 12 train (every class in all sources, in the files' order);
+    ``data.classes`` outside the files' classes is one line with the nearest class."""
+    from posepipe.core.errors import InputError
+    from posepipe.training.data import load_training_data
+
+    paths = write_fixture(tmp_path, classes=("washing_machine", "can", "cup"), dictionary=False)
+    data = load_training_data(paths, repr="axis-angle", convention="camera", sources="both", image_size=32, log=None)
+    assert data.classes == ["can", "cup", "washing_machine"]
+    only = load_training_data(paths, repr="axis-angle", convention="camera", sources="real", image_size=32,
+                              classes=("cup",), log=None)
+    assert only.classes == ["cup"]
+    with pytest.raises(InputError, match=r"data.classes: unknown class 'cupp'.*did you mean 'cup'"):
+        load_training_data(paths, repr="axis-angle", convention="camera", sources="both", image_size=32,
+                           classes=("cupp",), log=None)
