@@ -190,7 +190,8 @@ def build_report(config: ReportConfig, evaluations: list[Evaluation], paths: dic
             report.add(Heading("Pose dictionaries"), table)
     if "jitter" in paths:
         _jitter_section(report, config, paths, log)
-    if config.paper and any(is_pascal3d(e) for e in evaluations):  # the paper's tables are Pascal3D+'s
+    # the paper's tables are Pascal3D+'s: left out of a report of other data sets' runs alone
+    if config.paper and (not evaluations or any(is_pascal3d(e) for e in evaluations)):
         _paper_section(report)
     return report
 
