@@ -188,6 +188,9 @@ def _summary(result: dict) -> str:
                             + [_fmt(block["per_class"][c][metric], digits) for c in classes]
                             + [_fmt(block["mean"][metric], mean_digits)])
         lines += text_table(header, rows)
+    symmetric = result.get("symmetric")
+    if symmetric:
+        lines += _symmetric_summary(symmetric)
     det = result.get("detection")
     if det:
         per = det["per_convention"]
@@ -205,6 +208,23 @@ def _summary(result: dict) -> str:
                                 + [_fmt(block["mean"][name], 3)])
         lines += text_table(header, rows)
     return "\n".join(lines)
+
+
+def _symmetric_summary(symmetric: dict) -> list[str]:
+    """The symmetric classes by the symmetry-aware error, a row per metric and convention; the
+    mean column is over every class, the symmetric ones scored so."""
+    classes = list(symmetric["classes"])
+    kinds = ", ".join(f"{c} {s['symmetry']}" + (f" {s['order']}-fold" if s["order"] and s["order"] > 1 else "")
+                      for c, s in symmetric["classes"].items())
+    lines = [f"symmetry-aware error ({kinds}; {symmetric['table']}): the least error over the class's turns "
+             "about its up axis; mean over every class, these scored so"]
+    rows = []
+    for metric, digits, mean_digits in ((M.MEDERR, 1, 2), (M.ACC, 2, 3)):
+        for convention, block in symmetric["metrics"].items():
+            rows.append([metric, CONVENTION_NOTE.get(convention, convention)]
+                        + [_fmt(block["per_class"][c][metric], digits) for c in classes]
+                        + [_fmt(block["mean"][metric], mean_digits)])
+    return lines + text_table(["metric", "convention"] + classes + ["mean"], rows)
 
 
 # --------------------------------------------------------------------------- run

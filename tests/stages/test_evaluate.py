@@ -523,3 +523,49 @@ def test_the_predictor_device_is_what_torch_sees_cuda_mocked(tmp_path, monkeypat
     with pytest.raises(Placed):
         execute_stage("evaluate", workdir, {"run": "fake"})
     assert placed == [torch.device("cuda", 0)]
+
+
+def test_symmetric_classes_are_scored_by_the_symmetry_aware_error_as_well(tmp_path):
+    """A bottle turned about its up axis and a diningtable by the half turn are right by the
+    symmetry-aware error and wrong by the plain one, which metrics.json keeps as it was; a car is
+    scored alike by both (no symmetry), and an evaluation without a symmetric class has no
+    ``symmetric`` section."""
+    cases = [("bottle", "test", 0, 0, False), ("bottle", "test", 0, 0, False), ("diningtable", "test", 0, 0, False),
+             ("car", "test", 0, 0, False)]
+    workdir = make_workdir(tmp_path, cases=cases, trials=1, classes=("bottle", "diningtable", "car"))
+    with h5py.File(workdir / "annotations.h5", "r") as fh:
+        truth = fh["objects/rotation"][()]
+    turns = Rotation.from_euler("z", [[100.0], [-60.0], [180.0], [0.0]], degrees=True).as_matrix()
+    tilt = Rotation.from_euler("x", [[0.0], [8.0], [0.0], [12.0]], degrees=True).as_matrix()
+    write_predictions(tmp_path / "sym.h5", np.arange(4), rotation=truth @ tilt @ turns)
+    result = execute_stage("evaluate", workdir, {"predictions": str(tmp_path / "sym.h5")})
+    m = metrics_of(workdir, "sym")
+    plain = m["metrics"]["camera"]["trials"][0]["per_class"]
+    assert plain["bottle"]["MedErr"] > 60.0 and plain["diningtable"]["MedErr"] == pytest.approx(180.0, abs=1e-6)
+    sym = m["symmetric"]
+    assert sym["table"] == "pipeline/posepipe/data/class_symmetries.csv"
+    assert sym["classes"]["bottle"]["symmetry"] == "continuous" and "peers" in sym["classes"]["bottle"]["source"]
+    assert sym["classes"]["diningtable"] == {**sym["classes"]["diningtable"], "symmetry": "discrete", "order": 2}
+    assert list(sym["classes"]) == ["bottle", "diningtable"]
+    block = sym["metrics"]["camera"]
+    per_class = block["trials"][0]["per_class"]
+    assert per_class["bottle"]["MedErr"] == pytest.approx(4.0, abs=1e-6)  # errors 0 and 8: the tilt only
+    assert per_class["diningtable"]["MedErr"] == pytest.approx(0.0, abs=1e-5)
+    assert per_class["bottle"]["Acc_pi/6"] == 1.0 and "car" not in per_class
+    # the mean is over every class, the car by its plain error (12 degrees)
+    assert block["mean"]["MedErr"]["mean"] == pytest.approx((4.0 + 0.0 + 12.0) / 3, abs=1e-5)
+    assert block["per_class"]["bottle"]["MedErr"]["mean"] == pytest.approx(4.0, abs=1e-6)
+    # the paper's rotations turn about their own z by the azimuth too: a pure turn costs nothing there
+    paper = sym["metrics"]["paper"]["trials"][0]["per_class"]
+    assert paper["diningtable"]["MedErr"] == pytest.approx(0.0, abs=1e-5)
+    assert paper["bottle"]["MedErr"] < m["metrics"]["paper"]["trials"][0]["per_class"]["bottle"]["MedErr"] / 4
+    assert "symmetry-aware error (bottle continuous, diningtable discrete 2-fold" in result.summary
+    execute_stage("evaluate", workdir, {"predictions": str(tmp_path / "sym.h5"), "error": "spectral-norm"})
+    spectral = metrics_of(workdir, "sym", split="test-spectral-norm")["symmetric"]["metrics"]["camera"]
+    assert spectral["trials"][0]["per_class"]["bottle"]["MedErr"] == pytest.approx(4.0 / np.sqrt(2), abs=1e-6)
+    plain_only = make_workdir(tmp_path / "plain", trials=1)
+    with h5py.File(plain_only / "annotations.h5", "r") as fh:
+        rot = fh["objects/rotation"][()]
+    write_predictions(tmp_path / "plain.h5", np.arange(5), rotation=rot[:5])
+    execute_stage("evaluate", plain_only, {"predictions": str(tmp_path / "plain.h5")})
+    assert "symmetric" not in metrics_of(plain_only, "plain")

@@ -29,6 +29,7 @@ import numpy as np
 from posepipe.core.errors import InputError
 from posepipe.core.progress import progress
 from posepipe.evaluation import metrics as M
+from posepipe.evaluation import symmetry as Y
 from posepipe.evaluation import test_sets as T
 from posepipe.evaluation.config import EvaluateConfig
 from posepipe.geometry import so3
@@ -62,7 +63,9 @@ class PoseEvaluation:
 
     ``rows`` (N,) annotation rows, ``classes`` (N,), ``truth`` the true poses (:data:`POSE_KEYS`),
     ``trials`` per trial the predicted poses plus ``error`` / ``error_paper`` (degrees,
-    geodesic) and ``probabilities`` (or None), ``metrics[convention]`` the scores.
+    geodesic) and ``probabilities`` (or None), ``metrics[convention]`` the scores, ``symmetric``
+    the symmetry-aware scores of the symmetric classes (:func:`symmetric_section`; None when no
+    class of the objects has a symmetry).
     """
 
     source: str  # "run" | "predictions"
@@ -75,6 +78,7 @@ class PoseEvaluation:
     run_info: dict | None = None
     predictors: list = field(default_factory=list, repr=False)
     unpredicted: int = 0  # objects of the test set a predictions file does not predict
+    symmetric: dict | None = None
 
 
 @dataclass
@@ -506,6 +510,25 @@ def _score_trials(trials: list[dict], truth: dict, classes, conventions: list[st
     return {c: _score([t[error_key(c)] for t in trials], classes) for c in conventions}
 
 
+def symmetric_section(trials: list[dict], truth: dict, classes, conventions: list[str], error: str) -> dict | None:
+    """``metrics.json``'s ``symmetric``: the symmetry of each class of ``classes`` that has one
+    (:mod:`posepipe.evaluation.symmetry`'s table, its source) and, per convention, each trial's
+    and the aggregate's MedErr and Acc_pi/6 of those classes by the symmetry-aware error, and
+    the mean over every class with the symmetric ones scored so; None when no class has a symmetry."""
+    names = Y.symmetric_classes(classes)
+    if not names:
+        return None
+    metrics = {}
+    for convention in conventions:
+        key = rotation_key(convention)
+        scored = _score([Y.symmetric_errors_deg(t[key], truth[key], classes, error) for t in trials], classes)
+        trial_blocks = [{"per_class": {n: t["per_class"][n] for n in names}, "mean": t["mean"]}
+                        for t in scored["trials"]]
+        metrics[convention] = {"trials": trial_blocks, "per_class": {n: scored["per_class"][n] for n in names},
+                               "mean": scored["mean"]}
+    return {"table": Y.TABLE_PATH, "classes": {n: Y.symmetry_of(n).record() for n in names}, "metrics": metrics}
+
+
 @dataclass
 class _CropSource:
     """Crops of one crops-format file to predict: its ``file_rows`` (increasing), their
@@ -597,7 +620,8 @@ def _predict_and_score(config: EvaluateConfig, parts: list, predictors, skipped:
     truth = {k: merged[k] for k in POSE_KEYS}
     trials = [dict(buf.data, probabilities=buf.probabilities) for buf in buffers]
     metrics = _score_trials(trials, truth, classes, config.conventions, config.error)
-    return PoseEvaluation("run", rows, classes, truth, trials, metrics, skipped, info, predictors)
+    symmetric = symmetric_section(trials, truth, classes, config.conventions, config.error)
+    return PoseEvaluation("run", rows, classes, truth, trials, metrics, skipped, info, predictors, symmetric=symmetric)
 
 
 def _predict_crops(predictors, sources: list[_CropSource], batch_size: int, n: int) -> list[TrialPredictions]:
@@ -672,14 +696,17 @@ def evaluate_predictions(config: EvaluateConfig, paths: dict, objects: dict,
         raise InputError(f"object {int(rows[missing][0])} has no fine viewpoint to compare with", path=path)
     trials = [{k: v[in_split] for k, v in t.items()} for t in file_trials]
     metrics = _score_trials(trials, truth, classes, config.conventions, config.error)
-    return PoseEvaluation("predictions", rows, classes, truth, trials, metrics, unpredicted=unpredicted)
+    symmetric = symmetric_section(trials, truth, classes, config.conventions, config.error)
+    return PoseEvaluation("predictions", rows, classes, truth, trials, metrics, unpredicted=unpredicted,
+                          symmetric=symmetric)
 
 
 def metrics_record(name: str, config: EvaluateConfig, pose: PoseEvaluation | None,
                    detection: DetectionEvaluation | None, scored_classes=None) -> dict:
     """The ``metrics.json`` document of evaluation ``name`` of ``config`` (JSON-safe:
     :func:`json_safe` before writing): its ``test_set`` record counts the objects scored
-    (``scored_classes``: the classes of the objects a detections-only evaluation scores)."""
+    (``scored_classes``: the classes of the objects a detections-only evaluation scores); its
+    ``symmetric`` (:func:`symmetric_section`) is there only when a scored class has a symmetry."""
     if pose is None and detection is None:
         raise InputError("nothing to evaluate", hint="give a RUN, --predictions FILE.h5 or --detections PATH")
     n_trials = len(pose.trials) if pose is not None and pose.trials else len(detection.poses or [None])
@@ -687,6 +714,7 @@ def metrics_record(name: str, config: EvaluateConfig, pose: PoseEvaluation | Non
     test_set = T.record(T.named(config.test_set), classes)
     if pose is not None and pose.unpredicted:
         test_set["unpredicted"] = pose.unpredicted
+    symmetric = {"symmetric": pose.symmetric} if pose is not None and pose.symmetric is not None else {}
     return {"name": name, "run": config.run or None, "split": config.split,
             "source": pose.source if pose is not None else "detections", "trials": n_trials,
             "conventions": list(config.conventions), "error": config.error, "test_set": test_set,
@@ -694,4 +722,4 @@ def metrics_record(name: str, config: EvaluateConfig, pose: PoseEvaluation | Non
             "skipped_classes": pose.skipped_classes if pose is not None else [],
             "run_info": pose.run_info if pose is not None else None,
             "metrics": pose.metrics if pose is not None else {},
-            "detection": detection.section if detection is not None else None}
+            "detection": detection.section if detection is not None else None} | symmetric
