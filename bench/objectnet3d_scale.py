@@ -1,0 +1,206 @@
+"""``prepare objectnet3d``, ``crop`` and ``jitter`` on a synthetic ObjectNet3D release of 20,000+
+objects: time and peak memory, with the projection for the real release (201,888 objects).
+
+    .venv/bin/python bench/objectnet3d_scale.py --workdir objectnet3d-scale-work          # about 30 min on 2 cores
+    .venv/bin/python bench/objectnet3d_scale.py --workdir DIR --images 10500 --jobs 2 --no-dask
+
+The release (``posepipe synth objectnet3d``: 64-96 px images, Pascal3D+'s 12 classes, the
+release's quirks, about 2 objects an image) is written once into ``DIR/data/objectnet3d`` and
+kept between runs. Three passes, each in a fresh work directory reading that release
+(``prepare objectnet3d --root``), each a stage chain run as a user runs it (``--force``):
+
+- ``half``: the first 6 classes (about half the objects), loky ``--jobs``;
+- ``all``: every class, loky ``--jobs``;
+- ``dask``: every class on a dask.distributed ``LocalCluster`` (``--jobs`` workers, one thread
+  each, as the dask tests start it) through ``--backend dask --scheduler``.
+
+For each stage: wall and CPU seconds (the command and its workers), the peak resident memory of
+the command's process tree (and of the dask workers in the dask pass; sampled every 50 ms) and
+of its main process, in MiB. The two sizes give each stage's memory a fixed part and a part per
+object (a line through the two); the projection multiplies the per-object parts out to the real
+release's 201,888 objects, and the wall time likewise. The synthetic images are small
+(decoding a real 500 x 375 ImageNet JPEG costs more; the record says so beside the figures).
+Crop and jitter run at their default settings (224 px, lz4; jitter's lazy homographies).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import record
+
+ROOT = Path(__file__).resolve().parents[1]
+POSEPIPE = [sys.executable, "-c", "from posepipe.cli.app import main; main(prog_name='posepipe')"]
+REAL_OBJECTS = 201_888
+CLASSES = ("aeroplane", "bicycle", "boat", "bottle", "bus", "car", "chair", "diningtable", "motorbike", "sofa",
+           "train", "tvmonitor")
+HALF = CLASSES[:6]
+STAGES = ("prepare objectnet3d", "crop", "jitter")
+SYNTH_MANIFEST = "image_min = 64\nimage_max = 96\nmodels_per_class = 3\njpeg_quality = 80\n"
+
+
+def measured(command: list[str], extra_pids=lambda: []) -> dict:
+    """Run ``command``: wall seconds, CPU seconds (it and its children, plus ``extra_pids``'
+    processes: the dask workers), peak resident memory of its tree plus those (MiB) and of its
+    main process."""
+    import psutil
+
+    extra = [psutil.Process(p) for p in extra_pids()]
+    extra_cpu = sum(sum(p.cpu_times()[:2]) for p in extra)
+    before = os.times()
+    start = time.perf_counter()
+    proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            env={**os.environ, "POSEPIPE_PROGRESS": "0"})
+    peak = {"tree": 0, "main": 0}
+
+    def rss(p) -> int:
+        try:
+            return p.memory_info().rss
+        except psutil.Error:
+            return 0
+
+    def sample() -> None:
+        try:
+            main = psutil.Process(proc.pid)
+            while proc.poll() is None:
+                own = rss(main)
+                peak["main"] = max(peak["main"], own)
+                total = own + sum(rss(c) for c in main.children(recursive=True)) + sum(rss(p) for p in extra)
+                peak["tree"] = max(peak["tree"], total)
+                time.sleep(0.05)
+        except psutil.Error:
+            pass
+
+    watcher = threading.Thread(target=sample, daemon=True)
+    watcher.start()
+    output = proc.communicate()[0].decode(errors="replace")
+    watcher.join()
+    wall = time.perf_counter() - start
+    after = os.times()
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(command[3:])} failed:\n{output[-3000:]}")
+    cpu = (after.children_user - before.children_user) + (after.children_system - before.children_system)
+    cpu += sum(sum(p.cpu_times()[:2]) for p in extra) - extra_cpu
+    return {"wall": wall, "cpu": cpu, "tree_mib": peak["tree"] / 2**20, "main_mib": peak["main"] / 2**20,
+            "output": output}
+
+
+def make_release(workdir: Path, images: int, jobs: int) -> Path:
+    root = workdir / "data" / "objectnet3d"
+    if (root / "synth.json").exists():
+        kept = json.loads((root / "synth.json").read_text())["manifest"]["images"]
+        print(f"release: kept from an earlier run ({kept} images)")
+        return root
+    manifest = workdir / "synth-objectnet3d.toml"
+    workdir.mkdir(parents=True, exist_ok=True)
+    manifest.write_text(SYNTH_MANIFEST)
+    m = measured(POSEPIPE + ["synth", "objectnet3d", "--workdir", str(workdir), "--manifest", str(manifest),
+                             "--images", str(images), "--classes", ",".join(CLASSES), "--jobs", str(jobs)])
+    print(f"release: synth objectnet3d --images {images} in {m['wall']:.0f} s")
+    return root
+
+
+def objects_of(work: Path) -> dict:
+    import h5py
+
+    counts = {}
+    with h5py.File(work / "annotations.h5", "r") as fh:
+        counts["objects"] = int(fh["objects/class"].shape[0])
+    with h5py.File(work / "crops.h5", "r") as fh:
+        counts["crops"] = int(fh["images"].shape[0])
+    with h5py.File(work / "jitter.h5", "r") as fh:
+        counts["jitter samples"] = int(fh["object"].shape[0])
+    return counts
+
+
+def chain(root: Path, work: Path, classes: tuple[str, ...], jobs: int, scheduler: str | None,
+          extra_pids=lambda: []) -> tuple[dict, dict]:
+    """prepare objectnet3d, crop and jitter in a fresh work directory ``work``."""
+    shutil.rmtree(work, ignore_errors=True)
+    work.mkdir(parents=True)
+    backend = ["--backend", "dask", "--scheduler", scheduler] if scheduler else []
+    common = ["--workdir", str(work), "--force", "--jobs", str(jobs)] + backend
+    out = {}
+    for stage in STAGES:
+        extra = ["--root", str(root), "--classes", ",".join(classes)] if stage == "prepare objectnet3d" else []
+        out[stage] = measured(POSEPIPE + stage.split() + common + extra, extra_pids)
+        print(f"  {stage}: {out[stage]['wall']:.1f} s wall, {out[stage]['cpu']:.1f} s CPU, "
+              f"{out[stage]['tree_mib']:.0f} MiB tree, {out[stage]['main_mib']:.0f} MiB main", flush=True)
+    return out, objects_of(work)
+
+
+def sizes_of(work: Path) -> dict:
+    return {name: (work / name).stat().st_size / 2**20 for name in ("annotations.h5", "crops.h5", "jitter.h5")}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--workdir", type=Path, default=Path("objectnet3d-scale-work"),
+                        help="holds the release (kept) and the passes' work directories")
+    parser.add_argument("--images", type=int, default=10500, help="images of the synthetic release")
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--no-dask", action="store_true", help="leave the dask pass out")
+    args = parser.parse_args()
+    base = args.workdir.absolute()
+    root = make_release(base, args.images, args.jobs)
+    print(f"load average at the start: {os.getloadavg()[0]:.1f} ({os.cpu_count()} cores)\n")
+    passes = {}
+    print("half (6 classes, loky):", flush=True)
+    passes["half"] = chain(root, base / "pass-half", HALF, args.jobs, None)
+    print("all (12 classes, loky):", flush=True)
+    passes["all"] = chain(root, base / "pass-all", CLASSES, args.jobs, None)
+    sizes = sizes_of(base / "pass-all")
+    if not args.no_dask:
+        import distributed
+
+        print("dask (12 classes, LocalCluster):", flush=True)
+        with distributed.LocalCluster(n_workers=args.jobs, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                      dashboard_address=None) as cluster, distributed.Client(cluster) as client:
+            pids = list(client.run(os.getpid).values())
+            passes["dask"] = chain(root, base / "pass-dask", CLASSES, args.jobs, cluster.scheduler_address,
+                                   lambda: pids)
+    lines = [f"Synthetic ObjectNet3D release: {passes['all'][1]['objects']:,} objects in {args.images:,} images "
+             f"(64-96 px), Pascal3D+'s 12 classes; --jobs {args.jobs}; load average at the end "
+             f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (other work shared the machine).", ""]
+    lines.append("| pass | stage | objects | wall s | CPU s | ms CPU an object | peak tree MiB | peak main MiB |")
+    lines.append("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    for name, (stages, counts) in passes.items():
+        for stage, m in stages.items():
+            n = counts["objects"]
+            lines.append(f"| {name} | {stage} | {n:,} | {m['wall']:.1f} | {m['cpu']:.1f} | {1000 * m['cpu'] / n:.2f} | "
+                         f"{m['tree_mib']:.0f} | {m['main_mib']:.0f} |")
+    lines += ["", "Crops: " + ", ".join(f"{k} {v:,}" for k, v in passes["all"][1].items() if v is not None)
+              + "; files of the all pass: " + ", ".join(f"{k} {v:.0f} MiB" for k, v in sizes.items()), ""]
+    half, full = passes["half"][0], passes["all"][0]
+    a, b = passes["half"][1]["objects"], passes["all"][1]["objects"]
+    lines.append(f"Projection for the real release ({REAL_OBJECTS:,} objects), from the two sizes ({a:,} and {b:,} "
+                 "objects; memory and wall time each a fixed part + a part per object, the line through the two):")
+    lines.append("")
+    lines.append("| stage | main MiB per 1,000 objects | main MiB projected | tree MiB projected | "
+                 "wall min projected (this machine) |")
+    lines.append("| --- | ---: | ---: | ---: | ---: |")
+    for stage in STAGES:
+        slope_main = (full[stage]["main_mib"] - half[stage]["main_mib"]) / (b - a)
+        slope_tree = (full[stage]["tree_mib"] - half[stage]["tree_mib"]) / (b - a)
+        main_real = full[stage]["main_mib"] + slope_main * (REAL_OBJECTS - b)
+        tree_real = full[stage]["tree_mib"] + slope_tree * (REAL_OBJECTS - b)
+        slope_wall = (full[stage]["wall"] - half[stage]["wall"]) / (b - a)
+        wall_real = (full[stage]["wall"] + slope_wall * (REAL_OBJECTS - b) if slope_wall > 0
+                     else full[stage]["wall"] / b * REAL_OBJECTS) / 60
+        lines.append(f"| {stage} | {1000 * slope_main:.1f} | {main_real:.0f} | {tree_real:.0f} | {wall_real:.0f} |")
+    text = "\n".join(lines)
+    print("\n" + text)
+    record.results(text)
+    record.note(f"load average at the end {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+
+
+if __name__ == "__main__":
+    sys.exit(record.run("objectnet3d_scale", main, markdown=True))
