@@ -1,18 +1,19 @@
 """``prepare objectnet3d``, ``crop`` and ``jitter`` on a synthetic ObjectNet3D release of 20,000+
 objects: time and peak memory, with the projection for the real release (201,888 objects).
 
-    .venv/bin/python bench/objectnet3d_scale.py --workdir objectnet3d-scale-work          # about 30 min on 2 cores
+    .venv/bin/python bench/objectnet3d_scale.py --workdir objectnet3d-scale-work          # about 40 min on 2 busy cores
     .venv/bin/python bench/objectnet3d_scale.py --workdir DIR --images 10500 --jobs 2 --no-dask
 
 The release (``posepipe synth objectnet3d``: 64-96 px images, Pascal3D+'s 12 classes, the
 release's quirks, about 2 objects an image) is written once into ``DIR/data/objectnet3d`` and
-kept between runs. Three passes, each in a fresh work directory reading that release
-(``prepare objectnet3d --root``), each a stage chain run as a user runs it (``--force``):
+kept between runs, and so is a small one of the same recipe (``--small-images``, 60: about 100
+objects) in ``DIR/small/data/objectnet3d``. Three passes, each in a fresh work directory reading
+a release (``prepare objectnet3d --root``), each a stage chain run as a user runs it (``--force``):
 
-- ``half``: the first 6 classes (about half the objects), loky ``--jobs``;
-- ``all``: every class, loky ``--jobs``;
-- ``dask``: every class on a dask.distributed ``LocalCluster`` (``--jobs`` workers, one thread
-  each, as the dask tests start it) through ``--backend dask --scheduler``.
+- ``small``: the small release, loky ``--jobs`` (the fixed costs: start, imports, pools);
+- ``all``: the large release, loky ``--jobs``;
+- ``dask``: the large release on a dask.distributed ``LocalCluster`` (``--jobs`` workers, one
+  thread each, as the dask tests start it) through ``--backend dask --scheduler``.
 
 For each stage: wall and CPU seconds (the command and its workers), the peak resident memory of
 the command's process tree (and of the dask workers in the dask pass; sampled every 50 ms) and
@@ -42,7 +43,6 @@ POSEPIPE = [sys.executable, "-c", "from posepipe.cli.app import main; main(prog_
 REAL_OBJECTS = 201_888
 CLASSES = ("aeroplane", "bicycle", "boat", "bottle", "bus", "car", "chair", "diningtable", "motorbike", "sofa",
            "train", "tvmonitor")
-HALF = CLASSES[:6]
 STAGES = ("prepare objectnet3d", "crop", "jitter")
 SYNTH_MANIFEST = "image_min = 64\nimage_max = 96\nmodels_per_class = 3\njpeg_quality = 80\n"
 
@@ -94,6 +94,7 @@ def measured(command: list[str], extra_pids=lambda: []) -> dict:
 
 
 def make_release(workdir: Path, images: int, jobs: int) -> Path:
+    """The synthetic release of ``images`` images in ``workdir/data/objectnet3d`` (kept when there)."""
     root = workdir / "data" / "objectnet3d"
     if (root / "synth.json").exists():
         kept = json.loads((root / "synth.json").read_text())["manifest"]["images"]
@@ -121,16 +122,15 @@ def objects_of(work: Path) -> dict:
     return counts
 
 
-def chain(root: Path, work: Path, classes: tuple[str, ...], jobs: int, scheduler: str | None,
-          extra_pids=lambda: []) -> tuple[dict, dict]:
-    """prepare objectnet3d, crop and jitter in a fresh work directory ``work``."""
+def chain(root: Path, work: Path, jobs: int, scheduler: str | None, extra_pids=lambda: []) -> tuple[dict, dict]:
+    """prepare objectnet3d, crop and jitter of the release ``root`` in a fresh work directory ``work``."""
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
     backend = ["--backend", "dask", "--scheduler", scheduler] if scheduler else []
     common = ["--workdir", str(work), "--force", "--jobs", str(jobs)] + backend
     out = {}
     for stage in STAGES:
-        extra = ["--root", str(root), "--classes", ",".join(classes)] if stage == "prepare objectnet3d" else []
+        extra = ["--root", str(root)] if stage == "prepare objectnet3d" else []
         out[stage] = measured(POSEPIPE + stage.split() + common + extra, extra_pids)
         print(f"  {stage}: {out[stage]['wall']:.1f} s wall, {out[stage]['cpu']:.1f} s CPU, "
               f"{out[stage]['tree_mib']:.0f} MiB tree, {out[stage]['main_mib']:.0f} MiB main", flush=True)
@@ -146,27 +146,28 @@ def main() -> None:
     parser.add_argument("--workdir", type=Path, default=Path("objectnet3d-scale-work"),
                         help="holds the release (kept) and the passes' work directories")
     parser.add_argument("--images", type=int, default=10500, help="images of the synthetic release")
+    parser.add_argument("--small-images", type=int, default=60, help="images of the small release")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--no-dask", action="store_true", help="leave the dask pass out")
     args = parser.parse_args()
     base = args.workdir.absolute()
     root = make_release(base, args.images, args.jobs)
+    small_root = make_release(base / "small", args.small_images, args.jobs)
     print(f"load average at the start: {os.getloadavg()[0]:.1f} ({os.cpu_count()} cores)\n")
     passes = {}
-    print("half (6 classes, loky):", flush=True)
-    passes["half"] = chain(root, base / "pass-half", HALF, args.jobs, None)
-    print("all (12 classes, loky):", flush=True)
-    passes["all"] = chain(root, base / "pass-all", CLASSES, args.jobs, None)
+    print("small (loky):", flush=True)
+    passes["small"] = chain(small_root, base / "pass-small", args.jobs, None)
+    print("all (loky):", flush=True)
+    passes["all"] = chain(root, base / "pass-all", args.jobs, None)
     sizes = sizes_of(base / "pass-all")
     if not args.no_dask:
         import distributed
 
-        print("dask (12 classes, LocalCluster):", flush=True)
+        print("dask (LocalCluster):", flush=True)
         with distributed.LocalCluster(n_workers=args.jobs, threads_per_worker=1, processes=True, host="127.0.0.1",
                                       dashboard_address=None) as cluster, distributed.Client(cluster) as client:
             pids = list(client.run(os.getpid).values())
-            passes["dask"] = chain(root, base / "pass-dask", CLASSES, args.jobs, cluster.scheduler_address,
-                                   lambda: pids)
+            passes["dask"] = chain(root, base / "pass-dask", args.jobs, cluster.scheduler_address, lambda: pids)
     lines = [f"Synthetic ObjectNet3D release: {passes['all'][1]['objects']:,} objects in {args.images:,} images "
              f"(64-96 px), Pascal3D+'s 12 classes; --jobs {args.jobs}; load average at the end "
              f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (other work shared the machine).", ""]
@@ -179,8 +180,8 @@ def main() -> None:
                          f"{m['tree_mib']:.0f} | {m['main_mib']:.0f} |")
     lines += ["", "Crops: " + ", ".join(f"{k} {v:,}" for k, v in passes["all"][1].items() if v is not None)
               + "; files of the all pass: " + ", ".join(f"{k} {v:.0f} MiB" for k, v in sizes.items()), ""]
-    half, full = passes["half"][0], passes["all"][0]
-    a, b = passes["half"][1]["objects"], passes["all"][1]["objects"]
+    small, full = passes["small"][0], passes["all"][0]
+    a, b = passes["small"][1]["objects"], passes["all"][1]["objects"]
     lines.append(f"Projection for the real release ({REAL_OBJECTS:,} objects), from the two sizes ({a:,} and {b:,} "
                  "objects; memory and wall time each a fixed part + a part per object, the line through the two):")
     lines.append("")
@@ -188,11 +189,11 @@ def main() -> None:
                  "wall min projected (this machine) |")
     lines.append("| --- | ---: | ---: | ---: | ---: |")
     for stage in STAGES:
-        slope_main = (full[stage]["main_mib"] - half[stage]["main_mib"]) / (b - a)
-        slope_tree = (full[stage]["tree_mib"] - half[stage]["tree_mib"]) / (b - a)
+        slope_main = (full[stage]["main_mib"] - small[stage]["main_mib"]) / (b - a)
+        slope_tree = (full[stage]["tree_mib"] - small[stage]["tree_mib"]) / (b - a)
         main_real = full[stage]["main_mib"] + slope_main * (REAL_OBJECTS - b)
         tree_real = full[stage]["tree_mib"] + slope_tree * (REAL_OBJECTS - b)
-        slope_wall = (full[stage]["wall"] - half[stage]["wall"]) / (b - a)
+        slope_wall = (full[stage]["wall"] - small[stage]["wall"]) / (b - a)
         wall_real = (full[stage]["wall"] + slope_wall * (REAL_OBJECTS - b) if slope_wall > 0
                      else full[stage]["wall"] / b * REAL_OBJECTS) / 60
         lines.append(f"| {stage} | {1000 * slope_main:.1f} | {main_real:.0f} | {tree_real:.0f} | {wall_real:.0f} |")
