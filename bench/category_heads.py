@@ -1,8 +1,8 @@
 """What per-category pose networks cost at ObjectNet3D's 100 classes against Pascal3D+'s 12:
 parameters, training-state memory, peak memory and the time of a training step.
 
-    .venv/bin/python bench/category_heads.py                  # about 10 min on 2 busy cores
-    .venv/bin/python bench/category_heads.py --steps 3 --threads 1 --no-resnet50
+    .venv/bin/python bench/category_heads.py                  # about 30 min on 2 busy cores
+    .venv/bin/python bench/category_heads.py --steps 3 --threads 1 --no-resnet50 --budget-min 20
 
 The network is the paper's mg+ (K = 16, a Delta network per bin, per-category pose networks;
 ``posepipe.models.network.PoseNetwork`` built from the train stage's defaults) trained by bare
@@ -19,6 +19,9 @@ already in memory, each configuration in a fresh process (its peak resident memo
   nothing allocated): its training state alone is larger than this machine's free memory.
 
 Training state: parameters + gradients + AdamW's two moments, 16 bytes a parameter in fp32.
+A step's cost is the CPU seconds of the process (``time.process_time``, ``--threads`` threads):
+what the work is, whatever else the machine runs; the wall seconds are printed beside it. The
+rows run cheapest first; once ``--budget-min`` minutes have passed the rest are listed as not run.
 """
 
 from __future__ import annotations
@@ -88,9 +91,9 @@ def child(spec: dict) -> dict:
                                            generator=gen))
     target = (torch.rand(n, 3, generator=gen) - 0.5) * 2.0
     label = torch.randint(0, 16, (n,), generator=gen)
-    times = []
+    times, cpu = [], []
     for step in range(spec["steps"] + 1):  # the first step (allocations) is not timed
-        tic = time.perf_counter()
+        tic, cpu_tic = time.perf_counter(), time.process_time()
         outputs = model(images, category, layout)
         loss = per_sample_loss("mg+", "axis-angle", outputs, target, label, None, model.centers[category],
                                alpha=10.0).mean()
@@ -99,7 +102,9 @@ def child(spec: dict) -> dict:
         opt.step()
         if step:
             times.append(time.perf_counter() - tic)
-    out.update({"images": n, "step_s": statistics.median(times), "steps": len(times),
+            cpu.append(time.process_time() - cpu_tic)
+    out.update({"images": n, "step_s": statistics.median(times), "step_cpu_s": statistics.median(cpu),
+                "steps": len(times),
                 "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024})
     return out
 
@@ -117,20 +122,31 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=3, help="timed steps a configuration (median)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (the demo trains with 1)")
     parser.add_argument("--no-resnet50", action="store_true")
+    parser.add_argument("--budget-min", type=float, default=35.0, help="minutes after which no row starts")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
         print(json.dumps(child(json.loads(args.child))))
         return
     base = {"backbone": "small_flat", "size": 48, "threads": args.threads, "steps": args.steps, "r": R}
-    rows = [("small_flat 48 px", 12, 12, "batch"), ("small_flat 48 px", 100, 100, "batch"),
-            ("small_flat 48 px", 100, 100, "category"), ("small_flat 48 px", 100, 12, "batch"),
-            ("small_flat 48 px", 100, 12, "category"), ("small_flat 48 px", 12, 12, "category")]
+    rows = [("small_flat 48 px", 12, 12, "batch"), ("small_flat 48 px", 12, 12, "category"),
+            ("small_flat 48 px", 100, 12, "category"), ("small_flat 48 px", 100, 12, "batch"),
+            ("small_flat 48 px", 100, 100, "category"), ("resnet50 224 px", 12, 12, "category"),
+            ("small_flat 48 px", 100, 100, "batch")]
+    start = time.monotonic()
+
+    def within_budget(what: str) -> bool:
+        if time.monotonic() - start < 60 * args.budget_min:
+            return True
+        lines.append(f"| {what} | not run: past the {args.budget_min:g}-minute budget |")
+        print(lines[-1], flush=True)
+        return False
+
     lines = [f"mg+ (K = 16, per-bin Delta), AdamW, {args.threads} torch thread(s), median of {args.steps} steps "
              f"after one untimed; load average at the start {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores", "",
              "| network | classes | categories a step | images a step | BatchNorm statistics | parameters | "
-             "of them heads | training state MiB | peak RSS MiB | s a step | ms an image |",
-             "| --- | ---: | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+             "of them heads | training state MiB | peak RSS MiB | CPU s a step | CPU ms an image | wall s a step |",
+             "| --- | ---: | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
 
     def line(name, classes, present, stats, m):
         cells = [name, str(classes)]
@@ -140,23 +156,25 @@ def main() -> None:
             cells += ["-", "-", stats]
         cells += [f"{m['params']:,}", f"{m['head_params']:,}", f"{m['state_mib']:,.0f}"]
         if "step_s" in m:
-            cells += [f"{m['peak_rss_mib']:,.0f}", f"{m['step_s']:.2f}", f"{1000 * m['step_s'] / m['images']:.1f}"]
+            cells += [f"{m['peak_rss_mib']:,.0f}", f"{m['step_cpu_s']:.2f}",
+                      f"{1000 * m['step_cpu_s'] / m['images']:.1f}", f"{m['step_s']:.1f}"]
         else:
-            cells += ["not run", "-", "-"]
+            cells += ["not run", "-", "-", "-"]
         return "| " + " | ".join(cells) + " |"
 
-    for name, classes, present, stats in rows:
-        m = run_child({**base, "classes": classes, "present": present, "statistics": stats})
-        lines.append(line(name, classes, present, stats, m))
-        print(lines[-1], flush=True)
-    if not args.no_resnet50:
-        big = {**base, "backbone": "resnet50", "size": 224, "r": 1, "steps": min(args.steps, 2)}
-        for stats in ("batch", "category"):
-            m = run_child({**big, "classes": 12, "present": 12, "statistics": stats})
-            lines.append(line("resnet50 224 px", 12, 12, stats, m))
-            print(lines[-1], flush=True)
+    big = {**base, "backbone": "resnet50", "size": 224, "r": 1, "steps": min(args.steps, 2)}
+    if not args.no_resnet50:  # counted first: no steps, nothing allocated
         m = run_child({**big, "classes": 100, "present": 12, "statistics": "category", "meta": True})
         lines.append(line("resnet50 224 px (meta device)", 100, 12, "any", m))
+        print(lines[-1], flush=True)
+    for name, classes, present, stats in rows:
+        if name.startswith("resnet50") and args.no_resnet50:
+            continue
+        if not within_budget(f"{name}, {classes} classes, {present} a step, {stats}"):
+            continue
+        spec = big if name.startswith("resnet50") else base
+        m = run_child({**spec, "classes": classes, "present": present, "statistics": stats})
+        lines.append(line(name, classes, present, stats, m))
         print(lines[-1], flush=True)
     lines += ["", f"load average at the end {os.getloadavg()[0]:.1f}"]
     text = "\n".join(lines)
