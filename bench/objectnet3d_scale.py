@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -137,6 +138,27 @@ def chain(root: Path, work: Path, jobs: int, scheduler: str | None, extra_pids=l
     return out, objects_of(work)
 
 
+PASS_LINE = re.compile(r"^  (prepare objectnet3d|crop|jitter): ([0-9.]+) s wall, ([0-9.]+) s CPU, ([0-9]+) MiB tree, "
+                       r"([0-9]+) MiB main$")
+
+
+def imported(log: str, base: Path) -> dict:
+    """The passes of a log of this script (``chain``'s lines under ``<pass> (...):``) whose stages
+    all finished, their counts read from ``base/pass-<name>``."""
+    found: dict[str, dict] = {}
+    name = None
+    for line in log.splitlines():
+        head = re.match(r"^(small|all|dask) \(", line)
+        if head:
+            name = head.group(1)
+            continue
+        m = PASS_LINE.match(line)
+        if m and name:
+            found.setdefault(name, {})[m.group(1)] = {"wall": float(m.group(2)), "cpu": float(m.group(3)),
+                                                      "tree_mib": float(m.group(4)), "main_mib": float(m.group(5))}
+    return {k: (v, objects_of(base / f"pass-{k}")) for k, v in found.items() if len(v) == len(STAGES)}
+
+
 def sizes_of(work: Path) -> dict:
     return {name: (work / name).stat().st_size / 2**20 for name in ("annotations.h5", "crops.h5", "jitter.h5")}
 
@@ -149,25 +171,52 @@ def main() -> None:
     parser.add_argument("--small-images", type=int, default=60, help="images of the small release")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--no-dask", action="store_true", help="leave the dask pass out")
+    parser.add_argument("--passes", default="small,all,dask",
+                        help="the passes to run now (comma-separated); the others are read from --saved")
+    parser.add_argument("--saved", type=Path, default=None,
+                        help="each finished pass is kept here (default DIR/passes.json) and not run again")
+    parser.add_argument("--import-log", type=Path, default=None,
+                        help="a log of this script's pass lines (a run stopped before its record): its passes "
+                             "go into --saved, their counts read from their work directories")
     args = parser.parse_args()
     base = args.workdir.absolute()
+    saved_path = args.saved or base / "passes.json"
     root = make_release(base, args.images, args.jobs)
     small_root = make_release(base / "small", args.small_images, args.jobs)
     print(f"load average at the start: {os.getloadavg()[0]:.1f} ({os.cpu_count()} cores)\n")
-    passes = {}
-    print("small (loky):", flush=True)
-    passes["small"] = chain(small_root, base / "pass-small", args.jobs, None)
-    print("all (loky):", flush=True)
-    passes["all"] = chain(root, base / "pass-all", args.jobs, None)
-    sizes = sizes_of(base / "pass-all")
-    if not args.no_dask:
+    passes = {k: (v["stages"], v["counts"]) for k, v in (json.loads(saved_path.read_text()).items()
+                                                         if saved_path.exists() else [])}
+    if args.import_log:
+        passes.update(imported(args.import_log.read_text(), base))
+    wanted = [p for p in args.passes.split(",") if p and not (p == "dask" and args.no_dask)]
+
+    def save(name: str, result: tuple[dict, dict]) -> None:
+        passes[name] = result
+        current = json.loads(saved_path.read_text()) if saved_path.exists() else {}
+        current[name] = {"stages": {k: {m: v for m, v in d.items() if m != "output"} for k, d in result[0].items()},
+                         "counts": result[1]}
+        saved_path.write_text(json.dumps(current, indent=1) + "\n")
+
+    for name, result in list(passes.items()):
+        save(name, result)
+    if "small" in wanted:
+        print("small (loky):", flush=True)
+        save("small", chain(small_root, base / "pass-small", args.jobs, None))
+    if "all" in wanted:
+        print("all (loky):", flush=True)
+        save("all", chain(root, base / "pass-all", args.jobs, None))
+    if "dask" in wanted:
         import distributed
 
         print("dask (LocalCluster):", flush=True)
         with distributed.LocalCluster(n_workers=args.jobs, threads_per_worker=1, processes=True, host="127.0.0.1",
                                       dashboard_address=None) as cluster, distributed.Client(cluster) as client:
             pids = list(client.run(os.getpid).values())
-            passes["dask"] = chain(root, base / "pass-dask", args.jobs, cluster.scheduler_address, lambda: pids)
+            save("dask", chain(root, base / "pass-dask", args.jobs, cluster.scheduler_address, lambda: pids))
+    if "small" not in passes or "all" not in passes:
+        print("the small and all passes are both needed for the table (run them, or give --import-log)")
+        return
+    sizes = sizes_of(base / "pass-all")
     lines = [f"Synthetic ObjectNet3D release: {passes['all'][1]['objects']:,} objects in {args.images:,} images "
              f"(64-96 px), Pascal3D+'s 12 classes; --jobs {args.jobs}; load average at the end "
              f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (other work shared the machine).", ""]
