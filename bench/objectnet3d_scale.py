@@ -114,12 +114,11 @@ def objects_of(work: Path) -> dict:
     import h5py
 
     counts = {}
-    with h5py.File(work / "annotations.h5", "r") as fh:
-        counts["objects"] = int(fh["objects/class"].shape[0])
-    with h5py.File(work / "crops.h5", "r") as fh:
-        counts["crops"] = int(fh["images"].shape[0])
-    with h5py.File(work / "jitter.h5", "r") as fh:
-        counts["jitter samples"] = int(fh["object"].shape[0])
+    for key, name, dataset in (("objects", "annotations.h5", "objects/class"), ("crops", "crops.h5", "images"),
+                               ("jitter samples", "jitter.h5", "object")):
+        if (work / name).exists():  # a pass stopped before its last stage has no file of it
+            with h5py.File(work / name, "r") as fh:
+                counts[key] = int(fh[dataset].shape[0])
     return counts
 
 
@@ -143,8 +142,8 @@ PASS_LINE = re.compile(r"^  (prepare objectnet3d|crop|jitter): ([0-9.]+) s wall,
 
 
 def imported(log: str, base: Path) -> dict:
-    """The passes of a log of this script (``chain``'s lines under ``<pass> (...):``) whose stages
-    all finished, their counts read from ``base/pass-<name>``."""
+    """The passes of a log of this script (``chain``'s lines under ``<pass> (...):``), their counts
+    read from ``base/pass-<name>``; a pass stopped before its last stage keeps the stages it finished."""
     found: dict[str, dict] = {}
     name = None
     for line in log.splitlines():
@@ -156,7 +155,7 @@ def imported(log: str, base: Path) -> dict:
         if m and name:
             found.setdefault(name, {})[m.group(1)] = {"wall": float(m.group(2)), "cpu": float(m.group(3)),
                                                       "tree_mib": float(m.group(4)), "main_mib": float(m.group(5))}
-    return {k: (v, objects_of(base / f"pass-{k}")) for k, v in found.items() if len(v) == len(STAGES)}
+    return {k: (v, objects_of(base / f"pass-{k}")) for k, v in found.items()}
 
 
 def sizes_of(work: Path) -> dict:
@@ -223,8 +222,12 @@ def main() -> None:
     lines.append("| pass | stage | objects | wall s | CPU s | ms CPU an object | peak tree MiB | peak main MiB |")
     lines.append("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |")
     for name, (stages, counts) in passes.items():
-        for stage, m in stages.items():
-            n = counts["objects"]
+        n = counts["objects"]
+        for stage in STAGES:
+            m = stages.get(stage)
+            if m is None:
+                lines.append(f"| {name} | {stage} | {n:,} | not finished in the time the run had | | | | |")
+                continue
             lines.append(f"| {name} | {stage} | {n:,} | {m['wall']:.1f} | {m['cpu']:.1f} | {1000 * m['cpu'] / n:.2f} | "
                          f"{m['tree_mib']:.0f} | {m['main_mib']:.0f} |")
     lines += ["", "Crops: " + ", ".join(f"{k} {v:,}" for k, v in passes["all"][1].items() if v is not None)
