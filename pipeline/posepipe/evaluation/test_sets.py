@@ -22,7 +22,7 @@ import numpy as np
 
 from posepipe.core.errors import InputError
 from posepipe.io import contracts as C
-from posepipe.pascal3d.layout import CLASSES
+from posepipe.pascal3d.layout import class_order
 
 FLAGS = ("truncated", "occluded", "difficult")
 
@@ -113,6 +113,11 @@ def select(spec: TestSet, objects: dict, split: str) -> np.ndarray:
     split does not hold the set's images or a column it needs is missing."""
     if not spec.is_filter:
         raise ValueError("all-crops selects crops, not annotation rows")
+    dataset = (objects.get("dataset") or {}).get("dataset")
+    if dataset is not None:  # the named sets are drawn from Pascal3D+'s lists
+        raise InputError(f"test set {spec.name} is one of Pascal3D+'s; annotations.h5 holds {dataset}",
+                         hint=f"--test-set all-crops scores every crop of split {split!r} (prepare {dataset} puts "
+                              "its evaluation list there)")
     _check_protocol(spec, split, objects.get("protocol"))
     if "source" not in objects:
         raise InputError("annotations.h5 objects lack 'source' (imagenet or pascal)",
@@ -134,7 +139,7 @@ def record(spec: TestSet, classes) -> dict:
     """``metrics.json``'s ``test_set``: its name, definition, the number of objects scored and
     their count per class (in the release's class order)."""
     classes = np.asarray(list(classes), dtype=object)
-    per_class = {c: int(np.sum(classes == c)) for c in CLASSES if np.any(classes == c)}
+    per_class = {c: int(np.sum(classes == c)) for c in class_order(classes.tolist())}
     return {"name": spec.name, "definition": spec.definition, "objects": int(len(classes)), "per_class": per_class}
 
 

@@ -24,7 +24,7 @@ from posepipe.core.errors import InputError, PosepipeError
 from posepipe.evaluation.metrics import ACC, MEDERR, METRICS
 from posepipe.evaluation.sources import error_key
 from posepipe.io import contracts as C
-from posepipe.pascal3d.layout import CLASSES, SHORT_NAMES
+from posepipe.pascal3d.layout import class_order, short_name
 from posepipe.report import figures as F
 from posepipe.report import readers as R
 from posepipe.report.config import ReportConfig
@@ -40,6 +40,7 @@ from posepipe.report.tables import (
     conventions_table,
     count_note,
     detection_table,
+    is_pascal3d,
     load_evaluation,
     nested_table,
     paper_claims,
@@ -51,6 +52,8 @@ from posepipe.report.tables import (
     ranking,
     ranking_table,
     side_by_side_conventions,
+    split_table,
+    table_classes,
 )
 
 EVALUATION, HISTORY = "evaluation-", "history-"  # prefixes of the stage's input names
@@ -77,7 +80,7 @@ class Report:
         for table in tables:
             if table is not None:
                 table.count = count_note(evaluations)
-                self.blocks.append(table)
+                self.blocks += split_table(table)
 
     def figure(self, name: str, caption: str, png: bytes | None) -> None:
         if png is not None:
@@ -166,6 +169,7 @@ def build_report(config: ReportConfig, evaluations: list[Evaluation], paths: dic
                     + ", ".join(e.label for e in evaluations)
                     + ". Our numbers are measured on this work directory's data; the paper's numbers "
                       "(where shown) were measured on the real Pascal3D+ test set."))
+    report.add(_dataset_text(evaluations))
     _ranking_section(report, present)
     _ground_truth_sections(report, config, present)
     _detection_section(report, config)
@@ -186,9 +190,24 @@ def build_report(config: ReportConfig, evaluations: list[Evaluation], paths: dic
             report.add(Heading("Pose dictionaries"), table)
     if "jitter" in paths:
         _jitter_section(report, config, paths, log)
-    if config.paper:
+    # the paper's tables are Pascal3D+'s: left out of a report of other data sets' runs alone
+    if config.paper and (not evaluations or any(is_pascal3d(e) for e in evaluations)):
         _paper_section(report)
     return report
+
+
+def _dataset_text(evaluations: list[Evaluation]) -> Text | None:
+    """The data set of evaluations that are not Pascal3D+'s and their classes (the columns of
+    the per-class tables); None where all are Pascal3D+'s."""
+    others = [e for e in evaluations if not is_pascal3d(e)]
+    if not others:
+        return None
+    names = sorted({str(e.metrics.get("dataset")) for e in others})
+    classes = table_classes(evaluations)
+    listed = max(len(e.metrics.get("dataset_classes") or []) for e in others)
+    return Text(f"Data set: {', '.join(names)}; the per-class tables show the {len(classes)} classes these runs "
+                f"score (of {listed} in its class list): {', '.join(classes)}. The paper's published numbers are "
+                "Pascal3D+'s: they are neither set beside these runs nor shown.")
 
 
 def _ranking_section(report: Report, present: list[str]) -> None:
@@ -273,9 +292,10 @@ def _error_sections(report: Report, paths: dict[str, Path], dpi: int) -> None:
     shares = [(e.label, G.near_180_shares(p["error"], p["class"])) for e, p in predictions]
     shares = [(label, s) for label, s in shares if s]
     if shares:
-        classes = [c for c in CLASSES if any(c in s for _, s in shares)]
+        classes = class_order({c for _, s in shares for c in s if c != "mean"})
         table = Table(f"Share of near-180-degree errors (> {G.NEAR_180_DEG:.0f} degrees, camera convention, "
-                      "trial 0) per class", ["run"] + [SHORT_NAMES[c] for c in classes] + ["mean"])
+                      "trial 0) per class", ["run"] + [short_name(c) for c in classes] + ["mean"],
+                      class_columns=(1, 1 + len(classes)))
         for label, s in shares:
             table.add([label] + [f"{s[c]:.2f}" if c in s else "" for c in classes] + [f"{s['mean']:.3f}"])
         report.measured([e for e, _ in predictions], table)

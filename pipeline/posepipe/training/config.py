@@ -193,6 +193,7 @@ class TrainConfig:
     device: str
     precision: str
     threads: int
+    compile: bool | str  # true, false or "auto" (posepipe.training.loop.resolve_compile)
     data: DataConfig
     network: NetworkConfig
     loss: LossConfig
@@ -207,7 +208,8 @@ class TrainConfig:
         config = cls(model=manifest["model"], repr=manifest["repr"], convention=manifest["convention"],
                      name=manifest["name"], seed=manifest["seed"], trials=manifest["trials"],
                      epochs=manifest["epochs"], device=manifest["device"], precision=manifest["precision"],
-                     threads=manifest["threads"], data=DataConfig.from_table(manifest["data"]),
+                     threads=manifest["threads"], compile=manifest["compile"],
+                     data=DataConfig.from_table(manifest["data"]),
                      network=NetworkConfig.from_table(manifest["network"]),
                      loss=LossConfig.from_table(manifest["loss"]), optim=OptimConfig.from_table(manifest["optim"]),
                      augment=AugmentConfig.from_table(manifest["augment"]),
@@ -267,12 +269,7 @@ class TrainConfig:
         widths = self.network.head_widths
         if not all(isinstance(w, int) and not isinstance(w, bool) and w > 0 for w in widths):
             raise InputError(f"network.head_widths must be positive integers, got {list(widths)!r}", path="manifest")
-        from posepipe.pascal3d.layout import CLASSES
-
-        for cls in self.data.classes:
-            if cls not in CLASSES:
-                raise InputError(f"data.classes: unknown class {cls!r}", path="manifest",
-                                 hint=f"classes: {', '.join(CLASSES)}")
+        # data.classes are checked against the training files' classes (posepipe.training.data)
         for split in self.monitor.splits:
             if split not in MONITOR_SPLITS:
                 raise InputError(f"monitor.splits: unknown split {split!r}", path="manifest", hint="train, val or test")
