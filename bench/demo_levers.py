@@ -164,7 +164,7 @@ def main() -> int:
         execute_stage("evaluate", workdir, values={"run": name, "split": "val", "convention": "camera",
                                                    "test_set": "all-crops"},
                       runner=runner)
-        metrics = bench.metrics_of(workdir, name, split="val")
+        metrics = bench.metrics_of(workdir, name, split="val-all-crops")  # the folder of that test set
         med, acc = bench.mean_std(metrics, "MedErr")[0], bench.mean_std(metrics, "Acc_pi/6")[0]
         curve = " ".join(f"{p['step']}:{p['val']:.1f}" for p in bench.monitor_points(workdir, name)[0]
                          if p["step"] >= 300)
