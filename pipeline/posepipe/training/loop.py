@@ -94,9 +94,9 @@ def resolve_precision(name: str, device: torch.device, backbone: str) -> str:
 
 def resolve_compile(setting: bool | str) -> bool:
     """Whether the training step runs through ``torch.compile`` (``compile`` of the manifest):
-    ``auto`` is off. Measured (bench/train.py --compile, docs/train.md): on the CPU recipe the
-    compiled step gains less than the 1.2x that would pay for a compile of tens of seconds in each
-    training process, and no GPU has measured it yet."""
+    ``auto`` is off. Measured (bench/train.py --compile, docs/train.md): the CPU recipe's compiled
+    step is slower (0.85x), ResNet-50 on a CPU gains 1.24x after a compile of about 100 s, and
+    neither bf16 nor a GPU has measured it yet."""
     return setting is True
 
 
