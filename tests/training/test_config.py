@@ -39,7 +39,7 @@ OTHER_TEXT = {"repr": "quaternion", "convention": "paper", "name": "again", "dev
               "data.sources": "real", "network.backbone": "small", "network.pretrained": "none",
               "network.weights": "w.pt", "network.batch_statistics": "category", "loss.gamma": "dictionary",
               "loss.warmup_model": "mg+",
-              "optim.name": "adamw", "optim.schedule": "cosine", "data.workers": 47}
+              "optim.name": "adamw", "optim.schedule": "cosine", "data.workers": 47, "compile": True}
 OTHER_LIST = {"data.classes": ["car"], "network.head_widths": [8, 4], "monitor.splits": ["train"]}
 
 
