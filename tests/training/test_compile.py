@@ -5,24 +5,18 @@ threads, a loss that follows the eager one, and evaluation forwards left eager."
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import pytest
 import torch
 
-from posepipe.core.executor import execute_stage
 from posepipe.testing.train_fixtures import write_fixture
 from posepipe.training.loop import resolve_compile
 
-SMALL = {"model": "mg+", "network.backbone": "small", "network.image_size": 16, "network.head_widths": [16, 8],
-         "network.bin_delta_width": 4, "epochs": 1, "data.steps_per_epoch": 4, "data.workers": 0,
-         "device": "cpu", "loss.k": 4, "data.dictionary": "dictionary.h5", "loss.warmup_epochs": 0, "seed": 3}
+from helpers.small_training import train
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 
-
-def train(workdir: Path, **values) -> Path:
-    return Path(execute_stage("train", workdir, values={**SMALL, **values}).output)
+ONE_EPOCH = {"epochs": 1, "data.steps_per_epoch": 4}
 
 
 def test_auto_compiles_nothing_and_true_compiles():
@@ -35,7 +29,7 @@ def test_a_compiled_training_reruns_to_the_same_bytes_and_follows_eager(tmp_path
     for name, compiled in (("compiled-1", True), ("compiled-2", True), ("eager", False)):
         work = tmp_path / name
         write_fixture(work, classes=("aeroplane", "car"), size=16)
-        out = train(work, compile=compiled)
+        out = train(work, **ONE_EPOCH, compile=compiled)
         history = json.loads((out / "trial-0/history.json").read_text())
         losses[name] = history["epochs"][0]["step_losses"]
         state = torch.load(out / "trial-0/model.pt", weights_only=False)

@@ -6,26 +6,17 @@ persistent workers serves a trial."""
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import pytest
 import torch
 
-from posepipe.core.executor import execute_stage
 from posepipe.testing.train_fixtures import write_fixture
 from posepipe.training import loop
 
 from helpers.device_reads import DeviceRead, DeviceTensor, on_device
-
-SMALL = {"model": "mg+", "network.backbone": "small", "network.image_size": 16, "network.head_widths": [16, 8],
-         "network.bin_delta_width": 4, "epochs": 2, "data.steps_per_epoch": 3, "data.workers": 0,
-         "device": "cpu", "loss.k": 4, "data.dictionary": "dictionary.h5", "loss.warmup_epochs": 0, "seed": 3}
+from helpers.small_training import train
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
-
-
-def train(workdir: Path, **values) -> Path:
-    return Path(execute_stage("train", workdir, values={**SMALL, **values}).output)
 
 
 @pytest.fixture
