@@ -17,8 +17,9 @@ and materialised (stored patches), in one process, the CPU time a sample of each
 
 - ``sampler``: the epoch's batches (:func:`epoch_batches`);
 - ``rendered``: a rendered image read and decoded, with its target and labels (``sample``):
-  as ``prepare renderforcnn`` stores them (gzip level 1), and from a copy of ``rendered.h5``
-  whose images are stored in lz4 (the codec of crops and jitter patches);
+  as ``prepare renderforcnn`` stores them (lz4, the codec of crops and jitter patches), and
+  from a copy of ``rendered.h5`` whose images are stored in gzip level 1 (the stage's codec
+  before lz4, and the one any HDF5 reader opens without plugins);
 - ``real``: a jittered sample (``sample``): lazy, its photo decoded (the loader's cache of
   decoded photos, as configured, and with every sample decoding its photo: a real release has
   far more photos than a loader's cache holds) and warped, flipped where the sample is; or its
@@ -59,7 +60,7 @@ from posepipe.core.parallel import Runner
 
 SIZE = 224
 LAZY = "jitter-lazy.h5"  # the lazy jitter.h5, kept beside the materialised one
-RENDERED_LZ4 = "rendered-lz4.h5"  # rendered.h5 with its images stored in lz4 (the stage stores gzip)
+RENDERED_GZIP = "rendered-gzip.h5"  # rendered.h5 with its images stored in gzip level 1 (the stage stores lz4)
 CPU = time.process_time
 
 
@@ -76,16 +77,17 @@ def build(work: Path, per_class: int, renders: int, k: int, runner: Runner) -> d
     rendered = execute_stage("prepare-renderforcnn", work, values={"size": SIZE}, runner=runner)
     # the jitter rows are the same in both files: one dictionary labels both
     dictionary = execute_stage("dictionary", work, values={"k": k, "compare": False}, runner=runner)
-    lz4 = work / RENDERED_LZ4
-    if not lz4.exists() or lz4.stat().st_mtime < Path(rendered.output).stat().st_mtime:
-        recoded(rendered.output, lz4, "lz4")
-    return {"rendered": rendered.output, "rendered lz4": lz4, "materialised": materialised.output, "lazy": work / LAZY,
+    gzip = work / RENDERED_GZIP
+    if not gzip.exists() or gzip.stat().st_mtime < Path(rendered.output).stat().st_mtime:
+        recoded(rendered.output, gzip, "gzip")
+    return {"rendered": rendered.output, "rendered gzip": gzip, "materialised": materialised.output,
+            "lazy": work / LAZY,
             "annotations": work / "annotations.h5", "dictionary": dictionary.output}
 
 
 def recoded(source: Path, target: Path, codec: str) -> None:
     """A copy of ``rendered.h5`` whose images are stored with ``codec`` (``prepare
-    renderforcnn`` stores gzip level 1), every other dataset and attribute as it is."""
+    renderforcnn`` stores lz4), every other dataset and attribute as it is."""
     import h5py
 
     from posepipe.io.image_stacks import create_image_stack, encode_chunk, write_chunk
@@ -251,15 +253,15 @@ def _main(args, work: Path) -> int:
         n_real, n_patches = fh["homography"].shape[0], fh["patches"].shape[0]
     print(f"data ({time.perf_counter() - start:.0f} s to make or check): {n_rendered} rendered images, "
           f"{n_real} jittered samples ({n_patches} stored patches, one a flip pair), {SIZE} px; rendered.h5 images "
-          f"gzip level 1 (as prepare renderforcnn stores them) and a copy in lz4, jitter patches lz4")
+          f"lz4 (as prepare renderforcnn stores them) and a copy in gzip level 1, jitter patches lz4")
     pin, pin_note = pinning()
     workers = [int(w) for w in args.workers.split(",") if w.strip()]
     rows = []
     variants = (("materialised", files["materialised"], None, "rendered"),
                 ("lazy", files["lazy"], None, "rendered"),
                 ("lazy, every sample decodes its photo", files["lazy"], 0, "rendered"),
-                ("materialised; rendered in lz4", files["materialised"], None, "rendered lz4"),
-                ("lazy; rendered in lz4", files["lazy"], None, "rendered lz4"))
+                ("materialised; rendered in gzip", files["materialised"], None, "rendered gzip"),
+                ("lazy; rendered in gzip", files["lazy"], None, "rendered gzip"))
     for label, jitter, cache, rendered in variants:
         data, per_category = training_data(files, jitter, args.model, files[rendered]), args.r
         if cache is not None:

@@ -15,6 +15,7 @@ from posepipe.core.stage import Check, Option, Stage
 from posepipe.core.tables import text_table
 from posepipe.io import contracts as C
 from posepipe.io.h5 import stored_root
+from posepipe.io.image_stacks import CODECS
 from posepipe.objectnet3d.layout import render_class_number, synset_table
 from posepipe.pascal3d.layout import RENDERFORCNN_DIR
 from posepipe.pascal3d.renderforcnn import TreeIndex, index_tree, plan_batches, resize_batch, write_rendered
@@ -64,8 +65,8 @@ def run(manifest: dict, inputs) -> dict:
     size = int(manifest["size"])
     index = index_tree(tree, classes, {synset: cls for cls, synset in table.items()})
     _log_bad_names(index, inputs.log)
-    level = int(manifest["compression"])
-    batches, kept = plan_batches(index, int(manifest["per_class"]), int(manifest["seed"]), size, level,
+    codec = manifest["codec"]
+    batches, kept = plan_batches(index, int(manifest["per_class"]), int(manifest["seed"]), size, codec,
                                  render_class_number)
     if not batches:
         raise InputError("no Render-for-CNN images ({synset}/{md5}/{synset}_{md5}_a.._e.._t.._d...png)", path=tree,
@@ -79,7 +80,7 @@ def run(manifest: dict, inputs) -> dict:
         unreadable.append(error)
 
     results = inputs.runner.map(resize_batch, batches, desc="resizing", unit="batch")
-    written = write_rendered(inputs.output, batches, results, sum(kept.values()), size, level,
+    written = write_rendered(inputs.output, batches, results, sum(kept.values()), size, codec,
                              stored_root(tree, inputs.workdir), skip)
     if not sum(written.values()):
         raise InputError("no readable Render-for-CNN image", path=tree)
@@ -89,7 +90,7 @@ def run(manifest: dict, inputs) -> dict:
 
 STAGE = Stage(
     name="prepare-renderforcnn",
-    version=1,
+    version=2,
     run=run,
     output=C.RENDERED,
     inputs=_inputs,
@@ -101,12 +102,14 @@ STAGE = Stage(
         Option(("--per-class",), "per_class", "Seeded sample of N images per class (0: all).", metavar="N"),
         Option(("--size",), "size", "Side of the stored images in pixels (default 224).", metavar="PIXELS"),
         Option(("--seed",), "seed", "Seed of the --per-class sample.", metavar="INT"),
+        Option(("--codec",), "codec", "Lossless codec of the stored images: lz4 (default), zstd, gzip or none.",
+               choices=CODECS),
         Option(("--strict",), "strict", "Stop at the first unreadable image (exit status 2).", is_flag=True),
     ),
     checks={
         "per_class": Check(min=0),
         "size": Check(min=8, max=4096),
-        "compression": Check(min=0, max=9),
+        "codec": Check(choices=CODECS),
         "classes": Check(types=(list,), choices=tuple(synset_table())),
     },
     examples="""

@@ -102,3 +102,15 @@ def test_bad_input(tmp_path, tree):
     assert any("empty" in line for line in lines) and "unreadable" in out.summary
     with pytest.raises(InputError, match="empty"):
         execute_stage("prepare-renderforcnn", tmp_path / "w3", values={"root": str(tree), "strict": True})
+
+
+@pytest.mark.parametrize("codec", ["gzip", "zstd", "none"])
+def test_images_stored_with_the_codec_hold_the_same_pixels(tmp_path, tree, codec):
+    values = {"root": str(tree.parent), "size": 16}
+    default = execute_stage("prepare-renderforcnn", tmp_path / "lz4", values=values).output
+    other = execute_stage("prepare-renderforcnn", tmp_path / codec, values={**values, "codec": codec}).output
+    with h5py.File(default, "r") as a, h5py.File(other, "r") as b:
+        assert a["images"].attrs["codec"] == "lz4" and b["images"].attrs["codec"] == codec
+        assert "32004" in a["images"]._filters  # the HDF5 LZ4 filter: the default
+        assert (b["images"].compression == "gzip") == (codec == "gzip")
+        assert np.array_equal(a["images"][()], b["images"][()])
