@@ -5,7 +5,7 @@ Targets: ``prepare pascal3d`` on a 1,200-image synthetic release in under 15 s; 
 objects (decode, crop, resize, nothing stored) measured side by side in the same run.
 
     .venv/bin/python bench/prepare_crop.py [--workdir DIR] [--per-class 300] [--jobs 2] [--repeat 3]
-                                           [--codecs lz4] [--prepare-repeat 1]
+                                           [--codecs lz4] [--prepare-repeat 1] [--note TEXT]
 
 The release is written once by ``posepipe synth pascal3d`` into ``DIR/data/pascal3d`` (kept
 between runs: it takes a while; 300 images a class give 3,600 images and 4,468 crops). Each
@@ -146,7 +146,10 @@ def main(argv=None) -> int:
     parser.add_argument("--repeat", type=int, default=3, help="interleaved rounds of the stage and the loop")
     parser.add_argument("--codecs", default="lz4", help="comma-separated image codecs of the stage runs, or 'all'")
     parser.add_argument("--prepare-repeat", type=int, default=1, help="timed forced runs of prepare pascal3d")
+    parser.add_argument("--note", default="", help="the conditions of the run, into the record (other load, ...)")
     args = parser.parse_args(argv)
+    if args.note:
+        record.note(args.note)
     args.codecs = list(CODECS) if args.codecs == "all" else [c.strip() for c in args.codecs.split(",") if c.strip()]
     unknown = [c for c in args.codecs if c not in CODECS]
     if unknown:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import stat
 import threading
 from pathlib import Path
 
@@ -43,8 +44,10 @@ class DigestCache:
         """SHA-256 of a file's bytes; ``resolved``: its already resolved path (the memo key),
         when the caller knows it (:meth:`tree_digests` resolves a folder once, not every file)."""
         path = Path(path)
-        st = os.stat(path)
-        key = resolved or str(path.resolve())
+        return self._digest(path, os.stat(path), resolved or str(path.resolve()))
+
+    def _digest(self, path: str | Path, st: os.stat_result, key: str) -> str:
+        """:meth:`file_digest` of the file ``path`` whose ``os.stat`` is ``st`` and memo key ``key``."""
         entry = self._table.get(key)
         if entry and entry[0] == st.st_size and entry[1] == st.st_mtime_ns:
             return entry[2]
@@ -79,8 +82,12 @@ class DigestCache:
                 if rel == STAMP_FILE or name.startswith(".posepipe-tmp"):
                     continue
                 full = os.path.join(root, name)
-                resolved = None if os.path.islink(full) else os.path.join(resolved_top, rel)
-                out[rel.replace(os.sep, "/")] = self.file_digest(full, resolved)
+                st = os.lstat(full)  # one system call: a file that is no link is its own stat
+                if stat.S_ISLNK(st.st_mode):
+                    digest = self.file_digest(full)
+                else:
+                    digest = self._digest(full, st, os.path.join(resolved_top, rel))
+                out[rel.replace(os.sep, "/")] = digest
         return out
 
     def save(self) -> None:

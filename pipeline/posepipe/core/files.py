@@ -9,6 +9,9 @@ keeps the replaced version until the rename; this is for the single files writte
 from __future__ import annotations
 
 import os
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 
@@ -27,3 +30,33 @@ def write_bytes_atomically(path: Path | str, data: bytes, *, fsync: bool = False
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+FLUSH_EVERY_S = 0.25  # how often flushed_while_written hands a growing file's new bytes to the disk
+
+
+@contextmanager
+def flushed_while_written(path: Path | str, every_s: float = FLUSH_EVERY_S) -> Iterator[None]:
+    """While the block writes the file ``path`` (which exists), a thread hands what has been
+    written so far to the disk every ``every_s`` seconds (``fdatasync`` of a descriptor of its
+    own), so that the ``fsync`` that ends the writing finds little left to write: the disk writes
+    while the processor works, instead of after it. The file's bytes are whatever the block
+    writes; the thread has stopped when the block is left."""
+    fd = os.open(path, os.O_RDONLY)
+    stop = threading.Event()
+
+    def flush() -> None:
+        while not stop.wait(every_s):
+            try:
+                os.fdatasync(fd)
+            except OSError:  # a file system that cannot: the final fsync does it all
+                return
+
+    thread = threading.Thread(target=flush, name=f"posepipe-flush-{Path(path).name}", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join()
+        os.close(fd)

@@ -18,7 +18,7 @@ import time
 import warnings
 import weakref
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from posepipe.core.errors import InputError
@@ -58,6 +58,15 @@ class Runner:
         """Whether :meth:`map` runs the work items in other processes (loky with more than one
         job, dask): their results then come back pickled through the pool."""
         return self.backend == "dask" or (self.backend == "loky" and self.jobs > 1)
+
+    def in_threads(self) -> Runner:
+        """This runner with threads of this process in place of this machine's worker processes
+        (loky), for work that spends its time in code that releases the GIL (decoding, warping,
+        compressing images): nothing is pickled or copied between processes, and results come
+        back as they are. One job, threads and dask: the runner itself."""
+        if self.backend != "loky" or self.jobs == 1:
+            return self
+        return replace(self, backend="threading")
 
     def map(self, fn: Callable[[Any], Any], items: Iterable[Any], desc: str = "", total: int | None = None,
             unit: str = "item", batch_size: int | str = "auto", sizes: Sequence[int] | None = None,

@@ -23,6 +23,7 @@ import h5py
 import numpy as np
 
 from posepipe.core.errors import InputError
+from posepipe.core.files import flushed_while_written
 from posepipe.geometry.so3 import rotation_columns, rotmat_to_viewpoint, viewpoint_to_rotmat
 from posepipe.io import contracts as C
 from posepipe.io.h5 import read_strings, write_strings
@@ -255,6 +256,7 @@ def cut_crops(objects: CropObjects, root: Path, settings: CropSettings, runner, 
     in ring or shard files (:mod:`posepipe.io.handover`), not in the results; the file's bytes
     do not depend on the runner."""
     jobs = image_jobs(objects, root, settings)
+    runner = runner.in_threads()  # decoding, warping and compressing release the GIL
     with handover_for(output, runner) as handover:
         tasks = crop_tasks(jobs, handover)
         results = runner.map(crop_images, tasks, desc=desc, unit="image", sizes=[len(t) for t in tasks],
@@ -288,11 +290,12 @@ def write_crops(path: Path, objects: CropObjects, results: Iterable[CroppedImage
     turn = np.zeros((n, 3, 3))
     with h5py.File(path, "w", track_order=True) as out, Receiver() as receiver:
         images = create_image_stack(out, "images", n, settings.size, settings.codec)
-        for result in results:
-            with receiver.take(result.chunks) as chunks:
-                for (k, h, r), chunk in zip(result.crops, chunks, strict=True):
-                    write_chunk(images, k, chunk)
-                    homography[k], turn[k] = h, r
+        with flushed_while_written(path):
+            for result in results:
+                with receiver.take(result.chunks) as chunks:
+                    for (k, h, r), chunk in zip(result.crops, chunks, strict=True):
+                        write_chunk(images, k, chunk)
+                        homography[k], turn[k] = h, r
         out.create_dataset("object", data=objects.rows.astype(np.int64))
         write_strings(out, "class", list(objects.classes))
         write_strings(out, "split", list(objects.splits))
