@@ -46,3 +46,26 @@ def test_the_rename_is_the_only_way_the_new_bytes_reach_the_path(tmp_path, monke
     monkeypatch.setattr(os, "replace", look_then_replace)
     write_bytes_atomically(path, b"new")
     assert seen == [b"old"] and path.read_bytes() == b"new"
+
+
+def test_flushed_while_written_flushes_meanwhile_and_stops_with_the_block(tmp_path, monkeypatch):
+    import threading
+    import time
+
+    from posepipe.core import files
+
+    flushed = []
+    monkeypatch.setattr(files.os, "fdatasync", lambda fd: flushed.append(fd))
+    path = tmp_path / "out.bin"
+    path.write_bytes(b"")
+    with path.open("ab") as fh, files.flushed_while_written(path, every_s=0.01):
+        for k in range(5):
+            fh.write(bytes([k]) * 1000)
+            fh.flush()
+            time.sleep(0.02)
+        assert flushed  # handed to the disk while the block still writes
+    count = len(flushed)
+    time.sleep(0.05)
+    assert len(flushed) == count  # nothing after the block
+    assert not [t for t in threading.enumerate() if t.name.startswith("posepipe-flush-")]
+    assert path.read_bytes() == b"".join(bytes([k]) * 1000 for k in range(5))

@@ -1,5 +1,5 @@
-"""posepipe.io.handover: encoded chunks from the workers to the writer, inline, through ring files
-and through shard files, arrive as they were sent, in order, and the files go away."""
+"""posepipe.io.handover: encoded chunks from the workers to the writer, inline and through shard
+files, arrive as they were sent, in order, and the files go away."""
 
 from __future__ import annotations
 
@@ -16,45 +16,12 @@ def _chunks(item: int, n: int, length: int) -> list[bytes]:
     return [bytes([(item * 7 + k) % 251]) * (length + k) for k in range(n)]
 
 
-def test_placements_keep_each_chunk_whole_inside_the_ring():
-    positions, end = H.placements(0, [40, 40, 40], 100)
-    assert positions == [0, 40, 100]  # the third would cross the end: it starts the next turn
-    assert end == 140
-    assert H.placements(140, [60], 100) == ([140], 200)  # ends exactly at the ring's end
-    assert H.placements(150, [60], 100) == ([200], 260)
-
-
 def test_inline_hands_the_chunks_themselves():
     chunks = _chunks(1, 3, 10)
     handed = H.INLINE.put(chunks, "0000000")
     assert len(handed) == 3 and not handed.path
     with H.Receiver() as receiver, receiver.take(handed) as got:
         assert [bytes(c) for c in got] == chunks
-
-
-def test_ring_round_trip_wraps_and_frees_its_place(tmp_path):
-    folder = tmp_path / "handover"
-    folder.mkdir()
-    handover = H.Handover("ring", str(folder), ring_bytes=1000)
-    sent, handed = [], []
-    with H.Receiver() as receiver:
-        for item in range(40):  # 40 items of about 300 bytes through a ring of 1000: many turns
-            chunks = _chunks(item, 3, 90 + item % 5)
-            sent.append(chunks)
-            handed.append(handover.put(chunks, f"{item:07d}"))
-            assert handed[-1].path  # in the ring, not inline
-            with receiver.take(handed[-1]) as got:  # taken at once: the worker never waits
-                assert [bytes(c) for c in got] == chunks
-    rings = list(folder.iterdir())
-    assert len(rings) == 1  # one ring file for this process, reused turn after turn
-    assert os.path.getsize(rings[0]) == H.HEADER + 1000
-
-
-def test_an_item_larger_than_the_ring_goes_inline(tmp_path):
-    folder = tmp_path / "handover"
-    folder.mkdir()
-    handed = H.Handover("ring", str(folder), ring_bytes=100).put(_chunks(0, 2, 80), "0000000")
-    assert not handed.path and len(handed.chunks) == 2
 
 
 def test_shard_round_trip_removes_the_file(tmp_path):
@@ -85,7 +52,9 @@ def test_handover_for_picks_the_mode_and_removes_its_folder(tmp_path):
     with H.handover_for(output, Runner(jobs=1, show_progress=False)) as handover:
         assert handover.mode == "inline"
     with H.handover_for(output, Runner(jobs=2, show_progress=False)) as handover:
-        assert handover.mode == "ring" and os.path.isdir(handover.folder)
+        assert handover.mode == "shard" and os.path.isdir(handover.folder)
         assert os.path.basename(handover.folder).startswith("crops.h5.tmp-handover-")
         folder = handover.folder
     assert not os.path.exists(folder)
+    with H.handover_for(output, Runner(jobs=2, backend="threading", show_progress=False)) as handover:
+        assert handover.mode == "inline"

@@ -97,18 +97,46 @@ def test_same_bytes_for_one_and_two_jobs_and_rerun_does_nothing(work, tmp_path):
         assert fh["images"].attrs["codec"] == "lz4" and "32004" in fh["images"]._filters  # the default codec
 
 
-def test_same_bytes_with_work_items_of_one_image_through_small_rings(work, monkeypatch):
-    """Two workers, a work item an image, rings of 8 KiB (a few 32 px crops): the chunks go round
-    the rings many times, the workers wait for the writer, an item too large for a ring goes
-    inline; the file is the one process's, byte for byte, and no handover file is left."""
+def test_two_jobs_run_as_threads_of_the_stage_process(work, monkeypatch):
+    """On one machine the crops are cut by threads of the stage's own process: no worker process
+    is asked for anything, no handover file is written."""
+    from posepipe.io import handover
+    from posepipe.pascal3d import crops
+
+    seen = []
+    map_of = Runner.map
+
+    def spying_map(self, fn, items, **kwargs):
+        seen.append(self.backend)
+        return map_of(self, fn, items, **kwargs)
+
+    monkeypatch.setattr(Runner, "map", spying_map)
+    monkeypatch.setattr(crops, "TASK_BYTES", 1)  # a work item an image: many items
+    execute_stage("crop", work, values={"size": 32}, force=True, runner=Runner(jobs=2, show_progress=False))
+    assert seen == ["threading"]
+    assert not [p for p in work.iterdir() if handover.SUFFIX in p.name]
+
+
+def test_same_bytes_through_shard_files_from_worker_processes(work, monkeypatch):
+    """Worker processes (as on a dask cluster) hand their chunks over in shard files, an item an
+    image; the writer stores them: the one process's file, byte for byte, and no shard is left."""
     from posepipe.io import handover
     from posepipe.pascal3d import crops
 
     first = file_digest(execute_stage("crop", work, values={"size": 32}).output)
     monkeypatch.setattr(crops, "TASK_BYTES", 1)
-    monkeypatch.setattr(handover, "RING_BYTES", 8192)
+    monkeypatch.setattr(Runner, "in_threads", lambda self: self)  # keep the loky worker processes
+    taken = []
+    take = handover.Receiver.take
+
+    def noting_take(self, handed):
+        taken.append(handed.path)
+        return take(self, handed)
+
+    monkeypatch.setattr(handover.Receiver, "take", noting_take)
     again = execute_stage("crop", work, values={"size": 32}, force=True, runner=Runner(jobs=2, show_progress=False))
     assert file_digest(again.output) == first
+    assert len(taken) > 1 and all(path.endswith(".chunks") for path in taken)  # every item through a shard
     assert not [p for p in work.iterdir() if handover.SUFFIX in p.name]
 
 
