@@ -1,6 +1,6 @@
 """Speed of materialised jitter against the paper's way of making the same patches.
 
-    .venv/bin/python bench/jitter.py [--objects 48] [--jobs 2] [--size 224] [--repeat 3]
+    .venv/bin/python bench/jitter.py [--objects 48] [--jobs 2] [--size 224] [--repeat 3] [--codecs lz4] [--note TEXT]
 
 Both methods run on the same objects (synthetic 500 x 375 JPEG photos of a rendered CAD model,
 the paper's 90-sample grid), through the same runner (``--jobs`` loky workers, OpenCV single
@@ -19,7 +19,10 @@ threaded in each), and return the patches to the parent process:
 
 Then the whole stage (``execute_stage``: stage start to renamed output), lazy and
 ``--materialize`` with every image codec (bytes on disk per sample beside each: one stored
-image a flip pair), for the end-to-end rates, and their ratio to ``naive + PNG`` in the same run. Rates are patches per
+image a flip pair), for the end-to-end rates, and their ratio to ``naive + PNG`` in the same run;
+``--materialize`` (lz4) once more with the workers as threads of the stage's process
+(``--backend threading``), and each ``--materialize`` run against the stage's own plain loop
+(``plain loop``: the warps of :func:`jitter_item` in one process, nothing stored). Rates are patches per
 second of wall time; only the ratios mean anything on a machine shared with other work.
 """
 
@@ -128,7 +131,12 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--size", type=int, default=224)
     parser.add_argument("--repeat", type=int, default=3, help="interleaved rounds; the best of each is reported")
+    parser.add_argument("--codecs", default=",".join(CODECS), help="comma-separated codecs of the stage runs")
+    parser.add_argument("--note", default="", help="the conditions of the run, into the record (other load, ...)")
     args = parser.parse_args()
+    if args.note:
+        record.note(args.note)
+    codecs = [c.strip() for c in args.codecs.split(",") if c.strip()]
 
     rng = np.random.default_rng(0)
     objects = [FixtureObject(azimuth=float(rng.uniform(0, 360)), elevation=float(rng.uniform(-5, 30)),
@@ -180,7 +188,20 @@ def main() -> None:
             "naive + PNG files": naive_png,
             "stage, lazy (homographies only)": stage({}),
         }
-        measures.update({f"stage --materialize, codec {c}": stage({"materialize": True, "codec": c}) for c in CODECS})
+        measures.update({f"stage --materialize, codec {c}": stage({"materialize": True, "codec": c}) for c in codecs})
+        # the stage's own plain loop: one process decodes and warps every patch, stores nothing
+        one_process = Runner(jobs=1, show_progress=False)
+        measures["plain loop (1 process, warps only)"] = lambda: (
+            sum(one_process.map(ours_object, [(params, item) for item in selection.items], desc="")), None)
+        threads = Runner(jobs=args.jobs, backend="threading", show_progress=False)
+
+        def stage_in_threads():
+            result = execute_stage("jitter", work, {"size": args.size, "materialize": True, "codec": "lz4"},
+                                   force=True, runner=threads)
+            with h5py.File(result.output, "r") as fh:
+                return int(fh.attrs["samples"]), result.output.stat().st_size
+
+        measures["stage --materialize, codec lz4, threads"] = stage_in_threads
         best: dict[str, tuple] = {}
         load_start = os.getloadavg()[0]
         for _ in range(args.repeat):  # rounds: every measurement once a round, the best of each kept
@@ -202,6 +223,9 @@ def main() -> None:
                     f"{(n / seconds) / png_rate:5.1f}x naive+PNG")
             if label.startswith("posepipe warps"):
                 line += f", {(n / seconds) / (naive_n / naive_s):4.1f}x naive"
+            if label.startswith("stage --materialize"):
+                loop_n, loop_s, _ = best["plain loop (1 process, warps only)"]
+                line += f", {(n / seconds) / (loop_n / loop_s):4.2f}x the plain loop"
             if size is not None:
                 line += f"; {size / 2**20:6.1f} MiB, {size / n / 1024:5.1f} KiB a sample"
             if label == "naive + PNG files":
@@ -215,7 +239,7 @@ def main() -> None:
         folder = png_root / "cpu"
         folder.mkdir(parents=True, exist_ok=True)
         for _ in range(args.repeat):
-            for label in ["naive + PNG files"] + [f"codec {c}" for c in CODECS]:
+            for label in ["naive + PNG files"] + [f"codec {c}" for c in codecs]:
                 wait_for_removals()
                 start = time.process_time()
                 if label.startswith("naive"):
@@ -249,11 +273,11 @@ def main() -> None:
                     source.patch(int(i))
                 return (time.perf_counter() - start) / len(order)
 
-        for codec in CODECS:
+        for codec in codecs:
             out = execute_stage("jitter", work, {"size": args.size, "materialize": True, "codec": codec},
                                 force=True, runner=runner).output
             files = {f"codec {codec:5s}": out}
-            if codec == CODECS[0]:  # the default, against one stored image a sample, interleaved
+            if codec == codecs[0]:  # the default, against one stored image a sample, interleaved
                 files[f"codec {codec:5s}, one stored image a sample"] = work / "per-sample.h5"
                 one_a_sample(out, work / "per-sample.h5", codec)
             times: dict[str, list[float]] = {label: [] for label in files}

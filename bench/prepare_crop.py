@@ -5,7 +5,8 @@ Targets: ``prepare pascal3d`` on a 1,200-image synthetic release in under 15 s; 
 objects (decode, crop, resize, nothing stored) measured side by side in the same run.
 
     .venv/bin/python bench/prepare_crop.py [--workdir DIR] [--per-class 300] [--jobs 2] [--repeat 3]
-                                           [--codecs lz4] [--prepare-repeat 1] [--note TEXT]
+                                           [--codecs lz4] [--prepare-repeat 1] [--compare-processes]
+                                           [--note TEXT]
 
 The release is written once by ``posepipe synth pascal3d`` into ``DIR/data/pascal3d`` (kept
 between runs: it takes a while; 300 images a class give 3,600 images and 4,468 crops). Each
@@ -16,7 +17,8 @@ starts). The stage and the plain loop run in interleaved rounds: each round give
 with the load average at its end, so that other load on the machine hits both alike; the best
 of each and the median ratio are reported.
 
-Where the CPU goes: the parent's and the workers' CPU seconds of each stage run, and the CPU of
+Where the CPU goes: the CPU seconds of each stage run in the stage's process (with its worker
+threads: on one machine ``crop`` cuts in threads) and in worker processes, and the CPU of
 each step (decode, warp, encode) in one process over the stage's own work, which bounds what
 ``--jobs`` processes can reach against the loop: ``jobs x loop CPU / (decode + warp + encode
 CPU)`` per crop, with nothing spent on moving or storing the chunks.
@@ -25,11 +27,13 @@ CPU)`` per crop, with nothing spent on moving or storing the chunks.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import h5py
@@ -137,6 +141,18 @@ def timed_stage(work: Path, values: dict, runner: Runner) -> tuple[int, float, f
     return n, wall, parent, workers, stored
 
 
+@contextlib.contextmanager
+def worker_processes() -> Iterator[None]:
+    """``crop`` with loky worker processes, which hand their chunks over in shard files
+    (:mod:`posepipe.io.handover`), instead of threads of its process (``Runner.in_threads``)."""
+    saved = Runner.in_threads
+    Runner.in_threads = lambda self: self  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        Runner.in_threads = saved  # type: ignore[method-assign]
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workdir", default=str(Path(tempfile.gettempdir()) / "posepipe-bench-prepare-crop"))
@@ -146,6 +162,8 @@ def main(argv=None) -> int:
     parser.add_argument("--repeat", type=int, default=3, help="interleaved rounds of the stage and the loop")
     parser.add_argument("--codecs", default="lz4", help="comma-separated image codecs of the stage runs, or 'all'")
     parser.add_argument("--prepare-repeat", type=int, default=1, help="timed forced runs of prepare pascal3d")
+    parser.add_argument("--compare-processes", action="store_true",
+                        help="also the stage with worker processes (shard files) instead of threads, the first codec")
     parser.add_argument("--note", default="", help="the conditions of the run, into the record (other load, ...)")
     args = parser.parse_args(argv)
     if args.note:
@@ -192,11 +210,18 @@ def _main(args, work: Path) -> int:
     execute_stage("crop", work, values={"size": args.size}, runner=runner)  # crops.h5 for the baseline
     # one untimed run first: the pool's workers start (a fresh process pays that once), the page cache is warm
     timed_stage(work, {"size": args.size, "codec": args.codecs[0]}, runner)
+    # (column, codec, in worker processes)
+    variants = [(codec, codec, False) for codec in args.codecs]
+    if args.compare_processes:
+        variants.append((f"{args.codecs[0]} processes", args.codecs[0], True))
+        with worker_processes():
+            timed_stage(work, {"size": args.size, "codec": args.codecs[0]}, runner)
     rounds: list[dict] = []
     for _ in range(args.repeat):  # interleaved rounds
         row: dict = {}
-        for codec in args.codecs:
-            row[codec] = timed_stage(work, {"size": args.size, "codec": codec}, runner)
+        for label, codec, processes in variants:
+            with worker_processes() if processes else contextlib.nullcontext():
+                row[label] = timed_stage(work, {"size": args.size, "codec": codec}, runner)
         row["baseline"] = baseline_crops(work, args.size)
         row["load"] = os.getloadavg()[0]
         rounds.append(row)
@@ -204,25 +229,28 @@ def _main(args, work: Path) -> int:
     n_base = rounds[0]["baseline"][0]
     print(f"\ncrop, {args.size} px stretch, {n_base} crops, --jobs {args.jobs}, {args.repeat} interleaved rounds "
           f"(stage end to end, then the plain loop: decode, crop, resize, nothing stored, 1 process):")
-    header = "  round  load  loop crops/s  " + "  ".join(f"{c:>5s} crops/s  ratio" for c in args.codecs)
+    labels = [label for label, _, _ in variants]
+    header = "  round  load  loop crops/s  " + "  ".join(f"{c:>5s} crops/s  ratio" for c in labels)
     print(header)
     for i, row in enumerate(rounds):
         base = n_base / row["baseline"][1]
-        cells = "  ".join(f"{row[c][0] / row[c][1]:13.0f}  {row[c][0] / row[c][1] / base:5.2f}" for c in args.codecs)
+        cells = "  ".join(f"{row[c][0] / row[c][1]:{len(c) + 8}.0f}  {row[c][0] / row[c][1] / base:5.2f}"
+                          for c in labels)
         print(f"  {i + 1:5d}  {row['load']:4.1f}  {base:12.0f}  {cells}")
     best_base = max(n_base / row["baseline"][1] for row in rounds)
     print(f"  best loop: {best_base:.0f} crops/s")
-    for codec in args.codecs:
+    for codec in labels:
         ratios = [row[codec][0] / row[codec][1] / (n_base / row["baseline"][1]) for row in rounds]
         best = max(row[codec][0] / row[codec][1] for row in rounds)
         n, _, _, _, stored = rounds[-1][codec]
         parent = statistics.median(row[codec][2] for row in rounds) / n * 1000
         workers = statistics.median(row[codec][3] for row in rounds) / n * 1000
         loop_cpu = statistics.median(row["baseline"][2] for row in rounds) / n_base * 1000
-        print(f"  codec {codec:5s}: best {best:.0f} crops/s = {best / best_base:.2f}x the best loop; ratio per round "
+        print(f"  {codec:5s}: best {best:.0f} crops/s = {best / best_base:.2f}x the best loop; ratio per round "
               f"median {statistics.median(ratios):.2f} (min {min(ratios):.2f}, max {max(ratios):.2f}); "
               f"images {stored / n / 1024:.1f} KiB a crop (raw {args.size * args.size * 3 / 1024:.1f}); "
-              f"CPU a crop (median): parent {parent:.2f} ms, workers {workers:.2f} ms, loop {loop_cpu:.2f} ms")
+              f"CPU a crop (median): stage process (its threads) {parent:.2f} ms, worker processes {workers:.2f} ms, "
+              f"loop {loop_cpu:.2f} ms")
 
     print("\nCPU a crop of each step in one process, over the stage's own work (each image decoded once), "
           "and the bound it sets:")

@@ -110,9 +110,12 @@ def run(manifest: dict, inputs) -> dict:
                + (" (materialised)" if params.materialize else " (lazy: homographies only)"))
     skipped: dict[str, int] = {}
     jittered = []  # items with at least one sample, for the validation
+    # materialised patches: decoding, warping and compressing release the GIL, so on one machine
+    # threads of this process make them and nothing is pickled between processes
+    runner = inputs.runner.in_threads() if params.materialize else inputs.runner
     with JitterWriter.create(inputs.output, params.size, params.materialize, params.codec) as writer:
-        for result in inputs.runner.map(jitter_item, [(params, item) for item in items], desc="jitter",
-                                        unit="object"):
+        for result in runner.map(jitter_item, [(params, item) for item in items], desc="jitter",
+                                 unit="object"):
             writer.add(result)
             for reason, n in result.samples.skipped.items():
                 skipped[reason] = skipped.get(reason, 0) + n

@@ -152,14 +152,16 @@ def test_changed_image_reruns(work):
     assert _read(again.output)["images"][0].max() == 0
 
 
-def test_missing_image_is_an_input_error_and_nothing_is_written(work):
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_missing_image_is_an_input_error_and_nothing_is_written(work, jobs):
     root = h5py.File(work / "annotations.h5", "r").attrs["root"]
     import os
 
     os.remove(f"{root}/Images/car_pascal/2008_000002.jpg")
     with pytest.raises(InputError, match="2008_000002.jpg"):
-        execute_stage("crop", work, values={"size": 32})
+        execute_stage("crop", work, values={"size": 32}, runner=Runner(jobs=jobs, show_progress=False))
     assert not (work / "crops.h5").exists()
+    assert not [p.name for p in work.iterdir() if "crops.h5" in p.name]  # no temporary output, no shard folder
 
 
 def test_resized_image_since_prepare_is_an_input_error(work):

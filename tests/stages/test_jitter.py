@@ -150,6 +150,25 @@ def test_same_bytes_for_jobs_1_and_2(tmp_path):
     assert (tmp_path / "jitter.h5").read_bytes() == first
 
 
+def test_materialised_patches_are_made_by_threads_lazy_samples_by_processes(tmp_path, monkeypatch):
+    write_fixture(tmp_path, OBJECTS[:2], crop_size=32)
+    seen = []
+    map_of = Runner.map
+
+    def spying_map(self, fn, items, **kwargs):
+        seen.append((getattr(fn, "__name__", ""), self.backend))
+        return map_of(self, fn, items, **kwargs)
+
+    monkeypatch.setattr(Runner, "map", spying_map)
+    values = {"size": 32, "grid.azimuth": [0.0, 1.0], "grid.theta": [0.0]}
+    two = Runner(jobs=2, show_progress=False)
+    execute_stage("jitter", tmp_path, {**values, "materialize": True}, runner=two)
+    assert ("jitter_item", "threading") in seen and ("jitter_item", "loky") not in seen
+    seen.clear()
+    execute_stage("jitter", tmp_path, values, force=True, runner=two)
+    assert ("jitter_item", "loky") in seen  # the samples alone are Python: processes
+
+
 def test_validation_is_exact_on_a_planar_object(tmp_path):
     objects = [FixtureObject(azimuth=15.0, elevation=8.0, theta=3.0, distance=8.0)]
     write_fixture(tmp_path, objects, meshes={("car", 1): plate_mesh()}, crop_size=48)
