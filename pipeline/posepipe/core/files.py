@@ -3,7 +3,8 @@ renamed into place (an atomic rename on POSIX file systems).
 
 Stage outputs go through the executor's own install step (posepipe.core.executor), which also
 keeps the replaced version until the rename; this is for the single files written beside them
-(checkpoints, MAT records, the digest table).
+(checkpoints, MAT records, the digest table). :func:`flushed_while_written` hands a large file
+to the disk while it is being written, so that its final fsync is short.
 """
 
 from __future__ import annotations

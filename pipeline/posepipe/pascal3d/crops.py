@@ -3,8 +3,9 @@
 :func:`read_crop_objects` selects the objects (:class:`CropSelection`, the ``[select]`` table
 of the crop manifest) and reads what cutting them needs; :func:`image_jobs` groups them by
 image and :func:`crop_tasks` the images into work items; :func:`crop_image_objects` decodes
-one image and cuts its objects, :func:`crop_images` the images of a work item (in worker
-processes, their encoded crops handed over to the writer by :mod:`posepipe.io.handover`);
+one image and cuts its objects, :func:`crop_images` the images of a work item (in threads of
+the stage's process on one machine; on a dask cluster in worker processes, whose encoded crops
+are handed over to the writer by :mod:`posepipe.io.handover`);
 :func:`write_crops` writes the file of docs/contracts.md ("crops.h5").
 
 Convention: units, axis-angle, quaternion order, column vectors (posepipe.geometry); rotations
@@ -189,7 +190,7 @@ class CroppedImages:
     chunks: Handed
 
 
-TASK_BYTES = 2 << 20  # raw pixels of a work item's crops: a few items in a worker's ring, items enough for the workers
+TASK_BYTES = 2 << 20  # raw pixels of a work item's crops: items enough for the workers, a few images each
 
 
 def crop_tasks(jobs: list[ImageJob], handover: Handover = INLINE, task_bytes: int | None = None) -> list[CropTask]:
@@ -210,7 +211,7 @@ def crop_tasks(jobs: list[ImageJob], handover: Handover = INLINE, task_bytes: in
 
 def crop_images(task: CropTask) -> CroppedImages:
     """Cut the images of ``task`` (:func:`crop_image_objects` each) and hand their encoded crops
-    over. Module-level: runs in worker processes."""
+    over. Module-level: runs in worker threads or processes."""
     crops, chunks = [], []
     for job in task.images:
         for k, chunk, homography, turn in crop_image_objects(job):
@@ -220,7 +221,7 @@ def crop_images(task: CropTask) -> CroppedImages:
 
 
 def crop_image_objects(job: ImageJob) -> list[tuple]:
-    """Decode one image and cut its objects. Module-level: runs in worker processes.
+    """Decode one image and cut its objects. Module-level: runs in worker threads or processes.
 
     Returns ``[(k, encoded chunk bytes, homography, turn), ...]``.
     """
@@ -252,9 +253,10 @@ def cut_crops(objects: CropObjects, root: Path, settings: CropSettings, runner, 
               desc: str = "cropping") -> int:
     """Cut ``objects`` from their images under ``root`` into the crops-format file ``output``
     (root attributes ``attrs``) on ``runner`` (:class:`posepipe.core.parallel.Runner`), and
-    return the number of images read: workers in other processes hand their encoded crops over
-    in ring or shard files (:mod:`posepipe.io.handover`), not in the results; the file's bytes
-    do not depend on the runner."""
+    return the number of images read: on one machine ``runner``'s worker processes give way to
+    as many threads of this process (:meth:`Runner.in_threads`); workers in other processes (dask)
+    hand their encoded crops over in shard files (:mod:`posepipe.io.handover`), not in the
+    results; the file's bytes do not depend on the runner."""
     jobs = image_jobs(objects, root, settings)
     runner = runner.in_threads()  # decoding, warping and compressing release the GIL
     with handover_for(output, runner) as handover:
