@@ -117,7 +117,7 @@ def demo_plan(s: dict) -> list[tuple[str, dict]]:
                   "threads": s["threads"], "optim.name": "adamw", "optim.lr": s["lr"],
                   "optim.schedule": "cosine", "optim.warmup_steps": s["warmup_steps"],
                   "optim.weight_decay": s["weight_decay"], **budget_values(model, s),
-                  "monitor.every": s["monitor_every"]}
+                  "monitor.every": s["monitor_every"], "monitor.splits": list(s["monitor_splits"])}
         if model not in DICTIONARY_FREE:  # every dictionary model reads the demo's one dictionary (K = k)
             values.update({"loss.k": s["k"], "data.dictionary": "dictionary.h5"})
         plan.append(("train", values))
@@ -155,10 +155,13 @@ def run_demo(workdir: Path, quick: bool, runner: Runner, log, force: bool = Fals
     start = time.monotonic()
     # the trainings read only the data stages' outputs: side by side, one a worker process (each
     # with the manifest's torch threads, so the bytes are those of one after another), all of
-    # them at once with trainings_at_once (the cores shared: none idles at the end)
+    # them at once with trainings_at_once (the cores shared: none idles at the end); the
+    # evaluations read only the trainings' and data stages' outputs, each cutting its test crops
+    # into its own folder: side by side too, --jobs at a time
     at_once = int(settings["trainings_at_once"])
     steps = [Step(name, values, label=name + (f" {values['model']}" if "model" in values else "")
-                  + (f" {values['run']}" if "run" in values else ""), group="train" if name == "train" else "",
+                  + (f" {values['run']}" if "run" in values else ""),
+                  group=name if name in ("train", "evaluate") else "",
                   group_jobs=at_once if name == "train" else 0)
              for name, values in plan]
     results = run_chain(steps, workdir, force=force, runner=runner, log=log, verbose=verbose, announce=True)

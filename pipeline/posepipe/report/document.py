@@ -315,8 +315,8 @@ def _training_section(report: Report, paths: dict[str, Path], dpi: int) -> None:
     curves = [(label[:-len("-trial-0")], c) for label, c in curves if c]
     if curves:
         report.figure("convergence.png", "Convergence (trial 0): median error of each training batch (smoothed "
-                      "over 15 steps) and, where the run monitored it, the held-out MedErr of val and test crops, "
-                      "against steps", F.convergence_curves(curves, dpi))
+                      "over 15 steps) and, where the run monitored it, the held-out MedErr of the crops of each "
+                      "split it measured, against steps", F.convergence_curves(curves, dpi))
 
 
 def _jitter_section(report: Report, config: ReportConfig, paths: dict[str, Path], log: Callable[[str], None]) -> None:
