@@ -27,7 +27,10 @@ idle machine: the ratio is robust to steady load, not to load that changes betwe
 ``compile = true``: the feature network's forward and backward) against the eager bare step,
 alternately, each after one untimed step (``eager*``, ``compiled*``, their ratio), and the first
 compiled step (the compile, with torch's compile cache cold in the first run only).
-``--device cuda`` measures both on the GPU (the paper's ResNet-50 at 224 px in bf16 and fp32
+``--paths`` also times the bare step in the other fp32 paths of the CPU, alternately with the
+default (contiguous tensors through oneDNN): ``channels_last`` (oneDNN's blocked convolutions),
+and oneDNN off (``torch.backends.mkldnn``: ATen's own convolutions), each as a ratio to the
+default. ``--device cuda`` measures both on the GPU (the paper's ResNet-50 at 224 px in bf16 and fp32
 with the ``--config`` lines above; a CUDA step is timed to its last kernel).
 """
 
@@ -38,6 +41,7 @@ import os
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import record
@@ -66,6 +70,9 @@ from posepipe.training.loop import (
 )
 from posepipe.training.run import prepare
 from posepipe.training.seeds import derive_seed
+
+# torch says so once on any CPU when oneDNN's flags are set (bench --paths); nothing to act on here
+warnings.filterwarnings("ignore", message="TF32 acceleration on top of oneDNN")
 
 # the [augment] table of bench/demo_levers.py's shift-colour lever
 AUGMENTED = {key.split(".", 1)[1]: value for key, value in LEVERS["shift-colour"].items()}
@@ -97,13 +104,22 @@ def _synchronize(device: torch.device) -> None:
 
 
 def bare_step_rate(config: TrainConfig, data, network: dict, memory: MemoryData, device: torch.device,
-                   compiled: bool = False, skip_first: bool = False) -> tuple[float, float]:
+                   compiled: bool = False, skip_first: bool = False, memory_format=None,
+                   onednn: bool = True) -> tuple[float, float]:
     """(samples/s of the bare step, seconds of its first step). ``compiled``: the feature network
     through ``torch.compile`` (:meth:`~posepipe.models.network.PoseNetwork.compile_features`);
-    ``skip_first``: the rate leaves the first step out (where a compile happens)."""
+    ``skip_first``: the rate leaves the first step out (where a compile happens);
+    ``memory_format``: the images' and network's layout (default the loop's: channels_last in
+    bf16, else contiguous); ``onednn`` False: oneDNN (mkldnn) off for the whole step."""
+    with torch.backends.mkldnn.flags(enabled=onednn):
+        return _bare_step_rate(config, data, network, memory, device, compiled, skip_first, memory_format)
+
+
+def _bare_step_rate(config: TrainConfig, data, network: dict, memory: MemoryData, device: torch.device,
+                    compiled: bool, skip_first: bool, memory_format) -> tuple[float, float]:
     precision = resolve_precision(config.precision, device, network["backbone"])
     model = build_network(config.network, network, data, derive_seed(0, 99))
-    fmt = torch.channels_last if precision == "bf16" else torch.contiguous_format
+    fmt = memory_format or (torch.channels_last if precision == "bf16" else torch.contiguous_format)
     model = model.to(device, memory_format=fmt).train()
     if compiled:
         model.compile_features()
@@ -167,6 +183,8 @@ def main(argv=None) -> int:
     parser.add_argument("--per-category", type=int, default=3,
                         help="r: images of each source per category and step (3: 72 a step; 4: 96)")
     parser.add_argument("--augment", action="store_true", help="also time the loop with [augment] on")
+    parser.add_argument("--paths", action="store_true",
+                        help="also time the bare step channels_last and with oneDNN off, as ratios to the default")
     parser.add_argument("--compile", action="store_true",
                         help="also time the bare step through torch.compile against the eager one, each after "
                              "one untimed step, and the first compiled step (the compile)")
@@ -185,6 +203,7 @@ def main(argv=None) -> int:
           f"best of {args.repeats}")
     extra = f" {'augmented':>9} {'aug/bare':>9}" if args.augment else ""
     extra += f" {'eager*':>9} {'compiled*':>9} {'ratio':>6} {'compile s':>9}" if args.compile else ""
+    extra += f" {'cl/bare':>8} {'noDNN/bare':>10}" if args.paths else ""
     print(f"{'backbone':>12} {'px':>3} {'precision':>9} {'loop':>9} {'bare':>9} {'loop/bare':>9}" + extra)
     with tempfile.TemporaryDirectory() as tmp:
         for backbone, size, precision in configs:
@@ -201,6 +220,7 @@ def main(argv=None) -> int:
             picked = resolve_precision(precision, device, backbone)
             augmented_config = TrainConfig.from_manifest({**manifest, "augment": AUGMENTED})
             loops, bares, augmented, eager, compiled, compile_s = [], [], [], [], [], []
+            channels_last, no_onednn = [], []
             for run in range(args.repeats):
                 loops.append(loop_rate(config, work, data, network, run, device))
                 bares.append(bare_rate(config, data, network, memory, device))
@@ -212,12 +232,18 @@ def main(argv=None) -> int:
                                                  skip_first=True)
                     compiled.append(rate)
                     compile_s.append(first)
+                if args.paths:
+                    channels_last.append(bare_step_rate(config, data, network, memory, device,
+                                                        memory_format=torch.channels_last)[0])
+                    no_onednn.append(bare_step_rate(config, data, network, memory, device, onednn=False)[0])
             loop, bare = max(loops), max(bares)
             label = precision if precision == picked else f"{precision}>{picked}"
             tail = f" {max(augmented):9.1f} {max(augmented) / bare:9.2f}" if augmented else ""
             if compiled:  # compile_s: the first run's (later ones find torch's compile cache)
                 tail += (f" {max(eager):9.1f} {max(compiled):9.1f} {max(compiled) / max(eager):6.2f} "
                          f"{compile_s[0]:9.1f}")
+            if channels_last:
+                tail += f" {max(channels_last) / bare:8.2f} {max(no_onednn) / bare:10.2f}"
             print(f"{backbone:>12} {size:>3} {label:>9} {loop:9.1f} {bare:9.1f} {loop / bare:9.2f}" + tail, flush=True)
     return 0
 
