@@ -185,14 +185,22 @@ def tier_cfg(cfg: dict, tier: str) -> dict:
     return budget_cfg(cfg, steps, every)
 
 
-def survey_plan(smoke: bool) -> list[dict]:
-    """Every model (axis-angle), the quaternion variants and the data ablation of mg+."""
+def survey_plan(smoke: bool, runs: str = "") -> list[dict]:
+    """Every model (axis-angle), the quaternion variants and the data ablation of mg+; ``runs``
+    (comma-separated run names, e.g. ``re-axis-angle,rg-quaternion``): only those."""
     out = [{"model": m, "repr": "axis-angle", "sources": "both", "name": ""} for m in MODELS]
     out += [{"model": m, "repr": "quaternion", "sources": "both", "name": ""} for m in QUATERNION]
     out += [{"model": "mg+", "repr": "axis-angle", "sources": s, "name": s} for s in ("rendered", "real")]
     if smoke:
         out = [r for r in out if r["model"] in ("rg", "mg+", "mx") and r["repr"] == "axis-angle"
                and r["sources"] == "both"]
+    if runs:
+        wanted = [name.strip() for name in runs.split(",") if name.strip()]
+        unknown = sorted(set(wanted) - {run_name(r) for r in out})
+        if unknown:
+            raise SystemExit(f"--runs: not a survey run: {', '.join(unknown)} "
+                             f"(one of {', '.join(run_name(r) for r in out)})")
+        out = [r for r in out if run_name(r) in wanted]
     return [{**r, "tier": "survey"} for r in out]
 
 
@@ -309,6 +317,9 @@ def main() -> int:
     parser.add_argument("--device", default="", help="the training device (default: cuda with --gpu, else cpu)")
     parser.add_argument("--survey-only", action="store_true",
                         help="the survey tier alone (every model, 300 steps, 1 trial): no converged or selected tier")
+    parser.add_argument("--runs", default="",
+                        help="with --survey-only: only these survey runs (comma-separated names, e.g. "
+                             "re-axis-angle,rg-quaternion), to compare two commits on the runs a change touches")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--results", type=Path, default=None,
                         help="also write the summary to this file (it is always recorded: bench/record.py)")
@@ -334,7 +345,7 @@ def main() -> int:
         train_seconds = time.monotonic() - tic
     else:
         # the survey first: the selected tier's models are chosen on its val MedErr
-        survey = survey_plan(args.smoke)
+        survey = survey_plan(args.smoke, args.runs if args.survey_only else "")
         make_dictionaries(survey, cfg, workdir, runner, log)
         trained_now = train_side_by_side(survey, cfg, workdir, runner, log)
         selected = select_on_val(workdir, survey)
