@@ -10,6 +10,7 @@ Convention: camera and paper (posepipe.geometry), degrees; a predictor's output 
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -26,9 +27,14 @@ from posepipe.io.h5 import recorded_root
 from posepipe.io.runs import trial_dirs
 from posepipe.names import ANGLE_KEYS, CONVENTION_CHOICES
 from posepipe.names import PLAIN_CROP_MODES as CROP_MODES
+from posepipe.objectnet3d import detections as toolbox_detections
+from posepipe.objectnet3d.layout import DATASET as OBJECTNET3D
 from posepipe.pascal3d import detections as detmod
 from posepipe.pascal3d.crops import CropSettings
 from posepipe.pascal3d.layout import VOC_MAIN
+
+# --detections-format: the Pascal3D+ formats and the ObjectNet3D toolbox's result files
+DETECTION_FORMATS = detmod.FORMATS + (toolbox_detections.FORMAT,)
 
 # How a trial folder becomes a predictor; tests replace it with a fake (same interface as
 # posepipe.training.predict.load_predictor: .image_size, .convention, .classes, .predict(...)).
@@ -82,9 +88,43 @@ def _dataset_root(annotations: Path) -> Path | None:
         return None
 
 
+def _dataset_of(annotations: Path) -> str | None:
+    """The data set ``annotations.h5`` records (``objectnet3d``), None for Pascal3D+ or no file."""
+    if not annotations.is_file():
+        return None
+    try:
+        with C.open_input(annotations, "annotations") as fh:
+            value = fh.attrs.get("dataset")
+    except InputError:
+        return None
+    return None if value is None else (value.decode() if isinstance(value, bytes) else str(value))
+
+
+def for_dataset(config: EvaluateConfig, dataset: str | None) -> EvaluateConfig:
+    """The settings as they apply to the data set of the work directory: on ObjectNet3D the
+    Pascal3D+ defaults (test set voc12val-easy, detections in r4cnn files) mean the data set's own
+    (test set objectnet3d-val, the toolbox's result files); the toolbox's format on Pascal3D+ is
+    an :class:`InputError`."""
+    det = config.detections
+    if dataset == OBJECTNET3D:
+        test_set = T.OBJECTNET3D_DEFAULT if config.test_set == T.DEFAULT else config.test_set
+        fmt = toolbox_detections.FORMAT if det.format == "r4cnn" else det.format
+        return replace(config, test_set=test_set, detections=replace(det, format=fmt))
+    _check_format(det.path, det.format, dataset)
+    return config
+
+
+def _check_format(path: str, fmt: str, dataset: str | None) -> None:
+    if path and fmt == toolbox_detections.FORMAT and dataset != OBJECTNET3D:
+        raise InputError("the objectnet3d detections format is the ObjectNet3D toolbox's; annotations.h5 holds "
+                         "Pascal3D+", hint=f"--detections-format one of {', '.join(detmod.FORMATS)}")
+
+
 def _image_list_path(manifest, annotations: Path) -> Path | None:
     if manifest["detections"]["image_list"]:
         return Path(manifest["detections"]["image_list"])
+    if _dataset_of(annotations) == OBJECTNET3D:
+        return None  # the toolbox's files name their images
     root = _dataset_root(annotations) if annotations.exists() else None
     return None if root is None else root / VOC_MAIN / "val.txt"
 
@@ -112,6 +152,8 @@ def _inputs(manifest, workdir: Path) -> dict[str, Path]:
     det = manifest["detections"]
     if det["path"]:
         paths["detections"] = Path(det["path"])
+        if paths["annotations"].is_file():
+            _check_format(det["path"], det["format"], _dataset_of(paths["annotations"]))
         listed = _image_list_path(manifest, paths["annotations"])
         # the MAT formats need it; a CSV uses it (when there) to rank equal scores as the toolkit
         if listed is not None and (det["format"] != "csv" or det["image_list"] or listed.is_file()):
@@ -196,8 +238,13 @@ def _summary(result: dict) -> str:
         per = det["per_convention"]
         first = next(iter(per.values()))
         classes = list(first["per_class"])
-        lines.append(f"detections ({det['format']}, {det['detections']} boxes, {' and '.join(per)} convention"
-                     f"{'s side by side' if len(per) > 1 else ''}; %Detected of {_set_line(result)})")
+        if det["format"] == toolbox_detections.FORMAT:
+            lines.append(f"detections (objectnet3d toolbox: AP, AP_view, AVP and AVS as VOCevaldetview_validation.m; "
+                         f"{det['detections']} boxes, poses of the {det['poses']}, camera convention; "
+                         f"{_set_line(result)})")
+        else:
+            lines.append(f"detections ({det['format']}, {det['detections']} boxes, {' and '.join(per)} convention"
+                         f"{'s side by side' if len(per) > 1 else ''}; %Detected of {_set_line(result)})")
         header = ["metric", "convention"] + classes + ["mean"]
         rows = []
         for name in first["metrics"]:
@@ -265,10 +312,10 @@ def _scored_rows(config: EvaluateConfig, objects: dict, pose) -> np.ndarray:
 
 def run(manifest: dict, inputs) -> dict:
     """Dispatch to the source's evaluator (:mod:`posepipe.evaluation.sources`) and write the outputs."""
-    config = EvaluateConfig.from_manifest(manifest)
     name = evaluation_name(manifest)
     paths = inputs.paths
     objects = S.read_objects(paths["annotations"])
+    config = for_dataset(EvaluateConfig.from_manifest(manifest), objects["dataset"].get("dataset"))
     out_dir = Path(inputs.output)
     out_dir.mkdir(parents=True, exist_ok=True)
     cut_path = out_dir / CUT_CROPS
@@ -288,7 +335,10 @@ def run(manifest: dict, inputs) -> dict:
         cut_path.unlink(missing_ok=True)
     detection = None
     scored_rows = _scored_rows(config, objects, pose)
-    if config.detections.path:
+    if config.detections.path and config.detections.format == toolbox_detections.FORMAT:
+        detection = S.evaluate_toolbox_detections(config, paths, objects, inputs.runner, inputs.log,
+                                                  predictors=pose.predictors if pose else ())
+    elif config.detections.path:
         detection = S.evaluate_detections(config, paths, objects, inputs.runner, inputs.log,
                                           predictors=pose.predictors if pose else (), scored_rows=scored_rows)
     scored_classes = objects["class"][scored_rows]
@@ -324,9 +374,10 @@ STAGE = Stage(
                "or azimuth/elevation/theta).", metavar="FILE.h5", parse=_abs_path),
         Option(("--name",), "name", "Evaluation name when there is no RUN (default: the file's stem).",
                metavar="NAME"),
-        Option(("--detections",), "detections.path", "Detected boxes to score with the Pascal3D+ toolkit's "
-               "AP / ARP / AVP.", metavar="PATH", parse=_abs_path),
-        Option(("--detections-format",), "detections.format", "Format of --detections.", choices=detmod.FORMATS),
+        Option(("--detections",), "detections.path", "Detected boxes to score: the Pascal3D+ toolkit's "
+               "AP / ARP / AVP, or on ObjectNet3D the toolbox's AP / AVP / AVS (a folder of "
+               "detections_<class>.txt).", metavar="PATH", parse=_abs_path),
+        Option(("--detections-format",), "detections.format", "Format of --detections.", choices=DETECTION_FORMATS),
         Option(("--image-list",), "detections.image_list", "Image list of the MAT detection formats (val.txt).",
                metavar="FILE", parse=_abs_path),
         Option(("--device",), "device", "Torch device of the predictor (auto, cpu, cuda, cuda:N).",
@@ -337,7 +388,7 @@ STAGE = Stage(
         "convention": Check(choices=CONVENTION_CHOICES),
         "test_set": Check(choices=T.NAMES),
         "error": Check(choices=M.ERRORS),
-        "detections.format": Check(choices=detmod.FORMATS),
+        "detections.format": Check(choices=DETECTION_FORMATS),
         "detections.iou": Check(min=0.0, max=1.0),
         "detections.avp_bins": Check(min=1),
         "detections.crop_mode": Check(choices=CROP_MODES),

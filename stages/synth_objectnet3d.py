@@ -13,12 +13,15 @@ from pathlib import Path
 
 from posepipe.core.errors import InputError, did_you_mean
 from posepipe.core.stage import Check, Option, Stage
+from posepipe.objectnet3d.detections import toolbox_detection_files
 from posepipe.synth.objectnet3d import (
+    DETECTIONS,
     STAND_INS,
     ImageItem,
     Objectnet3dSettings,
     cad_files,
     class_models,
+    detection_rows,
     drawable,
     image_name,
     list_files,
@@ -76,6 +79,8 @@ def run(manifest: dict, inputs) -> dict:
         write_all(out, image.files)
         made.append(image)
     write_all(out, list_files(settings.classes, made))
+    detected = detection_rows(settings.classes, made, settings.seed)
+    write_all(out, {f"{DETECTIONS}/{name}": data for name, data in toolbox_detection_files(detected).items()})
     info = {"generator": "posepipe synth objectnet3d", "manifest": manifest, "classes": list(settings.classes),
             "stand_ins": {c: STAND_INS[c] for c in settings.classes if c in STAND_INS}}
     write_all(out, {"synth.json": (json.dumps(info, indent=1, sort_keys=True) + "\n").encode()})

@@ -1,10 +1,10 @@
 """`posepipe demo --dataset objectnet3d --quick`: the whole chain on the built-in synthetic ObjectNet3D.
 
 synth objectnet3d -> prepare objectnet3d -> synth / prepare renderforcnn -> crop -> jitter ->
-dictionary -> train -> evaluate -> report, with a smaller override through `--manifest` (the
-demo's documented way to change its values). Two of the five classes (can, cup) are not
-Pascal3D+'s: every file and table of the chain must carry them, so the test fails wherever
-Pascal3D+'s 12-class constant decides a class list again.
+dictionary -> train -> evaluate (with the synthetic detections: the toolbox's metrics) -> report,
+with a smaller override through `--manifest` (the demo's documented way to change its values).
+Two of the five classes (can, cup) are not Pascal3D+'s: every file and table of the chain must
+carry them, so the test fails wherever Pascal3D+'s 12-class constant decides a class list again.
 """
 
 import json
@@ -69,11 +69,25 @@ def test_training_evaluation_and_report_cover_every_class(demo):
     run = json.loads((workdir / "runs" / "mg+-axis-angle" / "run.json").read_text())
     trained = run["classes"]  # per-category heads for the data set's classes with samples in every source
     assert OWN <= set(trained) and trained == [c for c in CLASSES if c in trained]
-    metrics = json.loads((workdir / "evaluations" / "mg+-axis-angle" / "test-all-crops" / "metrics.json").read_text())
+    metrics = json.loads((workdir / "evaluations" / "mg+-axis-angle" / "test" / "metrics.json").read_text())
     assert metrics["dataset"] == "objectnet3d" and metrics["dataset_classes"] == CLASSES
+    assert metrics["test_set"]["name"] == "objectnet3d-val" and metrics["test_set"]["objects"] > 0
     scored = list(metrics["metrics"]["camera"]["per_class"])
     assert OWN <= set(scored) and scored == [c for c in trained if c in scored]
     report = (workdir / "report" / "report.md").read_text()
     assert "| model | trials | " + " | ".join(scored) + " | mean |" in report
     assert "Data set: objectnet3d" in report
     assert "aero" not in report  # no column of Pascal3D+'s 12
+    assert "test set objectnet3d-val: " in report
+
+
+def test_the_synthetic_detections_are_scored_with_the_toolbox_metrics(demo):
+    workdir, output = demo
+    metrics = json.loads((workdir / "evaluations" / "mg+-axis-angle" / "test" / "metrics.json").read_text())
+    det = metrics["detection"]
+    assert det["format"] == "objectnet3d" and det["poses"] == "run" and det["detections"] > 0
+    block = det["per_convention"]["camera"]
+    assert block["metrics"] == ["AP", "AP_view", "AVP", "AVS"]
+    assert OWN <= set(block["per_class"]) and 0.0 < block["mean"]["AP"]["mean"] <= 1.0
+    report = (workdir / "report" / "report.md").read_text()
+    assert "VOCevaldetview_validation.m" in report and "| AVS |" in report

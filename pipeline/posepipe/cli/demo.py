@@ -78,8 +78,9 @@ def budget_values(model: str, s: dict) -> dict:
             **({"loss.warmup_model": warm_model} if warm_model else {})}
 
 
-def demo_plan(s: dict) -> list[tuple[str, dict]]:
-    """The stages to run, in order, each with its manifest values (dotted keys)."""
+def demo_plan(s: dict, workdir: Path | None = None) -> list[tuple[str, dict]]:
+    """The stages to run, in order, each with its manifest values (dotted keys); ``s["detections"]``
+    (a folder relative to the work directory ``workdir``) is scored by every evaluation."""
     classes = list(s["classes"])
     if s.get("dataset") == "objectnet3d":
         plan: list[tuple[str, dict]] = [
@@ -122,10 +123,14 @@ def demo_plan(s: dict) -> list[tuple[str, dict]]:
             values.update({"loss.k": s["k"], "data.dictionary": "dictionary.h5"})
         plan.append(("train", values))
         runs.append(model)
-    # a data set of its own is scored on every crop of its test split (s["test_set"])
+    # a data set of its own is scored on its own test set (s["test_set"]), and with the
+    # detections synth wrote (s["detections"]) where it names them
     test_set = {"test_set": s["test_set"]} if "test_set" in s else {}
+    detections = {}
+    if s.get("detections"):
+        detections = {"detections.path": str((Path(workdir or ".") / s["detections"]).absolute())}
     for name in runs:
-        plan.append(("evaluate", {"run": f"{name}-axis-angle", **test_set}))
+        plan.append(("evaluate", {"run": f"{name}-axis-angle", **test_set, **detections}))
     plan.append(("report", {"runs": [f"{name}-axis-angle" for name in runs], **test_set}))
     return plan
 
@@ -151,7 +156,7 @@ def run_demo(workdir: Path, quick: bool, runner: Runner, log, force: bool = Fals
              manifest_file: Path | None = None, dataset: str = "pascal3d") -> Path:
     settings = demo_settings(quick, manifest_file, dataset)
     check_settings(settings, manifest_file or demo_file(dataset))
-    plan = demo_plan(settings)
+    plan = demo_plan(settings, workdir)
     start = time.monotonic()
     # the trainings read only the data stages' outputs: side by side, one a worker process (each
     # with the manifest's torch threads, so the bytes are those of one after another), all of

@@ -115,6 +115,8 @@ def read_objects(path: Path) -> dict:
             out[name] = g[name][()].astype(bool) if name in g else np.zeros(len(out["class"]), bool)
         if "has_keypoints" in g:  # absent from files of an older posepipe (test_sets.select says so)
             out["has_keypoints"] = g["has_keypoints"][()].astype(bool)
+        if "viewpoint_annotated" in g:  # ObjectNet3D's: a viewpoint in the record (fine or coarse angles)
+            out["viewpoint_annotated"] = g["viewpoint_annotated"][()].astype(bool)
         out["root"] = recorded_root(path, fh, must_exist=False)
         out["protocol"] = _protocol(fh.attrs.get("splits"))
         out["dataset"] = dataset_record(fh.attrs)
@@ -423,6 +425,162 @@ def evaluate_detections(config: EvaluateConfig, paths: dict, objects: dict, runn
                "ground_truth": {c: gt.count(c) for c in class_order(det.classes)},
                "per_convention": _score_detections(list(spec.avp_bins), det, match, gt, objects, poses, scored_rows,
                                                    config.conventions, det_rank, config.error)}
+    return DetectionEvaluation(section, det, match, gt, poses)
+
+
+# --------------------------------------------------------------------------- ObjectNet3D toolbox detections
+
+TOOLBOX_METRICS = ("AP", "AP_view", "AVP", "AVS")
+
+
+def _listed_images(objects: dict, split: str) -> list[str]:
+    """The image ids of the list file the prepare protocol names as split ``split`` (``test``:
+    ``Image_sets/val.txt``) where it is one list and exists under the recorded root, else none:
+    images without objects of the prepared classes are images the toolbox evaluates too."""
+    from posepipe.objectnet3d.layout import read_id_list
+
+    listed = str((objects.get("protocol") or {}).get(split, ""))
+    root = objects.get("root")
+    if root is None or not listed.startswith("Image_sets/") or " " in listed:
+        return []
+    path = Path(root) / listed
+    return read_id_list(path) if path.is_file() else []
+
+
+def toolbox_truth(objects: dict, split: str) -> dict[str, list]:
+    """Every image of split ``split`` -> its objects as the toolbox reads them
+    (:class:`posepipe.evaluation.objectnet3d.TruthObject`, in annotations.h5 order: the records'
+    order): every object counts (no flag is read), its viewpoint where the record has one
+    (``viewpoint_annotated``: fine or coarse angles), else None."""
+    from posepipe.evaluation.objectnet3d import TruthObject
+
+    rows = np.flatnonzero(objects["split"] == split)
+    annotated = objects.get("viewpoint_annotated", objects["has_viewpoint"])
+    truth: dict[str, list] = {image: [] for image in _listed_images(objects, split)}
+    for r in rows:
+        view = None
+        if annotated[r]:
+            view = (float(objects["azimuth"][r]), float(objects["elevation"][r]), float(objects["theta"][r]))
+        truth.setdefault(Path(str(objects["image"][r])).stem, []).append(
+            TruthObject(str(objects["class"][r]), tuple(float(v) for v in objects["bbox"][r]), view))
+    return truth
+
+
+def _toolbox_candidates(det, truth: dict, iou: float) -> np.ndarray:
+    """The detections that overlap an object of their class in their image by at least ``iou``:
+    every detection the toolbox can count as a true positive (the ones a run predicts)."""
+    keep = np.zeros(len(det), dtype=bool)
+    for k in range(len(det)):
+        boxes = [o.bbox for o in truth.get(str(det.image[k]), ()) if o.cls == det.cls[k]]
+        if boxes:
+            keep[k] = float(np.max(detmod.box_overlap(np.asarray(boxes), det.bbox[k]))) >= iou
+    return keep
+
+
+def _toolbox_poses(config: EvaluateConfig, paths, runner, predictors, det, truth, objects) -> list[dict]:
+    """Per trial the predicted poses of every detection row (NaN where not predicted): a run's
+    predictors on the boxes cut from the source images (the candidates of true positives), else
+    the file's own angles."""
+    if not predictors:
+        return [so3.angles_to_both(det.azimuth, det.elevation, det.theta)]
+    if objects["root"] is None:
+        raise InputError("annotations.h5 has no attribute 'root' (the dataset folder)", path=paths["annotations"])
+    recorded_root(paths["annotations"])  # one line naming the root when it is gone
+    from posepipe.objectnet3d.layout import image_path
+
+    candidates = np.flatnonzero(_toolbox_candidates(det, truth, config.detections.iou))
+    sizes = {}
+    for r in np.flatnonzero(objects["split"] == config.split):
+        stem = Path(str(objects["image"][r])).stem
+        if stem not in sizes and "width" in objects and np.isfinite(objects["width"][r]):
+            sizes[stem] = (str(objects["image"][r]), (int(objects["width"][r]), int(objects["height"][r])))
+    by_image: dict[str, list[int]] = {}
+    for pos in candidates:
+        by_image.setdefault(str(det.image[pos]), []).append(int(pos))
+    size = int(predictors[0].image_size)
+    items, members = [], []
+    for image, positions in by_image.items():
+        rel, expected = sizes.get(image, (image_path(image), None))
+        items.append((str(objects["root"] / rel), det.bbox[positions], size, config.detections.crop_mode, expected))
+        members.append(np.asarray(positions))
+    crops = runner.map(_crop_image_boxes, items, desc="cropping detections", unit="image")
+    batches = ((positions, images, [str(c) for c in det.cls[positions]]) for images, positions in zip(crops, members))
+    return [dict(b.data) for b in predict_all(predictors, batches, config.batch_size, len(det))]
+
+
+def _toolbox_trial(truth: dict, det, pose: dict, iou: float) -> dict:
+    """One trial's toolbox scores per class of ``det.classes`` and their mean (None for NaN)."""
+    from posepipe.evaluation.objectnet3d import ClassDetections, toolbox_scores
+
+    angles = np.stack([pose[k] for k in ANGLE_KEYS], axis=1)
+    by_class = {}
+    for cls in det.classes:
+        sel = np.flatnonzero(det.cls == cls)
+        by_class[cls] = ClassDetections([str(v) for v in det.image[sel]], det.bbox[sel], det.score[sel], angles[sel])
+    scores = toolbox_scores(truth, det.classes, by_class, iou)
+    per_class = {c: {k: (detmod.finite_or_none(v) if isinstance(v, float) else v) for k, v in e.items()}
+                 for c, e in scores["per_class"].items()}
+    return {"per_class": per_class, "mean": {m: detmod.finite_or_none(v) for m, v in scores["mean"].items()}}
+
+
+def _classes_predicted(det: detmod.Detections, known: set[str], log: Callable[[str], None]) -> detmod.Detections:
+    """``det`` without the classes the run does not predict (their viewpoints cannot be scored)."""
+    skipped = [c for c in det.classes if c not in known]
+    if not skipped:
+        return det
+    log(f"the run does not predict {', '.join(skipped)}: its detections are not scored")
+    keep = np.isin(det.cls, sorted(known))
+    return detmod.Detections(image=det.image[keep], cls=det.cls[keep], bbox=det.bbox[keep], score=det.score[keep],
+                             classes=[c for c in det.classes if c in known], azimuth=det.azimuth[keep],
+                             elevation=det.elevation[keep], theta=det.theta[keep])
+
+
+def evaluate_toolbox_detections(config: EvaluateConfig, paths: dict, objects: dict, runner,
+                                log: Callable[[str], None], predictors=()) -> DetectionEvaluation:
+    """Score the ObjectNet3D toolbox's detection results ``paths["detections"]``
+    (:mod:`posepipe.objectnet3d.detections`) on ``config.split`` as its
+    ``VOCevaldetview_validation.m`` does (:mod:`posepipe.evaluation.objectnet3d`: AP, AP_view,
+    AVP, AVS per class, their mean), with the poses of a run's ``predictors`` on the detected
+    boxes when given, else with the file's own viewpoints. The toolbox's rotation is the camera
+    convention's: the section has that convention alone."""
+    from posepipe.objectnet3d.detections import FORMAT, read_toolbox_detections
+
+    path = Path(paths["detections"])
+    known = class_order(set(objects["class"].tolist()), tuple(objects.get("dataset", {}).get("dataset_classes", ())))
+    det = read_toolbox_detections(path, known)
+    absent = [c for c in known if c not in det.classes]
+    if absent:
+        log(f"no detections file for {', '.join(absent)}: not evaluated")
+    if predictors:
+        det = _classes_predicted(det, _known_classes(list(predictors)), log)
+    truth = toolbox_truth(objects, config.split)
+    unknown = sorted(set(det.image.tolist()) - set(truth))
+    if unknown:
+        cls = str(det.cls[int(np.flatnonzero(det.image == unknown[0])[0])])
+        raise InputError(f"{len(unknown)} detected image(s) are not images of split {config.split!r}, the first "
+                         f"{unknown[0]!r}", path=path / f"detections_{cls}.txt" if path.is_dir() else path,
+                         hint="image ids of Image_sets/val.txt without .JPEG (the toolbox's evaluation list)")
+    poses = _toolbox_poses(config, paths, runner, list(predictors), det, truth, objects)
+    iou = config.detections.iou
+    trials = [_toolbox_trial(truth, det, pose, iou) for pose in poses]
+    classes = list(det.classes)
+    agg = M.aggregate_trials(trials, metrics=TOOLBOX_METRICS) if classes else {"per_class": {}, "mean": {}}
+    for cls, entry in agg["per_class"].items():
+        entry.pop("n", None)
+        for count in ("objects", "objects_with_viewpoint"):
+            entry[count] = trials[0]["per_class"][cls][count]
+        entry["n_detections"] = trials[0]["per_class"][cls]["detections"]
+    in_split = np.flatnonzero(objects["split"] == config.split)
+    stems = np.asarray([Path(p).stem for p in objects["image"][in_split]], dtype=object)
+    gt = detmod.ground_truth(stems, objects["class"][in_split], objects["bbox"][in_split],
+                             np.zeros(len(in_split), dtype=bool), in_split)
+    match = detmod.match_detections(det, gt, iou)
+    section = {"format": FORMAT, "path": str(path), "iou": iou, "detections": len(det),
+               "poses": "run" if predictors else "file",
+               "true_positives": int(match.true_positive.sum()),
+               "ground_truth": {c: agg["per_class"][c]["objects"] for c in classes},
+               "per_convention": {"camera": {"trials": trials, "per_class": agg["per_class"], "mean": agg["mean"],
+                                             "metrics": list(TOOLBOX_METRICS)}}}
     return DetectionEvaluation(section, det, match, gt, poses)
 
 

@@ -42,6 +42,8 @@ class TestSet:
     exclude: tuple[str, ...] = ()
     keypoints: bool = False
     not_elevation: float | None = None
+    dataset: str = ""  # "" for Pascal3D+'s sets, else the data set annotations.h5 must record (objectnet3d)
+    protocol_list: str = ""  # the data set's sets: the list file the split must be drawn from
 
     @property
     def is_filter(self) -> bool:
@@ -55,6 +57,7 @@ class TestSet:
 
 
 DEFAULT = "voc12val-easy"
+OBJECTNET3D_DEFAULT = "objectnet3d-val"  # the default on an ObjectNet3D work directory
 TEST_SETS = {t.name: t for t in (
     TestSet("voc12val-easy", "Pascal VOC 2012 val, neither truncated, occluded nor difficult (the paper's, "
             "Tulsiani & Malik's, Render-for-CNN's)", "pascal:val", FLAGS),
@@ -66,6 +69,9 @@ TEST_SETS = {t.name: t for t in (
             "test images)", "imagenet:val", FLAGS),
     TestSet("posecontrast", "Pascal VOC 2012 val, neither truncated, occluded nor difficult, with keypoints, "
             "elevation not 90 (PoseContrast's)", "pascal:val", FLAGS, keypoints=True, not_elevation=90.0),
+    TestSet(OBJECTNET3D_DEFAULT, "ObjectNet3D val (Image_sets/val.txt), every object with a 3D viewpoint, "
+            "truncated, occluded and difficult ones too (the toolbox's evaluation reads no flag)",
+            "imagenet:val", dataset="objectnet3d", protocol_list="Image_sets/val.txt"),
     TestSet("all-crops", "every crop of the split in crops.h5, as the crop stage selected them (no test-set "
             "filter)"),
 )}
@@ -114,6 +120,8 @@ def select(spec: TestSet, objects: dict, split: str) -> np.ndarray:
     if not spec.is_filter:
         raise ValueError("all-crops selects crops, not annotation rows")
     dataset = (objects.get("dataset") or {}).get("dataset")
+    if spec.dataset:
+        return _select_listed(spec, objects, split, dataset)
     if dataset is not None:  # the named sets are drawn from Pascal3D+'s lists
         raise InputError(f"test set {spec.name} is one of Pascal3D+'s; annotations.h5 holds {dataset}",
                          hint=f"--test-set all-crops scores every crop of split {split!r} (prepare {dataset} puts "
@@ -135,6 +143,25 @@ def select(spec: TestSet, objects: dict, split: str) -> np.ndarray:
     return np.flatnonzero(keep)
 
 
+def _select_listed(spec: TestSet, objects: dict, split: str, dataset: str | None) -> np.ndarray:
+    """A data set's own test set: the objects of ``split`` with a 3D viewpoint, where the
+    protocol draws ``split`` from the set's list alone."""
+    if dataset != spec.dataset:
+        pascal = ", ".join(n for n, t in TEST_SETS.items() if not t.dataset)
+        raise InputError(f"test set {spec.name} is {spec.dataset}'s; annotations.h5 holds {dataset or 'Pascal3D+'}",
+                         hint=f"one of {pascal}")
+    protocol = objects.get("protocol")
+    held = None if protocol is None else str(protocol.get(split, ""))
+    if held != spec.protocol_list:
+        holder = [s for s, v in sorted((protocol or {}).items()) if str(v) == spec.protocol_list]
+        raise InputError(f"test set {spec.name} is drawn from {spec.protocol_list}, which split {split!r} does not "
+                         f"hold ({held or 'no such split'})",
+                         hint=f"evaluate --split {holder[0]}" if holder else
+                         f"prepare with {spec.protocol_list[len('Image_sets/'):-4]} as the test list, or "
+                         f"--test-set all-crops for every crop of split {split!r}")
+    return np.flatnonzero((objects["split"] == split) & objects["has_viewpoint"])
+
+
 def record(spec: TestSet, classes) -> dict:
     """``metrics.json``'s ``test_set``: its name, definition, the number of objects scored and
     their count per class (in the release's class order)."""
@@ -145,9 +172,10 @@ def record(spec: TestSet, classes) -> dict:
 
 def folder_name(split: str, test_set: str, error: str) -> str:
     """The evaluation's folder under ``evaluations/<name>/``: the split for the default test set
-    and the geodesic error (``test``), else the split, the test set and the evaluator joined by
-    ``-`` (``test-posecontrast``, ``test-spectral-norm``)."""
-    parts = [split] + ([test_set] if test_set != DEFAULT else []) + ([error] if error != "geodesic" else [])
+    (Pascal3D+'s or ObjectNet3D's) and the geodesic error (``test``), else the split, the test set
+    and the evaluator joined by ``-`` (``test-posecontrast``, ``test-spectral-norm``)."""
+    default = test_set in (DEFAULT, OBJECTNET3D_DEFAULT)
+    parts = [split] + ([] if default else [test_set]) + ([error] if error != "geodesic" else [])
     return "-".join(parts)
 
 

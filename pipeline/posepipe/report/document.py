@@ -164,7 +164,9 @@ def build_report(config: ReportConfig, evaluations: list[Evaluation], paths: dic
     """Every section of the report, in order."""
     report = Report(evaluations)
     present = [c for c in config.conventions if any(e.block(c) for e in evaluations)]
-    report.add(Text(f"{len(evaluations)} evaluation(s) of split {config.split!r}, test set {config.test_set} "
+    recorded = {(e.metrics.get("test_set") or {}).get("name") for e in evaluations}
+    test_set = recorded.pop() if len(recorded) == 1 and None not in recorded else config.test_set
+    report.add(Text(f"{len(evaluations)} evaluation(s) of split {config.split!r}, test set {test_set} "
                     f"({config.error} error): "
                     + ", ".join(e.label for e in evaluations)
                     + ". Our numbers are measured on this work directory's data; the paper's numbers "

@@ -605,6 +605,11 @@ def ablation_table(factor: str, evaluations: list[Evaluation], convention: str, 
 
 # --------------------------------------------------------------------------- detections
 
+TOOLBOX_NOTE = ("AP, AP_view, AVP (geodesic < pi/6) and AVS (viewpoint similarity) as the ObjectNet3D toolbox's "
+                "VOCevaldetview_validation.m computes them (fractions): every object of the class counts for AP, those "
+                "with a viewpoint for the others; the toolbox's rotation is the camera convention's.")
+
+
 def detection_table(evaluation: Evaluation, convention: str) -> Table | None:
     det = evaluation.metrics.get("detection")
     if not det:
@@ -617,8 +622,9 @@ def detection_table(evaluation: Evaluation, convention: str) -> Table | None:
                         f"{det['iou']}; {convention} convention; mean ± std over trials)",
                   header=["metric"] + [short_name(c) for c in classes] + ["mean"],
                   class_columns=(1, 1 + len(classes)),
-                  note="AP, ARP and AVP as the Pascal3D+ toolkit computes them (fractions); %Detected: the "
-                       "ground-truth-box objects a true positive took; %Correct and MedErr (degrees) over those.")
+                  note=TOOLBOX_NOTE if det["format"] == "objectnet3d" else
+                  "AP, ARP and AVP as the Pascal3D+ toolkit computes them (fractions); %Detected: the "
+                  "ground-truth-box objects a true positive took; %Correct and MedErr (degrees) over those.")
     for name in block.get("metrics", []):
         digits = 1 if name == MEDERR else 3
         cells = [name] + [fmt_stat(block["per_class"][c].get(name), digits) for c in classes]

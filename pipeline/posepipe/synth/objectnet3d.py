@@ -104,6 +104,10 @@ class MadeImage:
     classes: tuple[str, ...]
     kinds: tuple[str, ...]  # per object: fine, tool, none, zero-distance
     v73: bool
+    # per object: its box (x1 y1 x2 y2, 1-based) and the pose it was rendered with (azimuth,
+    # elevation, theta in degrees): what the synthetic detector of detection_rows starts from
+    boxes: tuple[tuple[float, ...], ...] = ()
+    poses: tuple[tuple[float, float, float], ...] = ()
 
 
 @lru_cache(maxsize=64)
@@ -192,7 +196,7 @@ def make_image(item: ImageItem) -> MadeImage:
     for k, p in enumerate(placed):
         image[owner == k] = p[4].color[owner == k]
     pixels = finish_image(image, rng)
-    objects, kinds = [], []
+    objects, kinds, poses = [], [], []
     for k, (cls, mi, model, vp, rendered) in enumerate(placed):
         rows, cols = np.nonzero(owner == k)
         if len(rows) == 0:
@@ -210,12 +214,53 @@ def make_image(item: ImageItem) -> MadeImage:
         obj["shapenet"] = shapenet
         objects.append(obj)
         kinds.append(kind)
+        poses.append((float(vp.azimuth), float(vp.elevation), float(vp.theta)))
     v73 = bool(rng.uniform() < s.v73_fraction)
     record = record_value(item.name + ".JPEG", width, height, objects)
     files = {image_path(item.name): encode_jpeg(pixels, s.jpeg_quality),
              annotation_path(item.name): record_bytes(record, v73)}
     return MadeImage(files=files, name=item.name, split=_split(rng, s), classes=tuple(o["class"] for o in objects),
-                     kinds=tuple(kinds), v73=v73)
+                     kinds=tuple(kinds), v73=v73, boxes=tuple(tuple(float(v) for v in o["bbox"]) for o in objects),
+                     poses=tuple(poses))
+
+
+DETECTIONS = "detections"  # the synthetic detector's results in the release folder (not a folder of the real one)
+DETECTED_SPLIT = "val"  # the toolbox evaluates Image_sets/val.txt
+
+
+def detection_rows(classes: tuple[str, ...], made: list[MadeImage], seed: int) -> dict[str, list[tuple]]:
+    """A synthetic detector's results on the ``val`` images, per class: ``(image id, x1, y1, x2,
+    y2, score, azimuth, elevation, theta)`` with angles in degrees. Most objects are found once
+    (box jittered by a few percent of its size, the rendered pose with a small or a large error),
+    some twice (a duplicate), some not at all; each image gets a few false positives of random
+    classes. Seeded by (seed, image index): the same images give the same rows."""
+    rows: dict[str, list[tuple]] = {c: [] for c in classes}
+    for index, m in enumerate(made):
+        if m.split != DETECTED_SPLIT:
+            continue
+        rng = np.random.default_rng([seed, index, 7])
+        for cls, box, pose in zip(m.classes, m.boxes, m.poses):
+            if rng.uniform() < 0.1:
+                continue  # missed
+            for copy in range(1 + int(rng.uniform() < 0.15)):
+                x1, y1, x2, y2 = box
+                w, h = x2 - x1 + 1, y2 - y1 + 1
+                j = rng.normal(0, 0.04, size=4) * np.array([w, h, w, h])
+                jittered = (x1 + j[0], y1 + j[1], max(x1 + j[0], x2 + j[2]), max(y1 + j[1], y2 + j[3]))
+                spread = 6.0 if rng.uniform() < 0.7 else 60.0
+                angles = (pose[0] + rng.normal(0, spread), pose[1] + rng.normal(0, spread / 3),
+                          pose[2] + rng.normal(0, spread / 4))
+                score = float(rng.uniform(0.4, 1.0)) * (0.5 if copy else 1.0)
+                rows[cls].append((m.name, *jittered, score, *angles))
+        width = max(b[2] for b in m.boxes) if m.boxes else 200.0
+        height = max(b[3] for b in m.boxes) if m.boxes else 200.0
+        for _ in range(int(rng.integers(0, 3))):
+            x1, y1 = float(rng.uniform(1, width * 0.7)), float(rng.uniform(1, height * 0.7))
+            side = float(rng.uniform(10, max(11.0, 0.3 * min(width, height))))
+            cls = str(rng.choice(classes))
+            rows[cls].append((m.name, x1, y1, x1 + side, y1 + side, float(rng.uniform(0.0, 0.7)),
+                              float(rng.uniform(0, 360)), float(rng.uniform(-10, 40)), 0.0))
+    return rows
 
 
 def record_value(filename: str, width: int, height: int, objects: list[dict]) -> dict:
