@@ -294,10 +294,43 @@ def produced_for(stage: Stage, values: dict, workdir: Path) -> list:
     return [(producer, reader) for producer in producers.values()]
 
 
-def status_of(stage: Stage, plan, workdir: Path, digests) -> tuple[str, str]:
+# the stages that read or write one data set's release alone; the others run on either
+DATASET_STAGES = {"pascal3d": ("synth-pascal3d", "prepare-pascal3d"),
+                  "objectnet3d": ("synth-objectnet3d", "prepare-objectnet3d")}
+
+
+def workdir_dataset(workdir: Path) -> str | None:
+    """The data set of a work directory: the ``dataset`` attribute of its ``annotations.h5``
+    (``objectnet3d``), ``pascal3d`` where the file names none, None where there is no readable
+    file (yet)."""
+    import h5py
+
+    path = Path(workdir) / "annotations.h5"
+    if not path.is_file():
+        return None
+    try:
+        with h5py.File(path, "r") as fh:
+            value = fh.attrs.get("dataset")
+    except OSError:
+        return None  # status reports the damaged file on its own row
+    if value is None:
+        return "pascal3d"
+    return value.decode() if isinstance(value, bytes) else str(value)
+
+
+def redo_command(entry: registry.Entry, dataset: str | None) -> str:
+    """The command that would remake an output with the defaults: ``posepipe run`` for a stage of
+    the chain it runs (Pascal3D+'s), else the stage's own command (``posepipe crop``)."""
+    if entry.in_chain and dataset in (None, "pascal3d"):
+        return "posepipe run"
+    return " ".join(["posepipe", *entry.command])
+
+
+def status_of(stage: Stage, plan, workdir: Path, digests, redo: str = "posepipe run") -> tuple[str, str]:
     """State and reasons of one output. An output made with other manifest keys than the defaults
     (by flags, --manifest or the demo) is up to date if its own recorded manifest still gives the
-    same key; the keys that differ from the defaults are named."""
+    same key; the keys that differ from the defaults are named, with the command ``redo`` that
+    would remake it with the defaults."""
     from posepipe.core.executor import plan_stage
 
     if plan.up_to_date or plan.stamp is None:
@@ -310,7 +343,7 @@ def status_of(stage: Stage, plan, workdir: Path, digests) -> tuple[str, str]:
         return "stale", "; ".join(plan.reasons)
     keyed = [r.subject for r in plan.reasons if r.kind == "changed-key"]
     if own.up_to_date:
-        return "up to date", (f"made with non-default {', '.join(keyed)} (`posepipe run` would redo it)"
+        return "up to date", (f"made with non-default {', '.join(keyed)} (`{redo}` would redo it)"
                               if keyed else "")
     return "stale", "; ".join(own.reasons)
 
@@ -394,8 +427,14 @@ def status_command(workdir, verbose):
             for values in instances[stage.name]:  # the inputs other stages make for these outputs
                 for producer, reader in produced_for(stage, values[0], workdir):
                     made.setdefault(producer.stage, []).append((producer.values, reader))
+        dataset = workdir_dataset(workdir)
         for entry, stage in stages:
             label = " ".join(entry.command)
+            other = [d for d, names in DATASET_STAGES.items() if dataset and stage.name in names and d != dataset]
+            if other:
+                rows.append((label, "-", "other data set",
+                             f"annotations.h5 holds {dataset}, not {other[0]} (a work directory holds one)"))
+                continue
             todo = made.get(stage.name, []) + instances[stage.name]
             if not todo:
                 rows.append((label, "-", "no runs yet", ""))
@@ -411,7 +450,7 @@ def status_command(workdir, verbose):
                     entry_of[2].append(reader)
             for plan, values, readers in planned.values():
                 try:
-                    state, why = status_of(stage, plan, workdir, digests)
+                    state, why = status_of(stage, plan, workdir, digests, redo_command(entry, dataset))
                     if stage.progress is not None and state != "up to date":
                         why = "; ".join(part for part in (why, _interrupted(stage, plan, workdir)) if part)
                 except PosepipeError as exc:
@@ -487,7 +526,8 @@ def demo_command(ctx, quick, dataset, **common):
     Rerunning does nothing (every stage is cached). --manifest FILE overrides keys of the
     [full] / [quick] tables of manifests/demo.toml (manifests/demo_objectnet3d.toml with
     --dataset objectnet3d: synth objectnet3d and prepare objectnet3d first, 5 classes, evaluated
-    on every crop of its test split).
+    on its own test set objectnet3d-val, with the toolbox's AP / AVP / AVS of the synthetic
+    detections synth writes).
 
     \b
     Examples:
