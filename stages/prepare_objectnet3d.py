@@ -19,10 +19,15 @@ from posepipe.core.stage import Check, Option, Stage
 from posepipe.core.tables import text_table
 from posepipe.io import contracts as C
 from posepipe.io.h5 import stored_root
-from posepipe.objectnet3d.annotations import plan_records, read_record_objects, write_objectnet3d_annotations
+from posepipe.objectnet3d.annotations import (
+    object_columns,
+    plan_records,
+    read_record_objects,
+    write_objectnet3d_annotations,
+)
 from posepipe.objectnet3d.layout import ANNOTATIONS, CLASSES_FILE, check_classes, read_classes, split_list_path
 from posepipe.objectnet3d.splits import SplitRule, build_global_splits
-from posepipe.pascal3d.annotations import collect_rows
+from posepipe.pascal3d.annotations import ObjectColumns, collect_rows
 
 SPLITS = ("train", "val", "test")
 
@@ -56,9 +61,10 @@ def _parse_classes(text: str) -> list[str]:
     return [] if text.strip().lower() in ("", "all") else [c.strip() for c in text.split(",") if c.strip()]
 
 
-def _table(rows: list[dict], classes: list[str]) -> str:
-    counts = Counter((r["class"], r["split"] or "none") for r in rows)
-    columns = list(SPLITS) + (["none"] if any(r["split"] == "" for r in rows) else [])
+def _table(rows: ObjectColumns, classes: list[str]) -> str:
+    splits = rows.strings("split")
+    counts = Counter((c, s or "none") for c, s in zip(rows.strings("class"), splits))
+    columns = list(SPLITS) + (["none"] if "" in splits else [])
     lines = []
     for cls in classes:
         values = [counts[(cls, c)] for c in columns]
@@ -93,11 +99,12 @@ def run(manifest: dict, inputs) -> dict:
         raise InputError("no annotation files (Annotations/<id>.mat)", path=root / ANNOTATIONS,
                          hint="check --root; `posepipe synth objectnet3d` writes a synthetic release")
     results = inputs.runner.map(read_record_objects, items, desc="reading records", unit="record")
-    collected = collect_rows(results, root, table, strict, inputs.log, notes)
-    rows = collected.rows
-    if not rows:
+    rows = object_columns()
+    collected = collect_rows(results, root, table, strict, inputs.log, notes, into=rows)
+    if not len(rows):
         raise InputError("no objects of the selected classes in any readable record", path=root / ANNOTATIONS)
-    present = [c for c in classes if any(r["class"] == c for r in rows)]
+    held = set(rows.strings("class"))
+    present = [c for c in classes if c in held]
     write_objectnet3d_annotations(inputs.output, rows, root, present, strict, inputs.log, notes, {
         "root": stored_root(root, inputs.workdir), "classes": json.dumps(present),
         "splits": json.dumps(rule.describe(), sort_keys=True), "dataset_classes": json.dumps(list(known))})

@@ -8,7 +8,8 @@ attributes ``dataset`` ("objectnet3d") and ``dataset_classes`` (the release's cl
 
 :func:`plan_records` lists ``Annotations/*.mat``; :func:`read_record_objects` parses one record
 and its image header into rows (in worker processes); the rows are gathered by
-:func:`posepipe.pascal3d.annotations.collect_rows` with :class:`~posepipe.objectnet3d.splits.GlobalSplits`;
+:func:`posepipe.pascal3d.annotations.collect_rows` with :class:`~posepipe.objectnet3d.splits.GlobalSplits`
+into compact columns (:func:`object_columns`: about the bytes of the output columns an object);
 :func:`write_objectnet3d_annotations` writes the file.
 
 Convention: angles in degrees (posepipe.objectnet3d.records); pixels 1-based in
@@ -28,7 +29,14 @@ import numpy as np
 from posepipe.core.errors import InputError
 from posepipe.io.h5 import write_strings
 from posepipe.objectnet3d.layout import ANNOTATIONS, DATASET, SOURCE, image_path
-from posepipe.pascal3d.annotations import RecordObjects, write_cad_models, write_object_columns
+from posepipe.pascal3d.annotations import (
+    BOOL_COLUMNS,
+    STRING_COLUMNS,
+    ObjectColumns,
+    RecordObjects,
+    write_cad_models,
+    write_object_columns,
+)
 
 EXTRA_STRING_COLUMNS = ("viewpoint_source", "shapenet_synset", "shapenet_models")
 EXTRA_BOOL_COLUMNS = ("viewpoint_annotated",)
@@ -130,21 +138,27 @@ def read_record_objects(item: RecordItem) -> RecordObjects:
     return out
 
 
-def write_objectnet3d_annotations(path: Path, rows: list[dict], root: Path, classes: list[str], strict: bool,
+def object_columns() -> ObjectColumns:
+    """The compact columns :func:`posepipe.pascal3d.annotations.collect_rows` gathers ObjectNet3D's
+    rows into: Pascal3D+'s and ObjectNet3D's own."""
+    return ObjectColumns(strings=STRING_COLUMNS + EXTRA_STRING_COLUMNS, bools=BOOL_COLUMNS + EXTRA_BOOL_COLUMNS)
+
+
+def write_objectnet3d_annotations(path: Path, rows: ObjectColumns, root: Path, classes: list[str], strict: bool,
                                   log: Callable[[str], None], notes: Counter, attrs: dict) -> None:
-    """Write ``annotations.h5``: the ``objects`` columns of ``rows`` (Pascal3D+'s and
-    ObjectNet3D's own), the CAD models of the ``classes`` that have objects, then the root
-    attributes ``attrs`` and ``dataset``."""
+    """Write ``annotations.h5``: the ``objects`` columns of ``rows`` (:func:`object_columns`:
+    Pascal3D+'s and ObjectNet3D's own), the CAD models of the ``classes`` that have objects, then
+    the root attributes ``attrs`` and ``dataset``."""
     from posepipe.objectnet3d.cad import cad_sources, load_cad_class
 
-    present = {r["class"] for r in rows}
+    present = set(rows.strings("class"))
     with h5py.File(path, "w", track_order=True) as fh:
         objects = fh.create_group("objects")
         write_object_columns(objects, rows)
         for name in EXTRA_STRING_COLUMNS:
-            write_strings(objects, name, [r[name] for r in rows])
+            write_strings(objects, name, rows.strings(name))
         for name in EXTRA_BOOL_COLUMNS:
-            objects.create_dataset(name, data=np.array([r[name] for r in rows], dtype=bool).reshape(len(rows)))
+            objects.create_dataset(name, data=rows.numbers(name).astype(bool).reshape(len(rows)))
         write_cad_models(fh.create_group("cad"), [c for c in classes if c in present],
                          lambda cls: cad_sources(root, cls), lambda cls: load_cad_class(root, cls), root / "CAD",
                          strict, log, notes)

@@ -12,8 +12,9 @@ Convention: angles in degrees; pixels 1-based in ``bbox``/``bbox_clipped``; ``ro
 
 from __future__ import annotations
 
+from array import array
 from collections import Counter
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -60,12 +61,80 @@ class RecordObjects:
     bad_boxes: list[str] = field(default_factory=list)
 
 
+BOX_COLUMNS = ("bbox", "bbox_clipped")
+_TYPECODES = {np.dtype(np.int32): "i", np.dtype(np.int8): "b", np.dtype(np.int64): "q"}
+
+
+class ObjectColumns:
+    """Rows of objects kept column by column in compact arrays: numbers in :class:`array.array`
+    (8 bytes a float, 4 an int32, 1 a flag), strings as UTF-8 bytes in one buffer with their end
+    offsets, so that collecting N objects costs about the bytes of their output columns, not a
+    dict of Python objects each. ``strings``, ``floats``, ``bools``, ``ints`` (name -> dtype) and
+    ``boxes`` (4 floats a row) name the columns; :meth:`append` takes a row dict with them."""
+
+    def __init__(self, strings: Sequence[str] = STRING_COLUMNS, floats: Sequence[str] = FLOAT_COLUMNS,
+                 bools: Sequence[str] = BOOL_COLUMNS, ints: dict | None = None, boxes: Sequence[str] = BOX_COLUMNS):
+        self._text = {n: bytearray() for n in strings}
+        self._ends = {n: array("q") for n in strings}
+        self._dtypes = {n: np.dtype(t) for n, t in (INT_COLUMNS if ints is None else ints).items()}
+        self._numbers = {n: array("d") for n in (*floats, *boxes)}
+        self._numbers.update({n: array("b") for n in bools})
+        self._numbers.update({n: array(_TYPECODES[t]) for n, t in self._dtypes.items()})
+        self._bools, self._boxes = tuple(bools), tuple(boxes)
+        self._floats = tuple(floats)
+        self._n = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def append(self, row: dict) -> None:
+        for name, text in self._text.items():
+            text += str(row[name]).encode()
+            self._ends[name].append(len(text))
+        for name in self._floats:
+            self._numbers[name].append(float(row[name]))
+        for name in self._boxes:
+            self._numbers[name].extend(float(v) for v in row[name])
+        for name in self._bools:
+            self._numbers[name].append(1 if row[name] else 0)
+        for name in self._dtypes:
+            self._numbers[name].append(int(row[name]))
+        self._n += 1
+
+    def strings(self, name: str) -> list[str]:
+        """Column ``name`` as a list of str (made on the call: one column at a time)."""
+        text, ends = self._text[name], self._ends[name]
+        starts = [0, *ends[:-1]] if len(ends) else []
+        return [text[a:b].decode() for a, b in zip(starts, ends)]
+
+    def numbers(self, name: str) -> np.ndarray:
+        """Numeric column ``name`` (N,) or a box column (N, 4), in its output dtype."""
+        values = np.frombuffer(self._numbers[name], dtype=self._numbers[name].typecode) if self._n else np.zeros(0)
+        if name in self._boxes:
+            return values.astype(np.float64).reshape(self._n, 4)
+        if name in self._bools:
+            return values.astype(bool).reshape(self._n)
+        return values.astype(self._dtypes.get(name, np.dtype(np.float64))).reshape(self._n)
+
+    def column(self, name: str):
+        return self.strings(name) if name in self._text else self.numbers(name)
+
+    def nbytes(self) -> int:
+        """The bytes the columns hold (their buffers' used part)."""
+        return (sum(len(t) for t in self._text.values()) + sum(a.itemsize * len(a) for a in self._ends.values())
+                + sum(a.itemsize * len(a) for a in self._numbers.values()))
+
+
+def _column(rows, name: str) -> list:
+    return rows.column(name) if isinstance(rows, ObjectColumns) else [r[name] for r in rows]
+
+
 @dataclass
 class Collected:
     """The rows of every readable record, in record order, what was left out and the number of
     unreadable records."""
 
-    rows: list[dict]
+    rows: list[dict] | ObjectColumns
     left_out: Counter
     skipped_records: int
 
@@ -167,11 +236,12 @@ def read_record_objects(item: RecordItem) -> RecordObjects:
 
 
 def collect_rows(results: Iterable[RecordObjects], root: Path, table: SplitTable, strict: bool,
-                 log: Callable[[str], None], notes: Counter) -> Collected:
+                 log: Callable[[str], None], notes: Counter, into: ObjectColumns | None = None) -> Collected:
     """Every readable record's rows in order, each with its split from ``table``; ``notes``
     gathers the records' noted facts. With ``strict`` the first unreadable record or image, or
-    empty box, raises its :class:`InputError`; otherwise it is logged as a warning and left out."""
-    rows: list[dict] = []
+    empty box, raises its :class:`InputError`; otherwise it is logged as a warning and left out.
+    ``into``: the rows go into those columns (kept compact) instead of a list of dicts."""
+    rows: list[dict] | ObjectColumns = [] if into is None else into
     left_out: Counter = Counter()
     skipped_records = 0
     for result in results:
@@ -195,24 +265,25 @@ def collect_rows(results: Iterable[RecordObjects], root: Path, table: SplitTable
         for row in result.rows:
             row["split"] = table.split_of(row["class"], row["source"], Path(row["record"]).stem)
             rows.append(row)
+        result.rows = []  # the record's dicts go now: only the columns stay
     return Collected(rows, left_out, skipped_records)
 
 
-def write_object_columns(group: h5py.Group, rows: list[dict]) -> None:
-    """The ``objects`` columns of docs/contracts.md ("annotations.h5") from ``rows``, and the
-    ``rotation`` of their angles (NaN angles give NaN rows)."""
+def write_object_columns(group: h5py.Group, rows: list[dict] | ObjectColumns) -> None:
+    """The ``objects`` columns of docs/contracts.md ("annotations.h5") from ``rows`` (dicts or
+    :class:`ObjectColumns`), and the ``rotation`` of their angles (NaN angles give NaN rows)."""
     n = len(rows)
     for name in STRING_COLUMNS:
-        write_strings(group, name, [r[name] for r in rows])
+        write_strings(group, name, _column(rows, name))
     for name in FLOAT_COLUMNS:
-        group.create_dataset(name, data=np.array([r[name] for r in rows], dtype=np.float64).reshape(n))
+        group.create_dataset(name, data=np.array(_column(rows, name), dtype=np.float64).reshape(n))
     for name in BOOL_COLUMNS:
-        group.create_dataset(name, data=np.array([r[name] for r in rows], dtype=bool).reshape(n))
+        group.create_dataset(name, data=np.array(_column(rows, name), dtype=bool).reshape(n))
     for name, dtype in INT_COLUMNS.items():
-        group.create_dataset(name, data=np.array([r[name] for r in rows], dtype=dtype).reshape(n))
-    for name in ("bbox", "bbox_clipped"):
-        group.create_dataset(name, data=np.array([r[name] for r in rows], dtype=np.float64).reshape(n, 4))
-    az, el, th = (np.array([r[k] for r in rows], dtype=np.float64).reshape(n) for k in ANGLE_KEYS)
+        group.create_dataset(name, data=np.array(_column(rows, name), dtype=dtype).reshape(n))
+    for name in BOX_COLUMNS:
+        group.create_dataset(name, data=np.array(_column(rows, name), dtype=np.float64).reshape(n, 4))
+    az, el, th = (np.array(_column(rows, k), dtype=np.float64).reshape(n) for k in ANGLE_KEYS)
     rotation = viewpoint_to_rotmat(az, el, th, "camera").reshape(n, 3, 3)  # NaN angles give NaN rows
     group.create_dataset("rotation", data=rotation)
 
