@@ -11,6 +11,7 @@ Convention: angles in degrees (Pascal3D+ azimuth, elevation, theta); ``rotation`
 from __future__ import annotations
 
 import json
+from array import array
 from pathlib import Path
 
 import cv2
@@ -24,7 +25,7 @@ from posepipe.io.image_stacks import CODECS
 from posepipe.jitter.grid import check_axis, grid_offsets, parse_grid
 from posepipe.jitter.homographies import SKIP_REASONS, VISIBLE_MODES, Guard
 from posepipe.jitter.preview import preview_grid
-from posepipe.jitter.selection import select_crops
+from posepipe.jitter.selection import Paired, select_crops
 from posepipe.jitter.validate import format_table, summarise, validate_item, validation_attrs, validation_jobs
 from posepipe.jitter.worker import JitterParams, jitter_item
 from posepipe.jitter.writer import JitterWriter
@@ -109,15 +110,15 @@ def run(manifest: dict, inputs) -> dict:
     inputs.log(f"jitter: {len(items)} crops x {per_object} samples"
                + (" (materialised)" if params.materialize else " (lazy: homographies only)"))
     skipped: dict[str, int] = {}
-    jittered = []  # items with at least one sample, for the validation
+    jittered = array("q")  # the positions of the items with at least one sample, for the validation
     with JitterWriter.create(inputs.output, params.size, params.materialize, params.codec) as writer:
-        for result in inputs.runner.map(jitter_item, [(params, item) for item in items], desc="jitter",
-                                        unit="object"):
+        for k, result in enumerate(inputs.runner.map(jitter_item, Paired(params, items), desc="jitter",
+                                                     unit="object")):
             writer.add(result)
             for reason, n in result.samples.skipped.items():
                 skipped[reason] = skipped.get(reason, 0) + n
             if len(result):
-                jittered.append(result.item)
+                jittered.append(k)
         writer.flush()
         if writer.count == 0:
             raise InputError(f"no sample could be made ({_skipped_text(skipped, selection.without_viewpoint)})",
@@ -132,7 +133,7 @@ def run(manifest: dict, inputs) -> dict:
                  f"{'materialised' if params.materialize else 'lazy'}, {params.size} px); skipped: "
                  f"{_skipped_text(skipped, selection.without_viewpoint)}"]
         if manifest["validate"]:
-            summary = validate(manifest["validation"], params, jittered, inputs.runner)
+            summary = validate(manifest["validation"], params, items.pick(jittered), inputs.runner)
             writer.set_attrs(validation_attrs(summary))
             lines.append(format_table(summary, params.size))
     return {"summary": "\n".join(lines)}

@@ -68,8 +68,10 @@ class Runner:
         then counts those (``total``: their sum by default). ``pre_dispatch``: the items sent
         to the pool ahead of the results taken (joblib's; ``"all"``: every item at once, so that a
         worker never waits for this process to send it the next one; for small items whose
-        results are small)."""
-        items = list(items)
+        results are small). A :class:`~collections.abc.Sequence` of items is read as it goes (one
+        whose items are made on demand stays lazy), any other iterable is listed first."""
+        if not isinstance(items, Sequence):
+            items = list(items)
         steps = [1] * len(items) if sizes is None else [int(n) for n in sizes]
         if len(steps) != len(items):
             raise ValueError(f"{len(steps)} sizes for {len(items)} items")
@@ -221,7 +223,7 @@ def _become_worker_of(parent_pid: int) -> None:
     threading.Thread(target=watch, name="posepipe-exit-with-parent", daemon=True).start()
 
 
-def check_picklable(fn: Callable, items: list) -> None:
+def check_picklable(fn: Callable, items: Sequence) -> None:
     """Raise :class:`InputError` naming the first work item (or the function) that cannot be pickled.
 
     Process and cluster backends send both to other processes; failing inside the pool gives

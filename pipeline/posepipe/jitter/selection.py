@@ -13,8 +13,10 @@ Convention: angles in degrees, bbox 1-based, homographies between 0-based pixels
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import overload
 
 import h5py
 import numpy as np
@@ -32,11 +34,57 @@ VIEWPOINT_COLUMNS = ANGLE_KEYS + ("distance", "focal", "viewport", "px", "py")  
 OBJECT_COLUMNS = ("image", "class") + VIEWPOINT_COLUMNS + ("cad_index", "width", "height")
 
 
+class WorkItems(Sequence):
+    """The work items of chosen crops, each made when it is asked for (from the crops' and
+    objects' columns), so that a selection of N crops holds N crop rows, not N items: the jitter
+    stage's memory stays bounded by the items in flight. Indexing and iteration give
+    :class:`~posepipe.jitter.worker.WorkItem`; :meth:`pick` a lazy sub-selection."""
+
+    def __init__(self, rows: np.ndarray, crops: _Crops, objects: _Objects):
+        self.rows = np.asarray(rows, dtype=np.int64)
+        self._crops, self._objects = crops, objects
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    @overload
+    def __getitem__(self, index: int) -> WorkItem: ...
+
+    @overload
+    def __getitem__(self, index: slice) -> WorkItems: ...
+
+    def __getitem__(self, index):
+        if isinstance(index, slice):
+            return WorkItems(self.rows[index], self._crops, self._objects)
+        crop = int(self.rows[index])
+        return _work_item(crop, int(self._crops.object[crop]), self._crops, self._objects)
+
+    def pick(self, positions) -> WorkItems:
+        """The items at ``positions`` (of this selection), lazily."""
+        return WorkItems(self.rows[np.asarray(positions, dtype=np.int64)], self._crops, self._objects)
+
+
+class Paired(Sequence):
+    """``(first, item)`` for each item of a :class:`WorkItems`, made when asked for (the jitter
+    workers' jobs)."""
+
+    def __init__(self, first, items: WorkItems):
+        self.first, self.items = first, items
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, index):
+        if isinstance(index, slice):
+            return Paired(self.first, self.items[index])
+        return self.first, self.items[index]
+
+
 @dataclass
 class Selection:
-    """The work items of the selected crops, and what was left out."""
+    """The work items of the selected crops (made on demand), and what was left out."""
 
-    items: list[WorkItem]
+    items: WorkItems
     crop_size: int
     root: Path | None
     without_viewpoint: int = 0
@@ -167,7 +215,7 @@ def select_crops(crops_path: Path, annotations_path: Path, splits=None, crop_row
     rows = _chosen_rows(crops, splits, crop_rows, crops_path, available)
     with C.open_input(annotations_path, "annotations", require=("objects/",)) as fh:
         objects = _read_objects(fh, annotations_path, crops.object[rows], need_images, crops_path)
-        items, without_viewpoint, checked = [], 0, {}
+        kept, without_viewpoint, checked = [], 0, {}
         for crop in rows.tolist():
             obj = int(crops.object[crop])
             if not _has_viewpoint(objects, obj):
@@ -180,9 +228,11 @@ def select_crops(crops_path: Path, annotations_path: Path, splits=None, crop_row
                 raise InputError(f"crop {crop} (object {obj}, {cls}) needs CAD model cad/{cls}/{cad_index}, "
                                  "which annotations.h5 does not have", path=annotations_path,
                                  hint=C.rerun_hint("annotations", suffix=" with the release's CAD folder"))
-            items.append(_work_item(crop, obj, crops, objects))
+            kept.append(crop)
+    items = WorkItems(np.asarray(kept, dtype=np.int64), crops, objects)
     if need_images:
-        for path in dict.fromkeys(item.image_path for item in items):
+        assert objects.root is not None
+        for path in dict.fromkeys(str(objects.root / objects.images[int(crops.object[c])]) for c in kept):
             if not Path(path).is_file():
                 raise InputError("source image not found", path=path,
                                  hint=f"annotations.h5 attr root is {objects.root}; is the dataset still there?")
