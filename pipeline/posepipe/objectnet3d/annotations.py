@@ -56,8 +56,9 @@ class RecordItem:
 def plan_records(root: Path, known: tuple[str, ...], selected: list[str]) -> list[RecordItem]:
     """Every ``Annotations/*.mat`` of the release, in path order."""
     folder = Path(root) / ANNOTATIONS
-    return [RecordItem(str(root), p.relative_to(root).as_posix(), known, tuple(selected))
-            for p in sorted(folder.glob("*.mat"))]
+    # one root string and one tuple of classes shared by every item: a record costs its path only
+    text, chosen = str(root), tuple(selected)
+    return [RecordItem(text, p.relative_to(root).as_posix(), known, chosen) for p in sorted(folder.glob("*.mat"))]
 
 
 def _row(obj, record, item: RecordItem, image_rel: str, width: int, height: int, out: RecordObjects) -> dict | None:
