@@ -31,10 +31,7 @@ import json
 import os
 import re
 import shutil
-import subprocess
 import sys
-import threading
-import time
 from pathlib import Path
 
 import record
@@ -49,49 +46,9 @@ SYNTH_MANIFEST = "image_min = 64\nimage_max = 96\nmodels_per_class = 3\njpeg_qua
 
 
 def measured(command: list[str], extra_pids=lambda: []) -> dict:
-    """Run ``command``: wall seconds, CPU seconds (it and its children, plus ``extra_pids``'
-    processes: the dask workers), peak resident memory of its tree plus those (MiB) and of its
-    main process."""
-    import psutil
-
-    extra = [psutil.Process(p) for p in extra_pids()]
-    extra_cpu = sum(sum(p.cpu_times()[:2]) for p in extra)
-    before = os.times()
-    start = time.perf_counter()
-    proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            env={**os.environ, "POSEPIPE_PROGRESS": "0"})
-    peak = {"tree": 0, "main": 0}
-
-    def rss(p) -> int:
-        try:
-            return p.memory_info().rss
-        except psutil.Error:
-            return 0
-
-    def sample() -> None:
-        try:
-            main = psutil.Process(proc.pid)
-            while proc.poll() is None:
-                own = rss(main)
-                peak["main"] = max(peak["main"], own)
-                total = own + sum(rss(c) for c in main.children(recursive=True)) + sum(rss(p) for p in extra)
-                peak["tree"] = max(peak["tree"], total)
-                time.sleep(0.05)
-        except psutil.Error:
-            pass
-
-    watcher = threading.Thread(target=sample, daemon=True)
-    watcher.start()
-    output = proc.communicate()[0].decode(errors="replace")
-    watcher.join()
-    wall = time.perf_counter() - start
-    after = os.times()
-    if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(command[3:])} failed:\n{output[-3000:]}")
-    cpu = (after.children_user - before.children_user) + (after.children_system - before.children_system)
-    cpu += sum(sum(p.cpu_times()[:2]) for p in extra) - extra_cpu
-    return {"wall": wall, "cpu": cpu, "tree_mib": peak["tree"] / 2**20, "main_mib": peak["main"] / 2**20,
-            "output": output}
+    """:func:`record.measured` without progress bars, naming the posepipe command on failure."""
+    return record.measured(command, env={"POSEPIPE_PROGRESS": "0"}, extra_pids=extra_pids,
+                           label=" ".join(["posepipe", *command[3:]]))
 
 
 def make_release(workdir: Path, images: int, jobs: int) -> Path:
@@ -122,14 +79,16 @@ def objects_of(work: Path) -> dict:
     return counts
 
 
-def chain(root: Path, work: Path, jobs: int, scheduler: str | None, extra_pids=lambda: []) -> tuple[dict, dict]:
-    """prepare objectnet3d, crop and jitter of the release ``root`` in a fresh work directory ``work``."""
+def chain(root: Path, work: Path, jobs: int, scheduler: str | None, extra_pids=lambda: [],
+          stages: tuple[str, ...] = STAGES) -> tuple[dict, dict]:
+    """``stages`` (prepare objectnet3d, crop and jitter) of the release ``root`` in a fresh work
+    directory ``work``."""
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
     backend = ["--backend", "dask", "--scheduler", scheduler] if scheduler else []
     common = ["--workdir", str(work), "--force", "--jobs", str(jobs)] + backend
     out = {}
-    for stage in STAGES:
+    for stage in stages:
         extra = ["--root", str(root)] if stage == "prepare objectnet3d" else []
         out[stage] = measured(POSEPIPE + stage.split() + common + extra, extra_pids)
         print(f"  {stage}: {out[stage]['wall']:.1f} s wall, {out[stage]['cpu']:.1f} s CPU, "
@@ -158,8 +117,27 @@ def imported(log: str, base: Path) -> dict:
     return {k: (v, objects_of(base / f"pass-{k}")) for k, v in found.items()}
 
 
-def sizes_of(work: Path) -> dict:
-    return {name: (work / name).stat().st_size / 2**20 for name in ("annotations.h5", "crops.h5", "jitter.h5")}
+def column_bytes(work: Path) -> float:
+    """The bytes of annotations.h5's ``objects`` columns an object: the numbers' bytes and the
+    strings' UTF-8 bytes (what a compact in-memory collection of them holds)."""
+    import h5py
+
+    with h5py.File(work / "annotations.h5", "r") as fh:
+        g = fh["objects"]
+        n = g["class"].shape[0]
+        total = 0
+        for name in g:
+            ds = g[name]
+            if ds.dtype.kind == "O":
+                total += sum(len(v) for v in ds[()])
+            else:
+                total += ds.dtype.itemsize * ds.size
+    return total / max(n, 1)
+
+
+def sizes_of(work: Path, stages: tuple[str, ...] = STAGES) -> dict:
+    names = ("annotations.h5", "crops.h5", "jitter.h5")[:len(stages)]
+    return {name: (work / name).stat().st_size / 2**20 for name in names}
 
 
 def main() -> None:
@@ -172,12 +150,18 @@ def main() -> None:
     parser.add_argument("--no-dask", action="store_true", help="leave the dask pass out")
     parser.add_argument("--passes", default="small,all,dask",
                         help="the passes to run now (comma-separated); the others are read from --saved")
+    parser.add_argument("--stages", default=",".join(STAGES),
+                        help="the first stages of the chain to run (comma-separated, in chain order; "
+                             "'prepare objectnet3d' alone measures prepare)")
     parser.add_argument("--saved", type=Path, default=None,
                         help="each finished pass is kept here (default DIR/passes.json) and not run again")
     parser.add_argument("--import-log", type=Path, default=None,
                         help="a log of this script's pass lines (a run stopped before its record): its passes "
                              "go into --saved, their counts read from their work directories")
     args = parser.parse_args()
+    stages = tuple(s for s in STAGES if s in [t.strip() for t in args.stages.split(",")])
+    if list(stages) != list(STAGES[:len(stages)]) or not stages:
+        parser.error(f"--stages: the first stages of {', '.join(STAGES)} (each needs the ones before)")
     base = args.workdir.absolute()
     saved_path = args.saved or base / "passes.json"
     root = make_release(base, args.images, args.jobs)
@@ -200,10 +184,10 @@ def main() -> None:
         save(name, result)
     if "small" in wanted:
         print("small (loky):", flush=True)
-        save("small", chain(small_root, base / "pass-small", args.jobs, None))
+        save("small", chain(small_root, base / "pass-small", args.jobs, None, stages=stages))
     if "all" in wanted:
         print("all (loky):", flush=True)
-        save("all", chain(root, base / "pass-all", args.jobs, None))
+        save("all", chain(root, base / "pass-all", args.jobs, None, stages=stages))
     if "dask" in wanted:
         import distributed
 
@@ -211,20 +195,21 @@ def main() -> None:
         with distributed.LocalCluster(n_workers=args.jobs, threads_per_worker=1, processes=True, host="127.0.0.1",
                                       dashboard_address=None) as cluster, distributed.Client(cluster) as client:
             pids = list(client.run(os.getpid).values())
-            save("dask", chain(root, base / "pass-dask", args.jobs, cluster.scheduler_address, lambda: pids))
+            save("dask", chain(root, base / "pass-dask", args.jobs, cluster.scheduler_address, lambda: pids,
+                               stages=stages))
     if "small" not in passes or "all" not in passes:
         print("the small and all passes are both needed for the table (run them, or give --import-log)")
         return
-    sizes = sizes_of(base / "pass-all")
+    sizes = sizes_of(base / "pass-all", stages)
     lines = [f"Synthetic ObjectNet3D release: {passes['all'][1]['objects']:,} objects in {args.images:,} images "
              f"(64-96 px), Pascal3D+'s 12 classes; --jobs {args.jobs}; load average at the end "
              f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (other work shared the machine).", ""]
     lines.append("| pass | stage | objects | wall s | CPU s | ms CPU an object | peak tree MiB | peak main MiB |")
     lines.append("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |")
-    for name, (stages, counts) in passes.items():
+    for name, (passed, counts) in passes.items():
         n = counts["objects"]
-        for stage in STAGES:
-            m = stages.get(stage)
+        for stage in stages:
+            m = passed.get(stage)
             if m is None:
                 lines.append(f"| {name} | {stage} | {n:,} | not finished in the time the run had | | | | |")
                 continue
@@ -232,6 +217,9 @@ def main() -> None:
                          f"{m['tree_mib']:.0f} | {m['main_mib']:.0f} |")
     lines += ["", "Crops: " + ", ".join(f"{k} {v:,}" for k, v in passes["all"][1].items() if v is not None)
               + "; files of the all pass: " + ", ".join(f"{k} {v:.0f} MiB" for k, v in sizes.items()), ""]
+    if stages == ("prepare objectnet3d",):
+        lines += [f"annotations.h5's objects columns: {column_bytes(base / 'pass-all'):.0f} bytes an object "
+                  "(numbers and the strings' UTF-8 bytes).", ""]
     small, full = passes["small"][0], passes["all"][0]
     a, b = passes["small"][1]["objects"], passes["all"][1]["objects"]
     lines.append(f"Projection for the real release ({REAL_OBJECTS:,} objects), from the two sizes ({a:,} and {b:,} "
@@ -240,7 +228,7 @@ def main() -> None:
     lines.append("| stage | main MiB per 1,000 objects | main MiB projected | tree MiB projected | "
                  "wall min projected (this machine) |")
     lines.append("| --- | ---: | ---: | ---: | ---: |")
-    for stage in STAGES:
+    for stage in stages:
         slope_main = (full[stage]["main_mib"] - small[stage]["main_mib"]) / (b - a)
         slope_tree = (full[stage]["tree_mib"] - small[stage]["tree_mib"]) / (b - a)
         main_real = full[stage]["main_mib"] + slope_main * (REAL_OBJECTS - b)
@@ -252,7 +240,8 @@ def main() -> None:
     text = "\n".join(lines)
     print("\n" + text)
     record.results(text)
-    record.note(f"load average at the end {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    record.note(f"load average at the end {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; stages measured: "
+                + ", ".join(stages))
 
 
 if __name__ == "__main__":

@@ -30,6 +30,7 @@ import re
 import shlex
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 from importlib import metadata
@@ -45,6 +46,7 @@ LIBRARIES = (("torch", ("torch",)), ("numpy", ("numpy",)), ("h5py", ("h5py",)),
              ("opencv", ("opencv-python-headless", "opencv-python", "opencv-contrib-python")),
              ("lz4", ("lz4",)))
 NOT_RECORDED = "not recorded"
+SAMPLE_SECONDS = 0.05  # how often measured() samples the resident memory
 _NAME = re.compile(r"^[a-z0-9][a-z0-9_-]*$")
 
 _current: Recording | None = None
@@ -394,3 +396,57 @@ def write_index(results_dir: Path | None = None) -> Path:
     root.mkdir(parents=True, exist_ok=True)
     index.write_text(INDEX_HEAD + "\n" + "\n".join(rows) + "\n")
     return index
+
+
+# --------------------------------------------------------------------------- measuring a command
+
+def measured(command: list[str], env: dict | None = None, extra_pids: Callable[[], list[int]] = lambda: [],
+             label: str | None = None) -> dict:
+    """Run ``command`` (its output captured): ``wall`` and ``cpu`` seconds (the command and its
+    children, plus the processes ``extra_pids()`` names, such as dask workers, over the run),
+    the peak resident memory of its process tree plus those processes (``tree_mib``) and of its
+    main process (``main_mib``), sampled every :data:`SAMPLE_SECONDS` by a thread, and its
+    ``output``. A failing command raises :class:`RuntimeError` with one line (``label``, default
+    the command, its exit status and the output's last line); the output's tail goes to stderr."""
+    import psutil
+
+    extra = [psutil.Process(p) for p in extra_pids()]
+    extra_cpu = sum(sum(p.cpu_times()[:2]) for p in extra)
+    before = os.times()
+    start = time.perf_counter()
+    proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            env={**os.environ, **(env or {})})
+    peak = {"tree": 0, "main": 0}
+
+    def rss(p) -> int:
+        try:
+            return p.memory_info().rss
+        except psutil.Error:
+            return 0
+
+    def sample() -> None:
+        try:
+            main = psutil.Process(proc.pid)
+            while proc.poll() is None:
+                own = rss(main)
+                peak["main"] = max(peak["main"], own)
+                total = own + sum(rss(c) for c in main.children(recursive=True)) + sum(rss(p) for p in extra)
+                peak["tree"] = max(peak["tree"], total)
+                time.sleep(SAMPLE_SECONDS)
+        except psutil.Error:
+            pass
+
+    watcher = threading.Thread(target=sample, daemon=True)
+    watcher.start()
+    output = proc.communicate()[0].decode(errors="replace")
+    watcher.join()
+    wall = time.perf_counter() - start
+    after = os.times()
+    if proc.returncode != 0:
+        sys.stderr.write(output[-3000:])
+        last = next((line.strip() for line in reversed(output.splitlines()) if line.strip()), "no output")
+        raise RuntimeError(f"{label or shlex.join(command)} failed (exit status {proc.returncode}): {last}")
+    cpu = (after.children_user - before.children_user) + (after.children_system - before.children_system)
+    cpu += sum(sum(p.cpu_times()[:2]) for p in extra) - extra_cpu
+    return {"wall": wall, "cpu": cpu, "tree_mib": peak["tree"] / 2**20, "main_mib": peak["main"] / 2**20,
+            "output": output}

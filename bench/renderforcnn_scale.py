@@ -29,11 +29,8 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
-import subprocess
 import sys
 import tempfile
-import threading
-import time
 from pathlib import Path
 
 import record
@@ -46,43 +43,8 @@ R4CNN_RENDER_HOURS, R4CNN_SERVERS, R4CNN_CROP_HOURS = 8.0, 6, (1.0, 2.0)
 
 
 def measured(command: list[str], env: dict | None = None) -> dict:
-    """Run ``command``; its wall seconds, CPU seconds (itself and its children) and the peak
-    resident memory of its process tree (sampled every 50 ms), in MiB, and of its main process."""
-    import psutil
-
-    before = os.times()
-    start = time.perf_counter()
-    proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            env={**os.environ, **(env or {})})
-    peak = {"tree": 0, "main": 0}
-
-    def sample() -> None:
-        try:
-            main = psutil.Process(proc.pid)
-            while proc.poll() is None:
-                rss = main.memory_info().rss
-                peak["main"] = max(peak["main"], rss)
-                for child in main.children(recursive=True):
-                    try:
-                        rss += child.memory_info().rss
-                    except psutil.Error:
-                        pass
-                peak["tree"] = max(peak["tree"], rss)
-                time.sleep(0.05)
-        except psutil.Error:
-            pass
-
-    watcher = threading.Thread(target=sample, daemon=True)
-    watcher.start()
-    output = proc.communicate()[0].decode(errors="replace")
-    watcher.join()
-    wall = time.perf_counter() - start
-    after = os.times()
-    if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(command)} failed:\n{output[-3000:]}")
-    cpu = (after.children_user - before.children_user) + (after.children_system - before.children_system)
-    return {"wall": wall, "cpu": cpu, "peak_tree_mib": peak["tree"] / 2**20, "peak_main_mib": peak["main"] / 2**20,
-            "output": output}
+    """:func:`record.measured`: wall and CPU seconds, peak memory of the tree and the main process."""
+    return record.measured(command, env=env)
 
 
 # --------------------------------------------------------------------------- 1. render
@@ -116,7 +78,7 @@ def render_part(images: int, base: Path) -> list[str]:
         rate = count / got["cpu"]
         hours16, hours64 = PAPER_IMAGES / rate / 16 / 3600, PAPER_IMAGES / rate / 64 / 3600
         lines.append(f"| {label} | {count} | {got['wall']:.1f} | {got['cpu']:.1f} | {rate:.2f} | "
-                     f"{got['peak_tree_mib']:.0f} | {hours16:.1f} h | {hours64:.1f} h |")
+                     f"{got['tree_mib']:.0f} | {hours16:.1f} h | {hours64:.1f} h |")
         assert count == per_class * classes, (count, per_class, classes)
         shutil.rmtree(work)
     total_rate = PAPER_IMAGES / (R4CNN_RENDER_HOURS * 3600)
@@ -187,16 +149,16 @@ def prepare_part(sizes: list[int], base: Path) -> list[str]:
                                    "--workdir", str(work)], env={"POSEPIPE_PROGRESS": "0"})
         size_mib = (work / "rendered.h5").stat().st_size / 2**20
         rows.append((files, planning, got))
-        lines.append(f"| {files:,} | {planning['wall']:.1f} | {planning['peak_main_mib']:.0f} | {got['wall']:.1f} | "
-                     f"{got['cpu']:.1f} | {got['peak_main_mib']:.0f} | {got['peak_tree_mib']:.0f} | {size_mib:.0f} |")
+        lines.append(f"| {files:,} | {planning['wall']:.1f} | {planning['main_mib']:.0f} | {got['wall']:.1f} | "
+                     f"{got['cpu']:.1f} | {got['main_mib']:.0f} | {got['tree_mib']:.0f} | {size_mib:.0f} |")
         print(f"(measured {files:,} files: {got['wall']:.0f} s)", file=sys.stderr, flush=True)
         shutil.rmtree(folder)
     xs = [r[0] for r in rows]
     wall_a, wall_b = slope(xs, [r[2]["wall"] for r in rows])
     cpu_a, _ = slope(xs, [r[2]["cpu"] for r in rows])
-    mem_a, mem_b = slope(xs, [r[2]["peak_main_mib"] for r in rows])
+    mem_a, mem_b = slope(xs, [r[2]["main_mib"] for r in rows])
     plan_a, _ = slope(xs, [r[1]["wall"] for r in rows])
-    plan_mem_a, _ = slope(xs, [r[1]["peak_main_mib"] for r in rows])
+    plan_mem_a, _ = slope(xs, [r[1]["main_mib"] for r in rows])
     per_million = 1e6
     lines += ["", f"Slopes (least squares over the sizes), per million files: the command {wall_a * per_million:.0f} s "
               f"wall and {cpu_a * per_million:.0f} CPU s, of which planning (the input digests) "
