@@ -111,12 +111,11 @@ def run(manifest: dict, inputs) -> dict:
                + (" (materialised)" if params.materialize else " (lazy: homographies only)"))
     skipped: dict[str, int] = {}
     jittered = array("q")  # the positions of the items with at least one sample, for the validation
-    # materialised patches: decoding, warping and compressing release the GIL, so on one machine
-    # threads of this process make them and nothing is pickled between processes
-    runner = inputs.runner.in_threads() if params.materialize else inputs.runner
+    # in worker processes, materialised or not: threads of this process (the warps and LZ4
+    # release the GIL) were slower at 48, 112 and 224 px on an idle machine (docs/jitter.md)
     with JitterWriter.create(inputs.output, params.size, params.materialize, params.codec) as writer:
-        for k, result in enumerate(runner.map(jitter_item, Paired(params, items), desc="jitter",
-                                              unit="object")):
+        for k, result in enumerate(inputs.runner.map(jitter_item, Paired(params, items), desc="jitter",
+                                                     unit="object")):
             writer.add(result)
             for reason, n in result.samples.skipped.items():
                 skipped[reason] = skipped.get(reason, 0) + n

@@ -150,7 +150,7 @@ def test_same_bytes_for_jobs_1_and_2(tmp_path):
     assert (tmp_path / "jitter.h5").read_bytes() == first
 
 
-def test_materialised_patches_are_made_by_threads_lazy_samples_by_processes(tmp_path, monkeypatch):
+def test_patches_and_samples_are_made_by_worker_processes(tmp_path, monkeypatch):
     write_fixture(tmp_path, OBJECTS[:2], crop_size=32)
     seen = []
     map_of = Runner.map
@@ -163,7 +163,7 @@ def test_materialised_patches_are_made_by_threads_lazy_samples_by_processes(tmp_
     values = {"size": 32, "grid.azimuth": [0.0, 1.0], "grid.theta": [0.0]}
     two = Runner(jobs=2, show_progress=False)
     execute_stage("jitter", tmp_path, {**values, "materialize": True}, runner=two)
-    assert ("jitter_item", "threading") in seen and ("jitter_item", "loky") not in seen
+    assert ("jitter_item", "loky") in seen and ("jitter_item", "threading") not in seen
     seen.clear()
     execute_stage("jitter", tmp_path, values, force=True, runner=two)
     assert ("jitter_item", "loky") in seen  # the samples alone are Python: processes
