@@ -179,17 +179,6 @@ def pinning():
     return (lambda images: images.clone()), "copied (no CUDA: a copy of the same size)"
 
 
-def _children_cpu() -> dict[int, float]:
-    import psutil
-
-    out = {}
-    for child in psutil.Process().children(recursive=True):
-        try:
-            times = child.cpu_times()
-        except psutil.Error:
-            continue
-        out[child.pid] = times.user + times.system
-    return out
 
 
 def loader_rate(data, per_category: int, batches: int, workers: int) -> tuple[float, float, int]:
@@ -205,13 +194,13 @@ def loader_rate(data, per_category: int, batches: int, workers: int) -> tuple[fl
     it = iter(loader)
     for _ in range(2):  # the workers started, their files opened
         next(it)
-    before, start = _children_cpu(), time.perf_counter()
+    before, start = record.children_cpu(), time.perf_counter()
     own = CPU()
     n = 0
     for _ in range(batches):
         n += int(next(it)["image"].shape[0])
     wall = time.perf_counter() - start
-    after = _children_cpu()  # before the iterator ends: its workers are still there
+    after = record.children_cpu()  # before the iterator ends: its workers are still there
     for _ in it:
         pass
     cpu = sum(max(0.0, s - before.get(pid, 0.0)) for pid, s in after.items()) if workers else CPU() - own

@@ -114,28 +114,16 @@ def step_cpu(work: Path, size: int, codec: str) -> dict[str, float]:
     return {name: seconds / n for name, seconds in spent.items()}
 
 
-def _children_cpu() -> dict[int, float]:
-    """CPU seconds of each child process (the pool's workers) so far."""
-    import psutil
-
-    out = {}
-    for child in psutil.Process().children(recursive=True):
-        try:
-            times = child.cpu_times()
-        except psutil.Error:
-            continue
-        out[child.pid] = times.user + times.system
-    return out
 
 
 def timed_stage(work: Path, values: dict, runner: Runner) -> tuple[int, float, float, float, int]:
     """One forced run of the crop stage: (crops, wall s, parent CPU s, workers' CPU s, stored bytes)."""
     wait_for_removals()  # the previous run's old output, removed in the background, is gone
-    before = _children_cpu()
+    before = record.children_cpu()
     start, cpu = time.perf_counter(), time.process_time()
     out = execute_stage("crop", work, values=values, force=True, runner=runner)
     wall, parent = time.perf_counter() - start, time.process_time() - cpu
-    workers = sum(max(0.0, seconds - before.get(pid, 0.0)) for pid, seconds in _children_cpu().items())
+    workers = sum(max(0.0, seconds - before.get(pid, 0.0)) for pid, seconds in record.children_cpu().items())
     with h5py.File(out.output, "r") as fh:
         n, stored = fh["images"].shape[0], fh["images"].id.get_storage_size()
     return n, wall, parent, workers, stored

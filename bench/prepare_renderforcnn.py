@@ -83,27 +83,16 @@ def write_tree(root: Path, files: int) -> None:
     os.replace(tmp, root)
 
 
-def _children_cpu() -> dict[int, float]:
-    import psutil
-
-    out = {}
-    for child in psutil.Process().children(recursive=True):
-        try:
-            times = child.cpu_times()
-        except psutil.Error:
-            continue
-        out[child.pid] = times.user + times.system
-    return out
 
 
 def timed_stage(work: Path, values: dict, runner: Runner) -> tuple[int, float, float, float]:
     """One forced run: (images stored, wall s, the stage process's CPU s, its workers' CPU s)."""
     wait_for_removals()
-    before = _children_cpu()
+    before = record.children_cpu()
     start, cpu = time.perf_counter(), time.process_time()
     out = execute_stage("prepare-renderforcnn", work, values=values, force=True, runner=runner)
     wall, parent = time.perf_counter() - start, time.process_time() - cpu
-    workers = sum(max(0.0, s - before.get(pid, 0.0)) for pid, s in _children_cpu().items())
+    workers = sum(max(0.0, s - before.get(pid, 0.0)) for pid, s in record.children_cpu().items())
     with h5py.File(out.output, "r") as fh:
         n = fh["images"].shape[0]
     return n, wall, parent, workers

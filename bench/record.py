@@ -400,6 +400,21 @@ def write_index(results_dir: Path | None = None) -> Path:
 
 # --------------------------------------------------------------------------- measuring a command
 
+def children_cpu() -> dict[int, float]:
+    """CPU seconds (user + system) of each child process of this one so far, recursively (a
+    pool's workers): compare two calls by pid to get what each spent in between."""
+    import psutil
+
+    out = {}
+    for child in psutil.Process().children(recursive=True):
+        try:
+            times = child.cpu_times()
+        except psutil.Error:
+            continue
+        out[child.pid] = times.user + times.system
+    return out
+
+
 def measured(command: list[str], env: dict | None = None, extra_pids: Callable[[], list[int]] = lambda: [],
              label: str | None = None) -> dict:
     """Run ``command`` (its output captured): ``wall`` and ``cpu`` seconds (the command and its

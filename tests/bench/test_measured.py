@@ -42,3 +42,20 @@ def test_a_failure_is_one_line():
     text = str(info.value)
     assert "\n" not in text
     assert text == "posepipe prepare objectnet3d failed (exit status 1): posepipe: error: bad root"
+
+
+def test_children_cpu_counts_what_each_child_spent():
+    import subprocess
+
+    # a child that burns 0.3 s of CPU, then waits on its input (alive when it is measured)
+    burn = ("import sys, time; t = time.process_time(); "
+            "[0 for _ in iter(lambda: time.process_time() - t > 0.3, True)]; print('ok', flush=True); "
+            "sys.stdin.read()")
+    before = record.children_cpu()
+    child = subprocess.Popen([sys.executable, "-c", burn], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "ok"
+        after = record.children_cpu()
+    finally:
+        child.communicate("")
+    assert child.pid not in before and after[child.pid] >= 0.3
