@@ -35,6 +35,7 @@ from pathlib import Path
 
 import h5py
 import record
+from renderforcnn_scale import link_renders
 
 os.environ.setdefault("POSEPIPE_PROGRESS", "0")
 
@@ -49,8 +50,6 @@ def write_tree(root: Path, files: int) -> None:
     (written into a temporary folder, renamed into place when complete)."""
     import cv2
     import numpy as np
-
-    from posepipe.pascal3d.layout import SYNSETS
 
     tmp = root.parent / f".{root.name}-partial"
     if tmp.exists():
@@ -69,17 +68,7 @@ def write_tree(root: Path, files: int) -> None:
         cv2.ellipse(image, (w // 2, h // 2), (w // 3, h // 4), 10 * k, 0, 360, (40, 90 + 5 * k, 220), -1)
         sources.append(tmp / f"source{k}.png")
         cv2.imwrite(str(sources[-1]), np.clip(image, 0, 255).astype(np.uint8))
-    synsets = list(SYNSETS.values())
-    for i in range(files):
-        synset = synsets[i % 12]
-        k = i // 12
-        model = f"{k // 30:032x}"
-        folder = tree / synset / model
-        if k % 30 == 0:
-            folder.mkdir(parents=True)
-        j = k % 30
-        os.link(sources[i % SOURCES],
-                folder / f"{synset}_{model}_a{(j * 12) % 360:03d}_e{j % 30:03d}_t{(j * 7) % 360:03d}_d002.png")
+    link_renders(tree, files, lambda i: sources[i % SOURCES])
     os.replace(tmp, root)
 
 

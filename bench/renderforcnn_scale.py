@@ -101,8 +101,6 @@ def write_tree(root: Path, files: int) -> Path:
     import cv2
     import numpy as np
 
-    from posepipe.pascal3d.layout import SYNSETS
-
     tree = root / "syn_images_cropped_bkg_overlaid"
     tree.mkdir(parents=True)
     ramp = np.linspace(0, 255, 64, dtype=np.float64)
@@ -112,9 +110,19 @@ def write_tree(root: Path, files: int) -> Path:
     for k in range(files // LINKS_A_FILE + 1):
         sources.append(root / f"source{k}.jpg")
         cv2.imwrite(str(sources[-1]), np.roll(image, k, axis=1).astype(np.uint8))
+    link_renders(tree, files, lambda i: sources[i // LINKS_A_FILE])
+    return tree
+
+
+def link_renders(tree: Path, files: int, source_of) -> None:
+    """``files`` hard links in ``tree`` named as Render-for-CNN's renders: the 12 synsets in
+    turn, 30 views a model (``{synset}/{md5}/{synset}_{md5}_a.._e.._t.._d002.{ext}``), link ``i``
+    to the file ``source_of(i)`` (its extension kept)."""
+    from posepipe.pascal3d.layout import SYNSETS
+
     synsets = list(SYNSETS.values())
     for i in range(files):
-        source = sources[i // LINKS_A_FILE]
+        source = Path(source_of(i))
         synset = synsets[i % 12]
         k = i // 12
         model = f"{k // 30:032x}"
@@ -122,8 +130,8 @@ def write_tree(root: Path, files: int) -> Path:
         if k % 30 == 0:
             folder.mkdir(parents=True)
         j = k % 30
-        os.link(source, folder / f"{synset}_{model}_a{(j * 12) % 360:03d}_e{j % 30:03d}_t{(j * 7) % 360:03d}_d002.jpg")
-    return tree
+        os.link(source, folder / f"{synset}_{model}_a{(j * 12) % 360:03d}_e{j % 30:03d}_t{(j * 7) % 360:03d}_d002"
+                                 f"{source.suffix}")
 
 
 def slope(xs: list[float], ys: list[float]) -> tuple[float, float]:
