@@ -31,7 +31,7 @@ from posepipe.objectnet3d import detections as toolbox_detections
 from posepipe.objectnet3d.layout import DATASET as OBJECTNET3D
 from posepipe.pascal3d import detections as detmod
 from posepipe.pascal3d.crops import CropSettings
-from posepipe.pascal3d.layout import VOC_MAIN
+from posepipe.pascal3d.layout import VOC_MAIN, dataset_name
 
 # --detections-format: the Pascal3D+ formats and the ObjectNet3D toolbox's result files
 DETECTION_FORMATS = detmod.FORMATS + (toolbox_detections.FORMAT,)
@@ -89,15 +89,15 @@ def _dataset_root(annotations: Path) -> Path | None:
 
 
 def _dataset_of(annotations: Path) -> str | None:
-    """The data set ``annotations.h5`` records (``objectnet3d``), None for Pascal3D+ or no file."""
+    """The data set ``annotations.h5`` records (``pascal3d`` where it names none), None with no
+    readable file."""
     if not annotations.is_file():
         return None
     try:
         with C.open_input(annotations, "annotations") as fh:
-            value = fh.attrs.get("dataset")
+            return dataset_name(fh.attrs)
     except InputError:
         return None
-    return None if value is None else (value.decode() if isinstance(value, bytes) else str(value))
 
 
 def for_dataset(config: EvaluateConfig, dataset: str | None) -> EvaluateConfig:

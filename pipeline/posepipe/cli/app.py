@@ -308,14 +308,13 @@ def workdir_dataset(workdir: Path) -> str | None:
     path = Path(workdir) / "annotations.h5"
     if not path.is_file():
         return None
+    from posepipe.pascal3d.layout import dataset_name
+
     try:
         with h5py.File(path, "r") as fh:
-            value = fh.attrs.get("dataset")
+            return dataset_name(fh.attrs)
     except OSError:
         return None  # status reports the damaged file on its own row
-    if value is None:
-        return "pascal3d"
-    return value.decode() if isinstance(value, bytes) else str(value)
 
 
 def redo_command(entry: registry.Entry, dataset: str | None) -> str:
