@@ -11,7 +11,9 @@ memory is bounded by a few objects' samples. Patches arrive already encoded by t
 and are written as finished chunks: compression runs in parallel, the writer copies nothing,
 and the file reads back through the ordinary filter (``lz4``/``zstd`` with ``hdf5plugin``
 imported). The small per-sample columns (homographies, rotations) are chunked many rows a
-chunk and stored uncompressed.
+chunk and stored uncompressed, always whole chunks (the rows of a started chunk wait), so that
+no chunk stays in a cache: the file is opened without HDF5's chunk cache, which HDF5 2.0 sizes at
+8 MiB for each open dataset, about 140 MiB for a lazy ``jitter.h5``'s columns on a long run.
 """
 
 from __future__ import annotations
@@ -106,16 +108,21 @@ class JitterWriter:
             self.pending[name].append(values[name])
         self.count += n
         if self.count - self.written >= ROW_CHUNK:
-            self.flush()
+            self._write_rows(self.written + (self.count - self.written) // ROW_CHUNK * ROW_CHUNK)
+
+    def _write_rows(self, end: int) -> None:
+        """Write the gathered rows up to row ``end`` (a chunk boundary, or :attr:`count`); the rest waits."""
+        for name, ds in self.datasets.items():
+            rows = np.concatenate(self.pending[name])
+            ds.resize(end, axis=0)
+            ds[self.written:end] = rows[:end - self.written]
+            self.pending[name] = [rows[end - self.written:]]
+        self.written = end
 
     def flush(self) -> None:
         """Write the gathered column rows; every dataset then has exactly :attr:`count` rows."""
         if self.count > self.written:
-            for name, ds in self.datasets.items():
-                ds.resize(self.count, axis=0)
-                ds[self.written:self.count] = np.concatenate(self.pending[name])
-                self.pending[name] = []
-            self.written = self.count
+            self._write_rows(self.count)
         if self.patches is not None and self.patches.shape[0] != self.stored:
             self.patches.resize(self.stored, axis=0)
 
@@ -130,5 +137,5 @@ class JitterWriter:
     def create(cls, path: Path | str, size: int, materialize: bool,
                codec: str = DEFAULT_CODEC) -> Iterator[JitterWriter]:
         """A writer of a new ``jitter.h5`` at ``path`` (replaced if there), closed on leaving."""
-        with h5py.File(path, "w") as fh:
+        with h5py.File(path, "w", rdcc_nbytes=0) as fh:  # whole chunks only: no chunk cache (module doc)
             yield cls(fh, size, materialize, codec)
