@@ -6,7 +6,7 @@ objects (decode, crop, resize, nothing stored) measured side by side in the same
 
     .venv/bin/python bench/prepare_crop.py [--workdir DIR] [--per-class 300] [--jobs 2] [--repeat 3]
                                            [--codecs lz4] [--prepare-repeat 1] [--compare-processes]
-                                           [--note TEXT]
+                                           [--thread-profile] [--note TEXT]
 
 The release is written once by ``posepipe synth pascal3d`` into ``DIR/data/pascal3d`` (kept
 between runs: it takes a while; 300 images a class give 3,600 images and 4,468 crops). Each
@@ -129,6 +129,42 @@ def timed_stage(work: Path, values: dict, runner: Runner) -> tuple[int, float, f
     return n, wall, parent, workers, stored
 
 
+def thread_profile(work: Path, values: dict, runner: Runner) -> dict[str, float]:
+    """One forced run of the crop stage with its cutting tasks timed from inside (threads of
+    this process): seconds before the first task starts (``before``) and after the last one ends
+    (``after``), the cutting span between them, the tasks' wall and CPU seconds (``time.thread_time``
+    of the thread that runs each: their ratio is the share of its time a cutting thread ran rather
+    than waited, for Python's lock or the disk), the main thread's CPU seconds and the wall time."""
+    import threading
+
+    from posepipe.pascal3d import crops as crops_module
+
+    spans: list[tuple[float, float, float]] = []
+    lock = threading.Lock()
+    cut = crops_module.crop_images
+
+    def timed(task, *args, **kwargs):
+        start, cpu = time.perf_counter(), time.thread_time()
+        try:
+            return cut(task, *args, **kwargs)
+        finally:
+            with lock:
+                spans.append((start, time.perf_counter(), time.thread_time() - cpu))
+
+    wait_for_removals()
+    crops_module.crop_images = timed
+    try:
+        start, main_cpu = time.perf_counter(), time.thread_time()
+        execute_stage("crop", work, values=values, force=True, runner=runner)
+        wall, main_cpu = time.perf_counter() - start, time.thread_time() - main_cpu
+    finally:
+        crops_module.crop_images = cut
+    first, last = min(a for a, _, _ in spans) - start, max(b for _, b, _ in spans) - start
+    return {"wall": wall, "before": first, "cutting": last - first, "after": wall - last,
+            "task_wall": sum(b - a for a, b, _ in spans), "task_cpu": sum(c for _, _, c in spans),
+            "main_cpu": main_cpu}
+
+
 @contextlib.contextmanager
 def worker_processes() -> Iterator[None]:
     """``crop`` with loky worker processes, which hand their chunks over in shard files
@@ -152,6 +188,9 @@ def main(argv=None) -> int:
     parser.add_argument("--prepare-repeat", type=int, default=1, help="timed forced runs of prepare pascal3d")
     parser.add_argument("--compare-processes", action="store_true",
                         help="also the stage with worker processes (shard files) instead of threads, the first codec")
+    parser.add_argument("--thread-profile", action="store_true",
+                        help="then one forced run a codec with the cutting threads timed from inside: the "
+                             "serial parts before and after them and the share of their time they ran")
     parser.add_argument("--note", default="", help="the conditions of the run, into the record (other load, ...)")
     args = parser.parse_args(argv)
     if args.note:
@@ -249,6 +288,15 @@ def _main(args, work: Path) -> int:
               f"encode {1000 * steps['encode']:.3f} ms = {1000 * work_cpu:.3f} ms; loop {1000 * steps['loop']:.3f} ms; "
               f"at most {args.jobs * steps['loop'] / work_cpu:.2f}x the loop with {args.jobs} processes "
               f"and nothing spent on moving or storing chunks")
+    if args.thread_profile:
+        print("\nOne forced run a codec with the cutting threads timed from inside (their wall and CPU in "
+              "their tasks; the main thread's CPU includes the fixed costs and the writing):")
+        for codec in args.codecs:
+            t = thread_profile(work, {"size": args.size, "codec": codec}, runner)
+            print(f"  codec {codec:5s}: {t['wall']:.2f} s = {t['before']:.2f} s before the first task + "
+                  f"{t['cutting']:.2f} s cutting + {t['after']:.2f} s after the last; in their tasks the "
+                  f"cutting threads ran {t['task_cpu']:.2f} CPU s of {t['task_wall']:.2f} s "
+                  f"({100 * t['task_cpu'] / t['task_wall']:.0f}%); main thread {t['main_cpu']:.2f} CPU s")
     print(f"\nload average at the end: {os.getloadavg()[0]:.1f} (wall figures above are shared with that load)")
     print(f"cores: {os.cpu_count()}, numpy {np.__version__}")
     return 0
