@@ -6,7 +6,7 @@ objects (decode, crop, resize, nothing stored) measured side by side in the same
 
     .venv/bin/python bench/prepare_crop.py [--workdir DIR] [--per-class 300] [--jobs 2] [--repeat 3]
                                            [--codecs lz4] [--prepare-repeat 1] [--compare-processes]
-                                           [--thread-profile] [--note TEXT]
+                                           [--loop-pair] [--thread-profile] [--note TEXT]
 
 The release is written once by ``posepipe synth pascal3d`` into ``DIR/data/pascal3d`` (kept
 between runs: it takes a while; 300 images a class give 3,600 images and 4,468 crops). Each
@@ -73,6 +73,40 @@ def baseline_crops(work: Path, size: int) -> tuple[int, float, float]:
     for row in rows:
         crop_image(read_image_rgb(root / images[row]), boxes[row], size, "stretch")
     return len(rows), time.perf_counter() - start, time.process_time() - cpu
+
+
+def _loop_part(work: Path, size: int, part: int, parts: int, barrier, results) -> None:
+    from posepipe.geometry.crops import crop_image
+    from posepipe.io.images import read_image_rgb
+
+    root, rows, images, boxes = _objects(work)
+    mine = rows[part::parts]
+    barrier.wait()
+    start, cpu = time.perf_counter(), time.process_time()
+    for row in mine:
+        crop_image(read_image_rgb(root / images[row]), boxes[row], size, "stretch")
+    results.put((len(mine), start, time.perf_counter(), time.process_time() - cpu))
+
+
+def loop_in_processes(work: Path, size: int, processes: int) -> tuple[int, float, float]:
+    """The plain loop of :func:`baseline_crops` in ``processes`` processes at once, each over
+    every ``processes``-th crop, started together: (crops, wall seconds from the first start to the
+    last end, CPU seconds of them all). Against the loop alone it is what this machine's cores give
+    this work in parallel, before anything is moved or stored."""
+    import multiprocessing
+
+    context = multiprocessing.get_context("fork")
+    barrier, results = context.Barrier(processes), context.Queue()
+    workers = [context.Process(target=_loop_part, args=(work, size, part, processes, barrier, results))
+               for part in range(processes)]
+    for worker in workers:
+        worker.start()
+    parts = [results.get() for _ in workers]
+    for worker in workers:
+        worker.join()
+    crops = sum(n for n, _, _, _ in parts)
+    wall = max(end for _, _, end, _ in parts) - min(start for _, start, _, _ in parts)
+    return crops, wall, sum(cpu for _, _, _, cpu in parts)
 
 
 def step_cpu(work: Path, size: int, codec: str) -> dict[str, float]:
@@ -188,6 +222,9 @@ def main(argv=None) -> int:
     parser.add_argument("--prepare-repeat", type=int, default=1, help="timed forced runs of prepare pascal3d")
     parser.add_argument("--compare-processes", action="store_true",
                         help="also the stage with worker processes (shard files) instead of threads, the first codec")
+    parser.add_argument("--loop-pair", action="store_true",
+                        help="then the plain loop in --jobs processes at once against the loop alone, "
+                             "alternately: what the machine's cores give this work in parallel")
     parser.add_argument("--thread-profile", action="store_true",
                         help="then one forced run a codec with the cutting threads timed from inside: the "
                              "serial parts before and after them and the share of their time they ran")
@@ -288,6 +325,17 @@ def _main(args, work: Path) -> int:
               f"encode {1000 * steps['encode']:.3f} ms = {1000 * work_cpu:.3f} ms; loop {1000 * steps['loop']:.3f} ms; "
               f"at most {args.jobs * steps['loop'] / work_cpu:.2f}x the loop with {args.jobs} processes "
               f"and nothing spent on moving or storing chunks")
+    if args.loop_pair:
+        alone, together = [], []
+        for _ in range(args.repeat):  # alternately
+            alone.append(baseline_crops(work, args.size))
+            together.append(loop_in_processes(work, args.size, args.jobs))
+        a = min(alone, key=lambda r: r[1])
+        t = min(together, key=lambda r: r[1])
+        print(f"\nThe plain loop in {args.jobs} processes at once (each every {args.jobs}th crop), against the "
+              f"loop alone, alternately, best of {args.repeat}: {t[0] / t[1]:.0f} against {a[0] / a[1]:.0f} crops/s "
+              f"= {a[1] / t[1] * t[0] / a[0]:.2f}x; CPU a crop {1000 * t[2] / t[0]:.3f} ms against "
+              f"{1000 * a[2] / a[0]:.3f} ms alone (the ceiling of any parallel crop here, nothing moved or stored)")
     if args.thread_profile:
         print("\nOne forced run a codec with the cutting threads timed from inside (their wall and CPU in "
               "their tasks; the main thread's CPU includes the fixed costs and the writing):")
