@@ -18,7 +18,7 @@ import click
 from posepipe import __version__
 from posepipe.cli.flags import _dest, stage_values
 from posepipe.core import registry
-from posepipe.core.errors import InputError, PosepipeError
+from posepipe.core.errors import InputError, PosepipeError, disk_full
 from posepipe.core.stage import Argument, Option, Stage
 
 DEFAULT_WORKDIR = "posepipe-work"
@@ -46,6 +46,12 @@ def reported_errors(verbose: bool, what: str = ""):
         if verbose:
             traceback.print_exc()
         prefix = f"{what} failed: " if what else ""
+        full, path = disk_full(exc)
+        if full:  # the executor has removed the temporary output: the stage's previous one is kept
+            where = f"{path}: " if path else ""
+            click.echo(f"posepipe: error: {where}{prefix}the disk is full (no space left on the device); nothing "
+                       "was replaced, every finished output is kept (free space and rerun)", err=True)
+            sys.exit(1)
         click.echo(f"posepipe: error: {prefix}{type(exc).__name__}: {exc} (rerun with -v for the traceback)",
                    err=True)
         sys.exit(1)

@@ -6,6 +6,9 @@ Exit status: 2 for bad input or usage (:class:`InputError`, :class:`ManifestErro
 
 from __future__ import annotations
 
+import errno
+import re
+
 
 class PosepipeError(Exception):
     """Base class of every error posepipe reports to the user as one line."""
@@ -69,3 +72,36 @@ def did_you_mean(name: object, known, otherwise: str | None = None) -> str | Non
 
     close = difflib.get_close_matches(str(name), [str(k) for k in known], n=1)
     return f"did you mean {close[0]!r}?" if close else otherwise
+
+
+DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT)
+# HDF5's messages carry the C error inside the text: "... errno = 28, error message = 'No space
+# left on device' ..." and "filename = '<path>'"
+_H5_ERRNO = re.compile(r"errno = (\d+)")
+_H5_FILENAME = re.compile(r"filename = '([^']+)'")
+TMP_NAME = re.compile(r"^\.posepipe-tmp-(.+?)(?:-\d+)+$")  # the executor's temporary outputs (core.executor)
+
+
+def disk_full(exc: BaseException) -> tuple[bool, str | None]:
+    """Whether ``exc`` (or one it was raised from) is a full disk or quota, and the file it was
+    writing when it says (a temporary output named as its final file)."""
+    seen: BaseException | None = exc
+    while seen is not None:
+        text = str(seen)
+        codes = {int(code) for code in _H5_ERRNO.findall(text)}
+        if ((isinstance(seen, OSError) and seen.errno in DISK_FULL_ERRNOS) or codes & set(DISK_FULL_ERRNOS)
+                or "No space left on device" in text):
+            match = _H5_FILENAME.search(text)  # h5py's OSError has no filename, its text may
+            return True, _final_name(getattr(seen, "filename", None) or (match.group(1) if match else None))
+        seen = seen.__cause__ or seen.__context__
+    return False, None
+
+
+def _final_name(path) -> str | None:
+    """``path`` with each temporary output's name (``.posepipe-tmp-<name>-<pid>``) as its final one."""
+    if not path:
+        return None
+    import os
+
+    parts = os.fspath(path).split(os.sep)
+    return os.sep.join(m.group(1) if (m := TMP_NAME.match(part)) else part for part in parts)

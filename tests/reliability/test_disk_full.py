@@ -1,0 +1,70 @@
+"""A stage that fills the disk: one line naming the output, exit status 1, the previous output
+kept byte for byte and no temporary file left (a small tmpfs as the full disk; needs root)."""
+
+import hashlib
+import os
+import shutil
+import subprocess
+
+import pytest
+from click.testing import CliRunner
+
+from posepipe.cli.app import main
+from posepipe.core.executor import execute_stage
+from posepipe.core.parallel import Runner
+from posepipe.testing.jitter_fixture import FixtureObject, write_fixture
+
+OBJECTS = [FixtureObject(azimuth=30.0, elevation=10.0, theta=0.0),
+           FixtureObject(azimuth=200.0, elevation=20.0, theta=5.0, px=150.0, py=130.0)]
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if os.geteuid() != 0 or shutil.which("mount") is None:
+        pytest.skip("needs root to mount a small tmpfs")
+    made = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=6m", "tmpfs", str(disk)], capture_output=True)
+    if made.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {made.stderr.decode().strip()}")
+    try:
+        yield disk
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], check=False)
+
+
+def _digest(path):
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _jitter_work(work):
+    write_fixture(work, OBJECTS, crop_size=64)
+    execute_stage("jitter", work, {"size": 32}, runner=Runner(jobs=1))  # the output a rerun must not lose
+
+
+def _crop_work(work):
+    one = Runner(jobs=1)
+    execute_stage("synth-pascal3d", work, {"per_class": 4, "classes": ["car"]}, runner=one)
+    execute_stage("prepare-pascal3d", work, runner=one)
+    execute_stage("crop", work, {"size": 32}, runner=one)  # the output a rerun must not lose
+
+
+# (stage, output, what makes the work directory and the output to keep, flags of the run that
+# fills the disk: 224 px patches, 1024 px crops)
+RUNS = [("jitter", "jitter.h5", _jitter_work, ["--materialize", "--size", "224", "--codec", "none"]),
+        ("crop", "crops.h5", _crop_work, ["--size", "1024", "--codec", "none"])]
+
+
+@pytest.mark.parametrize("stage, output, make, fills", RUNS, ids=[run[0] for run in RUNS])
+def test_a_full_disk_is_one_line_and_the_previous_output_is_kept(small_disk, stage, output, make, fills):
+    work = small_disk / "work"
+    make(work)
+    before = _digest(work / output)
+    result = CliRunner().invoke(main, [stage, "--workdir", str(work), "--jobs", "2", "--force", *fills])
+    assert result.exit_code == 1, result.output
+    lines = [line for line in result.output.splitlines() if line.startswith("posepipe: error:")]
+    assert len(lines) == 1, result.output
+    assert "the disk is full" in lines[0] and f"{work / output}: {stage} failed" in lines[0], lines[0]
+    assert "Traceback" not in result.output
+    assert _digest(work / output) == before
+    assert not [p.name for p in work.iterdir() if p.name.startswith(".posepipe-tmp-")]
