@@ -263,7 +263,10 @@ def cut_crops(objects: CropObjects, root: Path, settings: CropSettings, runner, 
         tasks = crop_tasks(jobs, handover)
         results = runner.map(crop_images, tasks, desc=desc, unit="image", sizes=[len(t) for t in tasks],
                              pre_dispatch="all")
-        write_crops(output, objects, results, settings, attrs)
+        try:
+            write_crops(output, objects, results, settings, attrs)
+        finally:  # a failed write (a full disk) stops the cutting threads before the error goes on
+            results.close()
     return len(jobs)
 
 
