@@ -1,19 +1,21 @@
 """A stage that fills the disk: one line naming the output, exit status 1, the previous output
-kept byte for byte and no temporary file left (a small tmpfs as the full disk; needs root)."""
+kept byte for byte and no temporary file left (a small tmpfs as the full disk; needs root). The
+command runs in a process of its own, so that its exit is the real one: a cutting thread still
+in OpenCV at exit aborts the process."""
 
 import hashlib
 import os
 import shutil
 import subprocess
+import sys
 
 import pytest
-from click.testing import CliRunner
 
-from posepipe.cli.app import main
 from posepipe.core.executor import execute_stage
 from posepipe.core.parallel import Runner
 from posepipe.testing.jitter_fixture import FixtureObject, write_fixture
 
+POSEPIPE = [sys.executable, "-c", "from posepipe.cli.app import main; main(prog_name='posepipe')"]
 OBJECTS = [FixtureObject(azimuth=30.0, elevation=10.0, theta=0.0),
            FixtureObject(azimuth=200.0, elevation=20.0, theta=5.0, px=150.0, py=130.0)]
 
@@ -44,7 +46,7 @@ def _jitter_work(work):
 
 def _crop_work(work):
     one = Runner(jobs=1)
-    execute_stage("synth-pascal3d", work, {"per_class": 4, "classes": ["car"]}, runner=one)
+    execute_stage("synth-pascal3d", work, {"per_class": 24, "classes": ["car"]}, runner=one)  # tasks left at the error
     execute_stage("prepare-pascal3d", work, runner=one)
     execute_stage("crop", work, {"size": 32}, runner=one)  # the output a rerun must not lose
 
@@ -60,11 +62,11 @@ def test_a_full_disk_is_one_line_and_the_previous_output_is_kept(small_disk, sta
     work = small_disk / "work"
     make(work)
     before = _digest(work / output)
-    result = CliRunner().invoke(main, [stage, "--workdir", str(work), "--jobs", "2", "--force", *fills])
-    assert result.exit_code == 1, result.output
-    lines = [line for line in result.output.splitlines() if line.startswith("posepipe: error:")]
-    assert len(lines) == 1, result.output
+    result = subprocess.run(POSEPIPE + [stage, "--workdir", str(work), "--jobs", "2", "--force", *fills],
+                            capture_output=True, text=True, env={**os.environ, "POSEPIPE_PROGRESS": "0"}, timeout=300)
+    assert result.returncode == 1, result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("posepipe: error:"), result.stderr
     assert "the disk is full" in lines[0] and f"{work / output}: {stage} failed" in lines[0], lines[0]
-    assert "Traceback" not in result.output
     assert _digest(work / output) == before
     assert not [p.name for p in work.iterdir() if p.name.startswith(".posepipe-tmp-")]
