@@ -323,10 +323,24 @@ def workdir_dataset(workdir: Path) -> str | None:
         return None  # status reports the damaged file on its own row
 
 
+def dataset_chain(dataset: str, until: str | None = None) -> list[str]:
+    """The stages ``posepipe run`` runs on a work directory of ``dataset``, in order, up to and
+    including ``until``: the registry's chain (Pascal3D+'s) with the data set's own synth and
+    prepare stages in place of Pascal3D+'s."""
+    own = dict(zip(DATASET_STAGES["pascal3d"], DATASET_STAGES[dataset]))
+    if until is not None and until in own.values():
+        until = next(name for name, theirs in own.items() if theirs == until)
+    elif until is not None and dataset != "pascal3d" and until in own:
+        raise InputError(f"stage {until!r} is Pascal3D+'s; this work directory holds {dataset}",
+                         hint=f"name {own[until]!r} instead")
+    return [own.get(name, name) for name in registry.chain(until)]
+
+
 def redo_command(entry: registry.Entry, dataset: str | None) -> str:
     """The command that would remake an output with the defaults: ``posepipe run`` for a stage of
-    the chain it runs (Pascal3D+'s), else the stage's own command (``posepipe crop``)."""
-    if entry.in_chain and dataset in (None, "pascal3d"):
+    the chain it runs on this work directory's data set, else the stage's own command
+    (``posepipe crop``)."""
+    if entry.name in dataset_chain(dataset or "pascal3d"):
         return "posepipe run"
     return " ".join(["posepipe", *entry.command])
 
@@ -484,14 +498,21 @@ def status_command(workdir, verbose):
 @main.command("run", context_settings={"ignore_unknown_options": False})
 @click.option("--until", "until", default=None, metavar="STAGE",
               help="Last stage to run (a registry name such as crop or prepare-pascal3d).")
+@click.option("--dataset", type=click.Choice(list(DATASET_STAGES)), default=None,
+              help="The data set whose synth and prepare stages start the chain (default: the work "
+                   "directory's, from its annotations.h5; pascal3d in a new one).")
 @click.pass_context
-def run_command(ctx, until, **common):
+def run_command(ctx, until, dataset, **common):
     """Run the chain in order with each stage's default manifest, skipping what is up to date.
+
+    On a work directory of ObjectNet3D (its annotations.h5 says so, or --dataset objectnet3d)
+    the chain starts with synth objectnet3d and prepare objectnet3d instead of Pascal3D+'s.
 
     \b
     Examples:
       posepipe run --until crop
       posepipe run --workdir work --jobs 2
+      posepipe run --dataset objectnet3d --workdir work-objectnet3d --until jitter
     """
     from posepipe.core.executor import Step, run_chain
     from posepipe.core.lock import workdir_lock
@@ -505,8 +526,13 @@ def run_command(ctx, until, **common):
     with reported_errors(common["verbose"], what="run"):
         if common["manifest_file"]:
             raise InputError("posepipe run uses each stage's default manifest; pass --manifest to a stage command")
-        steps = [Step(name, after=hand_over if name == "train" else None) for name in registry.chain(until)]
         workdir = Path(common["workdir"])
+        held = workdir_dataset(workdir)
+        if dataset and held and dataset != held:
+            raise InputError(f"holds {held}, not {dataset}", path=workdir / "annotations.h5",
+                             hint="a work directory holds one data set: give the other one a work directory of its own")
+        chain = dataset_chain(dataset or held or "pascal3d", until)
+        steps = [Step(name, after=hand_over if name == "train" else None) for name in chain]
         runner = Runner(jobs=common["jobs"], backend=common["backend"], scheduler=common["scheduler"])
         with workdir_lock(workdir, command="posepipe run", log=echo):
             results = run_chain(steps, workdir, force=common["force"], runner=runner, log=echo,
