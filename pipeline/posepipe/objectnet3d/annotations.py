@@ -24,7 +24,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import h5py
-import numpy as np
 
 from posepipe.core.errors import InputError
 from posepipe.io.h5 import write_strings
@@ -34,6 +33,7 @@ from posepipe.pascal3d.annotations import (
     STRING_COLUMNS,
     ObjectColumns,
     RecordObjects,
+    clipped_box,
     write_cad_models,
     write_object_columns,
 )
@@ -69,19 +69,10 @@ def _row(obj, record, item: RecordItem, image_rel: str, width: int, height: int,
     if base.cls not in item.selected:
         out.left_out["class not selected"] += 1
         return None
-    if base.bbox is None:
-        out.left_out["no box"] += 1
+    box = clipped_box(base.bbox, width, height, base.index, out)
+    if box is None:
         return None
-    x1, y1, x2, y2 = base.bbox
-    clipped = np.array([max(x1, 1.0), max(y1, 1.0), min(x2, float(width)), min(y2, float(height))])
-    if clipped[2] < clipped[0] or clipped[3] < clipped[1]:
-        out.left_out["box empty or wholly outside the image"] += 1
-        out.bad_boxes.append(f"object {base.index}: box x1 y1 x2 y2 = {x1:g} {y1:g} {x2:g} {y2:g} is empty "
-                             f"or wholly outside the {width} x {height} image")
-        return None
-    outside = bool(x1 < 1 or y1 < 1 or x2 > width or y2 > height)
-    if outside:
-        out.notes["boxes partly outside the image (clipped in bbox_clipped)"] += 1
+    clipped, outside = box
     if not obj.viewpoint_annotated:
         out.notes["objects without a viewpoint (kept, no pose target)"] += 1
     elif not obj.has_viewpoint:

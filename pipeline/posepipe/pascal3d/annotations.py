@@ -166,6 +166,26 @@ def _oriented_size(image_path: Path, imgsize, turns: int) -> tuple[int, int]:
     return image_info(image_path).size_for(imgsize, turns)
 
 
+def clipped_box(bbox, width: int, height: int, index: int, out: RecordObjects) -> tuple[np.ndarray, bool] | None:
+    """A record's 1-based box ``x1 y1 x2 y2`` clipped to the ``width`` x ``height`` image, and
+    whether it reached outside it (counted in ``out.notes``); None, counted in ``out.left_out`` and
+    described in ``out.bad_boxes``, for no box or a box empty or wholly outside the image."""
+    if bbox is None:
+        out.left_out["no box"] += 1
+        return None
+    x1, y1, x2, y2 = bbox
+    clipped = np.array([max(x1, 1.0), max(y1, 1.0), min(x2, float(width)), min(y2, float(height))])
+    if clipped[2] < clipped[0] or clipped[3] < clipped[1]:
+        out.left_out["box empty or wholly outside the image"] += 1
+        out.bad_boxes.append(f"object {index}: box x1 y1 x2 y2 = {x1:g} {y1:g} {x2:g} {y2:g} is empty "
+                             f"or wholly outside the {width} x {height} image")
+        return None
+    outside = bool(x1 < 1 or y1 < 1 or x2 > width or y2 > height)
+    if outside:
+        out.notes["boxes partly outside the image (clipped in bbox_clipped)"] += 1
+    return clipped, outside
+
+
 def _object_row(obj, record, item: RecordItem, image_rel: str, width: int, height: int,
                 out: RecordObjects) -> dict | None:
     """The row of one object of the record, or None (counted in ``out.left_out``) when it is left out."""
@@ -175,19 +195,10 @@ def _object_row(obj, record, item: RecordItem, image_rel: str, width: int, heigh
     if obj.cls != item.cls:
         out.left_out["other class than the record's folder (kept from its own)"] += 1
         return None
-    if obj.bbox is None:
-        out.left_out["no box"] += 1
+    box = clipped_box(obj.bbox, width, height, obj.index, out)
+    if box is None:
         return None
-    x1, y1, x2, y2 = obj.bbox
-    clipped = np.array([max(x1, 1.0), max(y1, 1.0), min(x2, float(width)), min(y2, float(height))])
-    if clipped[2] < clipped[0] or clipped[3] < clipped[1]:
-        out.left_out["box empty or wholly outside the image"] += 1
-        out.bad_boxes.append(f"object {obj.index}: box x1 y1 x2 y2 = {x1:g} {y1:g} {x2:g} {y2:g} is empty "
-                             f"or wholly outside the {width} x {height} image")
-        return None
-    outside = bool(x1 < 1 or y1 < 1 or x2 > width or y2 > height)
-    if outside:
-        out.notes["boxes partly outside the image (clipped in bbox_clipped)"] += 1
+    clipped, outside = box
     if obj.coarse:
         out.notes["objects with coarse angles only (distance 0)"] += 1
     return {
