@@ -8,6 +8,8 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
+import time
 
 import pytest
 
@@ -160,3 +162,22 @@ def test_runner_on_dask_local_cluster_same_bytes(toy, tmp_path):
             execute_stage("toy-source", wd)
             outs[name] = file_digest(execute_stage("toy-square", wd, runner=runner).output)
     assert outs["one"] == outs["dask"]
+
+
+def _slow_item(x):
+    time.sleep(0.5)
+    return x
+
+
+@pytest.mark.filterwarnings("ignore:.*tasks:UserWarning")  # joblib counts the items it dropped
+def test_a_stopped_thread_pool_has_no_worker_left_in_its_item():
+    """Threads of this process (``in_threads``): when the caller stops between results (a failed
+    write), map returns only after the pool's workers have ended, so that none is still in native
+    code when posepipe exits (which aborts the process)."""
+    before = set(threading.enumerate())
+    results = Runner(jobs=2, show_progress=False).in_threads().map(_slow_item, list(range(8)), pre_dispatch="all")
+    assert next(results) == 0
+    running = {t for t in set(threading.enumerate()) - before if t.name != "tqdm_monitor"}
+    assert running, "the pool's workers should be running"
+    results.close()
+    assert [t.name for t in running if t.is_alive()] == []

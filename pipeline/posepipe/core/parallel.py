@@ -104,11 +104,12 @@ class Runner:
             with self._backend_context() as n_jobs:
                 parallel = joblib.Parallel(n_jobs=n_jobs, return_as="generator", batch_size=batch_size,
                                            pre_dispatch=pre_dispatch)
-                threads_before = set(threading.enumerate()) if processes else set()
+                threads_before = set(threading.enumerate())
                 with ctrl_c_ignored_while_the_pool_starts() if processes else contextlib.nullcontext():
                     results = parallel(joblib.delayed(fn)(item) for item in items)  # starts the pool
+                started = set(threading.enumerate()) - threads_before
                 if processes:  # a reused pool's threads are in there from the call that started them
-                    POOL_THREADS.update(set(threading.enumerate()) - threads_before)
+                    POOL_THREADS.update(started)
                 try:
                     for result, step in zip(results, steps):
                         bar.update(step)
@@ -117,6 +118,8 @@ class Runner:
                     results.close()  # joblib stops the pool, if it has not already
                     if processes:
                         wait_for_the_stopped_pools_threads()
+                    elif self.backend == "threading":
+                        wait_for_worker_threads(started)
                     raise
 
     @contextlib.contextmanager
@@ -187,6 +190,23 @@ def wait_for_the_stopped_pools_threads(timeout: float = POOL_THREADS_WAIT_S) -> 
     Ctrl-C, not all)."""
     deadline = time.monotonic() + timeout
     for thread in list(POOL_THREADS):
+        if thread is not threading.current_thread():
+            thread.join(max(0.0, deadline - time.monotonic()))
+
+
+THREAD_TASK_WAIT_S = 120.0  # the most a stopped thread pool's workers are waited for, all together
+
+
+def wait_for_worker_threads(threads, timeout: float = THREAD_TASK_WAIT_S) -> None:
+    """Wait (at most ``timeout`` seconds in all) for a stopped thread pool's ``threads`` to end:
+    each finishes the item it is on, then stops.
+
+    Why: joblib stops a thread pool without joining its workers, so a worker can still be inside
+    native code that released the GIL (OpenCV decoding a photo) when posepipe exits after the
+    error; at exit such a thread is unwound through C++ frames and the process aborts
+    ("terminate called without an active exception", exit status -6) after posepipe's own line."""
+    deadline = time.monotonic() + timeout
+    for thread in threads:
         if thread is not threading.current_thread():
             thread.join(max(0.0, deadline - time.monotonic()))
 
