@@ -9,6 +9,8 @@ from __future__ import annotations
 import errno
 import re
 
+from posepipe.core.files import final_path
+
 
 class PosepipeError(Exception):
     """Base class of every error posepipe reports to the user as one line."""
@@ -79,7 +81,6 @@ DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT)
 # left on device' ..." and "filename = '<path>'"
 _H5_ERRNO = re.compile(r"errno = (\d+)")
 _H5_FILENAME = re.compile(r"filename = '([^']+)'")
-TMP_NAME = re.compile(r"^\.posepipe-tmp-(.+?)(?:-\d+)+$")  # the executor's temporary outputs (core.executor)
 
 
 def disk_full(exc: BaseException) -> tuple[bool, str | None]:
@@ -92,16 +93,7 @@ def disk_full(exc: BaseException) -> tuple[bool, str | None]:
         if ((isinstance(seen, OSError) and seen.errno in DISK_FULL_ERRNOS) or codes & set(DISK_FULL_ERRNOS)
                 or "No space left on device" in text):
             match = _H5_FILENAME.search(text)  # h5py's OSError has no filename, its text may
-            return True, _final_name(getattr(seen, "filename", None) or (match.group(1) if match else None))
+            path = getattr(seen, "filename", None) or (match.group(1) if match else None)
+            return True, final_path(path) if path else None
         seen = seen.__cause__ or seen.__context__
     return False, None
-
-
-def _final_name(path) -> str | None:
-    """``path`` with each temporary output's name (``.posepipe-tmp-<name>-<pid>``) as its final one."""
-    if not path:
-        return None
-    import os
-
-    parts = os.fspath(path).split(os.sep)
-    return os.sep.join(m.group(1) if (m := TMP_NAME.match(part)) else part for part in parts)

@@ -27,11 +27,11 @@ from posepipe.core.cache import (
     write_stamp,
 )
 from posepipe.core.errors import InputError
+from posepipe.core.files import TMP_PREFIX
 from posepipe.core.manifest import effective_manifest, key_manifest, lookup, with_neutral
 from posepipe.core.parallel import Runner
 from posepipe.core.stage import Argument, Producer, Stage, StageInputs
 
-TMP_PREFIX = ".posepipe-tmp-"
 HOLD_ENV = "POSEPIPE_TEST_HOLD"  # the one test hook of the product: see _test_hold
 
 

@@ -4,16 +4,28 @@ renamed into place (an atomic rename on POSIX file systems).
 Stage outputs go through the executor's own install step (posepipe.core.executor), which also
 keeps the replaced version until the rename; this is for the single files written beside them
 (checkpoints, MAT records, the digest table). :func:`flushed_while_written` hands a large file
-to the disk while it is being written, so that its final fsync is short.
+to the disk while it is being written, so that its final fsync is short. :data:`TMP_PREFIX`
+names the executor's temporary outputs, :func:`final_path` reads a path through them.
 """
 
 from __future__ import annotations
 
 import os
+import re
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+
+TMP_PREFIX = ".posepipe-tmp-"  # a stage's temporary output: <TMP_PREFIX><output name>-<pid> (core.executor)
+_TEMPORARY = re.compile(rf"^{re.escape(TMP_PREFIX)}(.+?)(?:-\d+)+$")
+
+
+def final_path(path) -> str:
+    """``path`` with each temporary output's name in it (``.posepipe-tmp-<name>-<pid>``) as its
+    final one: the file a user knows."""
+    parts = os.fspath(path).split(os.sep)
+    return os.sep.join(m.group(1) if (m := _TEMPORARY.match(part)) else part for part in parts)
 
 
 def write_bytes_atomically(path: Path | str, data: bytes, *, fsync: bool = False) -> None:
