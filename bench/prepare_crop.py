@@ -65,26 +65,27 @@ def baseline_crops(work: Path, size: int) -> tuple[int, float, float]:
     """A plain single-process loop: decode each selected object's image, crop and resize it,
     store nothing (the objects ``crops.h5`` holds: its ``object`` rows). Returns (crops, wall
     seconds, CPU seconds)."""
-    from posepipe.geometry.crops import crop_image
-    from posepipe.io.images import read_image_rgb
-
     root, rows, images, boxes = _objects(work)
     start, cpu = time.perf_counter(), time.process_time()
-    for row in rows:
-        crop_image(read_image_rgb(root / images[row]), boxes[row], size, "stretch")
+    _plain_loop(root, rows, images, boxes, size)
     return len(rows), time.perf_counter() - start, time.process_time() - cpu
 
 
-def _loop_part(work: Path, size: int, part: int, parts: int, barrier, results) -> None:
+def _plain_loop(root: Path, rows, images: list[str], boxes: np.ndarray, size: int) -> None:
+    """Decode each of ``rows``' images, crop and resize its box; store nothing."""
     from posepipe.geometry.crops import crop_image
     from posepipe.io.images import read_image_rgb
 
+    for row in rows:
+        crop_image(read_image_rgb(root / images[row]), boxes[row], size, "stretch")
+
+
+def _loop_part(work: Path, size: int, part: int, parts: int, barrier, results) -> None:
     root, rows, images, boxes = _objects(work)
     mine = rows[part::parts]
     barrier.wait()
     start, cpu = time.perf_counter(), time.process_time()
-    for row in mine:
-        crop_image(read_image_rgb(root / images[row]), boxes[row], size, "stretch")
+    _plain_loop(root, mine, images, boxes, size)
     results.put((len(mine), start, time.perf_counter(), time.process_time() - cpu))
 
 
