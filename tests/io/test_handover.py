@@ -58,3 +58,59 @@ def test_handover_for_picks_the_mode_and_removes_its_folder(tmp_path):
     assert not os.path.exists(folder)
     with H.handover_for(output, Runner(jobs=2, backend="threading", show_progress=False)) as handover:
         assert handover.mode == "inline"
+
+
+# --------------------------------------------------------------------------- in place
+
+def _placed_stack(path, n=5, size=8):
+    import h5py
+
+    from posepipe.io.image_stacks import create_image_stack, reserve_rows, row_bytes, row_offsets
+
+    with h5py.File(path, "w") as fh:
+        ds = create_image_stack(fh, "images", n, size, "none", in_place=True)
+        offsets, nbytes = row_offsets(ds), row_bytes(ds)
+    reserve_rows(path, offsets, nbytes)
+    return offsets, nbytes
+
+
+def test_in_place_writes_each_row_at_its_offset_and_hands_over_only_lengths(tmp_path):
+    """Rows written in place, in any order and in two work items, read back through HDF5 as
+    the images; what goes to the writer holds no image, only each row's length."""
+    import h5py
+    import numpy as np
+
+    path = tmp_path / "stack.h5"
+    offsets, nbytes = _placed_stack(path)
+    assert nbytes == 8 * 8 * 3
+    assert len(set(offsets.tolist())) == 5 and np.diff(np.sort(offsets)).min() >= nbytes  # rows never overlap
+    images = np.random.default_rng(3).integers(0, 256, (5, 8, 8, 3), dtype=np.uint8)
+    handover = H.in_place(path)
+    handed = [handover.put([images[4], images[1]], "0000000", offsets[[4, 1]]),
+              handover.put([images[k] for k in (0, 2, 3)], "0000001", offsets[[0, 2, 3]])]
+    assert all(h.stored and not h.chunks and not h.path for h in handed)
+    assert [h.lengths for h in handed] == [(nbytes,) * 2, (nbytes,) * 3]
+    with H.Receiver() as receiver, receiver.take(handed[1]) as got:
+        assert list(got) == [None] * 3  # nothing left to store
+    with h5py.File(path, "r") as fh:
+        np.testing.assert_array_equal(fh["images"][()], images)
+
+
+def test_in_place_into_a_missing_output_is_one_error_naming_it(tmp_path):
+    with pytest.raises(InputError, match="not here") as caught:
+        H.in_place(tmp_path / "gone.h5").put([b"x" * 4], "0000000", [0])
+    assert "gone.h5" in str(caught.value)
+    with pytest.raises(ValueError, match="2 chunks for 1 offsets"):
+        H.write_in_place(str(tmp_path / "gone.h5"), [b"x", b"y"], [0])
+
+
+def test_an_in_place_stack_is_uncompressed_and_of_a_fixed_size(tmp_path):
+    import h5py
+
+    from posepipe.io.image_stacks import create_image_stack
+
+    with h5py.File(tmp_path / "s.h5", "w") as fh:
+        with pytest.raises(ValueError, match="uncompressed"):
+            create_image_stack(fh, "a", 3, 8, "lz4", in_place=True)
+        with pytest.raises(ValueError, match="fixed size"):
+            create_image_stack(fh, "b", 3, 8, "none", resizable=True, in_place=True)

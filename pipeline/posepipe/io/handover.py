@@ -10,13 +10,19 @@ scheduler: a work item hands them over (:meth:`Handover.put`, in the worker) and
 ``write_direct_chunk`` takes any buffer) and stores them. The output is the same file, byte for
 byte, whichever way the chunks came.
 
-Two ways (:func:`handover_for` picks one for a runner):
+Three ways (:func:`handover_for` picks between the first two for a runner):
 
 - ``inline``: the chunks travel in the result (one process, or threads: nothing is copied).
 - ``shard`` (workers in other processes: dask, or loky): each work item writes one file (a
   shard: the chunks one after the other) into the folder, in the work directory, which the
   workers share with the writing process as they share the dataset they read; the writer reads
   it at once and removes it. Nothing large goes through the scheduler.
+- ``in_place`` (:func:`in_place`; an uncompressed stack whose chunks were allocated when it was
+  made, :func:`posepipe.io.image_stacks.row_offsets`): the worker writes each raw image at its
+  row's offset in the output file itself (:func:`write_in_place`), and the writer stores nothing
+  at all. Any runner: the thread or process that cuts a row writes it, so no image passes
+  through the writing process, and the file is the same byte for byte. On a dask cluster the
+  output (in the work directory) must be on a file system the workers share.
 
 The shard files lie in a folder beside the stage's temporary output (:func:`handover_for`:
 ``<output>-handover-<token>``), removed when the stage leaves it, whatever happens; a killed
@@ -36,35 +42,41 @@ from pathlib import Path
 from posepipe.core.errors import InputError
 
 SUFFIX = "-handover"
-MODES = ("inline", "shard")
+MODES = ("inline", "shard", "in_place")
 
 
 @dataclass(frozen=True)
 class Handed:
     """A work item's chunks on their way to the writer: the ``chunks`` themselves (inline), or
-    the ``path`` of the shard file that holds them and each chunk's length in bytes."""
+    the ``path`` of the shard file that holds them and each chunk's length in bytes, or (``stored``)
+    only their lengths, the chunks already in the output (in place)."""
 
     chunks: tuple = ()
     path: str = ""
     lengths: tuple[int, ...] = ()
+    stored: bool = False
 
     def __len__(self) -> int:
-        return len(self.lengths) if self.path else len(self.chunks)
+        return len(self.lengths) if self.path or self.stored else len(self.chunks)
 
 
 @dataclass(frozen=True)
 class Handover:
     """How work items hand their chunks to the writer (picklable: it travels with the items):
-    ``mode`` (one of :data:`MODES`) and the ``folder`` of the shard files."""
+    ``mode`` (one of :data:`MODES`), the ``folder`` of the shard files, the ``output`` written in
+    place."""
 
     mode: str = "inline"
     folder: str = ""
+    output: str = ""
 
-    def put(self, chunks: Sequence[bytes], name: str) -> Handed:
+    def put(self, chunks: Sequence[bytes], name: str, offsets: Sequence[int] = ()) -> Handed:
         """Hand ``chunks`` over (in the worker); ``name``: the work item's, unique in the run
-        (its shard file's name)."""
+        (its shard file's name); ``offsets``: in place, each chunk's byte offset in the output."""
         if self.mode == "shard":
             return write_shard(os.path.join(self.folder, f"{name}.chunks"), chunks)
+        if self.mode == "in_place":
+            return write_in_place(self.output, chunks, offsets)
         return Handed(chunks=tuple(chunks))
 
 
@@ -86,6 +98,42 @@ def handover_for(output: Path | str, runner) -> Iterator[Handover]:
         yield Handover("shard", str(folder))
     finally:
         shutil.rmtree(folder, ignore_errors=True)
+
+
+def in_place(output: Path | str) -> Handover:
+    """The handover that writes each chunk into ``output`` (the stage's temporary output, an
+    uncompressed stack made in place) at its row's offset (:func:`write_in_place`)."""
+    return Handover("in_place", output=os.fspath(output))
+
+
+# --------------------------------------------------------------------------- in place
+
+def write_in_place(output: str, chunks: Sequence, offsets: Sequence[int]) -> Handed:
+    """Write each of ``chunks`` (raw image bytes, any buffer) at its offset in the file
+    ``output`` (``os.pwrite`` of a descriptor of this call's own, closed at the end, so that the
+    bytes are the file system's before the result is returned, also on a shared one). Returns
+    their lengths, ``stored``. A row written again (a work item run again) gets the same bytes."""
+    if len(chunks) != len(offsets):
+        raise ValueError(f"{len(chunks)} chunks for {len(offsets)} offsets")
+    try:
+        fd = os.open(output, os.O_WRONLY)
+    except FileNotFoundError:
+        raise InputError("the output this worker writes into is not here", path=output,
+                         hint="with --backend dask the work directory must be on a file system that the "
+                              "dask workers share with this machine") from None
+    lengths = []
+    try:
+        for chunk, offset in zip(chunks, offsets):
+            view = memoryview(chunk).cast("B")
+            written = 0
+            while written < len(view):
+                written += os.pwrite(fd, view[written:], int(offset) + written)
+            lengths.append(len(view))
+    except OSError as exc:  # a full disk where nothing was reserved: named, one clear line
+        raise OSError(exc.errno, exc.strerror, output) from None
+    finally:
+        os.close(fd)
+    return Handed(lengths=tuple(lengths), stored=True)
 
 
 # --------------------------------------------------------------------------- shards (dask)
@@ -124,11 +172,15 @@ def read_shard(handed: Handed) -> list[memoryview]:
 
 class Receiver:
     """The writer's side: ``with receiver.take(handed) as chunks`` gives a work item's chunks
-    (views of a shard's bytes, or the chunks themselves), valid inside the block."""
+    (views of a shard's bytes, or the chunks themselves), valid inside the block; for chunks
+    already stored in place, one ``None`` each (nothing left to write)."""
 
     @contextmanager
     def take(self, handed: Handed) -> Iterator[Sequence]:
-        yield read_shard(handed) if handed.path else handed.chunks
+        if handed.stored:
+            yield [None] * len(handed)
+        else:
+            yield read_shard(handed) if handed.path else handed.chunks
 
     def close(self) -> None:
         pass

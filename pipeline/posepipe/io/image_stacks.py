@@ -6,6 +6,14 @@ image at a time, so a chunk is exactly what a reader asks for). Compression is t
 step of writing such a stack, so the workers encode each image themselves
 (:func:`encode_chunk`) and the writing process only stores the bytes with
 ``write_direct_chunk``: compression runs on every core, and no image is copied in the writer.
+The encoding itself lives in :mod:`posepipe.io.image_codecs` (no HDF5 there: a worker that
+only encodes imports less).
+
+Stored in place: an uncompressed (``none``) stack can also be made with every chunk allocated
+at once (:func:`create_image_stack` with ``in_place``, no fill written); each row's chunk then
+has its byte offset in the file from the start (:func:`row_offsets`), and the workers write the
+raw pixels there themselves (:func:`posepipe.io.handover.write_in_place`), so that no image
+passes through the writing process at all. The file's bytes are the same whoever writes a row.
 
 Codecs (:data:`CODECS`), all lossless; the bytes a worker makes are the bytes the HDF5 filter
 stores, so a file reads back with the ordinary filter pipeline:
@@ -28,63 +36,14 @@ bench/prepare_crop.py (bench/results/README.md).
 
 from __future__ import annotations
 
-import struct
-import zlib
-
 import h5py
 import hdf5plugin
-import lz4.block
 import numpy as np
-import zstandard
 
-CODECS = ("lz4", "zstd", "gzip", "none")
-DEFAULT_CODEC = "lz4"
-LEVEL = 1  # gzip and zstd level: the contract's gzip-1, and zstd's fastest standard level
+from posepipe.io.image_codecs import CODECS, DEFAULT_CODEC, LEVEL, codec_name, encode_chunk, gzip_level
 
-# one compressor per process (zstandard compressors are not thread-safe)
-_ZSTD: dict[int, zstandard.ZstdCompressor] = {}
-
-
-def codec_name(codec) -> str:
-    """The codec name of ``codec``: one of :data:`CODECS`, or a legacy gzip level (int:
-    0 means ``none``, 1-9 ``gzip`` -- only level 1 is still written as such)."""
-    if isinstance(codec, (int, np.integer)) and not isinstance(codec, bool):
-        return "none" if int(codec) == 0 else "gzip"
-    if codec not in CODECS:
-        raise ValueError(f"unknown image codec {codec!r} (one of {', '.join(CODECS)})")
-    return codec
-
-
-def _gzip_level(codec) -> int:
-    return int(codec) if isinstance(codec, (int, np.integer)) and int(codec) > 0 else LEVEL
-
-
-def _lz4_chunk(data: memoryview) -> bytes:
-    block = lz4.block.compress(data, mode="default", store_size=False)
-    if len(block) >= len(data):  # the filter stores a block LZ4 cannot shrink as it is
-        block = data.tobytes()
-    return struct.pack(">QII", len(data), len(data), len(block)) + block
-
-
-def encode_chunk(image: np.ndarray, codec=DEFAULT_CODEC) -> bytes:
-    """The stored bytes of one uint8 image chunk under ``codec`` (see the module docstring).
-
-    ``codec`` is a name of :data:`CODECS` or, as before, a gzip level (0: uncompressed).
-    Deterministic: the same image and codec give the same bytes in any process.
-    """
-    data = np.ascontiguousarray(image, dtype=np.uint8).data.cast("B")  # no copy
-    name = codec_name(codec)
-    if name == "lz4":
-        return _lz4_chunk(data)
-    if name == "zstd":
-        compressor = _ZSTD.get(LEVEL)
-        if compressor is None:
-            compressor = _ZSTD[LEVEL] = zstandard.ZstdCompressor(level=LEVEL, write_content_size=True,
-                                                                 write_checksum=False)
-        return compressor.compress(data)
-    if name == "gzip":
-        return zlib.compress(data, _gzip_level(codec))
-    return data.tobytes()
+__all__ = ["CODECS", "DEFAULT_CODEC", "LEVEL", "codec_name", "create_image_stack", "dataset_filter",
+           "encode_chunk", "write_chunk"]
 
 
 def dataset_filter(codec=DEFAULT_CODEC) -> dict:
@@ -95,18 +54,29 @@ def dataset_filter(codec=DEFAULT_CODEC) -> dict:
     if name == "zstd":
         return dict(hdf5plugin.Zstd(clevel=LEVEL))
     if name == "gzip":
-        return dict(compression="gzip", compression_opts=_gzip_level(codec))
+        return dict(compression="gzip", compression_opts=gzip_level(codec))
     return {}
 
 
 def create_image_stack(group: h5py.Group, name: str, count: int, size: int, codec=DEFAULT_CODEC,
-                       resizable: bool = False) -> h5py.Dataset:
+                       resizable: bool = False, in_place: bool = False) -> h5py.Dataset:
     """An uint8 ``(count, size, size, 3)`` dataset, one image a chunk, filtered for ``codec``
     (a name of :data:`CODECS`, or a legacy gzip level); ``resizable`` makes the first axis
-    unlimited (rows appended as they come). The codec name is stored in its ``codec`` attr."""
+    unlimited (rows appended as they come). The codec name is stored in its ``codec`` attr.
+
+    ``in_place`` (``none`` only, not resizable): every chunk allocated when the dataset is made
+    and no fill value ever written, so that each row has its place in the file from the start
+    (:func:`row_offsets`) and is written there once, by whoever cuts it."""
     maxshape = (None, size, size, 3) if resizable else None
+    placed = {}
+    if in_place:
+        if resizable or codec_name(codec) != "none":
+            raise ValueError("an image stack stored in place is uncompressed (codec none) and of a fixed size")
+        dcpl = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
+        dcpl.set_alloc_time(h5py.h5d.ALLOC_TIME_EARLY)
+        placed = {"dcpl": dcpl, "fill_time": "never"}
     ds = group.create_dataset(name, shape=(count, size, size, 3), maxshape=maxshape, dtype=np.uint8,
-                              chunks=(1, size, size, 3), shuffle=False, **dataset_filter(codec))
+                              chunks=(1, size, size, 3), shuffle=False, **dataset_filter(codec), **placed)
     ds.attrs["codec"] = codec_name(codec)
     return ds
 
@@ -114,3 +84,43 @@ def create_image_stack(group: h5py.Group, name: str, count: int, size: int, code
 def write_chunk(dataset: h5py.Dataset, row: int, chunk: bytes) -> None:
     """Store one encoded image (from :func:`encode_chunk`) as row ``row`` of ``dataset``."""
     dataset.id.write_direct_chunk((int(row), 0, 0, 0), chunk, filter_mask=0)
+
+
+def row_offsets(dataset: h5py.Dataset) -> np.ndarray:
+    """The byte offset in its file of each row's chunk of an image stack made ``in_place``
+    (int64, one a row; every chunk allocated, so every row has one)."""
+    offsets = np.full(dataset.shape[0], -1, dtype=np.int64)
+
+    def note(chunk) -> None:
+        offsets[chunk.chunk_offset[0]] = chunk.byte_offset
+
+    dataset.id.chunk_iter(note)
+    if (offsets < 0).any():
+        raise ValueError(f"{dataset.name}: {int((offsets < 0).sum())} rows have no chunk allocated")
+    return offsets
+
+
+def row_bytes(dataset: h5py.Dataset) -> int:
+    """The bytes of one uncompressed row (chunk) of an image stack."""
+    return int(np.prod(dataset.shape[1:])) * dataset.dtype.itemsize
+
+
+def reserve_rows(path, offsets: np.ndarray, nbytes: int) -> None:
+    """Reserve the disk blocks of the rows at ``offsets`` (``nbytes`` each) of the file ``path``
+    (``posix_fallocate`` over their span), so that a disk too small fails here, as
+    ``OSError(ENOSPC)``, before any work, and never in a worker's write. Where the file system
+    cannot reserve (``EOPNOTSUPP``, ``EINVAL``) nothing is done: the writes find out."""
+    import errno
+    import os
+
+    if len(offsets) == 0:
+        return
+    start, end = int(offsets.min()), int(offsets.max()) + int(nbytes)
+    fd = os.open(path, os.O_WRONLY)
+    try:
+        os.posix_fallocate(fd, start, end - start)
+    except OSError as exc:
+        if exc.errno not in (errno.EOPNOTSUPP, errno.EINVAL, errno.ENOSYS):
+            raise OSError(exc.errno, exc.strerror, os.fspath(path)) from None  # named: one clear line
+    finally:
+        os.close(fd)
