@@ -181,3 +181,40 @@ def test_a_stopped_thread_pool_has_no_worker_left_in_its_item():
     assert running, "the pool's workers should be running"
     results.close()
     assert [t.name for t in running if t.is_alive()] == []
+
+
+# a 24 MiB malloc in a fresh process, and whether glibc mapped it (mallinfo2's count of mapped blocks)
+MAPPED_SCRIPT = """
+import ctypes, os, sys
+from posepipe.core.parallel import PoolWorkItem
+
+libc = ctypes.CDLL("libc.so.6")
+class Info(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
+                                                  "fsmblks", "uordblks", "fordblks", "keepcost")]
+libc.mallinfo2.restype = Info
+libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, [ctypes.c_size_t]
+libc.free.argtypes = [ctypes.c_void_p]
+
+def mapped(_=None):
+    before = libc.mallinfo2().hblks
+    block = libc.malloc(24 << 20)
+    grew = libc.mallinfo2().hblks - before
+    libc.free(block)
+    return grew
+
+print(PoolWorkItem(mapped, os.getppid())(0) if sys.argv[1] == "worker" else mapped())
+"""
+
+
+def test_a_pool_worker_keeps_large_buffers_in_its_heap():
+    """In a fresh process glibc maps a 24 MiB buffer of its own (and unmaps it when freed); in a
+    pool worker, from its first item on, the buffer comes from the heap
+    (:func:`posepipe.core.parallel.keep_large_buffers`)."""
+    import ctypes.util
+
+    if not ctypes.util.find_library("c") or not hasattr(ctypes.CDLL(ctypes.util.find_library("c")), "mallinfo2"):
+        pytest.skip("needs glibc 2.33 or later (mallinfo2)")
+    runs = {mode: subprocess.run([sys.executable, "-c", MAPPED_SCRIPT, mode], capture_output=True, text=True,
+                                 timeout=60) for mode in ("plain", "worker")}
+    assert {mode: run.stdout.strip() for mode, run in runs.items()} == {"plain": "1", "worker": "0"}, runs

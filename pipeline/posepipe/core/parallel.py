@@ -221,6 +221,7 @@ class PoolWorkItem:
       temporary outputs are left for the next run to clear, as after any kill).
     - Ctrl-C is the parent's: the first call ignores SIGINT in the worker (the workers the pool
       starts with ignore it from their start, :func:`ctrl_c_ignored_while_the_pool_starts`).
+    - Its large buffers stay in its heap (:func:`keep_large_buffers`).
 
     Called in the parent process itself it is ``fn``."""
 
@@ -243,6 +244,7 @@ def _become_worker_of(parent_pid: int) -> None:
     _parent = parent_pid
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+    keep_large_buffers()
 
     def watch() -> None:
         while os.getppid() == parent_pid:
@@ -250,6 +252,38 @@ def _become_worker_of(parent_pid: int) -> None:
         os._exit(1)
 
     threading.Thread(target=watch, name="posepipe-exit-with-parent", daemon=True).start()
+
+
+# glibc's mallopt parameters (malloc.h) and the values a worker sets: the most glibc allows for the
+# mmap threshold on 64 bits, and a trim threshold of four times that
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+MMAP_THRESHOLD_BYTES = 32 << 20
+TRIM_THRESHOLD_BYTES = 128 << 20
+
+
+def keep_large_buffers() -> bool:
+    """Let this process's C allocator (glibc) serve buffers of up to 32 MiB from its heap and keep
+    up to 128 MiB of freed heap, instead of mapping every buffer over 128 KiB afresh and unmapping it
+    when freed. Returns whether it took effect (``False`` off glibc).
+
+    Why: a fresh worker process decodes a photo, cuts and stores crops in a loop whose every buffer
+    (the decoded image, each crop) is larger than glibc's initial mmap threshold: each is mapped,
+    its pages faulted in and zeroed by the kernel, and unmapped when freed; glibc raises its
+    threshold only step by step, and trims its heap again whenever the top is free. In ``crop``'s
+    worker processes that cost 1.0 ms of CPU a crop against 0.75 ms with the buffers kept (one
+    run, 4,468 crops of 224 px, docs/prepare.md). The numbers only move where memory comes from;
+    no computed value changes."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # not glibc (musl, macOS)
+        return False
+    mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
+    return bool(mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES)) and bool(mallopt(M_TRIM_THRESHOLD,
+                                                                                 TRIM_THRESHOLD_BYTES))
 
 
 def check_picklable(fn: Callable, items: Sequence) -> None:
