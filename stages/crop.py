@@ -115,7 +115,8 @@ STAGE = Stage(
         Option(("--size",), "size", "Crop side in pixels (default 224).", metavar="PIXELS"),
         Option(("--mode",), "mode", "stretch (the paper: box scaled per axis), pad (aspect ratio kept) or "
                "perspective (camera turned toward the box, label turned with it).", choices=MODES),
-        Option(("--codec",), "codec", "Lossless codec of the stored images: lz4 (default), zstd, gzip or none.",
+        Option(("--codec",), "codec", "Lossless codec of the stored images: none (default: written in place "
+               "by the workers), lz4, zstd or gzip.",
                choices=CODECS),
         Option(("--root",), "root", "Dataset folder (default: the root recorded in annotations.h5).",
                metavar="DIR"),

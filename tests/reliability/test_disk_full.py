@@ -51,13 +51,15 @@ def _crop_work(work):
     execute_stage("crop", work, {"size": 32}, runner=one)  # the output a rerun must not lose
 
 
-# (stage, output, what makes the work directory and the output to keep, flags of the run that
-# fills the disk: 224 px patches, 1024 px crops)
-RUNS = [("jitter", "jitter.h5", _jitter_work, ["--materialize", "--size", "224", "--codec", "none"]),
-        ("crop", "crops.h5", _crop_work, ["--size", "1024", "--codec", "none"])]
+# (id, stage, output, what makes the work directory and the output to keep, flags of the run that
+# fills the disk: 224 px patches, 1024 px crops; uncompressed crops are refused before any is cut,
+# when their rows' space is reserved; LZ4 crops fill the disk while the cutting threads run)
+RUNS = [("jitter", "jitter", "jitter.h5", _jitter_work, ["--materialize", "--size", "224", "--codec", "none"]),
+        ("crop", "crop", "crops.h5", _crop_work, ["--size", "1024", "--codec", "none"]),
+        ("crop-lz4", "crop", "crops.h5", _crop_work, ["--size", "1024", "--codec", "lz4"])]
 
 
-@pytest.mark.parametrize("stage, output, make, fills", RUNS, ids=[run[0] for run in RUNS])
+@pytest.mark.parametrize("stage, output, make, fills", [run[1:] for run in RUNS], ids=[run[0] for run in RUNS])
 def test_a_full_disk_is_one_line_and_the_previous_output_is_kept(small_disk, stage, output, make, fills):
     work = small_disk / "work"
     make(work)

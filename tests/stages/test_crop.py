@@ -93,50 +93,83 @@ def test_same_bytes_for_one_and_two_jobs_and_rerun_does_nothing(work, tmp_path):
     first = file_digest(a.output)
     b = execute_stage("crop", work, values={"size": 32}, force=True, runner=Runner(jobs=2, show_progress=False))
     assert file_digest(b.output) == first  # the file, not only its datasets
+    c = execute_stage("crop", work, values={"size": 32}, force=True,
+                      runner=Runner(jobs=2, backend="threading", show_progress=False))
+    assert file_digest(c.output) == first
     with h5py.File(a.output, "r") as fh:
-        assert fh["images"].attrs["codec"] == "lz4" and "32004" in fh["images"]._filters  # the default codec
+        assert fh["images"].attrs["codec"] == "none" and not fh["images"]._filters  # the default codec
 
 
-def test_two_jobs_run_as_threads_of_the_stage_process(work, monkeypatch):
-    """On one machine the crops are cut by threads of the stage's own process: no worker process
-    is asked for anything, no handover file is written."""
+def _spy_on_the_work(monkeypatch):
+    """The backends ``Runner.map`` ran crop's work on and the chunks the writer took."""
     from posepipe.io import handover
-    from posepipe.pascal3d import crops
 
-    seen = []
-    map_of = Runner.map
+    seen, taken = [], []
+    map_of, take = Runner.map, handover.Receiver.take
 
     def spying_map(self, fn, items, **kwargs):
         seen.append(self.backend)
         return map_of(self, fn, items, **kwargs)
 
+    def noting_take(self, handed):
+        taken.append(handed)
+        return take(self, handed)
+
     monkeypatch.setattr(Runner, "map", spying_map)
-    monkeypatch.setattr(crops, "TASK_BYTES", 1)  # a work item an image: many items
-    execute_stage("crop", work, values={"size": 32}, force=True, runner=Runner(jobs=2, show_progress=False))
+    monkeypatch.setattr(handover.Receiver, "take", noting_take)
+    return seen, taken
+
+
+def test_uncompressed_crops_are_written_in_place_by_worker_processes(work, monkeypatch):
+    """With the default codec (none) two jobs are two worker processes, and each writes its crops
+    into the output itself: every result the writer takes holds no image, only the lengths of
+    the rows already stored; the file is the one process's, byte for byte."""
+    from posepipe.io import handover
+    from posepipe.pascal3d import cutting
+
+    first = file_digest(execute_stage("crop", work, values={"size": 32}).output)
+    monkeypatch.setattr(cutting, "TASK_BYTES", 1)  # a work item an image: many items
+    seen, taken = _spy_on_the_work(monkeypatch)
+    again = execute_stage("crop", work, values={"size": 32}, force=True, runner=Runner(jobs=2, show_progress=False))
+    assert seen == ["loky"]
+    assert len(taken) > 1 and all(h.stored and not h.chunks and not h.path for h in taken)
+    assert sum(len(h) for h in taken) == h5py.File(again.output, "r")["images"].shape[0]
+    assert all(length == 32 * 32 * 3 for h in taken for length in h.lengths)
+    assert file_digest(again.output) == first
+    assert not [p for p in work.iterdir() if handover.SUFFIX in p.name]
+
+
+def test_two_jobs_compress_in_threads_of_the_stage_process(work, monkeypatch):
+    """A compressed codec: on one machine the crops are cut and encoded by threads of the stage's
+    own process, whose chunks come back in the results: no worker process is asked for anything,
+    no handover file is written."""
+    from posepipe.io import handover
+    from posepipe.pascal3d import cutting
+
+    monkeypatch.setattr(cutting, "TASK_BYTES", 1)
+    seen, taken = _spy_on_the_work(monkeypatch)
+    execute_stage("crop", work, values={"size": 32, "codec": "lz4"}, force=True,
+                  runner=Runner(jobs=2, show_progress=False))
     assert seen == ["threading"]
+    assert len(taken) > 1 and all(h.chunks and not h.stored for h in taken)
     assert not [p for p in work.iterdir() if handover.SUFFIX in p.name]
 
 
 def test_same_bytes_through_shard_files_from_worker_processes(work, monkeypatch):
-    """Worker processes (as on a dask cluster) hand their chunks over in shard files, an item an
-    image; the writer stores them: the one process's file, byte for byte, and no shard is left."""
+    """Compressed crops from worker processes (as on a dask cluster) are handed over in shard
+    files, an item an image; the writer stores them: the one process's file, byte for byte, and
+    no shard is left."""
     from posepipe.io import handover
-    from posepipe.pascal3d import crops
+    from posepipe.pascal3d import cutting
 
-    first = file_digest(execute_stage("crop", work, values={"size": 32}).output)
-    monkeypatch.setattr(crops, "TASK_BYTES", 1)
+    lz4 = {"size": 32, "codec": "lz4"}
+    first = file_digest(execute_stage("crop", work, values=lz4).output)
+    monkeypatch.setattr(cutting, "TASK_BYTES", 1)
     monkeypatch.setattr(Runner, "in_threads", lambda self: self)  # keep the loky worker processes
-    taken = []
-    take = handover.Receiver.take
-
-    def noting_take(self, handed):
-        taken.append(handed.path)
-        return take(self, handed)
-
-    monkeypatch.setattr(handover.Receiver, "take", noting_take)
-    again = execute_stage("crop", work, values={"size": 32}, force=True, runner=Runner(jobs=2, show_progress=False))
+    seen, taken = _spy_on_the_work(monkeypatch)
+    again = execute_stage("crop", work, values=lz4, force=True, runner=Runner(jobs=2, show_progress=False))
     assert file_digest(again.output) == first
-    assert len(taken) > 1 and all(path.endswith(".chunks") for path in taken)  # every item through a shard
+    assert len(taken) > 1 and all(h.path.endswith(".chunks") for h in taken)  # every item through a shard
     assert not [p for p in work.iterdir() if handover.SUFFIX in p.name]
 
 
@@ -180,9 +213,9 @@ def test_empty_selection_and_missing_annotations(work, tmp_path):
         execute_stage("crop", tmp_path / "elsewhere")
 
 
-@pytest.mark.parametrize("codec", ["zstd", "gzip", "none"])
+@pytest.mark.parametrize("codec", ["lz4", "zstd", "gzip"])
 def test_every_codec_holds_the_same_pixels(work, codec):
-    a = _read(execute_stage("crop", work, values={"size": 32}).output)  # the default, lz4
+    a = _read(execute_stage("crop", work, values={"size": 32}).output)  # the default, none (in place)
     out = execute_stage("crop", work, values={"size": 32, "codec": codec}).output
     b = _read(out)
     assert np.array_equal(a["images"], b["images"])
@@ -190,7 +223,7 @@ def test_every_codec_holds_the_same_pixels(work, codec):
         ds = fh["images"]
         assert ds.chunks == (1, 32, 32, 3) and ds.attrs["codec"] == codec
         assert (ds.compression == "gzip") == (codec == "gzip")
-        assert (len(ds._filters) == 0) == (codec == "none")
+        assert len(ds._filters) == 1
 
 
 def test_exif_rotated_image_follows_the_record(tmp_path):

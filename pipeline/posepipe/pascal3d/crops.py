@@ -2,11 +2,9 @@
 
 :func:`read_crop_objects` selects the objects (:class:`CropSelection`, the ``[select]`` table
 of the crop manifest) and reads what cutting them needs; :func:`image_jobs` groups them by
-image and :func:`crop_tasks` the images into work items; :func:`crop_image_objects` decodes
-one image and cuts its objects, :func:`crop_images` the images of a work item (in threads of
-the stage's process on one machine; on a dask cluster in worker processes, whose encoded crops
-are handed over to the writer by :mod:`posepipe.io.handover`);
-:func:`write_crops` writes the file of docs/contracts.md ("crops.h5").
+image; :func:`cut_crops` runs the work items of :mod:`posepipe.pascal3d.cutting` (the workers'
+side: :func:`crop_tasks`, :func:`crop_images`) and :func:`write_crops` writes the file of
+docs/contracts.md ("crops.h5"). How the crops reach the file: :func:`cut_crops`.
 
 Convention: units, axis-angle, quaternion order, column vectors (posepipe.geometry); rotations
     object to camera; boxes 1-based (``bbox``), homographies from 0-based source pixels to
@@ -15,6 +13,7 @@ Convention: units, axis-angle, quaternion order, column vectors (posepipe.geomet
 
 from __future__ import annotations
 
+import contextlib
 import os
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -28,10 +27,25 @@ from posepipe.core.files import flushed_while_written
 from posepipe.geometry.so3 import rotation_columns, rotmat_to_viewpoint, viewpoint_to_rotmat
 from posepipe.io import contracts as C
 from posepipe.io.h5 import read_strings, write_strings
-from posepipe.io.handover import INLINE, Handed, Handover, Receiver, handover_for
-from posepipe.io.image_stacks import create_image_stack, encode_chunk, write_chunk
+from posepipe.io.handover import Receiver, handover_for, in_place
+from posepipe.io.image_codecs import codec_name
+from posepipe.io.image_stacks import create_image_stack, reserve_rows, row_bytes, row_offsets, write_chunk
 from posepipe.names import ANGLE_KEYS
+from posepipe.pascal3d.cutting import (  # the workers' side, re-exported
+    TASK_BYTES,
+    CroppedImages,
+    CropSettings,
+    CropTask,
+    ImageJob,
+    crop_image_objects,
+    crop_images,
+    crop_tasks,
+)
 from posepipe.pascal3d.layout import CLASSES, carried_attrs, check_classes, dataset_classes
+
+__all__ = ["TASK_BYTES", "CropObjects", "CropSelection", "CropSettings", "CropTask", "CroppedImages", "ImageJob",
+           "crop_image_objects", "crop_images", "crop_tasks", "cut_crops", "fill_focal", "image_jobs",
+           "read_crop_objects", "select_rows", "write_crops"]
 
 
 @dataclass(frozen=True)
@@ -47,18 +61,6 @@ class CropSelection:
     include_difficult: bool
     splits: tuple[str, ...]
     classes: tuple[str, ...] = ()
-
-
-@dataclass(frozen=True)
-class CropSettings:
-    """How each box becomes a crop: side ``size``, ``mode`` (a crop mode of posepipe.names),
-    ``border`` and ``fill`` of pixels outside the image, the stored images' ``codec``."""
-
-    size: int
-    mode: str
-    border: str
-    fill: int
-    codec: str
 
 
 @dataclass
@@ -81,19 +83,6 @@ class CropObjects:
 
     def __len__(self) -> int:
         return len(self.rows)
-
-
-@dataclass(frozen=True)
-class ImageJob:
-    """One image to decode and the objects to cut from it: ``jobs`` are ``(k, bbox_1based,
-    focal_pixels)`` with ``k`` the object's position in :class:`CropObjects`."""
-
-    path: str
-    expected_size: tuple[int, int] | None
-    quarter_turns: int
-    size: tuple[int, int]
-    settings: CropSettings
-    jobs: tuple
 
 
 def select_rows(objects: h5py.Group, select: CropSelection) -> np.ndarray:
@@ -168,103 +157,36 @@ def image_jobs(objects: CropObjects, root: Path, settings: CropSettings) -> list
     return [ImageJob(**{**job, "jobs": tuple(job["jobs"])}, settings=settings) for job in jobs.values()]
 
 
-@dataclass(frozen=True)
-class CropTask:
-    """Consecutive images that one call of :func:`crop_images` cuts (``index``: the task's
-    place in the run), and how their encoded crops go to the writer (:mod:`posepipe.io.handover`)."""
-
-    index: int
-    images: tuple[ImageJob, ...]
-    handover: Handover = INLINE
-
-    def __len__(self) -> int:
-        return len(self.images)
-
-
-@dataclass
-class CroppedImages:
-    """What :func:`crop_images` returns: each crop's ``(k, homography, turn)`` in order, and
-    their encoded chunks, in that order, on their way to the writer."""
-
-    crops: list[tuple[int, np.ndarray, np.ndarray]]
-    chunks: Handed
-
-
-TASK_BYTES = 2 << 20  # raw pixels of a work item's crops: items enough for the workers, a few images each
-
-
-def crop_tasks(jobs: list[ImageJob], handover: Handover = INLINE, task_bytes: int | None = None) -> list[CropTask]:
-    """The image jobs in order, grouped into tasks of consecutive images whose crops hold at
-    least ``task_bytes`` (default :data:`TASK_BYTES`) raw pixels together (the last task may
-    hold fewer; an image is never split), each handing its crops over by ``handover``."""
-    task_bytes = TASK_BYTES if task_bytes is None else int(task_bytes)
-    groups: list[list[ImageJob]] = []
-    held = task_bytes
-    for job in jobs:
-        if held >= task_bytes:
-            groups.append([])
-            held = 0
-        groups[-1].append(job)
-        held += len(job.jobs) * job.settings.size ** 2 * 3
-    return [CropTask(i, tuple(group), handover) for i, group in enumerate(groups)]
-
-
-def crop_images(task: CropTask) -> CroppedImages:
-    """Cut the images of ``task`` (:func:`crop_image_objects` each) and hand their encoded crops
-    over. Module-level: runs in worker threads or processes."""
-    crops, chunks = [], []
-    for job in task.images:
-        for k, chunk, homography, turn in crop_image_objects(job):
-            crops.append((k, homography, turn))
-            chunks.append(chunk)
-    return CroppedImages(crops, task.handover.put(chunks, f"{task.index:07d}"))
-
-
-def crop_image_objects(job: ImageJob) -> list[tuple]:
-    """Decode one image and cut its objects. Module-level: runs in worker threads or processes.
-
-    Returns ``[(k, encoded chunk bytes, homography, turn), ...]``.
-    """
-    import cv2
-
-    from posepipe.geometry.crops import crop_homography, image_centre, letterbox, warp_to_crop
-    from posepipe.io.images import read_image
-
-    cv2.setNumThreads(1)  # one image per worker process; threads inside would oversubscribe
-    settings, (width, height) = job.settings, job.size
-    # decoded in BGR, each crop converted to RGB: a bilinear warp treats the channels alike and the
-    # fill is grey, so the crop's bytes are those of the RGB image's, without converting the photo
-    image = read_image(job.path, expected_size=job.expected_size, quarter_turns=job.quarter_turns, bgr=True)
-    if image.shape[:2] != (height, width):
-        raise InputError(f"image is {image.shape[1]} x {image.shape[0]} pixels, annotations.h5 says "
-                         f"{width} x {height}", path=job.path, hint=C.rerun_hint("annotations"))
-    principal = image_centre(width, height)
-    out = []
-    for k, box, focal in job.jobs:
-        homography, turn = crop_homography(box, settings.size, settings.mode, focal, principal)
-        crop = warp_to_crop(image, homography, settings.size, settings.border, settings.fill)
-        if settings.mode == "pad":
-            letterbox(crop, box, settings.size, settings.fill)
-        out.append((k, encode_chunk(cv2.cvtColor(crop, cv2.COLOR_BGR2RGB), settings.codec), homography, turn))
-    return out
-
-
 def cut_crops(objects: CropObjects, root: Path, settings: CropSettings, runner, output: Path, attrs: dict,
               desc: str = "cropping") -> int:
     """Cut ``objects`` from their images under ``root`` into the crops-format file ``output``
     (root attributes ``attrs``) on ``runner`` (:class:`posepipe.core.parallel.Runner`), and
-    return the number of images read: on one machine ``runner``'s worker processes give way to
-    as many threads of this process (:meth:`Runner.in_threads`); workers in other processes (dask)
-    hand their encoded crops over in shard files (:mod:`posepipe.io.handover`), not in the
-    results; the file's bytes do not depend on the runner."""
+    return the number of images read; the file's bytes do not depend on the runner.
+
+    Uncompressed (codec ``none``): the image stack is made in place (every row's chunk allocated,
+    its disk blocks reserved: a disk too small fails before any work) and each worker, thread or
+    process, writes its raw crops at their rows' offsets itself; this process receives only the
+    small per-crop columns (:func:`posepipe.io.handover.write_in_place`). Compressed: on one
+    machine ``runner``'s worker processes give way to as many threads of this process
+    (:meth:`Runner.in_threads`), whose encoded chunks come back in the results and are stored
+    here; workers in other processes (dask) hand them over in shard files (:mod:`posepipe.io.handover`)."""
     jobs = image_jobs(objects, root, settings)
-    runner = runner.in_threads()  # decoding, warping and compressing release the GIL
-    with handover_for(output, runner) as handover:
-        tasks = crop_tasks(jobs, handover)
+    placed = codec_name(settings.codec) == "none"
+    if not placed:
+        runner = runner.in_threads()  # decoding, warping and compressing release the GIL
+    with h5py.File(output, "w", track_order=True) as out, contextlib.ExitStack() as stack:
+        images = create_image_stack(out, "images", len(objects), settings.size, settings.codec, in_place=placed)
+        if placed:
+            offsets = row_offsets(images)
+            reserve_rows(output, offsets, row_bytes(images))
+            handover = in_place(output)
+        else:
+            offsets, handover = None, stack.enter_context(handover_for(output, runner))
+        tasks = crop_tasks(jobs, handover, offsets=offsets)
         results = runner.map(crop_images, tasks, desc=desc, unit="image", sizes=[len(t) for t in tasks],
                              pre_dispatch="all")
         try:
-            write_crops(output, objects, results, settings, attrs)
+            write_crops(out, images, objects, results, settings, attrs)
         finally:  # a failed write (a full disk) stops the cutting threads before the error goes on
             results.close()
     return len(jobs)
@@ -284,33 +206,33 @@ def _write_targets(group: h5py.Group, rotation: np.ndarray, angles: tuple[np.nda
         group.create_dataset(name, data=columns[name])
 
 
-def write_crops(path: Path, objects: CropObjects, results: Iterable[CroppedImages], settings: CropSettings,
-                attrs: dict) -> None:
-    """Write ``crops.h5``: the crops as they arrive (``results`` of :func:`crop_images`, each
-    chunk stored as it was encoded, in the order of the results),
-    then each crop's object row, class, split, targets (turned with the crop for ``perspective``),
-    homography, box and turn; ``attrs``: further root attributes (after ``size`` and ``mode``)."""
+def write_crops(out: h5py.File, images: h5py.Dataset, objects: CropObjects, results: Iterable[CroppedImages],
+                settings: CropSettings, attrs: dict) -> None:
+    """Write ``crops.h5`` (open as ``out``, its stack ``images`` made): the crops as they arrive
+    (``results`` of :func:`crop_images`, each chunk stored as it was encoded, in the order of the
+    results; nothing to store for the rows written in place), then each crop's object row, class,
+    split, targets (turned with the crop for ``perspective``), homography, box and turn;
+    ``attrs``: further root attributes (after ``size`` and ``mode``)."""
     n = len(objects)
     homography = np.zeros((n, 3, 3))
     turn = np.zeros((n, 3, 3))
-    with h5py.File(path, "w", track_order=True) as out, Receiver() as receiver:
-        images = create_image_stack(out, "images", n, settings.size, settings.codec)
-        with flushed_while_written(path):
-            for result in results:
-                with receiver.take(result.chunks) as chunks:
-                    for (k, h, r), chunk in zip(result.crops, chunks, strict=True):
+    with Receiver() as receiver, flushed_while_written(out.filename):
+        for result in results:
+            with receiver.take(result.chunks) as chunks:
+                for (k, h, r), chunk in zip(result.crops, chunks, strict=True):
+                    if chunk is not None:
                         write_chunk(images, k, chunk)
-                        homography[k], turn[k] = h, r
-        out.create_dataset("object", data=objects.rows.astype(np.int64))
-        write_strings(out, "class", list(objects.classes))
-        write_strings(out, "split", list(objects.splits))
-        perspective = settings.mode == "perspective"
-        label = turn @ objects.rotation if perspective else objects.rotation
-        _write_targets(out, label, objects.angles, exact_paper=not perspective)
-        out.create_dataset("homography", data=homography)
-        out.create_dataset("bbox", data=objects.boxes.astype(np.float64))
-        out.create_dataset("turn", data=turn)
-        out.attrs["size"] = settings.size
-        out.attrs["mode"] = settings.mode
-        for key, value in attrs.items():
-            out.attrs[key] = value
+                    homography[k], turn[k] = h, r
+    out.create_dataset("object", data=objects.rows.astype(np.int64))
+    write_strings(out, "class", list(objects.classes))
+    write_strings(out, "split", list(objects.splits))
+    perspective = settings.mode == "perspective"
+    label = turn @ objects.rotation if perspective else objects.rotation
+    _write_targets(out, label, objects.angles, exact_paper=not perspective)
+    out.create_dataset("homography", data=homography)
+    out.create_dataset("bbox", data=objects.boxes.astype(np.float64))
+    out.create_dataset("turn", data=turn)
+    out.attrs["size"] = settings.size
+    out.attrs["mode"] = settings.mode
+    for key, value in attrs.items():
+        out.attrs[key] = value
