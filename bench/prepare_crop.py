@@ -6,14 +6,17 @@ objects (decode, crop, resize, nothing stored) measured side by side in the same
 
     .venv/bin/python bench/prepare_crop.py [--workdir DIR] [--per-class 300] [--jobs 2] [--repeat 3]
                                            [--codecs lz4] [--prepare-repeat 1] [--compare-processes]
-                                           [--loop-pair] [--thread-profile] [--note TEXT]
+                                           [--loop-pair] [--thread-profile] [--warm-pool] [--note TEXT]
 
 The release is written once by ``posepipe synth pascal3d`` into ``DIR/data/pascal3d`` (kept
 between runs: it takes a while; 300 images a class give 3,600 images and 4,468 crops). Each
 measurement of the stage is a forced rerun (``execute_stage``: stage start to renamed output,
 its fixed costs included: input digests, the selection, the pool's dispatch, the stamp and the
 fsyncs; the replaced output's removal, which runs in the background, finished before each run
-starts). The stage and the plain loop run in interleaved rounds: each round gives one ratio,
+starts). Each timed run starts its own worker processes, as a fresh ``posepipe crop`` does
+(their start, about a second on 2 cores, is in its time); ``--warm-pool`` keeps the previous
+run's, as ``posepipe run`` and ``posepipe demo`` find them from their earlier stages. The stage
+and the plain loop run in interleaved rounds: each round gives one ratio,
 with the load average at its end, so that other load on the machine hits both alike; the best
 of each and the median ratio are reported.
 
@@ -151,9 +154,25 @@ def step_cpu(work: Path, size: int, codec: str) -> dict[str, float]:
 
 
 
+def stop_the_pool() -> None:
+    """Stop joblib's reusable loky executor and its worker processes, if it has any: the next
+    map starts fresh workers, as a fresh ``posepipe crop`` does."""
+    from joblib.externals.loky import reusable_executor
+
+    executor = reusable_executor._executor
+    if executor is not None:
+        executor.shutdown(wait=True, kill_workers=True)
+
+
+COLD_POOL = True  # each timed run starts its worker processes (--warm-pool: reuses the previous run's)
+
+
 def timed_stage(work: Path, values: dict, runner: Runner) -> tuple[int, float, float, float, int]:
-    """One forced run of the crop stage: (crops, wall s, parent CPU s, workers' CPU s, stored bytes)."""
+    """One forced run of the crop stage: (crops, wall s, parent CPU s, workers' CPU s, stored bytes).
+    With :data:`COLD_POOL` no worker process is left from before the run: their start is in its time."""
     wait_for_removals()  # the previous run's old output, removed in the background, is gone
+    if COLD_POOL:
+        stop_the_pool()
     before = record.children_cpu()
     start, cpu = time.perf_counter(), time.process_time()
     out = execute_stage("crop", work, values=values, force=True, runner=runner)
@@ -229,8 +248,14 @@ def main(argv=None) -> int:
     parser.add_argument("--thread-profile", action="store_true",
                         help="then one forced run a codec with the cutting threads timed from inside: the "
                              "serial parts before and after them and the share of their time they ran")
+    parser.add_argument("--warm-pool", action="store_true",
+                        help="time the stage with the worker processes of the previous run still there (as in "
+                             "`posepipe run`, whose earlier stages started them); by default each timed run "
+                             "starts its own, as a fresh `posepipe crop` does")
     parser.add_argument("--note", default="", help="the conditions of the run, into the record (other load, ...)")
     args = parser.parse_args(argv)
+    global COLD_POOL
+    COLD_POOL = not args.warm_pool
     if args.note:
         record.note(args.note)
     args.codecs = list(CODECS) if args.codecs == "all" else [c.strip() for c in args.codecs.split(",") if c.strip()]
@@ -341,6 +366,9 @@ def _main(args, work: Path) -> int:
         print("\nOne forced run a codec with the cutting threads timed from inside (their wall and CPU in "
               "their tasks; the main thread's CPU includes the fixed costs and the writing):")
         for codec in args.codecs:
+            if codec == "none":  # written in place by worker processes: no cutting thread to time
+                print(f"  codec {codec:5s}: cut in worker processes (in place), not profiled")
+                continue
             t = thread_profile(work, {"size": args.size, "codec": codec}, runner)
             print(f"  codec {codec:5s}: {t['wall']:.2f} s = {t['before']:.2f} s before the first task + "
                   f"{t['cutting']:.2f} s cutting + {t['after']:.2f} s after the last; in their tasks the "
