@@ -19,7 +19,7 @@ load on the machine hits them alike:
 
 Printed: images per second of each, the stage's ratio to the loop in each round (and the median),
 the CPU an image of the stage's process and of its workers, and the CPU an image of the
-encoding alone in one process (the stage's codec, ``compression`` of its manifest), which the
+encoding alone in one process (the stage's codec, ``codec`` of its manifest), which the
 loop does not pay.
 """
 
@@ -160,7 +160,7 @@ def _main(args, work: Path) -> int:
     print(f"tree: {args.files} PNG files, hard links to {SOURCES} renders")
     cv2.setNumThreads(1)  # the loop is one single-threaded process, as each worker is
     values = {"size": args.size}
-    codec = effective_manifest(registry.load("prepare-renderforcnn"), values)["compression"]
+    codec = effective_manifest(registry.load("prepare-renderforcnn"), values)["codec"]
     timed_stage(work, values, processes)  # the pool's workers start, the page cache is warm
     timed_stage(work, values, threads)
     tree, paths = stored_paths(work)
@@ -169,7 +169,7 @@ def _main(args, work: Path) -> int:
         rounds.append({"processes": timed_stage(work, values, processes), "threads": timed_stage(work, values, threads),
                        "loop": plain_loop(tree, paths, args.size), "load": os.getloadavg()[0]})
     n = rounds[0]["loop"][0]
-    print(f"\nprepare renderforcnn, {n} images to {args.size} px, codec {codec!r} (the manifest's compression), "
+    print(f"\nprepare renderforcnn, {n} images to {args.size} px, codec {codec!r} (the manifest's), "
           f"--jobs {args.jobs}, {args.repeat} interleaved rounds (stage end to end; plain loop: decode, resize, "
           "nothing stored, 1 process):")
     print("  round  load  loop images/s   processes  ratio   threads  ratio")
