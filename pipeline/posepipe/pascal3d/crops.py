@@ -31,8 +31,7 @@ from posepipe.io.handover import Receiver, handover_for, in_place
 from posepipe.io.image_codecs import codec_name
 from posepipe.io.image_stacks import create_image_stack, reserve_rows, row_bytes, row_offsets, write_chunk
 from posepipe.names import ANGLE_KEYS
-from posepipe.pascal3d.cutting import (  # the workers' side, re-exported
-    TASK_BYTES,
+from posepipe.pascal3d.cutting import (  # the workers' side, re-exported (its TASK_BYTES: in cutting)
     CroppedImages,
     CropSettings,
     CropTask,
@@ -43,7 +42,7 @@ from posepipe.pascal3d.cutting import (  # the workers' side, re-exported
 )
 from posepipe.pascal3d.layout import CLASSES, carried_attrs, check_classes, dataset_classes
 
-__all__ = ["TASK_BYTES", "CropObjects", "CropSelection", "CropSettings", "CropTask", "CroppedImages", "ImageJob",
+__all__ = ["CropObjects", "CropSelection", "CropSettings", "CropTask", "CroppedImages", "ImageJob",
            "crop_image_objects", "crop_images", "crop_tasks", "cut_crops", "fill_focal", "image_jobs",
            "read_crop_objects", "select_rows", "write_crops"]
 
