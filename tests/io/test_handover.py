@@ -65,9 +65,9 @@ def test_handover_for_picks_the_mode_and_removes_its_folder(tmp_path):
 def _placed_stack(path, n=5, size=8):
     import h5py
 
-    from posepipe.io.image_stacks import create_image_stack, reserve_rows, row_bytes, row_offsets
+    from posepipe.io.image_stacks import create_image_stack, in_place_file_options, reserve_rows, row_bytes, row_offsets
 
-    with h5py.File(path, "w") as fh:
+    with h5py.File(path, "w", **in_place_file_options(size)) as fh:
         ds = create_image_stack(fh, "images", n, size, "none", in_place=True)
         offsets, nbytes = row_offsets(ds), row_bytes(ds)
     reserve_rows(path, offsets, nbytes)
@@ -84,6 +84,7 @@ def test_in_place_writes_each_row_at_its_offset_and_hands_over_only_lengths(tmp_
     offsets, nbytes = _placed_stack(path)
     assert nbytes == 8 * 8 * 3
     assert len(set(offsets.tolist())) == 5 and np.diff(np.sort(offsets)).min() >= nbytes  # rows never overlap
+    assert (offsets % 4096 == 0).all()  # and no page holds two rows
     images = np.random.default_rng(3).integers(0, 256, (5, 8, 8, 3), dtype=np.uint8)
     handover = H.in_place(path)
     handed = [handover.put([images[4], images[1]], "0000000", offsets[[4, 1]]),

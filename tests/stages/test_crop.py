@@ -11,6 +11,7 @@ from posepipe.core.executor import execute_stage
 from posepipe.core.parallel import Runner
 from posepipe.geometry.crops import crop_image, perspective_crop_homography
 from posepipe.io.h5 import read_strings
+from posepipe.io.image_stacks import row_offsets
 from posepipe.io.images import read_image_rgb
 
 from helpers.digests import file_digest
@@ -137,6 +138,9 @@ def test_uncompressed_crops_are_written_in_place_by_worker_processes(work, monke
     assert all(length == 32 * 32 * 3 for h in taken for length in h.lengths)
     assert file_digest(again.output) == first
     assert not [p for p in work.iterdir() if handover.SUFFIX in p.name]
+    with h5py.File(again.output, "r") as fh:
+        offsets = row_offsets(fh["images"])
+    assert (offsets % 4096 == 0).all()  # each row on pages of its own: no two workers write one page
 
 
 def test_two_jobs_compress_in_threads_of_the_stage_process(work, monkeypatch):

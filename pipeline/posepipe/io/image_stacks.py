@@ -10,7 +10,8 @@ The encoding itself lives in :mod:`posepipe.io.image_codecs` (no HDF5 there: a w
 only encodes imports less).
 
 Stored in place: an uncompressed (``none``) stack can also be made with every chunk allocated
-at once (:func:`create_image_stack` with ``in_place``, no fill written); each row's chunk then
+at once (:func:`create_image_stack` with ``in_place``, no fill written, in a file opened with
+:func:`in_place_file_options`: each row on pages of its own); each row's chunk then
 has its byte offset in the file from the start (:func:`row_offsets`), and the workers write the
 raw pixels there themselves (:func:`posepipe.io.handover.write_in_place`), so that no image
 passes through the writing process at all. The file's bytes are the same whoever writes a row.
@@ -42,8 +43,8 @@ import numpy as np
 
 from posepipe.io.image_codecs import CODECS, DEFAULT_CODEC, LEVEL, codec_name, encode_chunk, gzip_level
 
-__all__ = ["CODECS", "DEFAULT_CODEC", "LEVEL", "codec_name", "create_image_stack", "dataset_filter",
-           "encode_chunk", "write_chunk"]
+__all__ = ["CODECS", "DEFAULT_CODEC", "LEVEL", "PAGE_BYTES", "codec_name", "create_image_stack", "dataset_filter",
+           "encode_chunk", "in_place_file_options", "reserve_rows", "row_bytes", "row_offsets", "write_chunk"]
 
 
 def dataset_filter(codec=DEFAULT_CODEC) -> dict:
@@ -84,6 +85,18 @@ def create_image_stack(group: h5py.Group, name: str, count: int, size: int, code
 def write_chunk(dataset: h5py.Dataset, row: int, chunk: bytes) -> None:
     """Store one encoded image (from :func:`encode_chunk`) as row ``row`` of ``dataset``."""
     dataset.id.write_direct_chunk((int(row), 0, 0, 0), chunk, filter_mask=0)
+
+
+PAGE_BYTES = 4096  # each row stored in place starts on a page of its own
+
+
+def in_place_file_options(size: int) -> dict:
+    """The ``h5py.File`` keyword arguments of a file that will hold an image stack of side ``size``
+    stored in place: every allocation of at least a row's bytes starts on a 4 KiB boundary, so that
+    no page of the file holds bytes of two rows (two workers, on one machine or on several
+    sharing a file system, never write into the same page), at the cost of padding each row up
+    to its last page (0.7% at 224 px)."""
+    return {"alignment_threshold": int(size) * int(size) * 3, "alignment_interval": PAGE_BYTES}
 
 
 def row_offsets(dataset: h5py.Dataset) -> np.ndarray:

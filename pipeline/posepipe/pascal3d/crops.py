@@ -29,7 +29,14 @@ from posepipe.io import contracts as C
 from posepipe.io.h5 import read_strings, write_strings
 from posepipe.io.handover import Receiver, handover_for, in_place
 from posepipe.io.image_codecs import codec_name
-from posepipe.io.image_stacks import create_image_stack, reserve_rows, row_bytes, row_offsets, write_chunk
+from posepipe.io.image_stacks import (
+    create_image_stack,
+    in_place_file_options,
+    reserve_rows,
+    row_bytes,
+    row_offsets,
+    write_chunk,
+)
 from posepipe.names import ANGLE_KEYS
 from posepipe.pascal3d.cutting import (  # the workers' side, re-exported (its TASK_BYTES: in cutting)
     CroppedImages,
@@ -162,8 +169,8 @@ def cut_crops(objects: CropObjects, root: Path, settings: CropSettings, runner, 
     (root attributes ``attrs``) on ``runner`` (:class:`posepipe.core.parallel.Runner`), and
     return the number of images read; the file's bytes do not depend on the runner.
 
-    Uncompressed (codec ``none``): the image stack is made in place (every row's chunk allocated,
-    its disk blocks reserved: a disk too small fails before any work) and each worker, thread or
+    Uncompressed (codec ``none``): the image stack is made in place (every row's chunk allocated
+    on pages of its own, its disk blocks reserved: a disk too small fails before any work) and each worker, thread or
     process, writes its raw crops at their rows' offsets itself; this process receives only the
     small per-crop columns (:func:`posepipe.io.handover.write_in_place`). Compressed: on one
     machine ``runner``'s worker processes give way to as many threads of this process
@@ -173,7 +180,8 @@ def cut_crops(objects: CropObjects, root: Path, settings: CropSettings, runner, 
     placed = codec_name(settings.codec) == "none"
     if not placed:
         runner = runner.in_threads()  # decoding, warping and compressing release the GIL
-    with h5py.File(output, "w", track_order=True) as out, contextlib.ExitStack() as stack:
+    options = in_place_file_options(settings.size) if placed else {}
+    with h5py.File(output, "w", track_order=True, **options) as out, contextlib.ExitStack() as stack:
         images = create_image_stack(out, "images", len(objects), settings.size, settings.codec, in_place=placed)
         if placed:
             offsets = row_offsets(images)
