@@ -188,10 +188,7 @@ def wait_for_the_stopped_pools_threads(timeout: float = POOL_THREADS_WAIT_S) -> 
     thread stopped between the two, and the resource tracker printed "There appear to be 1
     leaked semlock objects" and a ``FileNotFoundError`` after posepipe's own line (after some
     Ctrl-C, not all)."""
-    deadline = time.monotonic() + timeout
-    for thread in list(POOL_THREADS):
-        if thread is not threading.current_thread():
-            thread.join(max(0.0, deadline - time.monotonic()))
+    join_threads(list(POOL_THREADS), timeout)
 
 
 THREAD_TASK_WAIT_S = 120.0  # the most a stopped thread pool's workers are waited for, all together
@@ -205,6 +202,11 @@ def wait_for_worker_threads(threads, timeout: float = THREAD_TASK_WAIT_S) -> Non
     native code that released the GIL (OpenCV decoding a photo) when posepipe exits after the
     error; at exit such a thread is unwound through C++ frames and the process aborts
     ("terminate called without an active exception", exit status -6) after posepipe's own line."""
+    join_threads(threads, timeout)
+
+
+def join_threads(threads, timeout: float) -> None:
+    """Join each of ``threads`` but the calling one, within ``timeout`` seconds for them all."""
     deadline = time.monotonic() + timeout
     for thread in threads:
         if thread is not threading.current_thread():
