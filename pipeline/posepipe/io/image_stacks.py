@@ -37,6 +37,9 @@ bench/prepare_crop.py (bench/results/README.md).
 
 from __future__ import annotations
 
+import errno
+import os
+
 import h5py
 import hdf5plugin
 import numpy as np
@@ -123,9 +126,6 @@ def reserve_rows(path, offsets: np.ndarray, nbytes: int) -> None:
     (``posix_fallocate`` over their span), so that a disk too small fails here, as
     ``OSError(ENOSPC)``, before any work, and never in a worker's write. Where the file system
     cannot reserve (``EOPNOTSUPP``, ``EINVAL``) nothing is done: the writes find out."""
-    import errno
-    import os
-
     if len(offsets) == 0:
         return
     start, end = int(offsets.min()), int(offsets.max()) + int(nbytes)
