@@ -46,7 +46,7 @@ import record
 os.environ.setdefault("POSEPIPE_PROGRESS", "0")
 
 from posepipe.core.executor import execute_stage, wait_for_removals
-from posepipe.core.parallel import Runner
+from posepipe.core.parallel import Runner, start_fork_server
 from posepipe.io.image_stacks import CODECS
 
 
@@ -380,4 +380,7 @@ def _main(args, work: Path) -> int:
 
 
 if __name__ == "__main__":
+    # the workers come from a fork server started with this script, as the command line starts it
+    # with its command; it has imported what this script imports, which each worker runs again
+    start_fork_server(also=("h5py", "posepipe.core.executor", "posepipe.io.image_stacks"))
     sys.exit(record.run("prepare_crop", main))

@@ -218,3 +218,59 @@ def test_a_pool_worker_keeps_large_buffers_in_its_heap():
     runs = {mode: subprocess.run([sys.executable, "-c", MAPPED_SCRIPT, mode], capture_output=True, text=True,
                                  timeout=60) for mode in ("plain", "worker")}
     assert {mode: run.stdout.strip() for mode, run in runs.items()} == {"plain": "1", "worker": "0"}, runs
+
+
+# --------------------------------------------------------------------------- the fork server
+
+FORK_SERVER_SCRIPT = """
+import os, sys
+from posepipe.core.parallel import Runner
+
+def where(_):
+    return os.getppid(), "cv2" in sys.modules  # OpenCV there before this item imports anything
+
+print(os.getpid(), sorted(set(Runner(jobs=2, show_progress=False).map(where, range(4)))))
+"""
+
+
+def test_pool_workers_come_from_the_fork_server_with_its_imports():
+    """Where the platform has a fork server, a pool's workers are forked from it
+    (:func:`posepipe.core.parallel.start_fork_server`), not started by the pool's process, and
+    find OpenCV imported (the server's preload): a worker starts in milliseconds."""
+    import multiprocessing
+
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        pytest.skip("no fork server on this platform")
+    out = subprocess.run([sys.executable, "-c", FORK_SERVER_SCRIPT], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    parent, found = out.stdout.split(" ", 1)
+    parents = {ppid for ppid, _ in eval(found)}
+    assert len(parents) == 1 and parents != {int(parent)}, out.stdout  # one server, not the pool's process
+    assert {imported for _, imported in eval(found)} == {True}, out.stdout
+
+
+THREADED_OPENCV_SCRIPT = """
+import cv2, numpy as np
+from posepipe.core.parallel import Runner
+
+cv2.setNumThreads(2)
+big = np.zeros((1500, 1500, 3), np.uint8)
+for _ in range(5):  # OpenCV's own threads run in this process
+    cv2.resize(big, (700, 700))
+
+def warp(i):
+    cv2.setNumThreads(1)
+    return int(cv2.warpAffine(np.full((300, 300, 3), i, np.uint8), np.eye(2, 3), (64, 64)).sum())
+
+print(list(Runner(jobs=2, show_progress=False).map(warp, range(4))))
+"""
+
+
+def test_pool_workers_of_a_process_whose_opencv_ran_threads_do_their_work():
+    """A process that ran OpenCV's threads (an earlier stage, a test suite) still gets working
+    workers: they come from the fork server, which never ran any. A child forked from the process
+    itself hangs in its first OpenCV call (the reason posepipe does not fork it)."""
+    out = subprocess.run([sys.executable, "-c", THREADED_OPENCV_SCRIPT], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split("\n")[0] == str([64 * 64 * 3 * i for i in range(4)]), out.stdout + out.stderr

@@ -7,7 +7,7 @@
   The command runs with ``POSEPIPE_TEST_HOLD`` (see :func:`posepipe.core.executor._test_hold`) on a
   file never created, so it cannot finish before the kill however slow the machine is.
 - :func:`hold` / :func:`wait_for`: drive concurrent commands by marker files.
-- :func:`child_pids` / :func:`alive`: the processes a command started (Linux ``/proc``).
+- :func:`descendant_pids` / :func:`alive`: the processes a command started (and theirs) (Linux ``/proc``).
 """
 
 from __future__ import annotations
@@ -96,17 +96,23 @@ def wait_for(condition, proc: subprocess.Popen | None = None, log: Path | None =
 
 # --------------------------------------------------------------------------- kill -9
 
-def child_pids(pid: int) -> list[int]:
-    """The processes whose parent is ``pid`` (Linux ``/proc``)."""
-    out = []
+def descendant_pids(pid: int) -> list[int]:
+    """The processes below ``pid``: its children, theirs, and so on (Linux ``/proc``); a pool's
+    workers forked from a fork server are the server's children."""
+    parents = {}
     for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
             fields = stat.read_text().rsplit(")", 1)[1].split()
         except OSError:  # the process ended meanwhile
             continue
-        if int(fields[1]) == pid:
-            out.append(int(stat.parent.name))
-    return out
+        parents[int(stat.parent.name)] = int(fields[1])
+    out, below = [], {pid}
+    while True:
+        found = [child for child, parent in parents.items() if parent in below and child not in out]
+        if not found:
+            return out
+        out += found
+        below = set(found)
 
 
 def alive(pid: int) -> bool:

@@ -21,26 +21,35 @@ INTERRUPTED = "posepipe: interrupted; the running stage wrote nothing, finished 
 
 
 # a sitecustomize that holds every loky worker in its start-up (before it has imported joblib)
+# holds each loky worker in its start-up: one started afresh as it starts, one forked from the fork
+# server (posepipe.core.parallel.start_fork_server) as it is forked
 WORKER_START_HOOK = """
 import os, sys, time
 mark = os.environ.get("TOY_WORKER_START_MARK")
-if mark and "popen_loky_posix" in " ".join(sys.orig_argv):
+
+def hold():
     with open(mark, "a") as fh:
         fh.write(f"{os.getpid()}\\n")
     while True:
         time.sleep(1)
+
+argv = " ".join(sys.orig_argv)
+if mark and "popen_loky_posix" in argv:
+    hold()
+elif mark and "multiprocessing.forkserver" in argv:
+    os.register_at_fork(after_in_child=hold)
 """
 
 
 def ctrl_c_with_workers(proc: subprocess.Popen, ready) -> str:
     """Once ``ready()``, a terminal's Ctrl-C (SIGINT to the process group); the command's output,
     after it and every process it had started have ended."""
-    from helpers.processes import alive, child_pids
+    from helpers.processes import alive, descendant_pids
 
     workers = []
     try:
         wait_for(ready, proc)
-        workers = child_pids(proc.pid)
+        workers = descendant_pids(proc.pid)
         assert workers and all(alive(pid) for pid in workers)
         os.killpg(proc.pid, signal.SIGINT)
         output = proc.communicate(timeout=60)[0].decode()

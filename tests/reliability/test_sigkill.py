@@ -126,7 +126,7 @@ def test_sigkill_of_parallel_crop_with_its_workers(chain, tmp_path):
 def test_sigkill_of_the_parent_alone_ends_its_loky_workers(toy, workdir, tmp_path):
     """``kill -9`` of posepipe only (not its process group): its workers, one of them stuck in an
     item that never ends, exit by themselves instead of computing for nobody."""
-    from helpers.processes import alive, child_pids
+    from helpers.processes import alive, descendant_pids
 
     assert toy_cli(workdir, "toy", "source", "--count", "20").wait(60) == 0
     mark = tmp_path / "mark"
@@ -134,7 +134,7 @@ def test_sigkill_of_the_parent_alone_ends_its_loky_workers(toy, workdir, tmp_pat
     workers = []
     try:
         wait_for(lambda: mark.exists() and len(mark.read_text().split()) >= 2, proc)
-        workers = child_pids(proc.pid)
+        workers = descendant_pids(proc.pid)
         assert workers and all(alive(pid) for pid in workers)
         proc.send_signal(signal.SIGKILL)
         proc.wait(30)

@@ -132,13 +132,23 @@ def stage_help(stage: Stage, summary: str) -> str:
     return text
 
 
-def run_stage_cli(stage: Stage, values: dict, common: dict) -> Path:
-    from posepipe.core.executor import execute_stage
-    from posepipe.core.lock import workdir_lock
+def command_runner(common: dict):
+    """The runner of a command's ``--jobs``, ``--backend`` and ``--scheduler``, its workers' fork
+    server started at once (:meth:`~posepipe.core.parallel.Runner.start_workers_early`): it starts
+    while the command imports and plans."""
     from posepipe.core.parallel import Runner
 
-    workdir = Path(common["workdir"])
     runner = Runner(jobs=common["jobs"], backend=common["backend"], scheduler=common["scheduler"])
+    runner.start_workers_early()
+    return runner
+
+
+def run_stage_cli(stage: Stage, values: dict, common: dict) -> Path:
+    runner = command_runner(common)
+    from posepipe.core.executor import execute_stage
+    from posepipe.core.lock import workdir_lock
+
+    workdir = Path(common["workdir"])
     with workdir_lock(workdir, command=f"posepipe {' '.join(registry.entry(stage.name).command)}", log=echo):
         result = execute_stage(stage, workdir, values=values, manifest_file=common["manifest_file"],
                                force=common["force"], runner=runner, log=echo, verbose=common["verbose"])
@@ -516,7 +526,6 @@ def run_command(ctx, until, dataset, **common):
     """
     from posepipe.core.executor import Step, run_chain
     from posepipe.core.lock import workdir_lock
-    from posepipe.core.parallel import Runner
 
     def hand_over(result, rest):  # evaluate scores the run the chain just trained
         for step in rest:
@@ -533,7 +542,7 @@ def run_command(ctx, until, dataset, **common):
                              hint="a work directory holds one data set: give the other one a work directory of its own")
         chain = dataset_chain(dataset or held or "pascal3d", until)
         steps = [Step(name, after=hand_over if name == "train" else None) for name in chain]
-        runner = Runner(jobs=common["jobs"], backend=common["backend"], scheduler=common["scheduler"])
+        runner = command_runner(common)
         with workdir_lock(workdir, command="posepipe run", log=echo):
             results = run_chain(steps, workdir, force=common["force"], runner=runner, log=echo,
                                 verbose=common["verbose"])
@@ -568,11 +577,10 @@ def demo_command(ctx, quick, dataset, **common):
     """
     from posepipe.cli.demo import run_demo
     from posepipe.core.lock import workdir_lock
-    from posepipe.core.parallel import Runner
 
     with reported_errors(common["verbose"], what="demo"):
         workdir = Path(common["workdir"])
-        runner = Runner(jobs=common["jobs"], backend=common["backend"], scheduler=common["scheduler"])
+        runner = command_runner(common)
         with workdir_lock(workdir, command="posepipe demo", log=echo):
             report = run_demo(workdir, quick, runner, echo, force=common["force"], verbose=common["verbose"],
                               manifest_file=common["manifest_file"], dataset=dataset)

@@ -5,6 +5,11 @@ backend on a ``dask.distributed`` cluster given by ``scheduler``, e.g. ``tcp://h
 Results always come back in item order, so a stage that writes them as they come produces
 the same bytes for ``jobs=1``, ``jobs=2`` and dask. Results are yielded lazily (bounded
 memory): a stage can write each result before the next ones are computed.
+
+Where the platform has one, loky starts its workers from a fork server (:func:`start_fork_server`):
+a process started once, clean (it never ran a thread of posepipe's, OpenCV's or torch's), that has
+imported what the data stages' workers need and forks a worker in a few milliseconds, instead of
+each worker starting a Python of its own and importing numpy and OpenCV again.
 """
 
 from __future__ import annotations
@@ -59,6 +64,13 @@ class Runner:
         job, dask): their results then come back pickled through the pool."""
         return self.backend == "dask" or (self.backend == "loky" and self.jobs > 1)
 
+    def start_workers_early(self) -> None:
+        """Start now, in the background, the fork server that this runner's worker processes will
+        come from (:func:`start_fork_server`; loky with more than one job), so that it is ready when
+        the first pool starts: a command calls it before its own imports and planning."""
+        if self.backend == "loky" and self.jobs > 1:
+            start_fork_server()
+
     def in_threads(self) -> Runner:
         """This runner with threads of this process in place of this machine's worker processes
         (loky), for work that spends its time in code that releases the GIL (decoding, warping,
@@ -100,6 +112,7 @@ class Runner:
 
             processes = self.backend == "loky"  # worker processes of this machine
             if processes:
+                start_fork_server()
                 fn = PoolWorkItem(fn, os.getpid())
             with self._backend_context() as n_jobs:
                 parallel = joblib.Parallel(n_jobs=n_jobs, return_as="generator", batch_size=batch_size,
@@ -173,6 +186,50 @@ def ctrl_c_ignored_while_the_pool_starts():
         signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
 
 
+# what the fork server imports before it forks any worker: the workers' loop, the modules of the data
+# stages' work items (numpy, OpenCV, the crop cutting) and the command line's, whose script each
+# worker runs again as its main module on its start (multiprocessing does so for a fork server's
+# children: with the command line's modules already there, that is a few lines)
+FORK_SERVER_PRELOAD = ("numpy", "cv2", "joblib.externals.loky.process_executor", "posepipe.core.parallel",
+                       "posepipe.pascal3d.cutting", "posepipe.cli.app")
+_fork_server_started = False
+
+
+def start_fork_server(also: Sequence[str] = ()) -> bool:
+    """Have loky start this process's worker processes from a fork server, and start it now, in
+    the background (:data:`FORK_SERVER_PRELOAD` imported in it, and the modules ``also``: those a
+    main script other than the command line's imports, such as a benchmark's, which each worker
+    would otherwise import again). Once per process; returns whether workers come from it
+    (``False`` where the platform has none: Windows).
+
+    Why: a loky worker started afresh runs a Python of its own and imports what its first item
+    needs (numpy and OpenCV for a data stage: about half a second of a core each worker, which both
+    cores pay at every pool's start, a sixth of a 3 s ``crop``). Forked from the server, which
+    imported them once, a worker starts in milliseconds. Forking this process itself would be as
+    quick but is not safe: a child forked from a process whose OpenCV (or OpenMP) ran threads can
+    hang in its first call. The server never ran any. It starts with SIGINT ignored
+    (:func:`ctrl_c_ignored_while_the_pool_starts`), so that its workers too leave a terminal's
+    Ctrl-C to posepipe; it ends once this process and the last of its workers have ended (a
+    worker ends with this process, :class:`PoolWorkItem`)."""
+    global _fork_server_started
+    import multiprocessing
+
+    if _fork_server_started:
+        return True
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return False
+    from multiprocessing import forkserver
+
+    from joblib.externals.loky.backend import context
+
+    context.set_start_method("forkserver", force=True)
+    multiprocessing.set_forkserver_preload([*FORK_SERVER_PRELOAD, *also])
+    with ctrl_c_ignored_while_the_pool_starts():
+        forkserver.ensure_running()
+    _fork_server_started = True
+    return True
+
+
 POOL_THREADS_WAIT_S = 5.0  # the most a stopped pool's threads are waited for, all together
 POOL_THREADS: weakref.WeakSet[threading.Thread] = weakref.WeakSet()  # the threads the process pools started
 
@@ -218,9 +275,10 @@ class PoolWorkItem:
 
     - It ends with that process: killing only ``posepipe`` (``kill -9``) leaves no worker
       computing for nobody (a training can take minutes). The first call in a worker starts a
-      daemon thread that polls the worker's parent every :data:`PARENT_POLL_S` seconds; when the
-      worker has been re-parented (its parent died), it exits at once (``os._exit``: its
-      temporary outputs are left for the next run to clear, as after any kill).
+      daemon thread that waits for that process to end (:func:`_waiter_for_the_end_of`: it may
+      not be the worker's parent, the fork server that forked it is); then the worker exits at
+      once (``os._exit``: its temporary outputs are left for the next run to clear, as after any
+      kill), and the fork server, which lives as long as a worker does, ends after it.
     - Ctrl-C is the parent's: the first call ignores SIGINT in the worker (the workers the pool
       starts with ignore it from their start, :func:`ctrl_c_ignored_while_the_pool_starts`).
     - Its large buffers stay in its heap (:func:`keep_large_buffers`).
@@ -247,13 +305,48 @@ def _become_worker_of(parent_pid: int) -> None:
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGINT, signal.SIG_IGN)
     keep_large_buffers()
+    ended = _waiter_for_the_end_of(parent_pid)
 
     def watch() -> None:
-        while os.getppid() == parent_pid:
-            time.sleep(PARENT_POLL_S)
+        ended()
         os._exit(1)
 
     threading.Thread(target=watch, name="posepipe-exit-with-parent", daemon=True).start()
+
+
+def _waiter_for_the_end_of(pid: int) -> Callable[[], None]:
+    """A function that returns once the process ``pid`` (this worker's pool's) has ended.
+
+    The worker's parent is that process (loky started it) or the fork server that forked it for
+    it, which outlives the pool's process as long as any of its workers lives: so the process
+    itself is watched, through a pidfd (Linux 5.3 on: it names that process, never another one
+    that gets its pid later), else by polling every :data:`PARENT_POLL_S` seconds whether it is
+    still there (as its child: whether this process's parent is still it)."""
+    import select
+
+    try:
+        fd = os.pidfd_open(pid)
+    except ProcessLookupError:  # it has already ended
+        return lambda: None
+    except (AttributeError, OSError):  # no pidfd here
+        child = os.getppid() == pid
+
+        def poll() -> None:
+            while (os.getppid() == pid) if child else _exists(pid):
+                time.sleep(PARENT_POLL_S)
+
+        return poll
+    return lambda: select.select([fd], [], [])  # readable once the process has ended and not before
+
+
+def _exists(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # there, another user's
+        return True
+    return True
 
 
 # glibc's mallopt parameters (malloc.h) and the values a worker sets: the most glibc allows for the
