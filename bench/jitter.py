@@ -44,7 +44,7 @@ import numpy as np
 import record
 
 from posepipe.core.executor import execute_stage, wait_for_removals
-from posepipe.core.parallel import Runner
+from posepipe.core.parallel import Runner, start_fork_server
 from posepipe.io.image_stacks import CODECS, create_image_stack, encode_chunk, write_chunk
 from posepipe.jitter.dataset import JitterSource, read_sample_patches
 from posepipe.jitter.grid import grid_offsets
@@ -289,4 +289,8 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    # the workers come from a fork server started with this script, as the command line starts it
+    # with its command; it has imported what this script imports, which each worker runs again
+    start_fork_server(also=("h5py", "posepipe.core.executor", "posepipe.io.image_stacks", "posepipe.jitter.dataset",
+                             "posepipe.jitter.selection", "posepipe.jitter.worker", "posepipe.testing.jitter_fixture"))
     sys.exit(record.run("jitter", main))

@@ -40,7 +40,7 @@ from renderforcnn_scale import link_renders
 os.environ.setdefault("POSEPIPE_PROGRESS", "0")
 
 from posepipe.core.executor import execute_stage, wait_for_removals
-from posepipe.core.parallel import Runner
+from posepipe.core.parallel import Runner, start_fork_server
 
 SOURCES = 16
 
@@ -193,4 +193,7 @@ def _main(args, work: Path) -> int:
 
 
 if __name__ == "__main__":
+    # the workers come from a fork server started with this script, as the command line starts it
+    # with its command; it has imported what this script imports, which each worker runs again
+    start_fork_server(also=("h5py", "posepipe.core.executor"))
     sys.exit(record.run("prepare_renderforcnn", main))
