@@ -336,7 +336,11 @@ def _waiter_for_the_end_of(pid: int) -> Callable[[], None]:
                 time.sleep(PARENT_POLL_S)
 
         return poll
-    return lambda: select.select([fd], [], [])  # readable once the process has ended and not before
+
+    def wait() -> None:
+        select.select([fd], [], [])  # readable once the process has ended, not before
+
+    return wait
 
 
 def _exists(pid: int) -> bool:
