@@ -11,7 +11,14 @@ import pytest
 
 from posepipe.core.errors import InputError
 from posepipe.io.h5 import write_strings
-from posepipe.pascal3d.crops import CropSelection, CropSettings, image_jobs, read_crop_objects, select_rows
+from posepipe.pascal3d.crops import (
+    CropSelection,
+    CropSettings,
+    crop_tasks,
+    image_jobs,
+    read_crop_objects,
+    select_rows,
+)
 
 # row: class, split, has_viewpoint, azimuth, truncated, occluded, difficult
 ROWS = [("car", "train", True, 10.0, False, False, False),
@@ -80,3 +87,47 @@ def test_one_job_an_image_holds_its_objects_in_row_order(tmp_path):
     assert [j.expected_size for j in jobs] == [(64, 48), None, (64, 48)]  # 0: the record has no imgsize
     assert all(j.size == (64, 48) and j.settings == settings for j in jobs)
     assert jobs[0].jobs[0][2] == 3000.0  # focal length in pixels: focal x viewport
+
+
+def _numpy_values(value) -> list:
+    """Every numpy array or numpy scalar inside ``value`` (tuples, lists, dataclasses)."""
+    if isinstance(value, (np.ndarray, np.generic)):
+        return [value]
+    if isinstance(value, (tuple, list)):
+        return [v for item in value for v in _numpy_values(item)]
+    if hasattr(value, "__dataclass_fields__"):
+        return [v for name in value.__dataclass_fields__ for v in _numpy_values(getattr(value, name))]
+    return []
+
+
+def test_a_work_item_holds_plain_python_values_only(tmp_path):
+    """The boxes and focal lengths of a work item are Python floats, the same float64 values as
+    the file's: a work item pickles to a worker process without one numpy reducer an object."""
+    path = write_objects(tmp_path / "annotations.h5")
+    every = CropSelection(False, False, True, True, True, ("train", "val", "test", "none"))
+    objects = read_crop_objects(path, every, clip_boxes=False)
+    objects.boxes = objects.boxes + np.array([0.1, 0.2, 0.3, 1 / 3])  # values that are no short decimals
+    settings = CropSettings(size=32, mode="stretch", border="constant", fill=0, codec="none")
+    tasks = crop_tasks(image_jobs(objects, tmp_path / "root", settings), offsets=np.arange(6) * 4096)
+    assert _numpy_values(tasks) == []
+    boxes = [box for task in tasks for job in task.images for _, box, _ in job.jobs]
+    assert all(type(v) is float for box in boxes for v in box)
+    assert np.array_equal(np.array(boxes), objects.boxes)  # bit for bit
+
+
+def test_work_items_in_place_are_larger_than_encoded_ones(tmp_path, monkeypatch):
+    """Written in place, a work item's result is a few numbers a crop: items hold at least
+    IN_PLACE_TASK_BYTES of raw pixels (each costs the pool's process its own time); encoded
+    ones, whose chunks come back in the result, TASK_BYTES."""
+    from posepipe.pascal3d import cutting
+
+    path = write_objects(tmp_path / "annotations.h5")
+    every = CropSelection(False, False, True, True, True, ("train", "val", "test", "none"))
+    objects = read_crop_objects(path, every, clip_boxes=False)
+    settings = CropSettings(size=32, mode="stretch", border="constant", fill=0, codec="none")
+    jobs = image_jobs(objects, tmp_path / "root", settings)  # 3 images of 2 crops: 6 KiB of pixels each
+    monkeypatch.setattr(cutting, "TASK_BYTES", 1)
+    monkeypatch.setattr(cutting, "IN_PLACE_TASK_BYTES", 12 * 1024)
+    assert [len(t) for t in crop_tasks(jobs)] == [1, 1, 1]
+    assert [len(t) for t in crop_tasks(jobs, offsets=np.arange(6) * 4096)] == [2, 1]
+    assert [len(t) for t in crop_tasks(jobs, task_bytes=1, offsets=np.arange(6) * 4096)] == [1, 1, 1]

@@ -129,7 +129,7 @@ def test_uncompressed_crops_are_written_in_place_by_worker_processes(work, monke
     from posepipe.pascal3d import cutting
 
     first = file_digest(execute_stage("crop", work, values={"size": 32}).output)
-    monkeypatch.setattr(cutting, "TASK_BYTES", 1)  # a work item an image: many items
+    monkeypatch.setattr(cutting, "IN_PLACE_TASK_BYTES", 1)  # a work item an image: many items
     seen, taken = _spy_on_the_work(monkeypatch)
     again = execute_stage("crop", work, values={"size": 32}, force=True, runner=Runner(jobs=2, show_progress=False))
     assert seen == ["loky"]

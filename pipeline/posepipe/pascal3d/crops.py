@@ -148,7 +148,7 @@ def image_jobs(objects: CropObjects, root: Path, settings: CropSettings) -> list
     """One job per image, in order of first appearance, its objects in row order (the objects
     of one image are consecutive rows)."""
     root_text = os.fspath(root)
-    boxes = np.asarray(objects.boxes, dtype=np.float64)
+    boxes = np.asarray(objects.boxes, dtype=np.float64).tolist()  # Python floats: the same float64 values
     focal = np.asarray(objects.focal, dtype=np.float64).tolist()
     expected, size, turns = objects.expected.tolist(), objects.size.tolist(), objects.turns.tolist()
     jobs: dict[str, dict] = {}
@@ -159,7 +159,7 @@ def image_jobs(objects: CropObjects, root: Path, settings: CropSettings) -> list
                                 "expected_size": (int(expected[k][0]), int(expected[k][1])) if min(expected[k]) > 0
                                 else None,
                                 "quarter_turns": int(turns[k]), "size": (int(size[k][0]), int(size[k][1])), "jobs": []}
-        job["jobs"].append((k, boxes[k].copy(), float(focal[k])))
+        job["jobs"].append((k, tuple(boxes[k]), focal[k]))
     return [ImageJob(**{**job, "jobs": tuple(job["jobs"])}, settings=settings) for job in jobs.values()]
 
 
@@ -226,10 +226,10 @@ def write_crops(out: h5py.File, images: h5py.Dataset, objects: CropObjects, resu
     with Receiver() as receiver, flushed_while_written(out.filename):
         for result in results:
             with receiver.take(result.chunks) as chunks:
-                for (k, h, r), chunk in zip(result.crops, chunks, strict=True):
+                for k, chunk in zip(result.rows, chunks, strict=True):
                     if chunk is not None:
                         write_chunk(images, k, chunk)
-                    homography[k], turn[k] = h, r
+            homography[list(result.rows)], turn[list(result.rows)] = result.homographies, result.turns
     out.create_dataset("object", data=objects.rows.astype(np.int64))
     write_strings(out, "class", list(objects.classes))
     write_strings(out, "split", list(objects.splits))

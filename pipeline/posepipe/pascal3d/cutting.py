@@ -41,7 +41,8 @@ class CropSettings:
 @dataclass(frozen=True)
 class ImageJob:
     """One image to decode and the objects to cut from it: ``jobs`` are ``(k, bbox_1based,
-    focal_pixels)`` with ``k`` the object's position in the selected objects."""
+    focal_pixels)`` with ``k`` the object's position in the selected objects and the box a
+    tuple of four floats (plain Python values: a work item pickles without numpy's reducers)."""
 
     path: str
     expected_size: tuple[int, int] | None
@@ -68,23 +69,34 @@ class CropTask:
 
 @dataclass
 class CroppedImages:
-    """What :func:`crop_images` returns: each crop's ``(k, homography, turn)`` in order, and
-    their chunks, in that order, on their way to the writer (or already stored, in place)."""
+    """What :func:`crop_images` returns: each crop's position ``k`` in the selected objects, in
+    order (``rows``), their homographies and turns stacked in that order (``(m, 3, 3)`` each: two
+    arrays a work item, not two a crop, to pickle back from a worker process), and their chunks,
+    in that order, on their way to the writer (or already stored, in place)."""
 
-    crops: list[tuple[int, np.ndarray, np.ndarray]]
+    rows: tuple[int, ...]
+    homographies: np.ndarray
+    turns: np.ndarray
     chunks: Handed
 
 
 TASK_BYTES = 2 << 20  # raw pixels of a work item's crops: items enough for the workers, a few images each
+# written in place, a work item's result is a few numbers a crop, and each one costs the pool's
+# process about a millisecond of its own (sending the item, receiving its result): fewer, larger
+# items, still dozens a worker for an even end
+IN_PLACE_TASK_BYTES = 8 << 20
 
 
 def crop_tasks(jobs: list[ImageJob], handover: Handover = INLINE, task_bytes: int | None = None,
                offsets: np.ndarray | None = None) -> list[CropTask]:
     """The image jobs in order, grouped into tasks of consecutive images whose crops hold at
-    least ``task_bytes`` (default :data:`TASK_BYTES`) raw pixels together (the last task may
-    hold fewer; an image is never split), each handing its crops over by ``handover``;
-    ``offsets``: in place, the byte offset of each object's row (by its position ``k``)."""
-    task_bytes = TASK_BYTES if task_bytes is None else int(task_bytes)
+    least ``task_bytes`` raw pixels together (the last task may hold fewer; an image is never
+    split), each handing its crops over by ``handover``; ``offsets``: in place, the byte offset
+    of each object's row (by its position ``k``). ``task_bytes`` by default:
+    :data:`IN_PLACE_TASK_BYTES` in place, else :data:`TASK_BYTES`."""
+    if task_bytes is None:
+        task_bytes = TASK_BYTES if offsets is None else IN_PLACE_TASK_BYTES
+    task_bytes = int(task_bytes)
     groups: list[list[ImageJob]] = []
     held = task_bytes
     for job in jobs:
@@ -104,12 +116,19 @@ def crop_images(task: CropTask) -> CroppedImages:
     """Cut the images of ``task`` (:func:`crop_image_objects` each) and hand their crops over.
     Module-level: runs in worker threads or processes."""
     raw = task.handover.mode == "in_place"
-    crops, chunks = [], []
+    rows, homographies, turns, chunks = [], [], [], []
     for job in task.images:
         for k, chunk, homography, turn in crop_image_objects(job, raw=raw):
-            crops.append((k, homography, turn))
+            rows.append(k)
+            homographies.append(homography)
+            turns.append(turn)
             chunks.append(chunk)
-    return CroppedImages(crops, task.handover.put(chunks, f"{task.index:07d}", task.offsets))
+    return CroppedImages(tuple(rows), _stacked(homographies), _stacked(turns),
+                         task.handover.put(chunks, f"{task.index:07d}", task.offsets))
+
+
+def _stacked(matrices: list[np.ndarray]) -> np.ndarray:
+    return np.stack(matrices) if matrices else np.zeros((0, 3, 3))
 
 
 def crop_image_objects(job: ImageJob, raw: bool = False) -> list[tuple]:
