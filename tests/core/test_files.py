@@ -69,3 +69,63 @@ def test_flushed_while_written_flushes_meanwhile_and_stops_with_the_block(tmp_pa
     assert len(flushed) == count  # nothing after the block
     assert not [t for t in threading.enumerate() if t.name.startswith("posepipe-flush-")]
     assert path.read_bytes() == b"".join(bytes([k]) * 1000 for k in range(5))
+
+
+def _meminfo_kib(name: str) -> int | None:
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith(name + ":"):
+                    return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def test_start_writeback_has_the_disk_write_the_range_without_waiting(tmp_path):
+    """Bytes just written are only in memory (the kernel's ``Dirty`` count grows by them);
+    start_writeback returns at once and the disk writes them meanwhile: ``Dirty`` falls back
+    within seconds, long before the kernel would write them on its own (30 s or more). The
+    file's bytes are unchanged. Skipped where the file system keeps no dirty pages (tmpfs)."""
+    import time
+
+    from posepipe.core.files import start_writeback
+
+    size = 64 << 20
+    data = os.urandom(1 << 20) * 64
+    path = tmp_path / "big.bin"
+    before = _meminfo_kib("Dirty")
+    if before is None:
+        pytest.skip("no /proc/meminfo here")
+    with open(path, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        dirty = _meminfo_kib("Dirty")
+        if dirty - before < (size >> 10) // 2:
+            pytest.skip("writing left no dirty pages to count (tmpfs, or the kernel wrote them already)")
+        start = time.monotonic()
+        start_writeback(fh.fileno(), 0, size)
+        returned = time.monotonic() - start
+        deadline = start + 10.0
+        while _meminfo_kib("Dirty") > dirty - (size >> 10) // 2 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert _meminfo_kib("Dirty") <= dirty - (size >> 10) // 2, "the disk did not start on the bytes"
+    assert returned < 5.0  # it does not wait for the disk (a generous bound: a slow disk may queue)
+    assert path.read_bytes() == data
+
+
+def test_start_writeback_on_what_has_no_pages_does_nothing(tmp_path):
+    """A pipe, an empty range: no error, nothing changed."""
+    from posepipe.core.files import start_writeback
+
+    read, write = os.pipe()
+    try:
+        start_writeback(write, 0, 4096)
+    finally:
+        os.close(read)
+        os.close(write)
+    path = tmp_path / "small.bin"
+    path.write_bytes(b"abc")
+    with open(path, "rb+") as fh:
+        start_writeback(fh.fileno(), 0, 0)
+    assert path.read_bytes() == b"abc"

@@ -97,6 +97,33 @@ def test_in_place_writes_each_row_at_its_offset_and_hands_over_only_lengths(tmp_
         np.testing.assert_array_equal(fh["images"][()], images)
 
 
+def test_in_place_starts_the_disk_on_the_span_of_the_rows_it_wrote(tmp_path, monkeypatch):
+    """Each work item written in place has the disk start on its rows at once (one call over
+    the span from its first row's offset to its last row's end, on the descriptor it wrote
+    through), so that the writer's final fsync waits for little; the bytes are unchanged."""
+    import h5py
+    import numpy as np
+
+    path = tmp_path / "stack.h5"
+    offsets, nbytes = _placed_stack(path)
+    started = []
+
+    def noting(fd, offset, length):
+        started.append((os.fstat(fd).st_ino, offset, length))
+
+    monkeypatch.setattr(H, "start_writeback", noting)
+    images = np.random.default_rng(4).integers(0, 256, (5, 8, 8, 3), dtype=np.uint8)
+    handover = H.in_place(path)
+    handover.put([images[3], images[1]], "0000000", offsets[[3, 1]])
+    handover.put([images[k] for k in (0, 2, 4)], "0000001", offsets[[0, 2, 4]])
+    handover.put([], "0000002", [])  # nothing written, nothing to start
+    inode = os.stat(path).st_ino
+    low, high = min(offsets[[3, 1]]), max(offsets[[3, 1]])
+    assert started == [(inode, low, high + nbytes - low), (inode, offsets[0], offsets[4] + nbytes - offsets[0])]
+    with h5py.File(path, "r") as fh:
+        np.testing.assert_array_equal(fh["images"][()], images)
+
+
 def test_in_place_into_a_missing_output_is_one_error_naming_it(tmp_path):
     with pytest.raises(InputError, match="not here") as caught:
         H.in_place(tmp_path / "gone.h5").put([b"x" * 4], "0000000", [0])

@@ -40,6 +40,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from posepipe.core.errors import InputError
+from posepipe.core.files import start_writeback
 
 SUFFIX = "-handover"
 MODES = ("inline", "shard", "in_place")
@@ -111,7 +112,9 @@ def in_place(output: Path | str) -> Handover:
 def write_in_place(output: str, chunks: Sequence, offsets: Sequence[int]) -> Handed:
     """Write each of ``chunks`` (raw image bytes, any buffer) at its offset in the file
     ``output`` (``os.pwrite`` of a descriptor of this call's own, closed at the end, so that the
-    bytes are the file system's before the result is returned, also on a shared one). Returns
+    bytes are the file system's before the result is returned, also on a shared one), and have
+    the disk start on them at once (:func:`posepipe.core.files.start_writeback` of the span they
+    cover): the writer's final fsync then waits for the last work items' bytes only. Returns
     their lengths, ``stored``. A row written again (a work item run again) gets the same bytes."""
     if len(chunks) != len(offsets):
         raise ValueError(f"{len(chunks)} chunks for {len(offsets)} offsets")
@@ -129,6 +132,9 @@ def write_in_place(output: str, chunks: Sequence, offsets: Sequence[int]) -> Han
             while written < len(view):
                 written += os.pwrite(fd, view[written:], int(offset) + written)
             lengths.append(len(view))
+        if lengths:
+            start = min(int(offset) for offset in offsets)
+            start_writeback(fd, start, max(int(o) + n for o, n in zip(offsets, lengths)) - start)
     except OSError as exc:  # a full disk where nothing was reserved: named, one clear line
         raise OSError(exc.errno, exc.strerror, output) from None
     finally:
