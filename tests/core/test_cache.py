@@ -85,6 +85,23 @@ def test_a_folders_digests_and_memo_keys_equal_each_files_own_through_links(tmp_
     assert str(elsewhere / "c.bin") in by_tree._table  # the link's target, not the link
 
 
+def test_a_folders_digests_leave_out_its_own_stamp_and_the_temporaries_only(tmp_path):
+    """The folder's own stamp (at its top) and the executor's temporary files are no content;
+    a file of the stamp's name deeper down, or a temporary's name as a folder, is."""
+    from posepipe.core.cache import STAMP_FILE
+
+    top = tmp_path / "out"
+    (top / "sub" / "deeper").mkdir(parents=True)
+    (top / ".posepipe-tmp-folder").mkdir()
+    files = {"a.bin": b"a", f"sub/{STAMP_FILE}": b"{}", "sub/deeper/b.bin": b"bb", ".posepipe-tmp-folder/c.bin": b"c"}
+    for rel, data in files.items():
+        (top / rel).write_bytes(data)
+    (top / STAMP_FILE).write_bytes(b"{}")
+    (top / "sub" / ".posepipe-tmp-x.h5-123").write_bytes(b"half")
+    digests = DigestCache(None).tree_digests(top)
+    assert digests == {rel: file_digest(top / rel) for rel in files}
+
+
 # --------------------------------------------------------------------------- stamps and reasons
 
 def test_rerun_does_nothing_and_reasons(toy, workdir):

@@ -65,29 +65,35 @@ class DigestCache:
         """``{relative path: digest}`` for a file (key ``"."``) or every file below a folder.
 
         The stamp of a folder output (``posepipe-stage.json``) is left out: it changes with the
-        stamp, not the content. The folder is resolved once: ``os.walk`` enters no linked folder,
-        so a file below it that is no link itself resolves to the resolved folder + its relative
-        path (its memo key, as :meth:`file_digest` would compute it).
+        stamp, not the content; so are the executor's temporary files (``.posepipe-tmp*``). A
+        linked folder is not entered (as ``os.walk`` does not); a linked file counts as the file
+        it names. The folder is resolved once: below it, a file that is no link resolves to the
+        resolved folder + its relative path (its memo key, as :meth:`file_digest` would compute
+        it). One ``os.scandir`` a folder, whose entries carry their own ``lstat``.
         """
         path = Path(path)
         if path.is_file():
             return {".": self.file_digest(path)}
-        out = {}
-        top, resolved_top = str(path), str(path.resolve())
-        for root, dirs, files in os.walk(top):
-            dirs.sort()
-            sub = os.path.relpath(root, top)
-            for name in sorted(files):
-                rel = name if sub == "." else os.path.join(sub, name)
-                if rel == STAMP_FILE or name.startswith(".posepipe-tmp"):
-                    continue
-                full = os.path.join(root, name)
-                st = os.lstat(full)  # one system call: a file that is no link is its own stat
-                if stat.S_ISLNK(st.st_mode):
-                    digest = self.file_digest(full)
-                else:
-                    digest = self._digest(full, st, os.path.join(resolved_top, rel))
-                out[rel.replace(os.sep, "/")] = digest
+        out: dict[str, str] = {}
+        resolved_top = str(path.resolve())
+        folders = [(str(path), "")]
+        while folders:
+            folder, prefix = folders.pop()
+            with os.scandir(folder) as entries:
+                for entry in entries:
+                    rel = prefix + entry.name
+                    if entry.is_dir(follow_symlinks=False):
+                        folders.append((entry.path, rel + "/"))
+                        continue
+                    if entry.name.startswith(".posepipe-tmp") or rel == STAMP_FILE:
+                        continue
+                    st = entry.stat(follow_symlinks=False)
+                    if stat.S_ISLNK(st.st_mode):
+                        if entry.is_dir():  # a linked folder: not entered
+                            continue
+                        out[rel] = self.file_digest(entry.path)
+                    else:
+                        out[rel] = self._digest(entry.path, st, resolved_top + "/" + rel)
         return out
 
     def save(self) -> None:
