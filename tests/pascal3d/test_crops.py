@@ -131,3 +131,42 @@ def test_work_items_in_place_are_larger_than_encoded_ones(tmp_path, monkeypatch)
     assert [len(t) for t in crop_tasks(jobs)] == [1, 1, 1]
     assert [len(t) for t in crop_tasks(jobs, offsets=np.arange(6) * 4096)] == [2, 1]
     assert [len(t) for t in crop_tasks(jobs, task_bytes=1, offsets=np.arange(6) * 4096)] == [1, 1, 1]
+
+
+@pytest.mark.parametrize("enabled", [True, False])
+def test_image_jobs_run_with_the_collector_paused_and_leave_it_as_it_was(tmp_path, enabled):
+    """Thousands of objects make no collection while their jobs are made (gc.callbacks sees at
+    most the one that the collector starts as it comes back), against dozens for as many small
+    objects made with it on; and the collector is on or off afterwards as it was before."""
+    import gc
+
+    rows = [ROWS[0]] * 6
+    path = write_objects(tmp_path / "annotations.h5", rows)
+    every = CropSelection(False, False, True, True, True, ("train", "val", "test", "none"))
+    objects = read_crop_objects(path, every, clip_boxes=False)
+    n = 20_000  # objects enough for dozens of collections: 3 images an object of a 2-object image
+    for name in ("rows", "image", "classes", "splits", "focal", "size", "expected", "turns"):
+        setattr(objects, name, np.resize(getattr(objects, name), (n,) + getattr(objects, name).shape[1:]))
+    objects.image = np.array([f"Images/{k // 2}.jpg" for k in range(n)], dtype=object)
+    objects.boxes = np.resize(objects.boxes, (n, 4))
+    settings = CropSettings(size=32, mode="stretch", border="constant", fill=0, codec="none")
+    collections = []
+
+    def noting(phase, info):
+        if phase == "start":
+            collections.append(info["generation"])
+
+    (gc.enable if enabled else gc.disable)()
+    gc.collect()  # the counts start from nothing: a collection now would be the block's
+    gc.callbacks.append(noting)
+    try:
+        jobs = image_jobs(objects, tmp_path / "root", settings)
+        after, during = gc.isenabled(), list(collections)
+        gc.enable()
+        control = [(k, (1.0, 2.0, 3.0, 4.0), [k]) for k in range(n)]  # as many small objects, collector on
+    finally:
+        gc.callbacks.remove(noting)
+        gc.enable()
+    assert len(jobs) == n // 2 and after == enabled
+    assert len(during) <= 1
+    assert len(collections) - len(during) >= 10 and len(control) == n  # the control started it, often

@@ -14,8 +14,9 @@ Convention: units, axis-angle, quaternion order, column vectors (posepipe.geomet
 from __future__ import annotations
 
 import contextlib
+import gc
 import os
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -144,23 +145,52 @@ def fill_focal(objects: CropObjects, focal_pixels: float) -> None:
     objects.focal = np.where(bad, float(focal_pixels), objects.focal)
 
 
+@contextlib.contextmanager
+def collector_paused() -> Iterator[None]:
+    """Python's cycle collector off for the block (as it was after it): a block that makes tens
+    of thousands of small tuples, lists and dataclasses, none of them in a cycle, would start it
+    every 700 of them, and now and then it scans the whole heap of the stage's process (a
+    tenth of a second on 17,685 objects, in the time the workers wait for their first item)."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
+
+
 def image_jobs(objects: CropObjects, root: Path, settings: CropSettings) -> list[ImageJob]:
     """One job per image, in order of first appearance, its objects in row order (the objects
-    of one image are consecutive rows)."""
-    root_text = os.fspath(root)
-    boxes = np.asarray(objects.boxes, dtype=np.float64).tolist()  # Python floats: the same float64 values
-    focal = np.asarray(objects.focal, dtype=np.float64).tolist()
-    expected, size, turns = objects.expected.tolist(), objects.size.tolist(), objects.turns.tolist()
-    jobs: dict[str, dict] = {}
+    of one image are consecutive rows); each box a tuple of Python floats, the same float64
+    values (a work item pickles without numpy's reducers). Made with the cycle collector paused
+    (:func:`collector_paused`)."""
+    with collector_paused():
+        return _image_jobs(objects, root, settings)
+
+
+def _image_jobs(objects: CropObjects, root: Path, settings: CropSettings) -> list[ImageJob]:
+    rows_of: dict[str, list[int]] = {}
     for k, path in enumerate(objects.image.tolist()):
-        job = jobs.get(path)
-        if job is None:
-            job = jobs[path] = {"path": os.path.join(root_text, path),
-                                "expected_size": (int(expected[k][0]), int(expected[k][1])) if min(expected[k]) > 0
-                                else None,
-                                "quarter_turns": int(turns[k]), "size": (int(size[k][0]), int(size[k][1])), "jobs": []}
-        job["jobs"].append((k, tuple(boxes[k]), focal[k]))
-    return [ImageJob(**{**job, "jobs": tuple(job["jobs"])}, settings=settings) for job in jobs.values()]
+        rows = rows_of.get(path)
+        if rows is None:
+            rows_of[path] = [k]
+        else:
+            rows.append(k)
+    root_text = os.fspath(root)
+    boxes = list(map(tuple, np.asarray(objects.boxes, dtype=np.float64).tolist()))
+    focal = np.asarray(objects.focal, dtype=np.float64).tolist()
+    expected, size = objects.expected.astype(int).tolist(), objects.size.astype(int).tolist()
+    turns = objects.turns.astype(int).tolist()
+    jobs = []
+    for path, rows in rows_of.items():
+        first = rows[0]
+        (want_width, want_height), (width, height) = expected[first], size[first]
+        jobs.append(ImageJob(path=os.path.join(root_text, path),
+                             expected_size=(want_width, want_height) if min(want_width, want_height) > 0 else None,
+                             quarter_turns=turns[first], size=(width, height), settings=settings,
+                             jobs=tuple([(k, boxes[k], focal[k]) for k in rows])))
+    return jobs
 
 
 def cut_crops(objects: CropObjects, root: Path, settings: CropSettings, runner, output: Path, attrs: dict,
@@ -189,7 +219,8 @@ def cut_crops(objects: CropObjects, root: Path, settings: CropSettings, runner, 
             handover = in_place(output)
         else:
             offsets, handover = None, stack.enter_context(handover_for(output, runner))
-        tasks = crop_tasks(jobs, handover, offsets=offsets)
+        with collector_paused():
+            tasks = crop_tasks(jobs, handover, offsets=offsets)
         results = runner.map(crop_images, tasks, desc=desc, unit="image", sizes=[len(t) for t in tasks],
                              pre_dispatch="all")
         try:
