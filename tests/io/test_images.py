@@ -99,3 +99,27 @@ def test_missing_file_raises_input_error(tmp_path):
         read_image_rgb(tmp_path / "nope.jpg")
     with pytest.raises(InputError, match="not found"):
         image_info(tmp_path / "nope.jpg")
+
+
+@pytest.mark.parametrize("suffix", [".jpg", ".png"])
+def test_rgb_comes_straight_from_the_decoder_the_same_bytes(tmp_path, suffix, monkeypatch):
+    """OpenCV decodes straight to RGB (no conversion of the whole photo after it): the bytes of
+    its BGR decode with the channels swapped, with cv2.cvtColor out of reach."""
+    import cv2
+
+    from posepipe.io import images
+
+    if images._IMREAD_COLOR_RGB is None:
+        pytest.skip("this OpenCV has no IMREAD_COLOR_RGB (before 4.10)")
+    rng = np.random.default_rng(7)
+    smooth = cv2.resize(rng.integers(0, 256, (12, 16, 3), dtype=np.uint8), (64, 48), interpolation=cv2.INTER_CUBIC)
+    path = tmp_path / f"photo{suffix}"
+    assert cv2.imwrite(str(path), smooth)
+    bgr = images.read_image(path, bgr=True)
+
+    def no_conversion(*args, **kwargs):
+        raise AssertionError("the photo was converted after decoding")
+
+    monkeypatch.setattr(images.cv2, "cvtColor", no_conversion)
+    rgb = read_image_rgb(path)
+    np.testing.assert_array_equal(rgb, bgr[:, :, ::-1])

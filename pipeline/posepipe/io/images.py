@@ -1,6 +1,7 @@
 """Reading dataset images as RGB uint8, whatever their colour model and orientation.
 
-Convention: arrays are ``(H, W, 3)`` uint8 in RGB order (OpenCV decodes BGR; converted here).
+Convention: arrays are ``(H, W, 3)`` uint8 in RGB order (decoded so by OpenCV itself, its
+    ``IMREAD_COLOR_RGB``: the bytes of its BGR decode with the channels swapped).
 Convention: grayscale, palette, grayscale+alpha, RGBA and CMYK/YCCK JPEGs are converted to
     RGB (never dropped); alpha is discarded.
 Convention: orientation. The stored pixels are returned as they are, EXIF orientation tag
@@ -89,13 +90,23 @@ def image_info(path: Path | str) -> ImageInfo:
         raise InputError(f"cannot read image header: {exc}", path=path, hint=_HINT) from None
 
 
+# OpenCV 4.10 on: the decoder writes RGB itself (libjpeg-turbo's and libpng's own output order),
+# the same bytes as its BGR with the channels swapped, without a pass over the whole photo after it
+_IMREAD_COLOR_RGB: int | None = getattr(cv2, "IMREAD_COLOR_RGB", None)
+
+
 def _decode(path: Path, flags: int, bgr: bool = False) -> np.ndarray:
+    """Decode ``path`` with OpenCV (``flags``: ``IMREAD_COLOR``, with or without
+    ``IMREAD_IGNORE_ORIENTATION``), in RGB order or with ``bgr`` in BGR; PIL where OpenCV cannot."""
     data = np.fromfile(path, dtype=np.uint8)
+    rgb_flag = None if bgr else _IMREAD_COLOR_RGB
+    if rgb_flag is not None:
+        flags = (flags & ~cv2.IMREAD_COLOR) | rgb_flag
     image = cv2.imdecode(data, flags)
     if image is None:
         rgb = _decode_with_pil(path, apply_exif=not (flags & cv2.IMREAD_IGNORE_ORIENTATION))
         return cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR) if bgr else rgb
-    if bgr:
+    if bgr or rgb_flag is not None:
         return image
     # BGR to RGB; the same bytes as image[:, :, ::-1], without numpy's slow strided copy of it
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
@@ -128,9 +139,8 @@ def read_image_rgb(path: Path | str, expected_size: tuple[int, int] | None = Non
 
 def read_image(path: Path | str, expected_size: tuple[int, int] | None = None, quarter_turns: int = 0,
                bgr: bool = False) -> np.ndarray:
-    """:func:`read_image_rgb`, or with ``bgr`` the same pixels in OpenCV's BGR order (the
-    decoder's own: no conversion of the whole image, for a caller that cuts small crops and
-    converts only those)."""
+    """:func:`read_image_rgb`, or with ``bgr`` the same pixels in OpenCV's BGR order (for a
+    caller that hands them to OpenCV's BGR functions)."""
     path = Path(path)
     _check_file(path)
     # IMREAD_COLOR: grayscale, palette and CMYK are converted to 3 channels by the decoder.
