@@ -144,9 +144,8 @@ def crop_image_objects(job: ImageJob, raw: bool = False) -> list[tuple]:
 
     cv2.setNumThreads(1)  # one image per worker process; threads inside would oversubscribe
     settings, (width, height) = job.settings, job.size
-    # decoded in BGR, each crop converted to RGB: a bilinear warp treats the channels alike and the
-    # fill is grey, so the crop's bytes are those of the RGB image's, without converting the photo
-    image = read_image(job.path, expected_size=job.expected_size, quarter_turns=job.quarter_turns, bgr=True)
+    # decoded straight to RGB (posepipe.io.images), so neither the photo nor a crop is converted
+    image = read_image(job.path, expected_size=job.expected_size, quarter_turns=job.quarter_turns)
     if image.shape[:2] != (height, width):
         from posepipe.io.contracts import rerun_hint  # HDF5's contracts: imported only for this message
 
@@ -159,6 +158,5 @@ def crop_image_objects(job: ImageJob, raw: bool = False) -> list[tuple]:
         crop = warp_to_crop(image, homography, settings.size, settings.border, settings.fill)
         if settings.mode == "pad":
             letterbox(crop, box, settings.size, settings.fill)
-        rgb = cv2.cvtColor(crop, cv2.COLOR_BGR2RGB)
-        out.append((k, rgb if raw else encode_chunk(rgb, settings.codec), homography, turn))
+        out.append((k, crop if raw else encode_chunk(crop, settings.codec), homography, turn))
     return out
