@@ -104,7 +104,7 @@ def test_missing_file_raises_input_error(tmp_path):
 @pytest.mark.parametrize("suffix", [".jpg", ".png"])
 def test_rgb_comes_straight_from_the_decoder_the_same_bytes(tmp_path, suffix, monkeypatch):
     """OpenCV decodes straight to RGB (no conversion of the whole photo after it): the bytes of
-    its BGR decode with the channels swapped, with cv2.cvtColor out of reach."""
+    its BGR decode (cv2.imread) with the channels swapped, with cv2.cvtColor out of reach."""
     import cv2
 
     from posepipe.io import images
@@ -115,7 +115,7 @@ def test_rgb_comes_straight_from_the_decoder_the_same_bytes(tmp_path, suffix, mo
     smooth = cv2.resize(rng.integers(0, 256, (12, 16, 3), dtype=np.uint8), (64, 48), interpolation=cv2.INTER_CUBIC)
     path = tmp_path / f"photo{suffix}"
     assert cv2.imwrite(str(path), smooth)
-    bgr = images.read_image(path, bgr=True)
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
 
     def no_conversion(*args, **kwargs):
         raise AssertionError("the photo was converted after decoding")

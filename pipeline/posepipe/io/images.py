@@ -95,18 +95,16 @@ def image_info(path: Path | str) -> ImageInfo:
 _IMREAD_COLOR_RGB: int | None = getattr(cv2, "IMREAD_COLOR_RGB", None)
 
 
-def _decode(path: Path, flags: int, bgr: bool = False) -> np.ndarray:
-    """Decode ``path`` with OpenCV (``flags``: ``IMREAD_COLOR``, with or without
-    ``IMREAD_IGNORE_ORIENTATION``), in RGB order or with ``bgr`` in BGR; PIL where OpenCV cannot."""
+def _decode(path: Path, flags: int) -> np.ndarray:
+    """Decode ``path`` to RGB with OpenCV (``flags``: ``IMREAD_COLOR``, with or without
+    ``IMREAD_IGNORE_ORIENTATION``); PIL where OpenCV cannot."""
     data = np.fromfile(path, dtype=np.uint8)
-    rgb_flag = None if bgr else _IMREAD_COLOR_RGB
-    if rgb_flag is not None:
-        flags = (flags & ~cv2.IMREAD_COLOR) | rgb_flag
+    if _IMREAD_COLOR_RGB is not None:
+        flags = (flags & ~cv2.IMREAD_COLOR) | _IMREAD_COLOR_RGB
     image = cv2.imdecode(data, flags)
     if image is None:
-        rgb = _decode_with_pil(path, apply_exif=not (flags & cv2.IMREAD_IGNORE_ORIENTATION))
-        return cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR) if bgr else rgb
-    if bgr or rgb_flag is not None:
+        return _decode_with_pil(path, apply_exif=not (flags & cv2.IMREAD_IGNORE_ORIENTATION))
+    if _IMREAD_COLOR_RGB is not None:
         return image
     # BGR to RGB; the same bytes as image[:, :, ::-1], without numpy's slow strided copy of it
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
@@ -134,22 +132,15 @@ def read_image_rgb(path: Path | str, expected_size: tuple[int, int] | None = Non
     ``(width, height)``, ``quarter_turns`` clockwise). Raises :class:`InputError` naming the file
     for a missing, empty, truncated or non-image file.
     """
-    return read_image(path, expected_size, quarter_turns, bgr=False)
-
-
-def read_image(path: Path | str, expected_size: tuple[int, int] | None = None, quarter_turns: int = 0,
-               bgr: bool = False) -> np.ndarray:
-    """:func:`read_image_rgb`, or with ``bgr`` the same pixels in OpenCV's BGR order (for a
-    caller that hands them to OpenCV's BGR functions)."""
     path = Path(path)
     _check_file(path)
     # IMREAD_COLOR: grayscale, palette and CMYK are converted to 3 channels by the decoder.
-    image = _decode(path, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION, bgr)
+    image = _decode(path, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     if expected_size is not None:
         want = (int(expected_size[0]), int(expected_size[1]))
         got = (image.shape[1], image.shape[0])
         if got != want and (got[1], got[0]) == want:
-            oriented = _decode(path, cv2.IMREAD_COLOR, bgr)  # the EXIF orientation applied
+            oriented = _decode(path, cv2.IMREAD_COLOR)  # the EXIF orientation applied
             if (oriented.shape[1], oriented.shape[0]) == want:
                 image = oriented
     turns = int(quarter_turns) % 4

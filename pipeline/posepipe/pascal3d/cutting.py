@@ -140,12 +140,12 @@ def crop_image_objects(job: ImageJob, raw: bool = False) -> list[tuple]:
     import cv2
 
     from posepipe.geometry.crops import crop_homography, image_centre, letterbox, warp_to_crop
-    from posepipe.io.images import read_image
+    from posepipe.io.images import read_image_rgb
 
     cv2.setNumThreads(1)  # one image per worker process; threads inside would oversubscribe
     settings, (width, height) = job.settings, job.size
     # decoded straight to RGB (posepipe.io.images), so neither the photo nor a crop is converted
-    image = read_image(job.path, expected_size=job.expected_size, quarter_turns=job.quarter_turns)
+    image = read_image_rgb(job.path, expected_size=job.expected_size, quarter_turns=job.quarter_turns)
     if image.shape[:2] != (height, width):
         from posepipe.io.contracts import rerun_hint  # HDF5's contracts: imported only for this message
 
