@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import json
 from array import array
+from contextlib import nullcontext
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -21,6 +23,7 @@ from posepipe.core.errors import InputError
 from posepipe.core.stage import Check, Option, Stage
 from posepipe.io import contracts as C
 from posepipe.io.h5 import recorded_root
+from posepipe.io.handover import INLINE, handover_for
 from posepipe.io.image_stacks import CODECS
 from posepipe.jitter.grid import check_axis, grid_offsets, parse_grid
 from posepipe.jitter.homographies import SKIP_REASONS, VISIBLE_MODES, Guard
@@ -113,14 +116,20 @@ def run(manifest: dict, inputs) -> dict:
     jittered = array("q")  # the positions of the items with at least one sample, for the validation
     # in worker processes, materialised or not: threads of this process (the warps and LZ4
     # release the GIL) were slower at 48, 112 and 224 px on an idle machine (docs/jitter.md)
-    with JitterWriter.create(inputs.output, params.size, params.materialize, params.codec) as writer:
-        for k, result in enumerate(inputs.runner.map(jitter_item, Paired(params, items), desc="jitter",
-                                                     unit="object")):
-            writer.add(result)
-            for reason, n in result.samples.skipped.items():
-                skipped[reason] = skipped.get(reason, 0) + n
-            if len(result):
-                jittered.append(k)
+    handing = handover_for(inputs.output, inputs.runner) if params.materialize else nullcontext(INLINE)
+    with JitterWriter.create(inputs.output, params.size, params.materialize, params.codec) as writer, \
+            handing as handover:
+        work = replace(params, handover=handover)  # patches from worker processes: in shard files
+        results = inputs.runner.map(jitter_item, Paired(work, items), desc="jitter", unit="object")
+        try:
+            for k, result in enumerate(results):
+                writer.add(result)
+                for reason, n in result.samples.skipped.items():
+                    skipped[reason] = skipped.get(reason, 0) + n
+                if len(result):
+                    jittered.append(k)
+        finally:  # a failed write stops the workers before their shard folder goes
+            results.close()
         writer.flush()
         if writer.count == 0:
             raise InputError(f"no sample could be made ({_skipped_text(skipped, selection.without_viewpoint)})",

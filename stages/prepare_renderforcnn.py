@@ -8,6 +8,7 @@ Convention: degrees for angles; rotations act on column vectors (object to camer
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 from posepipe.core.errors import InputError
@@ -15,6 +16,7 @@ from posepipe.core.stage import Check, Option, Stage
 from posepipe.core.tables import text_table
 from posepipe.io import contracts as C
 from posepipe.io.h5 import stored_root
+from posepipe.io.handover import handover_for
 from posepipe.io.image_stacks import CODECS
 from posepipe.objectnet3d.layout import render_class_number, synset_table
 from posepipe.pascal3d.layout import RENDERFORCNN_DIR
@@ -79,9 +81,14 @@ def run(manifest: dict, inputs) -> dict:
         inputs.log(f"warning: skipped {error}")
         unreadable.append(error)
 
-    results = inputs.runner.map(resize_batch, batches, desc="resizing", unit="batch")
-    written = write_rendered(inputs.output, batches, results, sum(kept.values()), size, codec,
-                             stored_root(tree, inputs.workdir), skip)
+    with handover_for(inputs.output, inputs.runner) as handover:  # worker processes: chunks in shard files
+        batches = [replace(batch, handover=handover) for batch in batches]
+        results = inputs.runner.map(resize_batch, batches, desc="resizing", unit="batch")
+        try:
+            written = write_rendered(inputs.output, batches, results, sum(kept.values()), size, codec,
+                                     stored_root(tree, inputs.workdir), skip)
+        finally:  # a failed write stops the workers before their shard folder goes
+            results.close()
     if not sum(written.values()):
         raise InputError("no readable Render-for-CNN image", path=tree)
     return {"summary": _summary(written, index, classes, size, len(unreadable)),

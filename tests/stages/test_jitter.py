@@ -2,6 +2,7 @@
 
 import json
 import pickle
+from pathlib import Path
 
 import cv2
 import h5py
@@ -15,6 +16,8 @@ from posepipe.core.parallel import Runner
 from posepipe.geometry import so3 as geometry
 from posepipe.jitter.dataset import JitterSource, read_sample_patches, warp_patch
 from posepipe.testing.jitter_fixture import FixtureObject, car_mesh, plate_mesh, write_fixture
+
+from helpers.digests import file_digest
 
 ONE = Runner(jobs=1, show_progress=False)
 OBJECTS = [FixtureObject(azimuth=30.0, elevation=10.0, theta=0.0),
@@ -148,6 +151,43 @@ def test_same_bytes_for_jobs_1_and_2(tmp_path):
     first = (tmp_path / "jitter.h5").read_bytes()
     execute_stage("jitter", tmp_path, values, force=True, runner=Runner(jobs=2, show_progress=False))
     assert (tmp_path / "jitter.h5").read_bytes() == first
+
+
+def test_materialised_patches_from_worker_processes_come_in_shard_files(tmp_path, monkeypatch):
+    """Materialised with worker processes, no patch comes back through the pool's pipes: each
+    object's patches are written by its worker into a shard file that the writer stores and
+    removes (one process: in the result). Both files are the same, byte for byte, and the disk is
+    handed the output while it is written; lazy, nothing is handed over."""
+    from posepipe.io import handover
+    from posepipe.jitter import writer
+
+    write_fixture(tmp_path, OBJECTS[:2], crop_size=32)
+    taken, flushed = [], []
+    take, flushed_while_written = handover.Receiver.take, writer.flushed_while_written
+
+    def noting_take(self, handed):
+        taken.append(handed)
+        return take(self, handed)
+
+    def noting_flush(path, *args, **kwargs):
+        flushed.append(Path(path).name)
+        return flushed_while_written(path, *args, **kwargs)
+
+    monkeypatch.setattr(handover.Receiver, "take", noting_take)
+    monkeypatch.setattr(writer, "flushed_while_written", noting_flush)
+    values = {"size": 32, "materialize": True, "grid.azimuth": [0.0, 1.0], "grid.theta": [0.0]}
+    first = file_digest(execute_stage("jitter", tmp_path, values, runner=ONE).output)
+    assert len(taken) == 2 and all(h.chunks and not h.path for h in taken)
+    assert flushed and all(name.startswith(".posepipe-tmp-jitter.h5") for name in flushed)
+    taken.clear()
+    again = execute_stage("jitter", tmp_path, values, force=True, runner=Runner(jobs=2, show_progress=False))
+    assert len(taken) == 2 and all(h.path.endswith(".chunks") and not h.chunks for h in taken)
+    assert file_digest(again.output) == first
+    assert not [p for p in tmp_path.iterdir() if handover.SUFFIX in p.name]
+    taken.clear(), flushed.clear()
+    execute_stage("jitter", tmp_path, {k: v for k, v in values.items() if k != "materialize"}, force=True,
+                  runner=Runner(jobs=2, show_progress=False))
+    assert not taken and not flushed
 
 
 def test_patches_and_samples_are_made_by_worker_processes(tmp_path, monkeypatch):

@@ -114,3 +114,36 @@ def test_images_stored_with_the_codec_hold_the_same_pixels(tmp_path, tree, codec
         assert "32004" in a["images"]._filters  # the HDF5 LZ4 filter: the default
         assert (b["images"].compression == "gzip") == (codec == "gzip")
         assert np.array_equal(a["images"][()], b["images"][()])
+
+
+def test_worker_processes_hand_their_images_over_in_shard_files(tmp_path, tree, monkeypatch):
+    """With worker processes no image comes back through the pool's pipes: each batch writes its
+    chunks into a shard file that the writer stores and removes; one process hands them over in
+    the result. The two files are the same, byte for byte, and the disk is handed the output
+    while it is written."""
+    from posepipe.io import handover
+    from posepipe.pascal3d import renderforcnn
+
+    taken, flushed = [], []
+    take, flushed_while_written = handover.Receiver.take, renderforcnn.flushed_while_written
+
+    def noting_take(self, handed):
+        taken.append(handed)
+        return take(self, handed)
+
+    def noting_flush(path, *args, **kwargs):
+        flushed.append(Path(path).name)
+        return flushed_while_written(path, *args, **kwargs)
+
+    monkeypatch.setattr(handover.Receiver, "take", noting_take)
+    monkeypatch.setattr(renderforcnn, "flushed_while_written", noting_flush)
+    values = {"root": str(tree.parent), "size": 16}
+    a = execute_stage("prepare-renderforcnn", tmp_path / "a", values=values)
+    assert taken and all(h.chunks and not h.path for h in taken)
+    assert flushed and all(name.startswith(".posepipe-tmp-rendered.h5") for name in flushed)
+    taken.clear()
+    b = execute_stage("prepare-renderforcnn", tmp_path / "b", values=values, runner=Runner(jobs=2, show_progress=False))
+    assert len(taken) > 1 and all(h.path.endswith(".chunks") and not h.chunks for h in taken)
+    assert sum(len(h) for h in taken) == 4
+    assert file_digest(a.output) == file_digest(b.output)
+    assert not [p for p in (tmp_path / "b").iterdir() if handover.SUFFIX in p.name]

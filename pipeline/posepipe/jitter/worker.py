@@ -21,6 +21,7 @@ import numpy as np
 from posepipe.core.errors import InputError
 from posepipe.geometry.camera import Viewpoint
 from posepipe.io import contracts as C
+from posepipe.io.handover import INLINE, Handed, Handover
 from posepipe.io.image_stacks import DEFAULT_CODEC, encode_chunk
 from posepipe.jitter.dataset import read_source_image, sample_patch
 from posepipe.jitter.homographies import CropFrame, Guard, SampleSet, flip_matrix, jitter_object, visible_cad_points
@@ -50,6 +51,9 @@ class JitterParams:
     materialize: bool = False
     codec: str = DEFAULT_CODEC  # one of posepipe.io.image_stacks.CODECS
     single_thread: bool = False
+    # how a work item's encoded patches reach the writer (posepipe.io.handover): in the result
+    # (one process, threads), or a shard file of the work item's when the workers are processes
+    handover: Handover = INLINE
 
 
 @dataclass(frozen=True)
@@ -79,7 +83,9 @@ class ItemResult:
 
     item: WorkItem
     samples: SampleSet
-    patches: list = field(default_factory=list)  # encoded chunks (bytes), or uint8 arrays with encode=False
+    # the encoded chunks on their way to the writer (posepipe.io.handover), or with encode=False
+    # a list of uint8 arrays
+    patches: Handed | list = field(default_factory=list)
     patch_of: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     mirrored: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
 
@@ -161,9 +167,11 @@ def jitter_item(job: tuple[JitterParams, WorkItem], encode: bool = True) -> Item
     """Work function of the stage (module level, picklable): samples, and patches when materialising.
 
     Patches are encoded here, in the worker, with ``params.codec``
-    (:func:`posepipe.io.image_stacks.encode_chunk`), so that compression runs in parallel and
-    only the compressed bytes travel back; the writer stores the chunks as they are. With
-    ``encode=False`` the patches stay uint8 arrays (``--preview``).
+    (:func:`posepipe.io.image_stacks.encode_chunk`), so that compression runs in parallel, and
+    handed to the writer by ``params.handover`` (the result holds the :class:`Handed`): in the
+    result itself, or written by the worker into a shard file of its own (worker processes), so
+    that no image passes through the pipes of a pool; the writer stores the chunks as they are.
+    With ``encode=False`` the patches stay uint8 arrays (``--preview``).
     """
     params, item = job
     if params.single_thread:
@@ -175,7 +183,7 @@ def jitter_item(job: tuple[JitterParams, WorkItem], encode: bool = True) -> Item
     check_image_size(image, item)
     patches, patch_of, mirrored = make_patches(image, samples, params.size)
     if encode:
-        patches = [encode_chunk(p, params.codec) for p in patches]
+        patches = params.handover.put([encode_chunk(p, params.codec) for p in patches], f"{item.crop:09d}")
     return ItemResult(item=item, samples=samples, patches=patches, patch_of=patch_of, mirrored=mirrored)
 
 

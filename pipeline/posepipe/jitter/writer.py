@@ -7,13 +7,16 @@ compression of one image a sample (readers: :class:`posepipe.jitter.dataset.Jitt
 
 Rows are appended one object at a time as the workers' results arrive (in item order), so
 memory is bounded by a few objects' samples. Patches arrive already encoded by the workers
-(the bytes the HDF5 filter of the dataset's codec stores, see :mod:`posepipe.io.image_stacks`)
-and are written as finished chunks: compression runs in parallel, the writer copies nothing,
-and the file reads back through the ordinary filter (``lz4``/``zstd`` with ``hdf5plugin``
-imported). The small per-sample columns (homographies, rotations) are chunked many rows a
-chunk and stored uncompressed, always whole chunks (the rows of a started chunk wait), so that
-no chunk stays in a cache: the file is opened without HDF5's chunk cache, which HDF5 2.0 sizes at
-8 MiB for each open dataset, about 140 MiB for a lazy ``jitter.h5``'s columns on a long run.
+(the bytes the HDF5 filter of the dataset's codec stores, see :mod:`posepipe.io.image_stacks`),
+in the result or, from worker processes, in a shard file each work item wrote
+(:mod:`posepipe.io.handover`), and are written as finished chunks: compression runs in parallel,
+the writer copies nothing more, the disk writes them while the workers warp
+(:func:`posepipe.core.files.flushed_while_written`), and the file reads back through the
+ordinary filter (``lz4``/``zstd`` with ``hdf5plugin`` imported). The small per-sample
+columns (homographies, rotations) are chunked many rows a chunk and stored uncompressed,
+always whole chunks (the rows of a started chunk wait), so that no chunk stays in a cache: the
+file is opened without HDF5's chunk cache, which HDF5 2.0 sizes at 8 MiB for each open
+dataset, about 140 MiB for a lazy ``jitter.h5``'s columns on a long run.
 """
 
 from __future__ import annotations
@@ -25,7 +28,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from posepipe.core.files import flushed_while_written
 from posepipe.io.h5 import STR
+from posepipe.io.handover import Handed, Receiver
 from posepipe.io.image_stacks import DEFAULT_CODEC, create_image_stack, write_chunk
 from posepipe.jitter.worker import ItemResult
 
@@ -81,6 +86,7 @@ class JitterWriter:
             for name, (dtype, shape) in self.columns.items()}
         self.pending: dict[str, list] = {name: [] for name in self.columns}
         self.patches = None
+        self.receiver = Receiver()
         if materialize:
             self.patches = create_image_stack(fh, "patches", 0, self.size, codec, resizable=True)
 
@@ -94,14 +100,16 @@ class JitterWriter:
                   "split": np.array([item.split] * n, dtype=object)}
         values.update({name: samples.targets[name] for name in COLUMNS if name in samples.targets})
         if self.patches is not None:
-            m = len(result.patches)
+            handed = result.patches if isinstance(result.patches, Handed) else Handed(chunks=tuple(result.patches))
+            m = len(handed)
             if len(result.patch_of) != n or m == 0 or result.patch_of.max() >= m:
                 raise ValueError(f"object {item.object}: {m} patches do not cover its {n} samples")
             start = self.stored
             if self.patches.shape[0] < start + m:  # grow in steps; flush() sets the final size
                 self.patches.resize(max(start + m, self.patches.shape[0] + ROW_CHUNK), axis=0)
-            for k, chunk in enumerate(result.patches):
-                write_chunk(self.patches, start + k, chunk)
+            with self.receiver.take(handed) as chunks:
+                for k, chunk in enumerate(chunks):
+                    write_chunk(self.patches, start + k, chunk)
             values.update(patch=start + result.patch_of, patch_mirrored=result.mirrored)
             self.stored += m
         for name in self.columns:
@@ -138,4 +146,8 @@ class JitterWriter:
                codec: str = DEFAULT_CODEC) -> Iterator[JitterWriter]:
         """A writer of a new ``jitter.h5`` at ``path`` (replaced if there), closed on leaving."""
         with h5py.File(path, "w", rdcc_nbytes=0) as fh:  # whole chunks only: no chunk cache (module doc)
-            yield cls(fh, size, materialize, codec)
+            if not materialize:  # a few bytes a sample: nothing worth handing to the disk early
+                yield cls(fh, size, materialize, codec)
+                return
+            with flushed_while_written(path):  # the patches go to the disk while the workers warp
+                yield cls(fh, size, materialize, codec)

@@ -10,9 +10,12 @@ Built for the paper's 2.4 million images with bounded memory: nothing holds a li
    image order and cuts every folder into work items of at most :data:`BATCH` images
    (:class:`Batch`: the folder and the positions of its images to keep).
 3. :func:`resize_batch` (in the worker processes) lists its folder again, the same way, and
-   decodes, resizes and encodes its images.
+   decodes, resizes and encodes its images, and hands the chunks to the writer
+   (:mod:`posepipe.io.handover`): in the result, or from worker processes in a shard file of
+   the batch's, so that no image passes through the pipes of a pool or a dask scheduler.
 4. :class:`RenderedWriter` writes ``rendered.h5`` (docs/contracts.md) as the batches arrive:
-   each image's chunk and its row of every column (class, model, path, angles, rotations).
+   each image's chunk and its row of every column (class, model, path, angles, rotations),
+   the disk writing it meanwhile (:func:`posepipe.core.files.flushed_while_written`).
 
 Convention: degrees for angles; ``theta = wrap(-tilt)`` to (-180, 180]; rotations act on
     column vectors (object to camera), ``rotation`` camera and ``rotation_paper`` paper
@@ -32,8 +35,10 @@ import h5py
 import numpy as np
 
 from posepipe.core.errors import InputError
+from posepipe.core.files import flushed_while_written
 from posepipe.geometry.so3 import rotation_columns, viewpoint_to_rotmat, wrap_degrees
 from posepipe.io.h5 import STR
+from posepipe.io.handover import INLINE, Handed, Handover, Receiver
 from posepipe.io.image_stacks import create_image_stack, encode_chunk, write_chunk
 from posepipe.names import ANGLE_KEYS, CONVENTIONS
 from posepipe.pascal3d.layout import CLASS_OF_SYNSET, CLASSES
@@ -138,7 +143,8 @@ def index_tree(tree: Path, classes: list[str], class_of_synset: dict[str, str] =
 @dataclass(frozen=True)
 class Batch:
     """One work item: up to :data:`BATCH` images of one folder, by their positions in its sorted
-    listing, with the class, the size to resize to and the codec."""
+    listing, with the class, the size to resize to and the codec; ``index``: its place in the
+    run (its shard file's name), ``handover``: how its chunks reach the writer."""
 
     tree: str
     folder: str
@@ -146,6 +152,8 @@ class Batch:
     cls: str
     size: int
     codec: object
+    index: int = 0
+    handover: Handover = INLINE
 
 
 def plan_batches(index: TreeIndex, per_class: int, seed: int, size: int, codec,
@@ -172,16 +180,18 @@ def plan_batches(index: TreeIndex, per_class: int, seed: int, size: int, codec,
             start += count
             for k in range(0, len(positions), BATCH):
                 batches.append(Batch(str(index.tree), folder, tuple(int(p) for p in positions[k:k + BATCH]), cls,
-                                     size, codec))
+                                     size, codec, index=len(batches)))
     return batches, kept
 
 
 @dataclass(frozen=True)
 class BatchResult:
-    """Per image of a batch: ``(relative path, fields, chunk bytes or None, error line or None)``."""
+    """Per image of a batch: ``(relative path, fields, error line or None)`` (``rows``), and the
+    chunks of the images read (those without an error, in order) on their way to the writer."""
 
     cls: str
-    rows: tuple[tuple[str, dict, bytes | None, str | None], ...]
+    rows: tuple[tuple[str, dict, str | None], ...]
+    chunks: Handed = Handed()
     changed: str | None = None
 
 
@@ -197,18 +207,19 @@ def resize_batch(batch: Batch) -> BatchResult:
     if batch.positions and batch.positions[-1] >= len(kept):
         return BatchResult(batch.cls, (), changed=f"{os.path.join(batch.tree, batch.folder)}: the folder has fewer "
                                                   "images than when the tree was indexed")
-    rows = []
+    rows, chunks = [], []
     for position in batch.positions:
         rel, fields = kept[position]
         try:
             image = read_image_rgb(os.path.join(batch.tree, rel))
         except InputError as exc:
-            rows.append((rel, fields, None, exc.line()))
+            rows.append((rel, fields, exc.line()))
             continue
         h, w = image.shape[:2]
         crop = crop_image(image, [1, 1, w, h], batch.size, "stretch")
-        rows.append((rel, fields, encode_chunk(crop, batch.codec), None))
-    return BatchResult(batch.cls, tuple(rows))
+        rows.append((rel, fields, None))
+        chunks.append(encode_chunk(crop, batch.codec))
+    return BatchResult(batch.cls, tuple(rows), batch.handover.put(chunks, f"{batch.index:07d}"))
 
 
 class RenderedWriter:
@@ -270,18 +281,20 @@ def write_rendered(path: Path, batches: list[Batch], results, count: int, size: 
     writer = RenderedWriter(path, count, size, codec, root)
     written: dict[str, int] = {}
     try:
-        for result in results:
-            if result.changed:
-                raise InputError(f"{result.changed}; nothing was written",
-                                 hint="do not change the tree while it is being prepared")
-            rows = []
-            for rel, fields, chunk, error in result.rows:
-                if chunk is None:
-                    unreadable(error)
-                    continue
-                rows.append((rel, fields, chunk))
-            writer.add(result.cls, rows)
-            written[result.cls] = written.get(result.cls, 0) + len(rows)
+        with Receiver() as receiver, flushed_while_written(path):  # the disk writes while the workers resize
+            for result in results:
+                if result.changed:
+                    raise InputError(f"{result.changed}; nothing was written",
+                                     hint="do not change the tree while it is being prepared")
+                read = [(rel, fields) for rel, fields, error in result.rows if error is None]
+                for _, _, error in result.rows:
+                    if error is not None:
+                        unreadable(error)
+                if len(read) != len(result.chunks):
+                    raise ValueError(f"{len(result.chunks)} chunks for the {len(read)} images read of a batch")
+                with receiver.take(result.chunks) as chunks:
+                    writer.add(result.cls, [(rel, fields, chunk) for (rel, fields), chunk in zip(read, chunks)])
+                written[result.cls] = written.get(result.cls, 0) + len(read)
     finally:
         writer.close()
     return written
