@@ -147,3 +147,38 @@ def test_worker_processes_hand_their_images_over_in_shard_files(tmp_path, tree, 
     assert sum(len(h) for h in taken) == 4
     assert file_digest(a.output) == file_digest(b.output)
     assert not [p for p in (tmp_path / "b").iterdir() if handover.SUFFIX in p.name]
+
+
+def test_column_rows_are_written_a_block_at_a_time_not_a_batch(tmp_path, tree, monkeypatch):
+    """A batch an image, yet each column is written once (its rows gathered into one block): the
+    writer's HDF5 writes do not grow with the batches; the file holds the same values as when the
+    blocks are one row long."""
+    from posepipe.pascal3d import renderforcnn
+
+    values = {"root": str(tree.parent), "size": 16}
+    monkeypatch.setattr(renderforcnn, "BATCH", 1)
+    writes = []
+    setitem = h5py.Dataset.__setitem__
+
+    def counting_setitem(self, key, value):
+        writes.append(self.name)
+        return setitem(self, key, value)
+
+    monkeypatch.setattr(h5py.Dataset, "__setitem__", counting_setitem)
+    a = execute_stage("prepare-renderforcnn", tmp_path / "a", values=values)
+    with h5py.File(a.output, "r") as fh:
+        columns = [name for name in fh if name not in ("images", "_posepipe")]
+        stored = {name: fh[name][()] for name in columns}
+    assert len(columns) > 10 and sorted(writes) == sorted(f"/{name}" for name in columns)  # once each
+    monkeypatch.setattr(renderforcnn.RenderedWriter, "__init__", _one_row_blocks(renderforcnn.RenderedWriter.__init__))
+    b = execute_stage("prepare-renderforcnn", tmp_path / "b", values=values)
+    with h5py.File(b.output, "r") as fh:
+        for name in columns:
+            assert np.array_equal(fh[name][()], stored[name]), name
+
+
+def _one_row_blocks(init):
+    def one_row(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        self.block = 1
+    return one_row

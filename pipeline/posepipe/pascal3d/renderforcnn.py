@@ -224,11 +224,14 @@ def resize_batch(batch: Batch) -> BatchResult:
 
 class RenderedWriter:
     """``rendered.h5`` written as the batches arrive (see the module docstring): ``count`` rows
-    at most, shrunk to the rows written by :meth:`close`."""
+    at most, shrunk to the rows written by :meth:`close`. Each image's chunk is stored as it
+    arrives; the rows of the columns are gathered and written :attr:`block` rows at a time (a
+    rotation column's chunk), one HDF5 write a column and block instead of one a batch."""
 
     def __init__(self, path: Path, count: int, size: int, codec, root: str):
         self.file = h5py.File(path, "w", track_order=True)
-        self.count = 0
+        self.count = 0  # rows added
+        self.written = 0  # rows of the columns already in the file
         self.images = create_image_stack(self.file, "images", count, size, codec)
         rows = max(1, min(count, ROWS_A_CHUNK))
         self.strings = {name: self.file.create_dataset(name, shape=(count,), dtype=STR, chunks=(rows,))
@@ -238,38 +241,58 @@ class RenderedWriter:
         self.rotations: dict[str, h5py.Dataset] = {}
         self.file.attrs["root"] = root
         self.file.attrs["size"] = size
-        self._rows = max(1, min(count, ROWS_A_CHUNK // 8))
+        self.block = max(1, min(count, ROWS_A_CHUNK // 8))
         self._capacity = count
+        self._pending: dict[str, list] = {name: [] for name in (*self.strings, *self.numbers)}
 
     def add(self, cls: str, rows: list[tuple[str, dict, bytes]]) -> None:
         """Append the rows of one batch: ``(relative path, fields, chunk)``."""
         if not rows:
             return
-        a, b = self.count, self.count + len(rows)
         for k, (_, _, chunk) in enumerate(rows):
-            write_chunk(self.images, a + k, chunk)
-        self.strings["class"][a:b] = np.array([cls] * len(rows), dtype=object)
-        self.strings["model"][a:b] = np.array([f["model"] for _, f, _ in rows], dtype=object)
-        self.strings["path"][a:b] = np.array([rel for rel, _, _ in rows], dtype=object)
-        columns = {k: np.array([f[k] for _, f, _ in rows], dtype=np.float64) for k in NUMBER_COLUMNS}
+            write_chunk(self.images, self.count + k, chunk)
+        pending = self._pending
+        pending["class"] += [cls] * len(rows)
+        pending["model"] += [f["model"] for _, f, _ in rows]
+        pending["path"] += [rel for rel, _, _ in rows]
+        for name in NUMBER_COLUMNS:
+            pending[name] += [f[name] for _, f, _ in rows]
+        self.count += len(rows)
+        if self.count - self.written >= self.block:
+            self._write_rows(self.written + (self.count - self.written) // self.block * self.block)
+
+    def _write_rows(self, end: int) -> None:
+        """Write the gathered rows of every column up to row ``end``; the rest waits."""
+        a, n = self.written, end - self.written
+        if n <= 0:
+            return
+        block = {name: values[:n] for name, values in self._pending.items()}
+        self._pending = {name: values[n:] for name, values in self._pending.items()}
+        for name in self.strings:
+            self.strings[name][a:end] = np.array(block[name], dtype=object)
+        columns = {name: np.array(block[name], dtype=np.float64) for name in NUMBER_COLUMNS}
         for name, values in columns.items():
-            self.numbers[name][a:b] = values
+            self.numbers[name][a:end] = values
         angles = [columns[k] for k in ANGLE_KEYS]
         camera, paper = (viewpoint_to_rotmat(*angles, c).reshape(-1, 3, 3) for c in CONVENTIONS)
         for name, values in rotation_columns(camera, paper).items():
             if name not in self.rotations:
                 self.rotations[name] = self.file.create_dataset(
                     name, shape=(self._capacity,) + values.shape[1:], dtype=values.dtype,
-                    chunks=(self._rows,) + values.shape[1:])
-            self.rotations[name][a:b] = values
-        self.count = b
+                    chunks=(self.block,) + values.shape[1:])
+            self.rotations[name][a:end] = values
+        self.written = end
 
     def close(self) -> int:
-        """Shrink every dataset to the rows written, close; returns the row count."""
-        for ds in [self.images, *self.strings.values(), *self.numbers.values(), *self.rotations.values()]:
-            if ds.shape[0] != self.count:
-                ds.resize(self.count, axis=0)
-        self.file.close()
+        """Write the gathered rows, shrink every dataset to the rows written, close; returns the
+        row count."""
+        try:
+            self._write_rows(self.count)
+            for ds in [self.images, *self.strings.values(), *self.numbers.values(), *self.rotations.values()]:
+                if ds.shape[0] != self.count:
+                    ds.resize(self.count, axis=0)
+        finally:
+            self.file.close()
         return self.count
 
 
