@@ -2,7 +2,6 @@
 
 import json
 import pickle
-from pathlib import Path
 
 import cv2
 import h5py
@@ -18,6 +17,7 @@ from posepipe.jitter.dataset import JitterSource, read_sample_patches, warp_patc
 from posepipe.testing.jitter_fixture import FixtureObject, car_mesh, plate_mesh, write_fixture
 
 from helpers.digests import file_digest
+from helpers.handover import note_flushes, note_handed
 
 ONE = Runner(jobs=1, show_progress=False)
 OBJECTS = [FixtureObject(azimuth=30.0, elevation=10.0, theta=0.0),
@@ -162,19 +162,7 @@ def test_materialised_patches_from_worker_processes_come_in_shard_files(tmp_path
     from posepipe.jitter import writer
 
     write_fixture(tmp_path, OBJECTS[:2], crop_size=32)
-    taken, flushed = [], []
-    take, flushed_while_written = handover.Receiver.take, writer.flushed_while_written
-
-    def noting_take(self, handed):
-        taken.append(handed)
-        return take(self, handed)
-
-    def noting_flush(path, *args, **kwargs):
-        flushed.append(Path(path).name)
-        return flushed_while_written(path, *args, **kwargs)
-
-    monkeypatch.setattr(handover.Receiver, "take", noting_take)
-    monkeypatch.setattr(writer, "flushed_while_written", noting_flush)
+    taken, flushed = note_handed(monkeypatch), note_flushes(monkeypatch, writer)
     values = {"size": 32, "materialize": True, "grid.azimuth": [0.0, 1.0], "grid.theta": [0.0]}
     first = file_digest(execute_stage("jitter", tmp_path, values, runner=ONE).output)
     assert len(taken) == 2 and all(h.chunks and not h.path for h in taken)

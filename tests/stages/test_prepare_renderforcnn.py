@@ -17,6 +17,7 @@ from posepipe.io.images import read_image_rgb
 from posepipe.pascal3d.renderforcnn import parse_name
 
 from helpers.digests import file_digest
+from helpers.handover import note_flushes, note_handed
 
 CAR, CHAIR = "02958343", "03001627"
 
@@ -124,19 +125,7 @@ def test_worker_processes_hand_their_images_over_in_shard_files(tmp_path, tree, 
     from posepipe.io import handover
     from posepipe.pascal3d import renderforcnn
 
-    taken, flushed = [], []
-    take, flushed_while_written = handover.Receiver.take, renderforcnn.flushed_while_written
-
-    def noting_take(self, handed):
-        taken.append(handed)
-        return take(self, handed)
-
-    def noting_flush(path, *args, **kwargs):
-        flushed.append(Path(path).name)
-        return flushed_while_written(path, *args, **kwargs)
-
-    monkeypatch.setattr(handover.Receiver, "take", noting_take)
-    monkeypatch.setattr(renderforcnn, "flushed_while_written", noting_flush)
+    taken, flushed = note_handed(monkeypatch), note_flushes(monkeypatch, renderforcnn)
     values = {"root": str(tree.parent), "size": 16}
     a = execute_stage("prepare-renderforcnn", tmp_path / "a", values=values)
     assert taken and all(h.chunks and not h.path for h in taken)
