@@ -20,7 +20,14 @@ from posepipe.io.handover import handover_for
 from posepipe.io.image_stacks import CODECS
 from posepipe.objectnet3d.layout import render_class_number, synset_table
 from posepipe.pascal3d.layout import RENDERFORCNN_DIR
-from posepipe.pascal3d.renderforcnn import TreeIndex, index_tree, plan_batches, resize_batch, write_rendered
+from posepipe.pascal3d.renderforcnn import (
+    RenderedWriter,
+    TreeIndex,
+    index_tree,
+    plan_batches,
+    resize_batch,
+    write_rendered,
+)
 
 SHOWN_BAD_NAMES = 20  # badly named files listed one a line; the rest are counted
 
@@ -81,13 +88,14 @@ def run(manifest: dict, inputs) -> dict:
         inputs.log(f"warning: skipped {error}")
         unreadable.append(error)
 
-    with handover_for(inputs.output, inputs.runner) as handover:  # worker processes: chunks in shard files
-        batches = [replace(batch, handover=handover) for batch in batches]
-        results = inputs.runner.map(resize_batch, batches, desc="resizing", unit="batch")
+    # on leaving: the workers stopped, their shard files (worker processes) removed, then the file closed
+    with RenderedWriter(inputs.output, sum(kept.values()), size, codec, stored_root(tree, inputs.workdir)) as writer, \
+            handover_for(inputs.output, inputs.runner) as handover:
+        results = inputs.runner.map(resize_batch, [replace(batch, handover=handover) for batch in batches],
+                                    desc="resizing", unit="batch")
         try:
-            written = write_rendered(inputs.output, batches, results, sum(kept.values()), size, codec,
-                                     stored_root(tree, inputs.workdir), skip)
-        finally:  # a failed write stops the workers before their shard folder goes
+            written = write_rendered(writer, results, skip)
+        finally:
             results.close()
     if not sum(written.values()):
         raise InputError("no readable Render-for-CNN image", path=tree)

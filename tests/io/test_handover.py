@@ -47,6 +47,20 @@ def test_a_missing_or_short_shard_is_one_error_naming_it(tmp_path):
             pass
 
 
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
+def test_a_shard_that_fills_the_disk_is_removed_and_names_the_output(tmp_path):
+    """A worker's shard write that meets a full disk (the shard's name links to ``/dev/full``)
+    leaves no file behind, and its error names the output the shard was for: what the command
+    line's one line names."""
+    output = tmp_path / "jitter.h5.tmp"
+    with H.handover_for(output, Runner(jobs=2, show_progress=False)) as handover:
+        os.symlink("/dev/full", os.path.join(handover.folder, "0000004.chunks"))
+        with pytest.raises(OSError) as caught:
+            handover.put(_chunks(4, 3, 5000), "0000004")
+        assert caught.value.filename == str(output) and caught.value.errno == 28
+        assert os.listdir(handover.folder) == []
+
+
 def test_handover_for_picks_the_mode_and_removes_its_folder(tmp_path):
     output = tmp_path / "crops.h5.tmp"
     with H.handover_for(output, Runner(jobs=1, show_progress=False)) as handover:

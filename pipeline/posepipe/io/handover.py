@@ -65,7 +65,7 @@ class Handed:
 class Handover:
     """How work items hand their chunks to the writer (picklable: it travels with the items):
     ``mode`` (one of :data:`MODES`), the ``folder`` of the shard files, the ``output`` written in
-    place."""
+    place or that the shards are for."""
 
     mode: str = "inline"
     folder: str = ""
@@ -73,9 +73,14 @@ class Handover:
 
     def put(self, chunks: Sequence[bytes], name: str, offsets: Sequence[int] = ()) -> Handed:
         """Hand ``chunks`` over (in the worker); ``name``: the work item's, unique in the run
-        (its shard file's name); ``offsets``: in place, each chunk's byte offset in the output."""
+        (its shard file's name); ``offsets``: in place, each chunk's byte offset in the output.
+        A shard that cannot be written (a full disk) is an ``OSError`` naming the output it is
+        for, as a failed write of the output itself would be."""
         if self.mode == "shard":
-            return write_shard(os.path.join(self.folder, f"{name}.chunks"), chunks)
+            try:
+                return write_shard(os.path.join(self.folder, f"{name}.chunks"), chunks)
+            except OSError as exc:
+                raise OSError(exc.errno, exc.strerror, self.output or self.folder) from None
         if self.mode == "in_place":
             return write_in_place(self.output, chunks, offsets)
         return Handed(chunks=tuple(chunks))
@@ -96,7 +101,7 @@ def handover_for(output: Path | str, runner) -> Iterator[Handover]:
     folder = Path(f"{os.fspath(output)}{SUFFIX}-{os.urandom(6).hex()}")
     folder.mkdir(parents=True)
     try:
-        yield Handover("shard", str(folder))
+        yield Handover("shard", str(folder), output=os.fspath(output))
     finally:
         shutil.rmtree(folder, ignore_errors=True)
 
@@ -146,10 +151,14 @@ def write_in_place(output: str, chunks: Sequence, offsets: Sequence[int]) -> Han
 
 def write_shard(path: Path | str, chunks: Sequence[bytes]) -> Handed:
     """Write ``chunks`` one after the other into the file ``path`` (replaced if it is there: a
-    work item run again writes its shard again)."""
-    with open(path, "wb") as fh:
-        for chunk in chunks:
-            fh.write(chunk)
+    work item run again writes its shard again); a shard that cannot be written is removed."""
+    try:
+        with open(path, "wb") as fh:
+            for chunk in chunks:
+                fh.write(chunk)
+    except OSError:  # a full disk: the part written goes at once, its space with it
+        Path(path).unlink(missing_ok=True)
+        raise
     return Handed(path=os.fspath(path), lengths=tuple(len(chunk) for chunk in chunks))
 
 

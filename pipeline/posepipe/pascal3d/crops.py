@@ -260,7 +260,8 @@ def write_crops(out: h5py.File, images: h5py.Dataset, objects: CropObjects, resu
                 for k, chunk in zip(result.rows, chunks, strict=True):
                     if chunk is not None:
                         write_chunk(images, k, chunk)
-            homography[list(result.rows)], turn[list(result.rows)] = result.homographies, result.turns
+            rows = list(result.rows)
+            homography[rows], turn[rows] = result.homographies, result.turns
     out.create_dataset("object", data=objects.rows.astype(np.int64))
     write_strings(out, "class", list(objects.classes))
     write_strings(out, "split", list(objects.splits))

@@ -295,29 +295,31 @@ class RenderedWriter:
             self.file.close()
         return self.count
 
+    def __enter__(self) -> RenderedWriter:
+        return self
 
-def write_rendered(path: Path, batches: list[Batch], results, count: int, size: int, codec, root: str,
-                   unreadable: Callable[[str], None]) -> dict[str, int]:
-    """Write ``rendered.h5`` from ``results`` (:func:`resize_batch` of ``batches``, in order);
-    ``unreadable(error line)`` is told of each image that could not be read (it may raise).
-    Returns the images written a class."""
-    writer = RenderedWriter(path, count, size, codec, root)
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def write_rendered(writer: RenderedWriter, results, unreadable: Callable[[str], None]) -> dict[str, int]:
+    """Write the images and rows of ``results`` (:func:`resize_batch` of the batches, in order)
+    with ``writer``; ``unreadable(error line)`` is told of each image that could not be read (it
+    may raise). Returns the images written a class. The caller closes ``writer``, after the
+    workers' shard files are gone (on a full disk, their space is what closing the file needs)."""
     written: dict[str, int] = {}
-    try:
-        with Receiver() as receiver, flushed_while_written(path):  # the disk writes while the workers resize
-            for result in results:
-                if result.changed:
-                    raise InputError(f"{result.changed}; nothing was written",
-                                     hint="do not change the tree while it is being prepared")
-                read = [(rel, fields) for rel, fields, error in result.rows if error is None]
-                for _, _, error in result.rows:
-                    if error is not None:
-                        unreadable(error)
-                if len(read) != len(result.chunks):
-                    raise ValueError(f"{len(result.chunks)} chunks for the {len(read)} images read of a batch")
-                with receiver.take(result.chunks) as chunks:
-                    writer.add(result.cls, [(rel, fields, chunk) for (rel, fields), chunk in zip(read, chunks)])
-                written[result.cls] = written.get(result.cls, 0) + len(read)
-    finally:
-        writer.close()
+    with Receiver() as receiver, flushed_while_written(writer.file.filename):  # the disk writes meanwhile
+        for result in results:
+            if result.changed:
+                raise InputError(f"{result.changed}; nothing was written",
+                                 hint="do not change the tree while it is being prepared")
+            read = [(rel, fields) for rel, fields, error in result.rows if error is None]
+            for _, _, error in result.rows:
+                if error is not None:
+                    unreadable(error)
+            if len(read) != len(result.chunks):
+                raise ValueError(f"{len(result.chunks)} chunks for the {len(read)} images read of a batch")
+            with receiver.take(result.chunks) as chunks:
+                writer.add(result.cls, [(rel, fields, chunk) for (rel, fields), chunk in zip(read, chunks)])
+            written[result.cls] = written.get(result.cls, 0) + len(read)
     return written
