@@ -112,7 +112,7 @@ def main() -> int:
     parser.add_argument("--val-fraction", type=float, default=0.5, help="share of the Pascal part in val")
     parser.add_argument("--rendered", type=int, default=0, help="renders a class (0: the demo's)")
     parser.add_argument("--at-once", type=int, default=4, help="trainings at a time")
-    parser.add_argument("--steps", type=int, default=0, help="steps of each training (0: the demo's 600)")
+    parser.add_argument("--steps", type=int, default=0, help="steps of each training (0: the demo's)")
     parser.add_argument("--builtin", choices=("shapenet", "procedural"), default="shapenet",
                         help="synth renderforcnn --builtin (the demo's: shapenet, textured)")
     parser.add_argument("--set", dest="train_values", type=parse_setting, action="append", default=[],

@@ -15,6 +15,7 @@ from posepipe.io.image_stacks import row_offsets
 from posepipe.io.images import read_image_rgb
 
 from helpers.digests import file_digest
+from helpers.handover import note_handed
 from helpers.pascal3d_release import small_release
 
 
@@ -103,22 +104,15 @@ def test_same_bytes_for_one_and_two_jobs_and_rerun_does_nothing(work, tmp_path):
 
 def _spy_on_the_work(monkeypatch):
     """The backends ``Runner.map`` ran crop's work on and the chunks the writer took."""
-    from posepipe.io import handover
-
-    seen, taken = [], []
-    map_of, take = Runner.map, handover.Receiver.take
+    seen = []
+    map_of = Runner.map
 
     def spying_map(self, fn, items, **kwargs):
         seen.append(self.backend)
         return map_of(self, fn, items, **kwargs)
 
-    def noting_take(self, handed):
-        taken.append(handed)
-        return take(self, handed)
-
     monkeypatch.setattr(Runner, "map", spying_map)
-    monkeypatch.setattr(handover.Receiver, "take", noting_take)
-    return seen, taken
+    return seen, note_handed(monkeypatch)
 
 
 def test_uncompressed_crops_are_written_in_place_by_worker_processes(work, monkeypatch):

@@ -22,7 +22,7 @@ dataset, about 140 MiB for a lazy ``jitter.h5``'s columns on a long run.
 from __future__ import annotations
 
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 
 import h5py
@@ -30,7 +30,7 @@ import numpy as np
 
 from posepipe.core.files import flushed_while_written
 from posepipe.io.h5 import STR
-from posepipe.io.handover import Handed, Receiver
+from posepipe.io.handover import Receiver
 from posepipe.io.image_stacks import DEFAULT_CODEC, create_image_stack, write_chunk
 from posepipe.jitter.worker import ItemResult
 
@@ -100,14 +100,13 @@ class JitterWriter:
                   "split": np.array([item.split] * n, dtype=object)}
         values.update({name: samples.targets[name] for name in COLUMNS if name in samples.targets})
         if self.patches is not None:
-            handed = result.patches if isinstance(result.patches, Handed) else Handed(chunks=tuple(result.patches))
-            m = len(handed)
+            m = len(result.patches)
             if len(result.patch_of) != n or m == 0 or result.patch_of.max() >= m:
                 raise ValueError(f"object {item.object}: {m} patches do not cover its {n} samples")
             start = self.stored
             if self.patches.shape[0] < start + m:  # grow in steps; flush() sets the final size
                 self.patches.resize(max(start + m, self.patches.shape[0] + ROW_CHUNK), axis=0)
-            with self.receiver.take(handed) as chunks:
+            with self.receiver.take(result.patches) as chunks:
                 for k, chunk in enumerate(chunks):
                     write_chunk(self.patches, start + k, chunk)
             values.update(patch=start + result.patch_of, patch_mirrored=result.mirrored)
@@ -145,9 +144,6 @@ class JitterWriter:
     def create(cls, path: Path | str, size: int, materialize: bool,
                codec: str = DEFAULT_CODEC) -> Iterator[JitterWriter]:
         """A writer of a new ``jitter.h5`` at ``path`` (replaced if there), closed on leaving."""
-        with h5py.File(path, "w", rdcc_nbytes=0) as fh:  # whole chunks only: no chunk cache (module doc)
-            if not materialize:  # a few bytes a sample: nothing worth handing to the disk early
-                yield cls(fh, size, materialize, codec)
-                return
-            with flushed_while_written(path):  # the patches go to the disk while the workers warp
-                yield cls(fh, size, materialize, codec)
+        with h5py.File(path, "w", rdcc_nbytes=0) as fh, \
+                flushed_while_written(path) if materialize else nullcontext():  # patches: to the disk meanwhile
+            yield cls(fh, size, materialize, codec)  # (no chunk cache: whole chunks only, module doc)

@@ -313,9 +313,11 @@ def write_rendered(writer: RenderedWriter, results, unreadable: Callable[[str], 
             if result.changed:
                 raise InputError(f"{result.changed}; nothing was written",
                                  hint="do not change the tree while it is being prepared")
-            read = [(rel, fields) for rel, fields, error in result.rows if error is None]
-            for _, _, error in result.rows:
-                if error is not None:
+            read = []
+            for rel, fields, error in result.rows:
+                if error is None:
+                    read.append((rel, fields))
+                else:
                     unreadable(error)
             if len(read) != len(result.chunks):
                 raise ValueError(f"{len(result.chunks)} chunks for the {len(read)} images read of a batch")
