@@ -6,7 +6,8 @@ objects (decode, crop, resize, nothing stored) measured side by side in the same
 
     .venv/bin/python bench/prepare_crop.py [--workdir DIR] [--per-class 300] [--jobs 2] [--repeat 3]
                                            [--codecs lz4] [--prepare-repeat 1] [--compare-processes]
-                                           [--loop-pair] [--thread-profile] [--warm-pool] [--note TEXT]
+                                           [--loop-pair] [--thread-profile] [--warm-pool]
+                                           [--in-memory DIR] [--note TEXT]
 
 The release is written once by ``posepipe synth pascal3d`` into ``DIR/data/pascal3d`` (kept
 between runs: it takes a while; 300 images a class give 3,600 images and 4,468 crops). Each
@@ -25,6 +26,12 @@ threads: on one machine ``crop`` cuts in threads) and in worker processes, and t
 each step (decode, warp, encode) in one process over the stage's own work, which bounds what
 ``--jobs`` processes can reach against the loop: ``jobs x loop CPU / (decode + warp + encode
 CPU)`` per crop, with nothing spent on moving or storing the chunks.
+
+What the disk costs: ``--in-memory DIR`` (a folder on a RAM file system, ``/dev/shm`` on Linux)
+times the same stage, the first codec, in each round on a copy of the work directory's inputs
+there (``annotations.h5`` and the release's images), so that its output meets no disk: no
+writeback, no fsync to wait for. The difference to the run on the work directory is what
+storing the crops on this machine's disk costs the stage.
 """
 
 from __future__ import annotations
@@ -154,6 +161,26 @@ def step_cpu(work: Path, size: int, codec: str) -> dict[str, float]:
 
 
 
+def in_memory_copy(work: Path, folder: Path) -> Path:
+    """A work directory in ``folder`` (on a RAM file system) holding copies of ``work``'s
+    ``annotations.h5`` and synthetic release, made once (their files' sizes compared), for the
+    crop stage to run without the disk; its path."""
+    import shutil
+
+    copy = folder / "posepipe-bench-prepare-crop-in-memory"
+    for name in ("annotations.h5", "data"):
+        source, target = work / name, copy / name
+        if source.is_dir():
+            stale = not target.is_dir() or sum(1 for _ in target.rglob("*")) != sum(1 for _ in source.rglob("*"))
+            if stale:
+                shutil.rmtree(target, ignore_errors=True)
+                shutil.copytree(source, target)
+        elif not target.is_file() or target.stat().st_size != source.stat().st_size:
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(source, target)
+    return copy
+
+
 def stop_the_pool() -> None:
     """Stop joblib's reusable loky executor and its worker processes, if it has any: the next
     map starts fresh workers, as a fresh ``posepipe crop`` does."""
@@ -252,6 +279,9 @@ def main(argv=None) -> int:
                         help="time the stage with the worker processes of the previous run still there (as in "
                              "`posepipe run`, whose earlier stages started them); by default each timed run "
                              "starts its own, as a fresh `posepipe crop` does")
+    parser.add_argument("--in-memory", default="", metavar="DIR",
+                        help="also the stage, the first codec, on a copy of the inputs in DIR, a folder on a RAM "
+                             "file system (such as /dev/shm): the stage without the disk")
     parser.add_argument("--note", default="", help="the conditions of the run, into the record (other load, ...)")
     args = parser.parse_args(argv)
     global COLD_POOL
@@ -301,17 +331,22 @@ def _main(args, work: Path) -> int:
     # one untimed run first: the pool's workers start (a fresh process pays that once), the page cache is warm
     timed_stage(work, {"size": args.size, "codec": args.codecs[0]}, runner)
     # (column, codec, in worker processes)
-    variants = [(codec, codec, False) for codec in args.codecs]
+    # (column, codec, in worker processes, work directory)
+    variants = [(codec, codec, False, work) for codec in args.codecs]
     if args.compare_processes:
-        variants.append((f"{args.codecs[0]} processes", args.codecs[0], True))
+        variants.append((f"{args.codecs[0]} processes", args.codecs[0], True, work))
         with worker_processes():
             timed_stage(work, {"size": args.size, "codec": args.codecs[0]}, runner)
+    if args.in_memory:
+        memory = in_memory_copy(work, Path(args.in_memory))
+        variants.append((f"{args.codecs[0]} in memory", args.codecs[0], False, memory))
+        timed_stage(memory, {"size": args.size, "codec": args.codecs[0]}, runner)
     rounds: list[dict] = []
     for _ in range(args.repeat):  # interleaved rounds
         row: dict = {}
-        for label, codec, processes in variants:
+        for label, codec, processes, folder in variants:
             with worker_processes() if processes else contextlib.nullcontext():
-                row[label] = timed_stage(work, {"size": args.size, "codec": codec}, runner)
+                row[label] = timed_stage(folder, {"size": args.size, "codec": codec}, runner)
         row["baseline"] = baseline_crops(work, args.size)
         row["load"] = os.getloadavg()[0]
         rounds.append(row)
@@ -319,7 +354,7 @@ def _main(args, work: Path) -> int:
     n_base = rounds[0]["baseline"][0]
     print(f"\ncrop, {args.size} px stretch, {n_base} crops, --jobs {args.jobs}, {args.repeat} interleaved rounds "
           f"(stage end to end, then the plain loop: decode, crop, resize, nothing stored, 1 process):")
-    labels = [label for label, _, _ in variants]
+    labels = [label for label, _, _, _ in variants]
     header = "  round  load  loop crops/s  " + "  ".join(f"{c:>5s} crops/s  ratio" for c in labels)
     print(header)
     for i, row in enumerate(rounds):
