@@ -156,3 +156,52 @@ def test_an_in_place_stack_is_uncompressed_and_of_a_fixed_size(tmp_path):
             create_image_stack(fh, "a", 3, 8, "lz4", in_place=True)
         with pytest.raises(ValueError, match="fixed size"):
             create_image_stack(fh, "b", 3, 8, "none", resizable=True, in_place=True)
+
+
+def test_a_stream_in_place_writes_each_chunk_as_it_is_added(tmp_path):
+    """``Handover.stream``: in place, a chunk is in the output as soon as it is added (the
+    worker need not hold the work item's chunks), and the stream hands over what ``put`` would."""
+    import numpy as np
+
+    path = tmp_path / "stack.h5"
+    offsets, nbytes = _placed_stack(path)
+    images = np.random.default_rng(5).integers(0, 256, (5, 8, 8, 3), dtype=np.uint8)
+    order = [2, 0, 4]
+    with H.in_place(path).stream("0000000", offsets[order]) as stream:
+        for done, k in enumerate(order):
+            stream.add(images[k])
+            with open(path, "rb") as fh:  # read through a descriptor of its own, before the stream ends
+                for j in order[:done + 1]:
+                    fh.seek(int(offsets[j]))
+                    assert fh.read(nbytes) == images[j].tobytes()
+    assert stream.handed == H.Handed(lengths=(nbytes,) * 3, stored=True)
+
+
+def test_a_stream_with_too_few_or_too_many_chunks_is_refused(tmp_path):
+    path = tmp_path / "stack.h5"
+    offsets, nbytes = _placed_stack(path)
+    with pytest.raises(ValueError, match="1 chunks for 2 offsets"):
+        with H.in_place(path).stream("0000000", offsets[:2]) as stream:
+            stream.add(b"x" * nbytes)
+    with pytest.raises(ValueError, match="more chunks than the 1 offsets"):
+        with H.in_place(path).stream("0000000", offsets[:1]) as stream:
+            stream.add(b"x" * nbytes)
+            stream.add(b"y" * nbytes)
+
+
+def test_a_shard_stream_appends_each_chunk_and_leaves_no_shard_after_an_error(tmp_path):
+    """Into a shard, each chunk is appended as it is added; an error inside the block (a photo
+    that cannot be decoded, say) removes the shard written so far; the error goes on."""
+    handover = H.Handover("shard", str(tmp_path), output=str(tmp_path / "out.h5"))
+    chunks = _chunks(6, 3, 40_000)
+    with handover.stream("0000006") as stream:
+        for done, chunk in enumerate(chunks):
+            stream.add(chunk)
+            assert os.path.getsize(tmp_path / "0000006.chunks") == sum(map(len, chunks[:done + 1]))
+    with H.Receiver() as receiver, receiver.take(stream.handed) as got:
+        assert [bytes(c) for c in got] == chunks
+    with pytest.raises(InputError, match="cannot decode"):
+        with handover.stream("0000007") as stream:
+            stream.add(chunks[0])
+            raise InputError("cannot decode")
+    assert not os.path.exists(tmp_path / "0000007.chunks")

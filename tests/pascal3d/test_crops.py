@@ -170,3 +170,33 @@ def test_image_jobs_run_with_the_collector_paused_and_leave_it_as_it_was(tmp_pat
     assert len(jobs) == n // 2 and after == enabled
     assert len(during) <= 1
     assert len(collections) - len(during) >= 10 and len(control) == n  # the control started it, often
+
+
+def test_a_worker_hands_each_images_crops_over_before_it_cuts_the_next(tmp_path, monkeypatch):
+    """crop_images hands each image's crops to the writer as soon as they are cut (written in
+    place at once), not the work item's all at its end: a worker holds one image's crops."""
+    from posepipe.io import handover as H
+    from posepipe.pascal3d import cutting
+
+    settings = CropSettings(size=4, mode="stretch", border="constant", fill=0, codec="none")
+    jobs = [cutting.ImageJob(path=f"photo{i}.jpg", expected_size=None, quarter_turns=0, size=(8, 8),
+                             settings=settings, jobs=tuple((2 * i + j, (1.0, 1.0, 8.0, 8.0), 0.0) for j in range(2)))
+            for i in range(3)]
+    events = []
+
+    def cut(job, raw=False):
+        events.append(("cut", job.path))
+        return [(k, np.full((4, 4, 3), k, np.uint8), np.eye(3), np.eye(3)) for k, _, _ in job.jobs]
+
+    added = H.ChunkStream.add
+
+    def noted(self, chunk):
+        events.append(("handed", int(np.asarray(chunk).flat[0])))
+        return added(self, chunk)
+
+    monkeypatch.setattr(cutting, "crop_image_objects", cut)
+    monkeypatch.setattr(H.ChunkStream, "add", noted)
+    result = cutting.crop_images(cutting.CropTask(0, tuple(jobs)))
+    assert events == [("cut", "photo0.jpg"), ("handed", 0), ("handed", 1), ("cut", "photo1.jpg"), ("handed", 2),
+                      ("handed", 3), ("cut", "photo2.jpg"), ("handed", 4), ("handed", 5)]
+    assert result.rows == tuple(range(6)) and len(result.chunks) == 6

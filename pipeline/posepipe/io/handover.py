@@ -5,7 +5,8 @@ and one process writes the HDF5 file, each chunk with ``write_direct_chunk`` in 
 always did. On one machine ``crop`` runs its workers as threads of its own process
 (:meth:`posepipe.core.parallel.Runner.in_threads`), and the chunks travel in the results as
 they are. Workers in other processes (a dask cluster) do not send the chunks back through the
-scheduler: a work item hands them over (:meth:`Handover.put`, in the worker) and returns a small
+scheduler: a work item hands them over (:meth:`Handover.put`, in the worker, or one at a time
+as it makes them, :meth:`Handover.stream`) and returns a small
 :class:`Handed`; the writer takes the chunks (:class:`Receiver`, views of the bytes:
 ``write_direct_chunk`` takes any buffer) and stores them. The output is the same file, byte for
 byte, whichever way the chunks came.
@@ -76,14 +77,55 @@ class Handover:
         (its shard file's name); ``offsets``: in place, each chunk's byte offset in the output.
         A shard that cannot be written (a full disk) is an ``OSError`` naming the output it is
         for, as a failed write of the output itself would be."""
+        if self.mode == "in_place" and len(chunks) != len(offsets):
+            raise ValueError(f"{len(chunks)} chunks for {len(offsets)} offsets")
+        with self.stream(name, offsets) as stream:
+            for chunk in chunks:
+                stream.add(chunk)
+        return stream.handed
+
+    @contextmanager
+    def stream(self, name: str, offsets: Sequence[int] = ()) -> Iterator[ChunkStream]:
+        """A work item's chunks handed over one at a time, as the worker makes them
+        (``stream.add(chunk)``): in place each is written at once, at the next of ``offsets``;
+        into a shard each is appended to the file at once; inline they are kept. A worker that
+        hands each image over as soon as it is made holds no more than one image's chunks, where
+        :meth:`put` needs the work item's all at once (8 MiB of crops, which the C library's
+        allocator may hand back to the system at the item's end and take again, page by page, for
+        the next). After the block, ``stream.handed``
+        is what :meth:`put` returns. An error in the block leaves no shard; in place, the rows
+        written so far stay (a work item run again writes the same bytes)."""
+        stream: ChunkStream
         if self.mode == "shard":
-            try:
-                return write_shard(os.path.join(self.folder, f"{name}.chunks"), chunks)
-            except OSError as exc:
-                raise OSError(exc.errno, exc.strerror, self.output or self.folder) from None
-        if self.mode == "in_place":
-            return write_in_place(self.output, chunks, offsets)
-        return Handed(chunks=tuple(chunks))
+            stream = _ShardStream(os.path.join(self.folder, f"{name}.chunks"), self.output or self.folder)
+        elif self.mode == "in_place":
+            stream = _InPlaceStream(self.output, offsets)
+        else:
+            stream = ChunkStream()
+        try:
+            yield stream
+            stream.finish()
+        except BaseException:
+            stream.abort()
+            raise
+
+
+class ChunkStream:
+    """One work item's chunks on their way to the writer (:meth:`Handover.stream`), kept for
+    the result (inline); ``handed`` once the stream is finished."""
+
+    def __init__(self) -> None:
+        self.chunks: list = []
+        self.handed = Handed()
+
+    def add(self, chunk) -> None:
+        self.chunks.append(chunk)
+
+    def finish(self) -> None:
+        self.handed = Handed(chunks=tuple(self.chunks))
+
+    def abort(self) -> None:
+        self.chunks = []
 
 
 INLINE = Handover()
@@ -116,50 +158,114 @@ def in_place(output: Path | str) -> Handover:
 
 def write_in_place(output: str, chunks: Sequence, offsets: Sequence[int]) -> Handed:
     """Write each of ``chunks`` (raw image bytes, any buffer) at its offset in the file
-    ``output`` (``os.pwrite`` of a descriptor of this call's own, closed at the end, so that the
-    bytes are the file system's before the result is returned, also on a shared one), and have
-    the disk start on them at once (:func:`posepipe.core.files.start_writeback` of the span they
-    cover): the writer's final fsync then waits for the last work items' bytes only. Returns
-    their lengths, ``stored``. A row written again (a work item run again) gets the same bytes."""
-    if len(chunks) != len(offsets):
-        raise ValueError(f"{len(chunks)} chunks for {len(offsets)} offsets")
-    try:
-        fd = os.open(output, os.O_WRONLY)
-    except FileNotFoundError:
-        raise InputError("the output this worker writes into is not here", path=output,
-                         hint="with --backend dask the work directory must be on a file system that the "
-                              "dask workers share with this machine") from None
-    lengths = []
-    try:
-        for chunk, offset in zip(chunks, offsets):
-            view = memoryview(chunk).cast("B")
-            written = 0
+    ``output`` and return their lengths, ``stored`` (:class:`_InPlaceStream`, all at once)."""
+    return in_place(output).put(chunks, "", offsets)
+
+
+class _InPlaceStream(ChunkStream):
+    """Each chunk (raw image bytes, any buffer) written at once at the next of ``offsets`` in the
+    file ``output`` (``os.pwrite`` of a descriptor of the stream's own, closed at its end, so
+    that the bytes are the file system's before the result is returned, also on a shared one);
+    at the end the disk is started on them (:func:`posepipe.core.files.start_writeback` of the
+    span they cover): the writer's final fsync then waits for the last work items' bytes only.
+    A row written again (a work item run again) gets the same bytes."""
+
+    def __init__(self, output: str, offsets: Sequence[int]) -> None:
+        super().__init__()
+        self.output, self.offsets = output, [int(offset) for offset in offsets]
+        self.lengths: list[int] = []
+        try:
+            self.fd = os.open(output, os.O_WRONLY)
+        except FileNotFoundError:
+            raise InputError("the output this worker writes into is not here", path=output,
+                             hint="with --backend dask the work directory must be on a file system that the "
+                                  "dask workers share with this machine") from None
+
+    def add(self, chunk) -> None:
+        if len(self.lengths) == len(self.offsets):
+            raise ValueError(f"more chunks than the {len(self.offsets)} offsets")
+        view, offset, written = memoryview(chunk).cast("B"), self.offsets[len(self.lengths)], 0
+        try:
             while written < len(view):
-                written += os.pwrite(fd, view[written:], int(offset) + written)
-            lengths.append(len(view))
-        if lengths:
-            start = min(int(offset) for offset in offsets)
-            start_writeback(fd, start, max(int(o) + n for o, n in zip(offsets, lengths)) - start)
-    except OSError as exc:  # a full disk where nothing was reserved: named, one clear line
-        raise OSError(exc.errno, exc.strerror, output) from None
-    finally:
-        os.close(fd)
-    return Handed(lengths=tuple(lengths), stored=True)
+                written += os.pwrite(self.fd, view[written:], offset + written)
+        except OSError as exc:  # a full disk where nothing was reserved: named, one clear line
+            raise OSError(exc.errno, exc.strerror, self.output) from None
+        self.lengths.append(len(view))
+
+    def finish(self) -> None:
+        try:
+            if len(self.lengths) != len(self.offsets):
+                raise ValueError(f"{len(self.lengths)} chunks for {len(self.offsets)} offsets")
+            if self.lengths:
+                start = min(self.offsets)
+                start_writeback(self.fd, start, max(o + n for o, n in zip(self.offsets, self.lengths)) - start)
+        finally:
+            self._close()
+        self.handed = Handed(lengths=tuple(self.lengths), stored=True)
+
+    def abort(self) -> None:
+        self._close()
+
+    def _close(self) -> None:
+        fd, self.fd = self.fd, -1
+        if fd >= 0:
+            os.close(fd)
 
 
 # --------------------------------------------------------------------------- shards (dask)
 
 def write_shard(path: Path | str, chunks: Sequence[bytes]) -> Handed:
     """Write ``chunks`` one after the other into the file ``path`` (replaced if it is there: a
-    work item run again writes its shard again); a shard that cannot be written is removed."""
+    work item run again writes its shard again); a shard that cannot be written is removed and
+    the error (an ``OSError``) goes on."""
+    stream = _ShardStream(os.fspath(path), "")
     try:
-        with open(path, "wb") as fh:
-            for chunk in chunks:
-                fh.write(chunk)
-    except OSError:  # a full disk: the part written goes at once, its space with it
-        Path(path).unlink(missing_ok=True)
+        for chunk in chunks:
+            stream.add(chunk)
+        stream.finish()
+    except BaseException:
+        stream.abort()
         raise
-    return Handed(path=os.fspath(path), lengths=tuple(len(chunk) for chunk in chunks))
+    return stream.handed
+
+
+class _ShardStream(ChunkStream):
+    """Each chunk appended at once to the shard file ``path`` (replaced if it is there); one that
+    cannot be written (a full disk) is an ``OSError`` naming ``output``, the file the shard is
+    for (``""``: the shard itself), and the shard goes at once, its space with it."""
+
+    def __init__(self, path: str, output: str) -> None:
+        super().__init__()
+        self.path, self.output = path, output
+        self.lengths: list[int] = []
+        try:
+            self.file = open(path, "wb")
+        except OSError as exc:
+            raise self._named(exc) from None
+
+    def _named(self, exc: OSError) -> OSError:
+        return OSError(exc.errno, exc.strerror, self.output) if self.output else exc
+
+    def add(self, chunk) -> None:
+        try:
+            self.file.write(chunk)
+        except OSError as exc:
+            raise self._named(exc) from None
+        self.lengths.append(memoryview(chunk).nbytes)
+
+    def finish(self) -> None:
+        try:
+            self.file.close()  # its last bytes written: a full disk may show only now
+        except OSError as exc:
+            raise self._named(exc) from None
+        self.handed = Handed(path=self.path, lengths=tuple(self.lengths))
+
+    def abort(self) -> None:
+        try:
+            self.file.close()
+        except OSError:
+            pass
+        Path(self.path).unlink(missing_ok=True)
 
 
 def read_shard(handed: Handed) -> list[memoryview]:

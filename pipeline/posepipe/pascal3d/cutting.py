@@ -113,18 +113,20 @@ def crop_tasks(jobs: list[ImageJob], handover: Handover = INLINE, task_bytes: in
 
 
 def crop_images(task: CropTask) -> CroppedImages:
-    """Cut the images of ``task`` (:func:`crop_image_objects` each) and hand their crops over.
-    Module-level: runs in worker threads or processes."""
+    """Cut the images of ``task`` (:func:`crop_image_objects` each) and hand each image's crops
+    over as soon as they are cut (:meth:`Handover.stream`: in place, written into the output at
+    once), so that the worker holds one image's crops at a time, memory it uses again for the
+    next, not the work item's. Module-level: runs in worker threads or processes."""
     raw = task.handover.mode == "in_place"
-    rows, homographies, turns, chunks = [], [], [], []
-    for job in task.images:
-        for k, chunk, homography, turn in crop_image_objects(job, raw=raw):
-            rows.append(k)
-            homographies.append(homography)
-            turns.append(turn)
-            chunks.append(chunk)
-    return CroppedImages(tuple(rows), _stacked(homographies), _stacked(turns),
-                         task.handover.put(chunks, f"{task.index:07d}", task.offsets))
+    rows, homographies, turns = [], [], []
+    with task.handover.stream(f"{task.index:07d}", task.offsets) as chunks:
+        for job in task.images:
+            for k, chunk, homography, turn in crop_image_objects(job, raw=raw):
+                chunks.add(chunk)
+                rows.append(k)
+                homographies.append(homography)
+                turns.append(turn)
+    return CroppedImages(tuple(rows), _stacked(homographies), _stacked(turns), chunks.handed)
 
 
 def _stacked(matrices: list[np.ndarray]) -> np.ndarray:
