@@ -202,7 +202,7 @@ def cut_crops(objects: CropObjects, root: Path, settings: CropSettings, runner, 
     Uncompressed (codec ``none``): the image stack is made in place (every row's chunk allocated
     on pages of its own, its disk blocks reserved: a disk too small fails before any work) and each worker, thread or
     process, writes its raw crops at their rows' offsets itself; this process receives only the
-    small per-crop columns (:func:`posepipe.io.handover.write_in_place`). Compressed: on one
+    small per-crop columns (:meth:`posepipe.io.handover.Handover.stream`). Compressed: on one
     machine ``runner``'s worker processes give way to as many threads of this process
     (:meth:`Runner.in_threads`), whose encoded chunks come back in the results and are stored
     here; workers in other processes (dask) hand them over in shard files (:mod:`posepipe.io.handover`)."""
