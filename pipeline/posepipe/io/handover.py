@@ -92,9 +92,9 @@ class Handover:
         hands each image over as soon as it is made holds no more than one image's chunks, where
         :meth:`put` needs the work item's all at once (8 MiB of crops, which the C library's
         allocator may hand back to the system at the item's end and take again, page by page, for
-        the next). After the block, ``stream.handed``
-        is what :meth:`put` returns. An error in the block leaves no shard; in place, the rows
-        written so far stay (a work item run again writes the same bytes)."""
+        the next). After the block, ``stream.handed`` is what :meth:`put` returns. An error in
+        the block leaves no shard; in place, the rows written so far stay (a work item run again
+        writes the same bytes)."""
         stream: ChunkStream
         if self.mode == "shard":
             stream = _ShardStream(os.path.join(self.folder, f"{name}.chunks"), self.output or self.folder)
