@@ -330,7 +330,6 @@ def _main(args, work: Path) -> int:
     execute_stage("crop", work, values={"size": args.size}, runner=runner)  # crops.h5 for the baseline
     # one untimed run first: the pool's workers start (a fresh process pays that once), the page cache is warm
     timed_stage(work, {"size": args.size, "codec": args.codecs[0]}, runner)
-    # (column, codec, in worker processes)
     # (column, codec, in worker processes, work directory)
     variants = [(codec, codec, False, work) for codec in args.codecs]
     if args.compare_processes:

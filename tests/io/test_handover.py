@@ -143,7 +143,7 @@ def test_in_place_into_a_missing_output_is_one_error_naming_it(tmp_path):
         H.in_place(tmp_path / "gone.h5").put([b"x" * 4], "0000000", [0])
     assert "gone.h5" in str(caught.value)
     with pytest.raises(ValueError, match="2 chunks for 1 offsets"):
-        H.write_in_place(str(tmp_path / "gone.h5"), [b"x", b"y"], [0])
+        H.in_place(tmp_path / "gone.h5").put([b"x", b"y"], "0000000", [0])
 
 
 def test_an_in_place_stack_is_uncompressed_and_of_a_fixed_size(tmp_path):

@@ -20,7 +20,7 @@ Three ways (:func:`handover_for` picks between the first two for a runner):
   it at once and removes it. Nothing large goes through the scheduler.
 - ``in_place`` (:func:`in_place`; an uncompressed stack whose chunks were allocated when it was
   made, :func:`posepipe.io.image_stacks.row_offsets`): the worker writes each raw image at its
-  row's offset in the output file itself (:func:`write_in_place`), and the writer stores nothing
+  row's offset in the output file itself (:meth:`Handover.stream`), and the writer stores nothing
   at all. Any runner: the thread or process that cuts a row writes it, so no image passes
   through the writing process, and the file is the same byte for byte. On a dask cluster the
   output (in the work directory) must be on a file system the workers share.
@@ -150,17 +150,11 @@ def handover_for(output: Path | str, runner) -> Iterator[Handover]:
 
 def in_place(output: Path | str) -> Handover:
     """The handover that writes each chunk into ``output`` (the stage's temporary output, an
-    uncompressed stack made in place) at its row's offset (:func:`write_in_place`)."""
+    uncompressed stack made in place) at its row's offset (:class:`_InPlaceStream`)."""
     return Handover("in_place", output=os.fspath(output))
 
 
 # --------------------------------------------------------------------------- in place
-
-def write_in_place(output: str, chunks: Sequence, offsets: Sequence[int]) -> Handed:
-    """Write each of ``chunks`` (raw image bytes, any buffer) at its offset in the file
-    ``output`` and return their lengths, ``stored`` (:class:`_InPlaceStream`, all at once)."""
-    return in_place(output).put(chunks, "", offsets)
-
 
 class _InPlaceStream(ChunkStream):
     """Each chunk (raw image bytes, any buffer) written at once at the next of ``offsets`` in the
@@ -214,25 +208,11 @@ class _InPlaceStream(ChunkStream):
 
 # --------------------------------------------------------------------------- shards (dask)
 
-def write_shard(path: Path | str, chunks: Sequence[bytes]) -> Handed:
-    """Write ``chunks`` one after the other into the file ``path`` (replaced if it is there: a
-    work item run again writes its shard again); a shard that cannot be written is removed and
-    the error (an ``OSError``) goes on."""
-    stream = _ShardStream(os.fspath(path), "")
-    try:
-        for chunk in chunks:
-            stream.add(chunk)
-        stream.finish()
-    except BaseException:
-        stream.abort()
-        raise
-    return stream.handed
-
-
 class _ShardStream(ChunkStream):
-    """Each chunk appended at once to the shard file ``path`` (replaced if it is there); one that
-    cannot be written (a full disk) is an ``OSError`` naming ``output``, the file the shard is
-    for (``""``: the shard itself), and the shard goes at once, its space with it."""
+    """Each chunk appended at once to the shard file ``path`` (replaced if it is there: a work
+    item run again writes its shard again); one that cannot be written (a full disk) is an
+    ``OSError`` naming ``output``, the file the shard is for, and the shard goes at once (the
+    stream's abort), its space with it."""
 
     def __init__(self, path: str, output: str) -> None:
         super().__init__()
@@ -244,7 +224,7 @@ class _ShardStream(ChunkStream):
             raise self._named(exc) from None
 
     def _named(self, exc: OSError) -> OSError:
-        return OSError(exc.errno, exc.strerror, self.output) if self.output else exc
+        return OSError(exc.errno, exc.strerror, self.output)
 
     def add(self, chunk) -> None:
         try:

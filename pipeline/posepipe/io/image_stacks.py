@@ -13,7 +13,7 @@ Stored in place: an uncompressed (``none``) stack can also be made with every ch
 at once (:func:`create_image_stack` with ``in_place``, no fill written, in a file opened with
 :func:`in_place_file_options`: each row on pages of its own); each row's chunk then
 has its byte offset in the file from the start (:func:`row_offsets`), and the workers write the
-raw pixels there themselves (:func:`posepipe.io.handover.write_in_place`), so that no image
+raw pixels there themselves (:meth:`posepipe.io.handover.Handover.stream`), so that no image
 passes through the writing process at all. The file's bytes are the same whoever writes a row.
 
 Codecs (:data:`CODECS`), all lossless; the bytes a worker makes are the bytes the HDF5 filter
