@@ -30,8 +30,11 @@ thread each, as the demo), with the held-out monitor on val only, then scores ev
 
 Beside the levers: ``--builtin procedural`` renders the built-in models untextured (``synth
 renderforcnn --builtin``; the default is the demo's ``shapenet``, textured), ``--set KEY=VALUE``
-(repeatable; a TOML value) sets a train-stage key on every training, and ``--tag NAME`` names
-those runs apart (``<model>-axis-angle-<lever>-<tag>``).
+(repeatable; a TOML value) sets a train-stage key on every training, ``--size PX`` makes the
+crops, renders and patches at another side (the network's input with them), ``--paper-k`` trains
+each dictionary model with its model file's K (the paper's: 200 for c and mg, 16 for mg+) on a
+dictionary of that K (``dictionary-k<K>.h5``) instead of the demo's one K = 16 dictionary, and
+``--tag NAME`` names those runs apart (``<model>-axis-angle-<lever>-<tag>``).
 """
 
 from __future__ import annotations
@@ -51,6 +54,7 @@ import accuracy as bench
 from posepipe.cli.demo import budget_values, demo_plan, demo_settings
 from posepipe.core.executor import Step, execute_stage, run_chain
 from posepipe.core.parallel import Runner
+from posepipe.names import DICTIONARY_FREE
 
 COLOUR = {"augment.brightness": 0.4, "augment.contrast": 0.4, "augment.saturation": 0.4}
 # ms-warmup: the model file's warm-up loss first, inside the same budget (lever_values)
@@ -72,6 +76,30 @@ def lever_values(lever: str, model: str, steps: int) -> dict:
         budget = {"model_warmup": True, "steps_per_epoch": steps, "epochs": 1, "warmup_models": warmups}
         values.update(budget_values(model, budget))
     return values
+
+
+def model_k(model: str) -> int:
+    """K of ``model``'s model file (``manifests/models``): the paper's number of key poses."""
+    from posepipe.stages.train import defaults
+
+    return int(defaults({"model": model})["loss"]["k"])
+
+
+def paper_k_dictionaries(models, values: dict, demo_k: int) -> list[dict]:
+    """``--paper-k``: the dictionary stage's values for each K of the model files of ``models``
+    other than the demo's ``demo_k`` (whose dictionary, made with ``values``, is ``dictionary.h5``):
+    the same values with that K, into ``dictionary-k<K>.h5``."""
+    ks = sorted({model_k(model) for model in models if model not in DICTIONARY_FREE} - {int(demo_k)})
+    return [{**values, "k": k, "output": f"dictionary-k{k}.h5"} for k in ks]
+
+
+def paper_k_values(model: str, demo_k: int) -> dict:
+    """``--paper-k``: the train values that give ``model`` its model file's K and the dictionary
+    of that K (:func:`paper_k_dictionaries`); none where that K is the demo's or it has no dictionary."""
+    if model in DICTIONARY_FREE or model_k(model) == int(demo_k):
+        return {}
+    k = model_k(model)
+    return {"loss.k": k, "data.dictionary": f"dictionary-k{k}.h5"}
 
 
 def lever_applies(lever: str, model: str) -> bool:
@@ -113,11 +141,16 @@ def main() -> int:
     parser.add_argument("--rendered", type=int, default=0, help="renders a class (0: the demo's)")
     parser.add_argument("--at-once", type=int, default=4, help="trainings at a time")
     parser.add_argument("--steps", type=int, default=0, help="steps of each training (0: the demo's)")
+    parser.add_argument("--size", type=int, default=0,
+                        help="side of the crops, renders and patches and the network's input (0: the demo's)")
     parser.add_argument("--builtin", choices=("shapenet", "procedural"), default="shapenet",
                         help="synth renderforcnn --builtin (the demo's: shapenet, textured)")
     parser.add_argument("--set", dest="train_values", type=parse_setting, action="append", default=[],
                         metavar="KEY=VALUE", help="a train-stage key set on every training (a TOML value)")
     parser.add_argument("--tag", default="", help="suffix of the run names")
+    parser.add_argument("--paper-k", action="store_true",
+                        help="each dictionary model with its model file's K (the paper's: 200 for c and mg, 16 for "
+                             "mg+), on a dictionary of that K, instead of the demo's one K = 16 dictionary")
     args = parser.parse_args()
     levers = args.levers
     settings = dict(demo_settings(quick=False))
@@ -128,6 +161,8 @@ def main() -> int:
         settings["steps_per_epoch"] = args.steps
     if args.rendered:
         settings["rendered_per_class"] = args.rendered
+    if args.size:
+        settings["size"] = args.size
     plan = demo_plan(settings)
     workdir = args.workdir.absolute()
     runner = Runner(jobs=2, show_progress=False)
@@ -141,7 +176,13 @@ def main() -> int:
         if name.startswith("synth-"):
             builtin = {"builtin": args.builtin} if name == "synth-renderforcnn" else {}
             steps.append(Step(name, {**values, "seed": args.data_seed, **builtin}, label=name))
+        elif name == "dictionary" and args.paper_k:
+            steps.append(Step(name, values, label=name))
+            steps += [Step(name, v, label=f"{name} k {v['k']}")
+                      for v in paper_k_dictionaries(settings["models"], values, settings["k"])]
         elif name == "train" and values["model"] in args.models.split(","):
+            if args.paper_k:
+                values = {**values, **paper_k_values(values["model"], settings["k"])}
             for lever in (lever for lever in levers if lever_applies(lever, values["model"])):
                 # one run folder a training seed: the seeds of a lever sit side by side
                 name = lever if args.seed == 0 else f"{lever}-seed{args.seed}"
@@ -155,8 +196,10 @@ def main() -> int:
             steps.append(Step(name, values, label=name))
     run_chain(steps, workdir, runner=runner, log=log, announce=True)
     print(f"\nval split, camera convention (data seed {args.data_seed}, training seed {args.seed}, "
-          f"{settings['rendered_per_class']} renders a class, {settings['steps_per_epoch']} steps, "
-          f"builtin {args.builtin}, set {dict(args.train_values) or 'nothing'}):")
+          f"{settings['rendered_per_class']} renders a class, {settings['size']} px, "
+          f"{settings['steps_per_epoch']} steps, "
+          f"builtin {args.builtin}, set {dict(args.train_values) or 'nothing'}"
+          f"{', K of the model files' if args.paper_k else ''}):")
     print("| model | lever | val MedErr (deg) | val Acc_pi/6 | monitor (step: val MedErr) |")
     print("| --- | --- | ---: | ---: | --- |")
     for model, lever, name in runs:
