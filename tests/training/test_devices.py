@@ -94,6 +94,26 @@ def test_more_processes_on_a_node_than_gpus_is_refused_in_one_line(gpus, monkeyp
     assert process_group_plan("cpu").backend == "gloo"  # gloo ranks need no GPU
 
 
+def test_a_gpu_index_under_torchrun_is_that_gpu_for_one_process_and_refused_for_several(gpus, monkeypatch):
+    """``cuda:N`` binds NCCL to GPU N, the GPU the run trains on (``resolve_device``), where the
+    node runs one process; with several it is one line, not every process on GPU N while NCCL
+    binds each to its LOCAL_RANK."""
+    gpus(4)
+    monkeypatch.setenv("LOCAL_RANK", "0")
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "1")
+    plan = process_group_plan("cuda:3")
+    assert (plan.backend, plan.device, plan.device_id) == ("nccl", torch.device("cuda", 3), torch.device("cuda", 3))
+    assert plan.device == resolve_device("cuda:3")
+    monkeypatch.setenv("LOCAL_RANK", "1")
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "2")
+    with pytest.raises(InputError) as caught:
+        process_group_plan("cuda:3")
+    assert caught.value.line() == (
+        "device cuda:3 under torchrun with 2 processes on this node: each process trains on the GPU of its "
+        "LOCAL_RANK, not all on one (--set device=cuda (CUDA_VISIBLE_DEVICES picks the node's GPUs))")
+    assert process_group_plan("cuda").device == torch.device("cuda", 1)
+
+
 class _DDPFrom213:
     def __init__(self, module, device_ids=None, broadcast_buffers=None, forward_sync_buffers=None):
         pass

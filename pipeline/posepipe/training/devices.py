@@ -73,7 +73,9 @@ class ProcessGroupPlan:
 def process_group_plan(device_name: str) -> ProcessGroupPlan:
     """The process group of this process for a run on ``device_name`` (the effective manifest's
     ``device``): NCCL bound to ``cuda:LOCAL_RANK`` where it resolves to CUDA, gloo on the CPU.
-    More processes on this node than GPUs is one InputError line."""
+    More processes on this node than GPUs is one InputError line. ``cuda:N`` binds GPU N where this
+    node runs one process, and is one InputError line where it runs several: they cannot all
+    train on GPU N, and each takes the GPU of its ``LOCAL_RANK``."""
     name = str(device_name).strip()
     if not (name.startswith("cuda") or (name == "auto" and torch.cuda.is_available())):
         return ProcessGroupPlan("gloo", resolve_device(name))
@@ -84,6 +86,12 @@ def process_group_plan(device_name: str) -> ProcessGroupPlan:
         raise InputError(f"torchrun starts {processes} processes on this node but torch sees {gpus} "
                          f"GPU{'s' if gpus != 1 else ''}: training on CUDA takes one GPU a process",
                          hint=f"--nproc-per-node {gpus}, or --set device=cpu (gloo)")
+    if ":" in name:
+        if processes > 1:
+            raise InputError(f"device {name} under torchrun with {processes} processes on this node: each "
+                             "process trains on the GPU of its LOCAL_RANK, not all on one",
+                             hint="--set device=cuda (CUDA_VISIBLE_DEVICES picks the node's GPUs)")
+        return ProcessGroupPlan("nccl", resolve_device(name))
     return ProcessGroupPlan("nccl", resolve_device("cuda"))
 
 
