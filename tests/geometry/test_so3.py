@@ -39,6 +39,28 @@ def test_elementary_rotations_are_the_readme_matrices():
     np.testing.assert_allclose(g.rot_x(30.0), [[1, 0, 0], [0, c, -s], [0, s, c]])
 
 
+def test_elementary_rotations_have_the_entries_of_their_stacked_definition_bit_for_bit():
+    """rot_z and rot_x, written entry by entry, equal the matrices stacked from cos and sin (the
+    jitter stage's stored bytes depend on it), for a scalar, a vector and a grid of angles; -0.0
+    where sin is -0.0 included."""
+    def stacked(deg, axis):
+        a = np.deg2rad(np.asarray(deg, dtype=np.float64))
+        c, s = np.cos(a), np.sin(a)
+        z, o = np.zeros_like(a), np.ones_like(a)
+        if axis == "z":
+            rows = [[c, -s, z], [s, c, z], [z, z, o]]
+        else:
+            rows = [[o, z, z], [z, c, -s], [z, s, c]]
+        return np.stack([np.stack(row, -1) for row in rows], -2)
+
+    rng = np.random.default_rng(0)
+    for deg in (37.5, 0.0, -0.0, 180.0, rng.uniform(-720, 720, 17), rng.uniform(-90, 90, (4, 5))):
+        for axis, fn in (("z", g.rot_z), ("x", g.rot_x)):
+            got, want = fn(deg), stacked(deg, axis)
+            assert got.shape == want.shape and got.dtype == want.dtype
+            assert got.tobytes() == want.tobytes()
+
+
 @pytest.mark.parametrize("convention", ["camera", "paper"])
 def test_viewpoint_round_trip(convention):
     rng = np.random.default_rng(2)

@@ -36,8 +36,7 @@ def rot_z(deg) -> np.ndarray:
     """
     a = np.deg2rad(np.asarray(deg, dtype=np.float64))
     c, s = np.cos(a), np.sin(a)
-    z, o = np.zeros_like(a), np.ones_like(a)
-    return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
+    return _elementary(a.shape, ((c, -s, 0.0), (s, c, 0.0), (0.0, 0.0, 1.0)))
 
 
 def rot_x(deg) -> np.ndarray:
@@ -47,8 +46,17 @@ def rot_x(deg) -> np.ndarray:
     """
     a = np.deg2rad(np.asarray(deg, dtype=np.float64))
     c, s = np.cos(a), np.sin(a)
-    z, o = np.zeros_like(a), np.ones_like(a)
-    return np.stack([np.stack([o, z, z], -1), np.stack([z, c, -s], -1), np.stack([z, s, c], -1)], -2)
+    return _elementary(a.shape, ((1.0, 0.0, 0.0), (0.0, c, -s), (0.0, s, c)))
+
+
+def _elementary(shape: tuple, rows) -> np.ndarray:
+    """A (*shape, 3, 3) stack whose entry (i, j) is ``rows[i][j]`` (an array of ``shape`` or a
+    constant), written in place: the same values as stacking them, without numpy's stacks."""
+    out = np.empty(shape + (3, 3))
+    for i, row in enumerate(rows):
+        for j, value in enumerate(row):
+            out[..., i, j] = value
+    return out
 
 
 def viewpoint_to_rotmat(azimuth, elevation, theta, convention: str = "camera") -> np.ndarray:
