@@ -3,29 +3,16 @@ dictionary of that K made beside the demo's one."""
 
 from __future__ import annotations
 
-import importlib.util
-import os
-import sys
 import tomllib
 from pathlib import Path
+
+from helpers.bench_scripts import load_bench_script
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def _bench():
-    sys.path.insert(0, str(ROOT / "bench"))  # the script imports bench/record.py and bench/accuracy.py
-    progress = os.environ.get("POSEPIPE_PROGRESS")  # which the script sets: not for the other tests
-    try:
-        spec = importlib.util.spec_from_file_location("bench_demo_levers", ROOT / "bench" / "demo_levers.py")
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-        return module
-    finally:
-        sys.path.remove(str(ROOT / "bench"))
-        if progress is None:
-            os.environ.pop("POSEPIPE_PROGRESS", None)
-        else:
-            os.environ["POSEPIPE_PROGRESS"] = progress
+    return load_bench_script("demo_levers")
 
 
 def _model_file_k(model: str) -> int:

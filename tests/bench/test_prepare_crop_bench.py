@@ -3,28 +3,13 @@ once, made again when the release or the annotations change."""
 
 from __future__ import annotations
 
-import importlib.util
-import os
-import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
+from helpers.bench_scripts import load_bench_script
 
 
 def _bench():
-    sys.path.insert(0, str(ROOT / "bench"))  # the script imports bench/record.py as `record`
-    progress = os.environ.get("POSEPIPE_PROGRESS")  # which the script sets: not for the other tests
-    try:
-        spec = importlib.util.spec_from_file_location("bench_prepare_crop", ROOT / "bench" / "prepare_crop.py")
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-        return module
-    finally:
-        sys.path.remove(str(ROOT / "bench"))
-        if progress is None:
-            os.environ.pop("POSEPIPE_PROGRESS", None)
-        else:
-            os.environ["POSEPIPE_PROGRESS"] = progress
+    return load_bench_script("prepare_crop")
 
 
 def _work(tmp_path: Path) -> Path:
