@@ -112,6 +112,73 @@ def test_paper_orderings_pair_runs_that_differ_in_the_model_only():
     assert not level["clear"] and not level["clearly_reversed"] and level["standard_error"] > 0.1
 
 
+def _paper_mean_mederr() -> dict[str, float]:
+    """{label: mean MedErr} of the paper's tables, read from the packaged CSV with the csv module
+    (the first row of a label, as printed: every table that repeats a label repeats its value)."""
+    text = (Path(__file__).resolve().parents[2] / "pipeline/posepipe/data/paper_results.csv").read_text()
+    rows = csv.DictReader(line for line in text.splitlines() if not line.startswith("#"))
+    means: dict[str, float] = {}
+    for row in rows:
+        if row["metric"] == "MedErr":
+            means.setdefault(row["model"], float(row["mean"]))
+    return means
+
+
+def test_every_ordering_called_the_papers_holds_in_the_papers_own_table():
+    """Each claim of PAPER_CLAIMS, and "axis-angle beats quaternion" for each model it is tested
+    for, has the better model's mean MedErr below the worse one's in the paper's tables; the pairs
+    the tables reverse or lack are not claimed (M_G against C, M_X+ without M_X, R_E and M_G
+    against their quaternion twins)."""
+    from posepipe.io.runs import PAPER_LABELS
+    from posepipe.report.tables import AXIS_ANGLE_CLAIM_MODELS, PAPER_CLAIMS, paper_mederr
+
+    means = _paper_mean_mederr()
+    for claim, better, worse in PAPER_CLAIMS:
+        b, w = PAPER_LABELS[better], PAPER_LABELS[worse]
+        assert b in means and w in means, (claim, better, worse)
+        assert means[b] < means[w], (claim, better, worse)
+        assert (paper_mederr(better), paper_mederr(worse)) == (means[b], means[w])
+    for model in AXIS_ANGLE_CLAIM_MODELS:
+        label = PAPER_LABELS[model]
+        assert means[f"{label} / Axis-angle"] < means[f"{label} / Quaternion"], model
+        assert paper_mederr(model, "quaternion") == means[f"{label} / Quaternion"]
+    pairs = {(better, worse) for _, better, worse in PAPER_CLAIMS}
+    assert ("mg", "c") not in pairs and ("mx+", "mx") not in pairs
+    assert means["C"] < means["M_G"] and "M_X" not in means  # why: the paper's own numbers
+    for model in ("re", "mg"):
+        label = PAPER_LABELS[model]
+        assert model not in AXIS_ANGLE_CLAIM_MODELS
+        assert means[f"{label} / Quaternion"] < means[f"{label} / Axis-angle"]
+
+
+def test_a_claim_row_carries_the_papers_mederr_beside_ours():
+    """The claims table shows the paper's MedErr of each pair (its tables' means) beside the runs'
+    own; an axis-angle claim the paper's representation table does not make (R_E's) is left out."""
+    from posepipe.report.tables import RankedModel, paper_claims, paper_claims_table
+
+    classes = np.repeat(["car", "bus"], 20)
+    objects = np.arange(40)
+    base = np.random.default_rng(1).gamma(2.0, 8.0, 40)
+
+    def run(label, model, errors, repr_="axis-angle"):
+        mederr = float(np.mean([np.median(errors[classes == c]) for c in ("bus", "car")]))
+        return RankedModel(label=label, errors=np.atleast_2d(errors), classes=classes, objects=objects,
+                           mederr=mederr, acc=None, model=model,
+                           factors={"repr": repr_, "backbone": "small_flat", "data": "both"}, steps=100)
+
+    models = [run("mg+", "mg+", base), run("mg", "mg", base + 1.0), run("c", "c", base + 0.5),
+              run("mg+-q", "mg+", base + 2.0, "quaternion"), run("re", "re", base + 9.0),
+              run("re-q", "re", base + 8.0, "quaternion")]
+    rows = {(r["better"], r["worse"]): r for r in paper_claims(models)}
+    assert set(rows) == {("mg+", "mg"), ("mg+", "c"), ("mg+", "mg+-q")}
+    assert (rows[("mg+", "mg")]["paper_better_MedErr"], rows[("mg+", "mg")]["paper_worse_MedErr"]) == (10.10, 11.44)
+    assert (rows[("mg+", "mg+-q")]["paper_better_MedErr"], rows[("mg+", "mg+-q")]["paper_worse_MedErr"]) == \
+        (10.10, 10.75)
+    table = paper_claims_table(list(rows.values()), "camera")
+    assert table.header[1] == "the paper's MedErr"
+    assert any(cells[0] == "one Delta per bin beats one Delta" and cells[1] == "10.10 / 11.44" for cells in table.rows)
+
+
 # --------------------------------------------------------------------------- published numbers and their evaluators
 
 KEYS = [SHORT_NAMES[c] for c in CLASSES]

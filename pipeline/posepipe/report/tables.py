@@ -32,7 +32,7 @@ from posepipe.evaluation.metrics import (
 from posepipe.evaluation.sources import EvaluatedPredictions, read_evaluated_predictions
 from posepipe.evaluation.test_sets import count_line
 from posepipe.io.contracts import PREDICTIONS
-from posepipe.io.runs import FACTORS
+from posepipe.io.runs import FACTORS, PAPER_LABELS
 from posepipe.names import CONVENTIONS
 from posepipe.pascal3d.layout import CLASSES, PASCAL3D, SHORT_NAMES, class_order, common_dataset_classes, short_name
 
@@ -295,15 +295,35 @@ def ranking_table(rows: list[dict], convention: str) -> Table | None:
     return table
 
 
-# The paper's orderings (its result tables, ../shared/paper): (the claim, the model it finds
-# better, the worse one).
+# The paper's orderings: (the claim, the model its result tables find better, the worse one),
+# each one that its own mean MedErr holds (pipeline/posepipe/data/paper_results.csv; tested).
+# Not M_G against C (11.44 against 11.31 degrees: C is better there), nor M_X+ against M_X (the
+# tables have no M_X).
 PAPER_CLAIMS = (
     ("the geodesic loss beats the Euclidean one", "rg", "re"),
     ("Bin & Delta beats regression", "mg", "rg"),
     ("Bin & Delta beats regression", "mg+", "rg"),
-    ("Bin & Delta beats classification", "mg", "c"),
     ("Bin & Delta beats classification", "mg+", "c"),
-) + tuple(("one Delta per bin beats one Delta", f"{m}+", m) for m in ("ms", "mg", "mr", "mp", "mx", "mxp", "mle"))
+) + tuple(("one Delta per bin beats one Delta", f"{m}+", m) for m in ("ms", "mg", "mr", "mp", "mxp", "mle"))
+# "axis-angle beats quaternion": the models for which the paper's representation table finds it
+# (R_G 11.63 against 12.20, M_G+ 10.10 against 10.75 degrees); for R_E and M_G it finds the
+# quaternion better (14.14 against 15.50, 11.23 against 11.44)
+AXIS_ANGLE_CLAIM_MODELS = ("rg", "mg+")
+_REPRESENTATION_LABELS = {"axis-angle": "Axis-angle", "quaternion": "Quaternion"}
+
+
+def paper_mederr(model: str, representation: str | None = None) -> float | None:
+    """The paper's mean MedErr (degrees) of ``model`` (our name), from its result tables; with
+    ``representation`` (``axis-angle`` or ``quaternion``), from its representation table. None
+    where the tables have no such row."""
+    label = PAPER_LABELS.get(model)
+    if label is None:
+        return None
+    if representation is None:
+        row = paper_row(label, MEDERR)
+    else:
+        row = paper_row(f"{label} / {_REPRESENTATION_LABELS[representation]}", MEDERR, "representation_detailed")
+    return None if row is None else row["mean"]
 # what two runs must share to test a claim: the same representation, features, data and steps
 _COMPARABLE = ("repr", "backbone", "data")
 
@@ -331,13 +351,18 @@ def paper_claims(models: list[RankedModel]) -> list[dict]:
                 and all(q.factors.get(f) == m.factors.get(f) for f in FACTORS if f != "repr")]
 
     for m in models:  # axis-angle against quaternion: one run on each side, as above
-        if m.factors.get("repr") == "axis-angle" and len(twins(m, "axis-angle")) == 1 \
-                and len(quaternion := twins(m, "quaternion")) == 1:
+        if m.model in AXIS_ANGLE_CLAIM_MODELS and m.factors.get("repr") == "axis-angle" \
+                and len(twins(m, "axis-angle")) == 1 and len(quaternion := twins(m, "quaternion")) == 1:
             pairs.append(("axis-angle beats quaternion", m, quaternion[0]))
     rows = []
     for claim, better, worse in pairs:
         difference, se, paired = _difference(better, worse)
+        if claim == "axis-angle beats quaternion":
+            paper = (paper_mederr(better.model, "axis-angle"), paper_mederr(worse.model, "quaternion"))
+        else:
+            paper = (paper_mederr(better.model), paper_mederr(worse.model))
         rows.append({"claim": claim, "better": better.label, "worse": worse.label, "steps": better.steps,
+                     "paper_better_MedErr": paper[0], "paper_worse_MedErr": paper[1],
                      "better_MedErr": better.mederr, "worse_MedErr": worse.mederr, "difference": difference,
                      "standard_error": se, "paired": paired, "holds": difference > 0,
                      "clear": _clear(difference, se), "clearly_reversed": _clear(-difference, se)})
@@ -349,15 +374,19 @@ def paper_claims_table(rows: list[dict], convention: str) -> Table | None:
         return None
     table = Table(title=f"The paper's orderings on these runs ({convention} convention): each pair differs in "
                         "the model only (or only in the representation); MedErr in degrees",
-                  header=["the paper finds", "better", "worse", "steps", "MedErr", "worse by", "verdict"])
+                  header=["the paper finds", "the paper's MedErr", "better", "worse", "steps", "MedErr", "worse by",
+                          "verdict"])
     for row in rows:
         verdict = ("holds, clearly (> 2 SE)" if row["clear"] else "reversed, clearly (> 2 SE)"
                    if row["clearly_reversed"] else "holds, within 2 SE" if row["holds"] else "reversed, within 2 SE")
-        table.add([row["claim"], row["better"], row["worse"], "-" if row["steps"] is None else str(row["steps"]),
+        table.add([row["claim"], f"{row['paper_better_MedErr']:.2f} / {row['paper_worse_MedErr']:.2f}",
+                   row["better"], row["worse"], "-" if row["steps"] is None else str(row["steps"]),
                    f"{row['better_MedErr']:.2f} / {row['worse_MedErr']:.2f}",
                    _difference_cell(row["difference"], row["standard_error"], row["paired"]), verdict],
-                  [False] * 6 + [row["clear"]])
-    table.note = "SE: the paired bootstrap standard error of the difference (the same test objects, the same draws)."
+                  [False] * 7 + [row["clear"]])
+    table.note = ("The paper's MedErr: the mean of its result tables (better / worse; Pascal3D+'s real test set, "
+                  "ResNet-50). SE: the paired bootstrap standard error of the difference (the same test objects, "
+                  "the same draws).")
     return table
 
 
