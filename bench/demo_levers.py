@@ -96,9 +96,9 @@ def paper_k_dictionaries(models, values: dict, demo_k: int) -> list[dict]:
 def paper_k_values(model: str, demo_k: int) -> dict:
     """``--paper-k``: the train values that give ``model`` its model file's K and the dictionary
     of that K (:func:`paper_k_dictionaries`); none where that K is the demo's or it has no dictionary."""
-    if model in DICTIONARY_FREE or model_k(model) == int(demo_k):
+    k = 0 if model in DICTIONARY_FREE else model_k(model)
+    if k in (0, int(demo_k)):
         return {}
-    k = model_k(model)
     return {"loss.k": k, "data.dictionary": f"dictionary-k{k}.h5"}
 
 

@@ -312,18 +312,31 @@ AXIS_ANGLE_CLAIM_MODELS = ("rg", "mg+")
 _REPRESENTATION_LABELS = {"axis-angle": "Axis-angle", "quaternion": "Quaternion"}
 
 
-def paper_mederr(model: str, representation: str | None = None) -> float | None:
+def paper_mean_mederrs() -> dict[str, float]:
+    """The paper's mean MedErr (degrees) by the label of its tables (``M_G+``; a representation
+    table's ``M_G / Quaternion``), from the first table that has the label (a table that repeats
+    one repeats its value)."""
+    means: dict[str, float] = {}
+    for row in paper_results():
+        if row["metric"] == MEDERR:
+            means.setdefault(row["model"], row["mean"])
+    return means
+
+
+def paper_mederr(model: str, representation: str | None = None,
+                 means: dict[str, float] | None = None) -> float | None:
     """The paper's mean MedErr (degrees) of ``model`` (our name), from its result tables; with
     ``representation`` (``axis-angle`` or ``quaternion``), from its representation table. None
-    where the tables have no such row."""
+    where the tables have no such row. ``means``: :func:`paper_mean_mederrs`, read once by a caller
+    that asks for many."""
     label = PAPER_LABELS.get(model)
     if label is None:
         return None
-    if representation is None:
-        row = paper_row(label, MEDERR)
-    else:
-        row = paper_row(f"{label} / {_REPRESENTATION_LABELS[representation]}", MEDERR, "representation_detailed")
-    return None if row is None else row["mean"]
+    if representation is not None:
+        label = f"{label} / {_REPRESENTATION_LABELS[representation]}"
+    return (paper_mean_mederrs() if means is None else means).get(label)
+
+
 # what two runs must share to test a claim: the same representation, features, data and steps
 _COMPARABLE = ("repr", "backbone", "data")
 
@@ -340,12 +353,12 @@ def paper_claims(models: list[RankedModel]) -> list[dict]:
     by_model: dict[tuple, list[RankedModel]] = {}
     for m in models:
         by_model.setdefault((m.model, key(m)), []).append(m)
-    pairs = []
+    pairs = []  # (claim, better run, worse run, the representations of the paper's rows: None for its main tables)
     for claim, better, worse in PAPER_CLAIMS:
         for (model, k), runs in sorted(by_model.items(), key=lambda kv: str(kv[0])):
             others = by_model.get((worse, k), [])
             if model == better and len(runs) == 1 and len(others) == 1:
-                pairs.append((claim, runs[0], others[0]))
+                pairs.append((claim, runs[0], others[0], (None, None)))
     def twins(m: RankedModel, repr_: str) -> list[RankedModel]:  # the same model and all but the representation
         return [q for q in models if q.model == m.model and q.factors.get("repr") == repr_ and q.steps == m.steps
                 and all(q.factors.get(f) == m.factors.get(f) for f in FACTORS if f != "repr")]
@@ -353,14 +366,12 @@ def paper_claims(models: list[RankedModel]) -> list[dict]:
     for m in models:  # axis-angle against quaternion: one run on each side, as above
         if m.model in AXIS_ANGLE_CLAIM_MODELS and m.factors.get("repr") == "axis-angle" \
                 and len(twins(m, "axis-angle")) == 1 and len(quaternion := twins(m, "quaternion")) == 1:
-            pairs.append(("axis-angle beats quaternion", m, quaternion[0]))
+            pairs.append(("axis-angle beats quaternion", m, quaternion[0], ("axis-angle", "quaternion")))
+    means = paper_mean_mederrs()
     rows = []
-    for claim, better, worse in pairs:
+    for claim, better, worse, (better_repr, worse_repr) in pairs:
         difference, se, paired = _difference(better, worse)
-        if claim == "axis-angle beats quaternion":
-            paper = (paper_mederr(better.model, "axis-angle"), paper_mederr(worse.model, "quaternion"))
-        else:
-            paper = (paper_mederr(better.model), paper_mederr(worse.model))
+        paper = (paper_mederr(better.model, better_repr, means), paper_mederr(worse.model, worse_repr, means))
         rows.append({"claim": claim, "better": better.label, "worse": worse.label, "steps": better.steps,
                      "paper_better_MedErr": paper[0], "paper_worse_MedErr": paper[1],
                      "better_MedErr": better.mederr, "worse_MedErr": worse.mederr, "difference": difference,
