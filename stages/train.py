@@ -41,6 +41,7 @@ CHECKS = {
     "data.classes": Check(types=(list,)),
     "network.backbone": Check(choices=BACKBONES),
     "network.image_size": Check(min=0),
+    "network.width": Check(min=0),
     "network.head_widths": Check(types=(list,)),
     "network.bin_delta_width": Check(min=0),
     "network.batch_statistics": Check(choices=("source", "batch", "category")),
@@ -288,6 +289,8 @@ STAGE = Stage(
         Option(("--weights",), "network.weights", "state_dict file of the feature network.", metavar="FILE"),
         Option(("--freeze/--no-freeze",), "network.freeze", "Keep the feature network fixed."),
         Option(("--image-size",), "network.image_size", "Input size (0: the backbone's).", metavar="PX"),
+        Option(("--width",), "network.width", "Channels of the small and small_flat networks' first block "
+               "(then 2x, 4x, 4x; a multiple of 8; 0: theirs, 32).", metavar="N"),
         Option(("--batch-statistics",), "network.batch_statistics", "What BatchNorm normalises over in training: "
                "the whole batch, every category's network over all of it (batch, the default), each image source's "
                "half, one pass each (source, the released scripts' passes) or each category's own samples (category).",

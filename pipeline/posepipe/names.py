@@ -63,6 +63,23 @@ CROP_MODES = PLAIN_CROP_MODES + ("perspective",)
 
 # Image backbones of the pose networks (posepipe.models.backbones).
 BACKBONES = ("resnet50", "resnet18", "vgg13_bn", "small", "small_flat", "resnet18_s2")
+# Those whose channel width is a setting (``network.width``): the first block's channels, doubled
+# twice; a multiple of WIDTH_MULTIPLE (their GroupNorm's groups).
+WIDTH_BACKBONES = ("small", "small_flat")
+WIDTH_MULTIPLE = 8
+
+
+def width_problem(backbone: str, width) -> str:
+    """What is wrong with ``network.width = width`` for ``backbone`` ('' when nothing): 0 is the
+    network's own width; a width is a positive multiple of WIDTH_MULTIPLE, for WIDTH_BACKBONES only."""
+    if isinstance(width, bool) or not isinstance(width, int) or width < 0:
+        return f"network.width must be a whole number of channels (0: the network's own), got {width!r}"
+    if width and backbone not in WIDTH_BACKBONES:
+        return f"network.width is a setting of the {' and '.join(WIDTH_BACKBONES)} networks, not of {backbone}"
+    if width % WIDTH_MULTIPLE:
+        return f"network.width must be a multiple of {WIDTH_MULTIPLE} (GroupNorm's groups), got {width}"
+    return ""
+
 PRECISIONS = ("auto", "fp32", "bf16")
 DEVICES = ("auto", "cpu", "cuda")
 

@@ -19,6 +19,30 @@ def test_small_backbone_and_resnet50_feature_sizes():
     assert isinstance(net.fc, nn.Identity) and net.layer4[-1].conv3.out_channels == 2048
 
 
+def test_a_width_sets_the_small_networks_channels():
+    flat, spec = build_backbone("small_flat", image_size=48, width=24)
+    convs = [m for m in flat if isinstance(m, nn.Conv2d)]
+    assert [c.out_channels for c in convs] == [24, 48, 96, 96]
+    assert [m.num_groups for m in flat if isinstance(m, nn.GroupNorm)] == [8] * 4
+    assert flat[-2].in_features == 96 * 3 * 3 and spec.feature_dim == 512  # 48 px: a 3 x 3 map flattened
+    assert flat(torch.zeros(2, 3, 48, 48)).shape == (2, 512)
+    small, spec = build_backbone("small", width=16)
+    assert spec.feature_dim == 64 and small(torch.zeros(2, 3, 32, 32)).shape == (2, 64)
+    default, _ = build_backbone("small_flat", image_size=48)  # 0: the network's own width, 32
+    assert [m.out_channels for m in default if isinstance(m, nn.Conv2d)] == [32, 64, 128, 128]
+
+
+@pytest.mark.parametrize("name, width, message", [
+    ("resnet18", 16, "a setting of the small and small_flat networks, not of resnet18"),
+    ("small_flat", 12, "a multiple of 8"),
+    ("small", -8, "a whole number of channels"),
+    ("small", True, "a whole number of channels"),
+])
+def test_a_width_that_does_not_fit_is_an_input_error(name, width, message):
+    with pytest.raises(InputError, match=message):
+        build_backbone(name, image_size=48, width=width)
+
+
 def test_weights_file_loads_a_saved_state_dict(tmp_path):
     import torchvision
 

@@ -41,11 +41,15 @@ OTHER_TEXT = {"repr": "quaternion", "convention": "paper", "name": "again", "dev
               "loss.warmup_model": "mg+",
               "optim.name": "adamw", "optim.schedule": "cosine", "data.workers": 47, "compile": True}
 OTHER_LIST = {"data.classes": ["car"], "network.head_widths": [8, 4], "monitor.splits": ["train"]}
+# numbers with a rule of their own: a width is a multiple of 8 (network.backbone is small here)
+OTHER_NUMBER = {"network.width": 48}
 
 
 def other(dotted: str, value):
     """A value of ``dotted`` other than its default ``value`` (and than every other number's)."""
     shift = sum(map(ord, dotted)) % 97  # a different number for each key
+    if dotted in OTHER_NUMBER:
+        return OTHER_NUMBER[dotted]
     if isinstance(value, bool):
         return not value
     if isinstance(value, int):
@@ -93,6 +97,10 @@ def test_the_recorded_manifest_is_the_effective_one_and_the_config_is_frozen():
                                           r"bin-delta-per-bin one"),
     ("mx", {"loss__gamma": "rule"}, r"loss.gamma must be a number or \"dictionary\".*got 'rule'"),
     ("mg", {"network__head_widths": [16, 0]}, r"network.head_widths must be positive integers, got \[16, 0\]"),
+    ("mg", {"network__width": 16}, r"network.width is a setting of the small and small_flat networks, not of "
+                                   r"resnet50"),
+    ("mg", {"network__backbone": "small_flat", "network__width": 20},
+     r"network.width must be a multiple of 8 \(GroupNorm's groups\), got 20"),
     ("mg", {"monitor__splits": ["dev"]}, r"monitor.splits: unknown split 'dev'"),
     ("mg", {"loss__k": 1}, r"model mg needs loss.k >= 2 key poses"),
 ])

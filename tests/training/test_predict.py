@@ -89,3 +89,19 @@ def test_paper_convention_run_records_the_paper_convention(tmp_path):
     run = Path(execute_stage("train", tmp_path, values={**SMALL, "model": "mg", "convention": "paper"}).output)
     p = load_predictor(run / "trial-0")
     assert p.convention == "paper"
+
+
+def test_a_run_of_another_width_loads_back_at_its_width_and_older_models_at_32(tmp_path):
+    import torch
+    from torch import nn
+
+    from posepipe.models.network import PoseNetwork
+
+    write_fixture(tmp_path)
+    run = Path(execute_stage("train", tmp_path, values={**SMALL, "model": "mg+", "network.width": 16}).output)
+    p = load_predictor(run / "trial-0", device="cpu")
+    assert [m.out_channels for m in p.network.backbone if isinstance(m, nn.Conv2d)] == [16, 32, 64, 64]
+    saved = torch.load(run / "trial-0" / "model.pt", weights_only=False)
+    assert saved["config"]["width"] == 16
+    older = {key: value for key, value in saved["config"].items() if key != "width"}  # saved before the key
+    assert [m.out_channels for m in PoseNetwork(older).backbone if isinstance(m, nn.Conv2d)] == [32, 64, 128, 128]

@@ -111,7 +111,8 @@ def demo_plan(s: dict, workdir: Path | None = None) -> list[tuple[str, dict]]:
         # in memory (no DataLoader workers); with model_warmup the models whose model file starts from
         # ms / ms+ (mg, mg+, ...), and those of warmup_models (rg from re), spend the first half of
         # the budget on the warm-up loss (model_budget, budget_values)
-        values = {"model": model, "network.backbone": s["backbone"], "network.image_size": s["size"],
+        values = {"model": model, "network.backbone": s["backbone"], "network.width": s["width"],
+                  "network.image_size": s["size"],
                   "epochs": s["epochs"], "trials": s["trials"], "seed": s["seed"],
                   "data.per_category": s["per_category"],
                   "data.workers": 0, "data.preload": True, "device": "cpu", "precision": s["precision"],

@@ -1,7 +1,8 @@
 """Feature networks shared by all categories: torchvision models without their last layer.
 
 ``resnet50`` (the paper's, 2048-d), ``resnet18`` (512-d), ``vgg13_bn`` (the classifier without
-its last layer: 4096-d), ``small`` (a 4-block CNN with GroupNorm, 128-d, for tests), and two CPU
+its last layer: 4096-d), ``small`` (a 4-block CNN with GroupNorm, 128-d at its default width of 32
+channels, for tests), and two CPU
 networks for small inputs (48-96 px) trained from scratch: ``small_flat`` (the small CNN with
 its last feature map flattened into Linear(128 * (S/16)^2, 512) + ReLU instead of a global
 average, 512-d: the part's position in the image stays in the feature) and ``resnet18_s2``
@@ -25,14 +26,15 @@ import torch
 from torch import nn
 
 from posepipe.core.errors import InputError
-from posepipe.names import BACKBONES
+from posepipe.names import BACKBONES, WIDTH_MULTIPLE, width_problem
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 DEFAULT_IMAGE_SIZE = {"resnet50": 224, "resnet18": 224, "vgg13_bn": 224, "small": 64, "small_flat": 48,
                       "resnet18_s2": 64}
 FEATURE_DIM = {"resnet50": 2048, "resnet18": 512, "vgg13_bn": 4096, "small": 128, "small_flat": 512,
-               "resnet18_s2": 512}
+               "resnet18_s2": 512}  # small: 4 x its width (128 at the default width)
+SMALL_WIDTH = 32  # the default channel width of small and small_flat (names.WIDTH_BACKBONES)
 # keys of the removed last layer in a full torchvision state_dict
 _LAST_LAYER = {"resnet50": ("fc.",), "resnet18": ("fc.",), "vgg13_bn": ("classifier.6.",), "small": (),
                "small_flat": (), "resnet18_s2": ("fc.",)}
@@ -53,7 +55,7 @@ class BackboneSpec:
     std: tuple[float, float, float] = IMAGENET_STD
 
 
-def small_cnn(width: int = 32) -> nn.Sequential:
+def small_cnn(width: int = SMALL_WIDTH) -> nn.Sequential:
     """Four conv 3x3 - GroupNorm - ReLU - maxpool blocks and a global average: 4*width features.
 
     GroupNorm, not BatchNorm: its output does not depend on the other samples of the batch, so
@@ -65,7 +67,7 @@ def small_cnn(width: int = 32) -> nn.Sequential:
     layers: list[nn.Module] = []
     channels = [3, width, 2 * width, 4 * width, 4 * width]
     for a, b in zip(channels[:-1], channels[1:]):
-        layers += [nn.Conv2d(a, b, 3, padding=1, bias=False), nn.GroupNorm(8, b), nn.MaxPool2d(2),
+        layers += [nn.Conv2d(a, b, 3, padding=1, bias=False), nn.GroupNorm(WIDTH_MULTIPLE, b), nn.MaxPool2d(2),
                    nn.ReLU(inplace=True)]
     layers += [nn.AdaptiveAvgPool2d(1), nn.Flatten()]
     return nn.Sequential(*layers)
@@ -135,7 +137,7 @@ def ensure_pretrained(name: str, pretrained: str, weights: str | Path = "") -> P
     return path
 
 
-def small_flat_cnn(image_size: int, width: int = 32, features: int = 512) -> nn.Sequential:
+def small_flat_cnn(image_size: int, width: int = SMALL_WIDTH, features: int = 512) -> nn.Sequential:
     """The small CNN's four blocks, then its last feature map (4*width, S/16, S/16) flattened
     into ``Linear(4 * width * (S // 16) ** 2, features)`` + ReLU: the position of a part in the
     image stays in the feature (a global average discards it)."""
@@ -176,18 +178,23 @@ def _torchvision_model(name: str, pretrained: str):
 
 
 def build_backbone(name: str, pretrained: str = "", weights: str | Path = "", freeze: bool = False,
-                   image_size: int = 0) -> tuple[nn.Module, BackboneSpec]:
-    """The feature network and its spec (feature size, input size, normalisation)."""
+                   image_size: int = 0, width: int = 0) -> tuple[nn.Module, BackboneSpec]:
+    """The feature network and its spec (feature size, input size, normalisation); ``width``:
+    the channel width of ``small`` and ``small_flat`` (0: :data:`SMALL_WIDTH`; :func:`posepipe.names.width_problem`)."""
     if name not in BACKBONES:
         raise InputError(f"unknown backbone {name!r}", hint=f"one of {', '.join(BACKBONES)}")
+    problem = width_problem(name, width)
+    if problem:
+        raise InputError(problem)
+    width = width or SMALL_WIDTH
     pretrained = resolve_pretrained(name, pretrained, weights)
     if pretrained and name in UNTRAINED_ONLY:
         raise InputError(f"the {name} network has no torchvision weights",
                          hint="use --weights FILE or --pretrained none")
     if name == "small":
-        net: nn.Module = small_cnn()
+        net: nn.Module = small_cnn(width)
     elif name == "small_flat":
-        net = small_flat_cnn(image_size or DEFAULT_IMAGE_SIZE[name])
+        net = small_flat_cnn(image_size or DEFAULT_IMAGE_SIZE[name], width)
     elif name == "resnet18_s2":
         net = resnet18_s2()
     else:
@@ -201,7 +208,8 @@ def build_backbone(name: str, pretrained: str = "", weights: str | Path = "", fr
     if freeze:
         for p in net.parameters():
             p.requires_grad_(False)
-    spec = BackboneSpec(name, FEATURE_DIM[name], image_size or DEFAULT_IMAGE_SIZE[name])
+    features = 4 * width if name == "small" else FEATURE_DIM[name]
+    spec = BackboneSpec(name, features, image_size or DEFAULT_IMAGE_SIZE[name])
     return net, spec
 
 

@@ -27,7 +27,8 @@ class PoseNetwork(nn.Module):
         super().__init__()
         self.config = dict(config)
         self.backbone, self.spec = build_backbone(config["backbone"], pretrained=pretrained, weights=weights,
-                                                  freeze=freeze, image_size=config["image_size"])
+                                                  freeze=freeze, image_size=config["image_size"],
+                                                  width=config.get("width", 0))  # models saved before the key: 0
         self.frozen = freeze
         self.config["image_size"] = self.spec.image_size
         statistics = config.get("batch_statistics", "category")  # models saved before the key: "category"

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from posepipe.core.errors import InputError
 from posepipe.models.kinds import ModelKind, model_kind
-from posepipe.names import AXIS_ANGLE_ONLY, model_network
+from posepipe.names import AXIS_ANGLE_ONLY, model_network, width_problem
 
 RULE_GAMMA = "dictionary"  # loss.gamma: the dictionary's own gamma, which must be the paper's rule
 MONITOR_SPLITS = ("train", "val", "test")
@@ -66,6 +66,7 @@ class NetworkConfig:
     weights: str
     freeze: bool
     image_size: int  # 0: the backbone's (:attr:`input_size`)
+    width: int  # channels of small / small_flat's first block (0: theirs, 32; posepipe.models.backbones)
     head_widths: tuple[int, ...]
     bin_delta_width: int
     batch_statistics: str  # source | batch | category (manifests/train.toml)
@@ -73,7 +74,8 @@ class NetworkConfig:
     @classmethod
     def from_table(cls, table: dict) -> NetworkConfig:
         return cls(backbone=table["backbone"], pretrained=table["pretrained"], weights=table["weights"],
-                   freeze=table["freeze"], image_size=table["image_size"], head_widths=tuple(table["head_widths"]),
+                   freeze=table["freeze"], image_size=table["image_size"], width=table["width"],
+                   head_widths=tuple(table["head_widths"]),
                    bin_delta_width=table["bin_delta_width"], batch_statistics=table["batch_statistics"])
 
     @property
@@ -266,6 +268,9 @@ class TrainConfig:
         if isinstance(workers, str) and workers != "auto":
             raise InputError(f"data.workers must be a number of processes or \"auto\", got {workers!r}",
                              path="manifest")
+        problem = width_problem(self.network.backbone, self.network.width)
+        if problem:
+            raise InputError(problem, path="manifest")
         widths = self.network.head_widths
         if not all(isinstance(w, int) and not isinstance(w, bool) and w > 0 for w in widths):
             raise InputError(f"network.head_widths must be positive integers, got {list(widths)!r}", path="manifest")

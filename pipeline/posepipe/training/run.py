@@ -26,7 +26,7 @@ def network_config(config: TrainConfig, classes: list[str], k: int) -> dict:
     return {
         "model": config.model, "repr": config.repr, "convention": config.convention,
         "family": kind.family, "per_bin": kind.per_bin, "classes": list(classes), "k": int(k),
-        "backbone": net.backbone, "image_size": net.input_size,
+        "backbone": net.backbone, "image_size": net.input_size, "width": int(net.width),
         "head_widths": list(net.head_widths), "bin_delta_width": int(net.bin_delta_width),
         "batch_statistics": net.batch_statistics,
     }
