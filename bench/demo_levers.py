@@ -22,7 +22,7 @@ thread each, as the demo), with the held-out monitor on val only, then scores ev
   ``ColorJitter(0.4, 0.4, 0.4)``);
 - ``shift-colour``: both;
 - ``ms-warmup``: the paper's start for mg, mg+, mr, mr+ (their model files' ``ms`` / ``ms+``
-  warm-up) within the demo's 600 steps: 300 steps of the warm-up loss, then 300 of the model's,
+  warm-up) within the demo's step budget: its first half on the warm-up loss, the second on the model's,
   one optimiser and one cosine schedule across the two (kept: the demo's ``model_warmup``);
 - ``re-warmup`` (rg only): the same split with re's Euclidean loss before rg's geodesic loss;
 - ``demo``: the demo's recipe as ``manifests/demo.toml`` sets it (``model_warmup`` with its

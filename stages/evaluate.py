@@ -356,7 +356,7 @@ def run(manifest: dict, inputs) -> dict:
 
 STAGE = Stage(
     name="evaluate",
-    version=3,
+    version=4,  # 4: run_info names the network width (network.width) among its factors
     run=run,
     output=_output,
     inputs=_inputs,

@@ -112,6 +112,36 @@ def test_paper_orderings_pair_runs_that_differ_in_the_model_only():
     assert not level["clear"] and not level["clearly_reversed"] and level["standard_error"] > 0.1
 
 
+def test_runs_of_other_widths_are_no_pair_of_a_claim_but_an_ablation_of_width():
+    """A claim pairs runs of the same network width only; two runs of one model that differ in
+    the width alone are an ablation of it."""
+    from posepipe.report.tables import RankedModel, ablation_groups, paper_claims
+
+    classes = np.repeat(["car", "bus"], 20)
+    objects = np.arange(40)
+    base = np.random.default_rng(2).gamma(2.0, 8.0, 40)
+
+    def run(label, model, errors, width):
+        mederr = float(np.mean([np.median(errors[classes == c]) for c in ("bus", "car")]))
+        return RankedModel(label=label, errors=np.atleast_2d(errors), classes=classes, objects=objects,
+                           mederr=mederr, acc=None, model=model, steps=100,
+                           factors={"repr": "axis-angle", "backbone": "small_flat", "width": width, "data": "both"})
+
+    rows = paper_claims([run("mg+-16", "mg+", base, 16), run("mg-32", "mg", base + 1.0, 0)])
+    assert rows == []
+    rows = paper_claims([run("mg+-16", "mg+", base, 16), run("mg-16", "mg", base + 1.0, 16)])
+    assert [(r["better"], r["worse"]) for r in rows] == [("mg+-16", "mg-16")]
+
+    class Evaluated:  # what ablation_groups reads of an evaluation: its metrics' run_info
+        def __init__(self, width):
+            self.metrics = {"run_info": {"model": "mg+", "convention": "camera",
+                                         "factors": {"repr": "axis-angle", "backbone": "small_flat",
+                                                     "width": width, "data": "both"}}}
+
+    narrow, own = Evaluated(16), Evaluated(0)
+    assert ablation_groups([narrow, own]) == [("width", [narrow, own])]
+
+
 def _paper_mean_mederr() -> dict[str, float]:
     """{label: mean MedErr} of the paper's tables, read from the packaged CSV with the csv module
     (the first row of a label, as printed: every table that repeats a label repeats its value)."""

@@ -302,6 +302,18 @@ def test_run_info_records_a_trials_training_steps(tmp_path):
     assert info({}) is None
 
 
+def test_run_info_records_the_small_networks_width_and_zero_for_runs_before_the_setting(tmp_path):
+    from posepipe.io.runs import run_info
+
+    def width(manifest):
+        (tmp_path / "run.json").write_text(json.dumps({"model": "mg+", "manifest": manifest}))
+        return run_info(tmp_path)["factors"]["width"]
+
+    network = {"backbone": "small_flat", "head_widths": [64, 32], "bin_delta_width": 8}
+    assert width({"network": {**network, "width": 16}}) == 16
+    assert width({"network": network}) == 0  # trained before network.width: the network's own
+
+
 # --------------------------------------------------------------------------- test sets
 
 def test_default_test_set_leaves_difficult_objects_out_and_says_how_many(tmp_path, fake_predictor):

@@ -21,15 +21,18 @@ PAPER_LABELS = {
 }
 
 # Factors an ablation table varies, and the manifest leaf names they may be stored under.
-FACTORS = ("repr", "K", "alpha", "gamma", "backbone", "data")
+FACTORS = ("repr", "K", "alpha", "gamma", "backbone", "width", "data")
 _FACTOR_KEYS = {
     "repr": ("repr", "representation"),
     "K": ("k", "K", "num_bins", "bins"),
     "alpha": ("alpha",),
     "gamma": ("gamma",),
     "backbone": ("backbone", "feature_network", "features"),
+    "width": ("width",),  # network.width: the small networks' channels (0: their own)
     "data": ("data", "source", "data_source", "sources", "training_data"),
 }
+# a factor's value where the manifest has none: runs trained before network.width have the network's own
+_FACTOR_DEFAULTS = {"width": 0}
 
 
 def _flatten(node, prefix="") -> dict[str, object]:
@@ -70,7 +73,7 @@ def run_info(run_dir: Path) -> dict | None:
                 if dotted.split(".")[-1] in names and not isinstance(v, (list, dict)):
                     value = v
                     break
-        factors[factor] = _scalar(value)
+        factors[factor] = _scalar(_FACTOR_DEFAULTS.get(factor) if value is None else value)
     model = str(data.get("model", "")) or None
     return {"model": model, "label": PAPER_LABELS.get(model or "", model), "convention": data.get("convention"),
             "trials": data.get("trials"), "steps": _steps(recorded), "factors": factors}

@@ -1,10 +1,10 @@
 """Feature networks shared by all categories: torchvision models without their last layer.
 
 ``resnet50`` (the paper's, 2048-d), ``resnet18`` (512-d), ``vgg13_bn`` (the classifier without
-its last layer: 4096-d), ``small`` (a 4-block CNN with GroupNorm, 128-d at its default width of 32
-channels, for tests), and two CPU
-networks for small inputs (48-96 px) trained from scratch: ``small_flat`` (the small CNN with
-its last feature map flattened into Linear(128 * (S/16)^2, 512) + ReLU instead of a global
+its last layer: 4096-d), ``small`` (a 4-block CNN with GroupNorm, 4 x its width: 128-d at its
+default width of 32 channels, ``network.width``; for tests), and two CPU networks for small inputs
+(48-96 px) trained from scratch: ``small_flat`` (the small CNN with its last feature map
+flattened into Linear(4 x width x (S/16)^2, 512) + ReLU instead of a global
 average, 512-d: the part's position in the image stays in the feature) and ``resnet18_s2``
 (torchvision's ResNet-18 with a 3x3 stride-2 stem and no max-pool, 512-d). Weights:
 ``pretrained`` is the name of a torchvision weights enum member (``IMAGENET1K_V1``,

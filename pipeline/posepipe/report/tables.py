@@ -337,13 +337,14 @@ def paper_mederr(model: str, representation: str | None = None,
     return (paper_mean_mederrs() if means is None else means).get(label)
 
 
-# what two runs must share to test a claim: the same representation, features, data and steps
-_COMPARABLE = ("repr", "backbone", "data")
+# what two runs must share to test a claim: the same representation, features (network and width),
+# data and steps
+_COMPARABLE = ("repr", "backbone", "width", "data")
 
 
 def paper_claims(models: list[RankedModel]) -> list[dict]:
     """Each of the paper's orderings that these runs can test: a pair of runs that differ in the
-    model only (same representation, backbone, data and training steps; for "axis-angle beats
+    model only (same representation, backbone and its width, data and training steps; for "axis-angle beats
     quaternion", the same model and everything else but the representation), with the
     difference (worse minus better, degrees: positive where the paper's order holds) and its
     paired standard error (the convention of posepipe.evaluation.metrics)."""
