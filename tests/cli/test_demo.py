@@ -130,3 +130,19 @@ def test_model_warmup_spends_half_the_budget_on_the_warmup_loss(tmp_path):
 
     manifest = effective_manifest(load("train"), values=trains["rg"])
     assert (manifest["loss"]["warmup_model"], manifest["loss"]["warmup_epochs"]) == ("re", 1)
+
+
+def test_every_training_of_the_demo_is_the_network_its_manifest_names():
+    """The demo's backbone, its width and its input size reach every training's manifest, as
+    the train stage reads them (the full demo's small_flat is narrower than its own 32)."""
+    from posepipe.cli import demo
+    from posepipe.core.manifest import effective_manifest
+    from posepipe.core.registry import load
+
+    full = demo.demo_settings(False)
+    assert full["width"] not in (0, 32)
+    for name, values in demo.demo_plan(full):
+        if name == "train":
+            network = effective_manifest(load("train"), values=values)["network"]
+            assert (network["backbone"], network["width"], network["image_size"]) == \
+                (full["backbone"], full["width"], full["size"]), values["model"]
