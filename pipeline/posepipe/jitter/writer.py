@@ -29,6 +29,7 @@ import h5py
 import numpy as np
 
 from posepipe.core.files import flushed_while_written
+from posepipe.io.gathered_rows import GatheredRows
 from posepipe.io.h5 import STR
 from posepipe.io.handover import Receiver
 from posepipe.io.image_stacks import DEFAULT_CODEC, create_image_stack, write_chunk
@@ -75,8 +76,6 @@ class JitterWriter:
     def __init__(self, fh: h5py.File, size: int, materialize: bool, codec: str = DEFAULT_CODEC):
         self.fh = fh
         self.size = int(size)
-        self.count = 0  # rows added
-        self.written = 0  # rows of the columns already in the file
         self.stored = 0  # images in ``patches``
         self.codec = codec
         self.columns = {**COLUMNS, **(PATCH_COLUMNS if materialize else {})}
@@ -84,11 +83,21 @@ class JitterWriter:
             name: fh.create_dataset(name, shape=(0,) + shape, maxshape=(None,) + shape, dtype=dtype,
                                     chunks=(ROW_CHUNK,) + shape)
             for name, (dtype, shape) in self.columns.items()}
-        self.pending: dict[str, list] = {name: [] for name in self.columns}
+        self.rows = GatheredRows(self.columns)  # the column rows not yet written
         self.patches = None
         self.receiver = Receiver()
         if materialize:
             self.patches = create_image_stack(fh, "patches", 0, self.size, codec, resizable=True)
+
+    @property
+    def count(self) -> int:
+        """Rows (samples) added."""
+        return self.rows.count
+
+    @property
+    def written(self) -> int:
+        """Rows of the columns already in the file."""
+        return self.rows.written
 
     def add(self, result: ItemResult) -> None:
         samples, item = result.samples, result.item
@@ -111,20 +120,18 @@ class JitterWriter:
                     write_chunk(self.patches, start + k, chunk)
             values.update(patch=start + result.patch_of, patch_mirrored=result.mirrored)
             self.stored += m
-        for name in self.columns:
-            self.pending[name].append(values[name])
-        self.count += n
-        if self.count - self.written >= ROW_CHUNK:
-            self._write_rows(self.written + (self.count - self.written) // ROW_CHUNK * ROW_CHUNK)
+        self.rows.add(values, n)
+        end = self.rows.blocks_end(ROW_CHUNK)
+        if end > self.written:
+            self._write_rows(end)
 
     def _write_rows(self, end: int) -> None:
         """Write the gathered rows up to row ``end`` (a chunk boundary, or :attr:`count`); the rest waits."""
-        for name, ds in self.datasets.items():
-            rows = np.concatenate(self.pending[name])
+        start = self.written
+        for name, rows in self.rows.take(end).items():
+            ds = self.datasets[name]
             ds.resize(end, axis=0)
-            ds[self.written:end] = rows[:end - self.written]
-            self.pending[name] = [rows[end - self.written:]]
-        self.written = end
+            ds[start:end] = rows
 
     def flush(self) -> None:
         """Write the gathered column rows; every dataset then has exactly :attr:`count` rows."""

@@ -37,6 +37,7 @@ import numpy as np
 from posepipe.core.errors import InputError
 from posepipe.core.files import flushed_while_written
 from posepipe.geometry.so3 import rotation_columns, viewpoint_to_rotmat, wrap_degrees
+from posepipe.io.gathered_rows import GatheredRows
 from posepipe.io.h5 import STR
 from posepipe.io.handover import INLINE, Handed, Handover, Receiver
 from posepipe.io.image_stacks import create_image_stack, encode_chunk, write_chunk
@@ -230,8 +231,6 @@ class RenderedWriter:
 
     def __init__(self, path: Path, count: int, size: int, codec, root: str):
         self.file = h5py.File(path, "w", track_order=True)
-        self.count = 0  # rows added
-        self.written = 0  # rows of the columns already in the file
         self.images = create_image_stack(self.file, "images", count, size, codec)
         rows = max(1, min(count, ROWS_A_CHUNK))
         self.strings = {name: self.file.create_dataset(name, shape=(count,), dtype=STR, chunks=(rows,))
@@ -243,7 +242,17 @@ class RenderedWriter:
         self.file.attrs["size"] = size
         self.block = max(1, min(count, ROWS_A_CHUNK // 8))
         self._capacity = count
-        self._pending: dict[str, list] = {name: [] for name in (*self.strings, *self.numbers)}
+        self.rows = GatheredRows((*self.strings, *self.numbers))  # the column rows not yet written
+
+    @property
+    def count(self) -> int:
+        """Rows added."""
+        return self.rows.count
+
+    @property
+    def written(self) -> int:
+        """Rows of the columns already in the file."""
+        return self.rows.written
 
     def add(self, cls: str, rows: list[tuple[str, dict, bytes]]) -> None:
         """Append the rows of one batch: ``(relative path, fields, chunk)``."""
@@ -251,28 +260,26 @@ class RenderedWriter:
             return
         for k, (_, _, chunk) in enumerate(rows):
             write_chunk(self.images, self.count + k, chunk)
-        pending = self._pending
-        pending["class"] += [cls] * len(rows)
-        pending["model"] += [f["model"] for _, f, _ in rows]
-        pending["path"] += [rel for rel, _, _ in rows]
+        values = {"class": np.array([cls] * len(rows), dtype=object),
+                  "model": np.array([f["model"] for _, f, _ in rows], dtype=object),
+                  "path": np.array([rel for rel, _, _ in rows], dtype=object)}
         for name in NUMBER_COLUMNS:
-            pending[name] += [f[name] for _, f, _ in rows]
-        self.count += len(rows)
-        if self.count - self.written >= self.block:
-            self._write_rows(self.written + (self.count - self.written) // self.block * self.block)
+            values[name] = np.array([f[name] for _, f, _ in rows], dtype=np.float64)
+        self.rows.add(values, len(rows))
+        end = self.rows.blocks_end(self.block)
+        if end > self.written:
+            self._write_rows(end)
 
     def _write_rows(self, end: int) -> None:
         """Write the gathered rows of every column up to row ``end``; the rest waits."""
-        a, n = self.written, end - self.written
-        if n <= 0:
+        a = self.written
+        if end <= a:
             return
-        block = {name: values[:n] for name, values in self._pending.items()}
-        self._pending = {name: values[n:] for name, values in self._pending.items()}
+        columns = self.rows.take(end)
         for name in self.strings:
-            self.strings[name][a:end] = np.array(block[name], dtype=object)
-        columns = {name: np.array(block[name], dtype=np.float64) for name in NUMBER_COLUMNS}
-        for name, values in columns.items():
-            self.numbers[name][a:end] = values
+            self.strings[name][a:end] = columns[name]
+        for name in NUMBER_COLUMNS:
+            self.numbers[name][a:end] = columns[name]
         angles = [columns[k] for k in ANGLE_KEYS]
         camera, paper = (viewpoint_to_rotmat(*angles, c).reshape(-1, 3, 3) for c in CONVENTIONS)
         for name, values in rotation_columns(camera, paper).items():
@@ -281,7 +288,6 @@ class RenderedWriter:
                     name, shape=(self._capacity,) + values.shape[1:], dtype=values.dtype,
                     chunks=(self.block,) + values.shape[1:])
             self.rotations[name][a:end] = values
-        self.written = end
 
     def close(self) -> int:
         """Write the gathered rows, shrink every dataset to the rows written, close; returns the
