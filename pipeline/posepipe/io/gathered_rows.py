@@ -4,7 +4,8 @@ A writer that receives its rows a few at a time (an object's jittered samples, a
 renders) stores each column in blocks of many rows instead: one HDF5 write a column and block,
 not one a batch, and whole chunks only (``posepipe.jitter.writer``,
 ``posepipe.pascal3d.renderforcnn``). :class:`GatheredRows` keeps the rows not yet written and
-says where the whole blocks end.
+says where the whole blocks end; :class:`BlockWriter` is the part such a writer shares: gather a
+batch's rows, write every whole block, and the rest at the end.
 """
 
 from __future__ import annotations
@@ -52,3 +53,37 @@ class GatheredRows:
             self._parts[name] = [rows[n:]] if len(rows) > n else []
         self.written = end
         return taken
+
+
+class BlockWriter:
+    """The part of a writer that gathers its column rows in :attr:`rows` and writes them
+    :attr:`block` rows at a time: a subclass sets both and writes rows ``written`` to ``end`` of
+    every column in :meth:`_write_rows`."""
+
+    rows: GatheredRows
+    block: int
+
+    @property
+    def count(self) -> int:
+        """Rows added."""
+        return self.rows.count
+
+    @property
+    def written(self) -> int:
+        """Rows of the columns already in the file."""
+        return self.rows.written
+
+    def _gather(self, values: Mapping[str, np.ndarray], rows: int) -> None:
+        """Add ``rows`` rows of every column, and write the whole blocks gathered."""
+        self.rows.add(values, rows)
+        end = self.rows.blocks_end(self.block)
+        if end > self.written:
+            self._write_rows(end)
+
+    def _write_gathered(self) -> None:
+        """Write the rows still gathered (less than a block), if any."""
+        if self.count > self.written:
+            self._write_rows(self.count)
+
+    def _write_rows(self, end: int) -> None:
+        raise NotImplementedError

@@ -29,7 +29,7 @@ import h5py
 import numpy as np
 
 from posepipe.core.files import flushed_while_written
-from posepipe.io.gathered_rows import GatheredRows
+from posepipe.io.gathered_rows import BlockWriter, GatheredRows
 from posepipe.io.h5 import STR
 from posepipe.io.handover import Receiver
 from posepipe.io.image_stacks import DEFAULT_CODEC, create_image_stack, write_chunk
@@ -64,7 +64,7 @@ PATCH_COLUMNS = {
 }
 
 
-class JitterWriter:
+class JitterWriter(BlockWriter):
     """Append each object's samples (and patches) to an open ``jitter.h5``.
 
     Patches are stored as they arrive (each an encoded chunk, no copy); the small per-sample
@@ -84,20 +84,11 @@ class JitterWriter:
                                     chunks=(ROW_CHUNK,) + shape)
             for name, (dtype, shape) in self.columns.items()}
         self.rows = GatheredRows(self.columns)  # the column rows not yet written
+        self.block = ROW_CHUNK
         self.patches = None
         self.receiver = Receiver()
         if materialize:
             self.patches = create_image_stack(fh, "patches", 0, self.size, codec, resizable=True)
-
-    @property
-    def count(self) -> int:
-        """Rows (samples) added."""
-        return self.rows.count
-
-    @property
-    def written(self) -> int:
-        """Rows of the columns already in the file."""
-        return self.rows.written
 
     def add(self, result: ItemResult) -> None:
         samples, item = result.samples, result.item
@@ -120,10 +111,7 @@ class JitterWriter:
                     write_chunk(self.patches, start + k, chunk)
             values.update(patch=start + result.patch_of, patch_mirrored=result.mirrored)
             self.stored += m
-        self.rows.add(values, n)
-        end = self.rows.blocks_end(ROW_CHUNK)
-        if end > self.written:
-            self._write_rows(end)
+        self._gather(values, n)
 
     def _write_rows(self, end: int) -> None:
         """Write the gathered rows up to row ``end`` (a chunk boundary, or :attr:`count`); the rest waits."""
@@ -135,8 +123,7 @@ class JitterWriter:
 
     def flush(self) -> None:
         """Write the gathered column rows; every dataset then has exactly :attr:`count` rows."""
-        if self.count > self.written:
-            self._write_rows(self.count)
+        self._write_gathered()
         if self.patches is not None and self.patches.shape[0] != self.stored:
             self.patches.resize(self.stored, axis=0)
 

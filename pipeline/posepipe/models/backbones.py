@@ -32,8 +32,8 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 DEFAULT_IMAGE_SIZE = {"resnet50": 224, "resnet18": 224, "vgg13_bn": 224, "small": 64, "small_flat": 48,
                       "resnet18_s2": 64}
-FEATURE_DIM = {"resnet50": 2048, "resnet18": 512, "vgg13_bn": 4096, "small": 128, "small_flat": 512,
-               "resnet18_s2": 512}  # small: 4 x its width (128 at the default width)
+# small's: 4 x its width (build_backbone)
+FEATURE_DIM = {"resnet50": 2048, "resnet18": 512, "vgg13_bn": 4096, "small_flat": 512, "resnet18_s2": 512}
 SMALL_WIDTH = 32  # the default channel width of small and small_flat (names.WIDTH_BACKBONES)
 # keys of the removed last layer in a full torchvision state_dict
 _LAST_LAYER = {"resnet50": ("fc.",), "resnet18": ("fc.",), "vgg13_bn": ("classifier.6.",), "small": (),

@@ -37,7 +37,7 @@ import numpy as np
 from posepipe.core.errors import InputError
 from posepipe.core.files import flushed_while_written
 from posepipe.geometry.so3 import rotation_columns, viewpoint_to_rotmat, wrap_degrees
-from posepipe.io.gathered_rows import GatheredRows
+from posepipe.io.gathered_rows import BlockWriter, GatheredRows
 from posepipe.io.h5 import STR
 from posepipe.io.handover import INLINE, Handed, Handover, Receiver
 from posepipe.io.image_stacks import create_image_stack, encode_chunk, write_chunk
@@ -223,7 +223,7 @@ def resize_batch(batch: Batch) -> BatchResult:
     return BatchResult(batch.cls, tuple(rows), batch.handover.put(chunks, f"{batch.index:07d}"))
 
 
-class RenderedWriter:
+class RenderedWriter(BlockWriter):
     """``rendered.h5`` written as the batches arrive (see the module docstring): ``count`` rows
     at most, shrunk to the rows written by :meth:`close`. Each image's chunk is stored as it
     arrives; the rows of the columns are gathered and written :attr:`block` rows at a time (a
@@ -244,16 +244,6 @@ class RenderedWriter:
         self._capacity = count
         self.rows = GatheredRows((*self.strings, *self.numbers))  # the column rows not yet written
 
-    @property
-    def count(self) -> int:
-        """Rows added."""
-        return self.rows.count
-
-    @property
-    def written(self) -> int:
-        """Rows of the columns already in the file."""
-        return self.rows.written
-
     def add(self, cls: str, rows: list[tuple[str, dict, bytes]]) -> None:
         """Append the rows of one batch: ``(relative path, fields, chunk)``."""
         if not rows:
@@ -265,16 +255,11 @@ class RenderedWriter:
                   "path": np.array([rel for rel, _, _ in rows], dtype=object)}
         for name in NUMBER_COLUMNS:
             values[name] = np.array([f[name] for _, f, _ in rows], dtype=np.float64)
-        self.rows.add(values, len(rows))
-        end = self.rows.blocks_end(self.block)
-        if end > self.written:
-            self._write_rows(end)
+        self._gather(values, len(rows))
 
     def _write_rows(self, end: int) -> None:
         """Write the gathered rows of every column up to row ``end``; the rest waits."""
         a = self.written
-        if end <= a:
-            return
         columns = self.rows.take(end)
         for name in self.strings:
             self.strings[name][a:end] = columns[name]
@@ -293,7 +278,7 @@ class RenderedWriter:
         """Write the gathered rows, shrink every dataset to the rows written, close; returns the
         row count."""
         try:
-            self._write_rows(self.count)
+            self._write_gathered()
             for ds in [self.images, *self.strings.values(), *self.numbers.values(), *self.rotations.values()]:
                 if ds.shape[0] != self.count:
                     ds.resize(self.count, axis=0)
