@@ -3,6 +3,7 @@
     .venv/bin/python bench/train.py [--quick] [--threads N]
     .venv/bin/python bench/train.py --device cuda --per-category 4 --config resnet50:224:bf16 --config resnet50:224:fp32
     .venv/bin/python bench/train.py --threads 1 --config small_flat:48:bf16 --augment
+    .venv/bin/python bench/train.py --threads 1 --config small_flat:48:fp32 --config small_flat:48:fp32:16
 
 For each configuration the same mg+ network (K = 16, one Delta network per bin, per-category
 heads and GroupedBatchNorm), the same 12-category balanced batches (r = 3 by default: 72 images
@@ -79,11 +80,11 @@ AUGMENTED = {key.split(".", 1)[1]: value for key, value in LEVERS["shift-colour"
 
 
 def manifest_for(backbone: str, size: int, precision: str, steps: int, device: str = "cpu",
-                 per_category: int = 3) -> dict:
+                 per_category: int = 3, width: int = 0) -> dict:
     stage = load("train")
     m = stage.defaults({"model": "mg+"})
     # random initialisation: speed does not depend on the weights, and no download is needed
-    m["network"].update({"backbone": backbone, "image_size": size, "pretrained": "none"})
+    m["network"].update({"backbone": backbone, "image_size": size, "pretrained": "none", "width": width})
     m["data"].update({"steps_per_epoch": steps, "per_category": per_category, "workers": 0, "preload": True})
     m["loss"].update({"k": 16, "warmup_epochs": 0})
     m["optim"].update({"name": "adamw", "lr": 2e-3, "weight_decay": 0.05, "schedule": "cosine", "warmup_steps": 2})
@@ -162,12 +163,15 @@ def bare_rate(config: TrainConfig, data, network: dict, memory: MemoryData, devi
     return bare_step_rate(config, data, network, memory, device)[0]
 
 
-def parse_config(text: str) -> tuple[str, int, str]:
-    """``BACKBONE:PX:PRECISION`` (``resnet50:224:bf16``) as a (backbone, size, precision) row."""
+def parse_config(text: str) -> tuple[str, int, str, int]:
+    """``BACKBONE:PX:PRECISION[:WIDTH]`` (``resnet50:224:bf16``, ``small_flat:48:fp32:16``) as a
+    (backbone, size, precision, width) row; the width (``network.width``, small networks only)
+    is 0, the network's own, unless given."""
     parts = text.split(":")
-    if len(parts) != 3 or not parts[1].isdigit():
-        raise argparse.ArgumentTypeError(f"{text!r}: expected BACKBONE:PX:PRECISION, e.g. resnet50:224:bf16")
-    return parts[0], int(parts[1]), parts[2]
+    if len(parts) not in (3, 4) or not all(p.isdigit() for p in parts[1:2] + parts[3:]):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected BACKBONE:PX:PRECISION[:WIDTH], e.g. resnet50:224:bf16 "
+                                         "or small_flat:48:fp32:16")
+    return parts[0], int(parts[1]), parts[2], int(parts[3]) if len(parts) == 4 else 0
 
 
 def main(argv=None) -> int:
@@ -176,9 +180,9 @@ def main(argv=None) -> int:
     parser.add_argument("--threads", type=int, default=2, help="torch threads (the manifest's threads)")
     parser.add_argument("--repeats", type=int, default=2, help="alternating loop / bare measurements")
     parser.add_argument("--device", default="cpu", help="cpu or cuda (the loop's --device)")
-    parser.add_argument("--config", action="append", type=parse_config, metavar="BACKBONE:PX:PRECISION",
+    parser.add_argument("--config", action="append", type=parse_config, metavar="BACKBONE:PX:PRECISION[:WIDTH]",
                         help="a configuration to measure instead of the default ones (repeatable), e.g. "
-                             "resnet50:224:bf16")
+                             "resnet50:224:bf16, or small_flat:48:fp32:16 (16 channels wide)")
     parser.add_argument("--steps", type=int, default=0, help="steps a measurement (default 20, --quick 6)")
     parser.add_argument("--per-category", type=int, default=3,
                         help="r: images of each source per category and step (3: 72 a step; 4: 96)")
@@ -193,9 +197,9 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     device = resolve_device(args.device)
     steps = args.steps or (6 if args.quick else 20)
-    configs = [("small_flat", 48, "fp32"), ("small_flat", 48, "bf16"), ("small", 48, "fp32")]
+    configs = [("small_flat", 48, "fp32", 0), ("small_flat", 48, "bf16", 0), ("small", 48, "fp32", 0)]
     if not args.quick:
-        configs += [("resnet18_s2", 64, "auto"), ("resnet18_s2", 64, "fp32")]
+        configs += [("resnet18_s2", 64, "auto", 0), ("resnet18_s2", 64, "fp32", 0)]
     configs = args.config or configs
     where = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu, {args.threads} threads"
     r = args.per_category
@@ -204,15 +208,17 @@ def main(argv=None) -> int:
     extra = f" {'augmented':>9} {'aug/bare':>9}" if args.augment else ""
     extra += f" {'eager*':>9} {'compiled*':>9} {'ratio':>6} {'compile s':>9}" if args.compile else ""
     extra += f" {'cl/bare':>8} {'noDNN/bare':>10}" if args.paths else ""
-    print(f"{'backbone':>12} {'px':>3} {'precision':>9} {'loop':>9} {'bare':>9} {'loop/bare':>9}" + extra)
+    print(f"{'backbone':>12} {'px':>3} {'width':>5} {'precision':>9} {'loop':>9} {'bare':>9} {'loop/bare':>9}" + extra)
     with tempfile.TemporaryDirectory() as tmp:
-        for backbone, size, precision in configs:
+        for backbone, size, precision, width in configs:
+            shown = width or "own"
             if precision == "bf16" and not bf16_native(device):
-                print(f"{backbone:>12} {size:>3} {precision:>9}   skipped: this {device.type} has no native bf16")
+                print(f"{backbone:>12} {size:>3} {shown:>5} {precision:>9}   skipped: this {device.type} has no "
+                      "native bf16")
                 continue
-            work = Path(tmp) / f"{backbone}-{size}-{precision}"
+            work = Path(tmp) / f"{backbone}-{size}-{precision}-{width}"
             write_fixture(work, classes=tuple(CLASSES), rendered_per_class=60, real_per_class=60, size=size, k=16)
-            manifest = manifest_for(backbone, size, precision, steps, device.type, r)
+            manifest = manifest_for(backbone, size, precision, steps, device.type, r, width)
             config = TrainConfig.from_manifest(manifest)
             paths = {name: work / f"{name}.h5" for name in ("rendered", "jitter", "dictionary")}
             data, network = prepare(config, paths, log=lambda line: None)
@@ -244,7 +250,8 @@ def main(argv=None) -> int:
                          f"{compile_s[0]:9.1f}")
             if channels_last:
                 tail += f" {max(channels_last) / bare:8.2f} {max(no_onednn) / bare:10.2f}"
-            print(f"{backbone:>12} {size:>3} {label:>9} {loop:9.1f} {bare:9.1f} {loop / bare:9.2f}" + tail, flush=True)
+            print(f"{backbone:>12} {size:>3} {shown:>5} {label:>9} {loop:9.1f} {bare:9.1f} {loop / bare:9.2f}" + tail,
+                  flush=True)
     return 0
 
 
